@@ -1,0 +1,1 @@
+"""How solvers are compared: scenarios, closed-loop episodes, the runner, the store and the CLI."""

@@ -1,0 +1,72 @@
+"""Summary metrics of one closed-loop episode, computed from its per-step trace."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def steady(values: np.ndarray) -> np.ndarray:
+    """Per-step samples without the first solve (which is reported on its own)."""
+    return values[1:]
+
+
+def _stat(values: np.ndarray, fn: str) -> float:
+    if values.size == 0:
+        return float("nan")
+    if fn == "median":
+        return float(np.median(values))
+    if fn == "p95":
+        return float(np.percentile(values, 95))
+    return float(np.max(values))
+
+
+def timing_summary(solve_times: np.ndarray, dt: float) -> dict[str, float | int]:
+    """First solve, steady-state median / p95 / max, and deadline misses (solve_time > dt).
+
+    Deadline misses count every step, the first included: a controller has to answer then too.
+    """
+    rest = steady(solve_times)
+    return {
+        "first_solve_time_s": float(solve_times[0]) if solve_times.size else float("nan"),
+        "solve_time_median_s": _stat(rest, "median"),
+        "solve_time_p95_s": _stat(rest, "p95"),
+        "solve_time_max_s": _stat(rest, "max"),
+        "solve_time_total_s": float(np.sum(solve_times)),
+        "deadline_misses": int(np.sum(solve_times > dt)),
+    }
+
+
+def path_summary(
+    positions: np.ndarray, controls: np.ndarray, dt: float, clearances: np.ndarray
+) -> dict[str, float]:
+    """Path length of the densely sampled plant path, control effort, smallest clearance.
+
+    ``control_effort`` is ``sum_k ||u_k||^2 dt``; ``min_clearance`` is ``inf`` without obstacles.
+    """
+    length = float(np.sum(np.linalg.norm(np.diff(positions, axis=0), axis=1))) if len(positions) > 1 else 0.0
+    effort = float(np.sum(controls**2) * dt) if controls.size else 0.0
+    return {
+        "path_length": length,
+        "control_effort": effort,
+        "min_clearance": float(np.min(clearances)) if clearances.size else float("inf"),
+    }
+
+
+def is_stuck(errors: list[float], window: int, tol: float) -> bool:
+    """True when the last ``window`` errors never beat the best earlier error by ``tol``."""
+    if window <= 0 or len(errors) <= window:
+        return False
+    return min(errors[-window:]) > min(errors[:-window]) - tol
+
+
+def iteration_summary(iterations: np.ndarray, statuses: list[str], success: set[str]) -> dict[str, Any]:
+    """Mean and max solver iterations, and how many steps the solver did not succeed."""
+    failures = [i for i, s in enumerate(statuses) if s not in success]
+    return {
+        "solver_iterations_mean": float(np.mean(iterations)) if iterations.size else float("nan"),
+        "solver_iterations_max": int(np.max(iterations)) if iterations.size else 0,
+        "solver_failures": len(failures),
+        "first_failed_step": failures[0] if failures else -1,
+    }

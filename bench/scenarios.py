@@ -1,0 +1,206 @@
+"""Scenarios (an OcpProblem plus a start and closed-loop settings), built-in sets, TOML loading."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from solvers.base import ProblemError
+from solvers.integrators import PLANT_METHODS
+from solvers.problem import Obstacle, OcpProblem
+
+PI = math.pi
+# The paper's reference [1] (DESIGN.md): weights, |omega| <= pi/4, map limits |x|, |y| <= 2.
+REFERENCE = {
+    "Q": (1.0, 5.0, 0.1),
+    "R": (0.5, 0.05),
+    "state_min": (-2.0, -2.0, -math.inf),
+    "state_max": (2.0, 2.0, math.inf),
+}
+REFERENCE_NOTE = (
+    "Q = diag(1, 5, 0.1), R = diag(0.5, 0.05), |omega| <= pi/4, |x|, |y| <= 2, no terminal cost "
+    "and IPOPT max_iter 100 are taken from the paper's reference [1]; the paper does not state them."
+)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop task: an OCP, where the robot starts, and how the loop is run.
+
+    Attributes
+    ----------
+    name : scenario name (built-in names follow the paper's figures)
+    problem : the OCP handed to every backend
+    start : initial plant state
+    plant : how the simulated robot moves: ``"exact"`` (default), ``"euler"`` or ``"rk4"``
+    max_steps : closed-loop step limit (paper: 100)
+    tol : stop when ``||x - goal||_2 <= tol`` (paper: 1e-2)
+    stuck_window : end as ``stuck`` when the error has not dropped by ``stuck_tol`` over this
+        many steps (0 disables)
+    stuck_tol : see ``stuck_window`` [same units as the error]
+    solvers : backends run when the user names none
+    variant : label of a grid point (``""`` for the base scenario)
+    figure : the paper figure this reproduces, if any
+    description : one line
+    assumptions : what the paper leaves open and we chose
+    """
+
+    name: str
+    problem: OcpProblem
+    start: tuple[float, ...] = (0.0, 0.0, 0.0)
+    plant: str = "exact"
+    max_steps: int = 100
+    tol: float = 1e-2
+    stuck_window: int = 30
+    stuck_tol: float = 1e-3
+    solvers: tuple[str, ...] = ("ipopt-ms",)
+    variant: str = ""
+    figure: str = ""
+    description: str = ""
+    assumptions: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        nx = self.problem.dynamics.nx
+        start = tuple(float(v) for v in self.start)
+        if len(start) != nx or not all(math.isfinite(v) for v in start):
+            raise ProblemError("start", list(self.start), f"expected {nx} finite numbers")
+        object.__setattr__(self, "start", start)
+        self.problem.check_free("start", start)
+        if self.plant not in PLANT_METHODS:
+            raise ProblemError("plant", self.plant, f"expected one of {', '.join(PLANT_METHODS)}")
+        for name in ("max_steps", "stuck_window"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < (name == "max_steps"):
+                raise ProblemError(name, value, "must be a positive integer" if name == "max_steps"
+                                   else "must be a non-negative integer")
+        for name in ("tol", "stuck_tol"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+                raise ProblemError(name, value, "must be a positive number")
+        object.__setattr__(self, "solvers", tuple(self.solvers))
+        object.__setattr__(self, "assumptions", tuple(self.assumptions))
+
+    @property
+    def label(self) -> str:
+        """``name`` or ``name[variant]``."""
+        return f"{self.name}[{self.variant}]" if self.variant else self.name
+
+    def config(self) -> dict[str, Any]:
+        """Everything that determines the episode's outcome, as plain data."""
+        return {
+            "name": self.name,
+            "variant": self.variant,
+            "start": list(self.start),
+            "plant": self.plant,
+            "max_steps": self.max_steps,
+            "tol": self.tol,
+            "stuck_window": self.stuck_window,
+            "stuck_tol": self.stuck_tol,
+            "problem": self.problem.to_dict(),
+        }
+
+    def with_(self, **changes: Any) -> Scenario:
+        """A copy with scenario and/or problem fields changed (validated again)."""
+        problem_keys = {f.name for f in fields(OcpProblem)}
+        prob = {k: v for k, v in changes.items() if k in problem_keys}
+        rest = {k: v for k, v in changes.items() if k not in problem_keys}
+        problem = replace(self.problem, **prob) if prob else self.problem
+        return replace(self, problem=problem, **rest)
+
+
+def episode_id(scenario: Scenario, solver: str, version: str) -> str:
+    """Stable id: a hash of the full configuration, the backend and the mpcbench version."""
+    blob = json.dumps(
+        {"scenario": scenario.config(), "solver": solver, "version": version},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+# -- built-in sets ---------------------------------------------------------------------------
+def _paper(name: str, figure: str, description: str, assumptions: tuple[str, ...] = (),
+           solvers: tuple[str, ...] = ("ipopt-ms",), **problem: Any) -> Scenario:
+    base: dict[str, Any] = {"horizon": 30, "dt": 0.2, "integrator": "rk4", **REFERENCE}
+    base.update(problem)
+    notes = (
+        REFERENCE_NOTE,
+        "The controller predicts with RK4: the paper uses RK4 'for longer N' and N >= 30 here.",
+        "The plant integrates the unicycle exactly (closed form); the paper does not say.",
+        *assumptions,
+    )
+    return Scenario(name=name, problem=OcpProblem(**base), figure=figure, description=description,
+                    solvers=solvers, assumptions=notes)
+
+
+def _builtin() -> dict[str, list[Scenario]]:
+    v16 = {"u_min": (-1.6, -PI / 4), "u_max": (1.6, PI / 4)}
+    v06 = {"u_min": (-0.6, -PI / 4), "u_max": (0.6, PI / 4)}
+    fig7 = _paper("fig7", "Fig. 7", "multiple shooting, |v| <= 1.6, goal (1.8, 1.2, 0)",
+                  goal=(1.8, 1.2, 0.0), **v16)
+    obstacle = Obstacle(0.9, 0.6, 0.1)
+    paper = [
+        _paper("fig3", "Figs. 3-5", "single vs multiple shooting, |v| <= 1.6, goal (1.8, 1.2, pi)",
+               solvers=("ipopt-ss", "ipopt-ms"), goal=(1.8, 1.2, PI), **v16),
+        _paper("fig6", "Fig. 6", "multiple shooting, |v| <= 0.6, goal (1.8, 1.2, 0)",
+               goal=(1.8, 1.2, 0.0), **v06),
+        fig7,
+        _paper("fig8-9", "Figs. 8-9", "single vs multiple shooting around one obstacle, N = 50",
+               ("The obstacle position is not given in the paper: we put its centre at (0.9, 0.6), "
+                "the midpoint of the straight segment from start to goal.",),
+               solvers=("ipopt-ss", "ipopt-ms"), horizon=50, goal=(1.8, 1.2, PI / 2),
+               u_min=(-1.6, -PI / 4), u_max=(0.6, PI / 4), obstacles=(obstacle,),
+               robot_radius=0.1),
+        *[
+            fig7.with_(name="euler-vs-rk4", variant=f"{integ}-N{n}", horizon=n, integrator=integ,
+                       figure="Sec. II-B",
+                       description="fig7 closed loop with Euler or RK4 prediction as N grows")
+            for integ in ("euler", "rk4")
+            for n in (10, 20, 30, 50)
+        ],
+        fig7.with_(name="eq8-unweighted", figure="eq. (8)", Q=(1.0, 1.0, 1.0), R=(1.0, 1.0),
+                   description="fig7 with the cost exactly as printed in eq. 8 (identity weights)"),
+    ]
+    mehrez_note = (REFERENCE_NOTE,
+                   "As in the reference [1] workshop code: Euler prediction and an Euler plant "
+                   "(its shift.m), N = 20 without and N = 14 with the obstacle, robot diameter "
+                   "0.3, obstacle at (0.5, 0.5) of diameter 0.3.")
+    mehrez = [
+        Scenario("mehrez-free", OcpProblem(horizon=20, integrator="euler", goal=(1.5, 1.5, 0.0),
+                                      u_min=(-0.6, -PI / 4), u_max=(0.6, PI / 4), **REFERENCE),
+                 plant="euler", solvers=("ipopt-ss", "ipopt-ms"), figure="[1]",
+                 assumptions=mehrez_note, description="reference [1] point stabilization, |v| <= 0.6"),
+        Scenario("mehrez-obstacle",
+                 OcpProblem(horizon=14, integrator="euler", goal=(1.5, 1.5, 0.0),
+                            u_min=(-0.6, -PI / 4), u_max=(0.6, PI / 4),
+                            obstacles=(Obstacle(0.5, 0.5, 0.15),), robot_radius=0.15, **REFERENCE),
+                 plant="euler", solvers=("ipopt-ss", "ipopt-ms"), figure="[1]",
+                 assumptions=mehrez_note, description="reference [1] with its obstacle at (0.5, 0.5)"),
+    ]
+    return {"paper": paper, "mehrez": mehrez}
+
+
+BUILTIN_SETS: dict[str, list[Scenario]] = _builtin()
+
+
+def builtin_names() -> list[str]:
+    """Every built-in scenario name (variants share their scenario's name)."""
+    return list(dict.fromkeys(s.name for group in BUILTIN_SETS.values() for s in group))
+
+
+def builtin(name: str) -> list[Scenario]:
+    """The scenarios (all variants) registered under ``name``, or a whole set's."""
+    found = [s for group in BUILTIN_SETS.values() for s in group if s.name == name]
+    if not found and name in BUILTIN_SETS:
+        return list(BUILTIN_SETS[name])
+    if not found:
+        import difflib
+
+        known = builtin_names() + list(BUILTIN_SETS)
+        close = difflib.get_close_matches(name, known, n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else f"; known: {', '.join(known)}"
+        raise ProblemError("scenario", name, f"unknown scenario{hint}")
+    return found

@@ -1,0 +1,158 @@
+"""Results on disk: results.parquet (one row per episode), steps.parquet (one per step), run.json.
+
+Every file is written to a temporary name in the same folder and moved into place, so a
+reader never sees a half-written file. Tables are sorted before writing so diffs are stable.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+RESULTS = "results.parquet"
+STEPS = "steps.parquet"
+META = "run.json"
+
+# Declared dtypes of results.parquet; columns a model adds (final_<state>) are float.
+RESULT_DTYPES: dict[str, str] = {
+    "episode_id": "string",
+    "scenario": "string",
+    "variant": "string",
+    "solver": "string",
+    "figure": "string",
+    "horizon": "int64",
+    "integrator": "string",
+    "dt": "float64",
+    "plant": "string",
+    "status": "string",
+    "termination": "string",
+    "converged": "bool",
+    "collided": "bool",
+    "steps": "int64",
+    "final_error": "float64",
+    "min_clearance": "float64",
+    "path_length": "float64",
+    "control_effort": "float64",
+    "closed_loop_cost": "float64",
+    "build_time_s": "float64",
+    "first_solve_time_s": "float64",
+    "solve_time_median_s": "float64",
+    "solve_time_p95_s": "float64",
+    "solve_time_max_s": "float64",
+    "solve_time_total_s": "float64",
+    "solver_iterations_mean": "float64",
+    "solver_iterations_max": "int64",
+    "solver_failures": "int64",
+    "first_failed_step": "int64",
+    "deadline_misses": "int64",
+    "wall_time_s": "float64",
+    "message": "string",
+}
+RESULT_KEY = ["scenario", "variant", "solver", "episode_id"]
+STEP_KEY = ["scenario", "variant", "solver", "episode_id", "step"]
+
+
+class RunError(ValueError):
+    """A folder that does not hold a readable mpcbench run."""
+
+
+@dataclass
+class Run:
+    """A stored run: its tables and metadata."""
+
+    results: pd.DataFrame
+    steps: pd.DataFrame
+    meta: dict[str, Any]
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+
+def _defaults(dtype: str) -> Any:
+    return {"string": "", "int64": -1, "bool": False}.get(dtype, math.nan)
+
+
+def results_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """Rows -> results table with the declared dtypes, missing fields filled, sorted."""
+    df = pd.DataFrame(rows)
+    for col, dtype in RESULT_DTYPES.items():
+        if col not in df:
+            df[col] = _defaults(dtype)
+        df[col] = df[col].fillna(_defaults(dtype)).astype(dtype)
+    extra = [c for c in df.columns if c not in RESULT_DTYPES]
+    df = df[[*RESULT_DTYPES, *extra]]
+    return df.sort_values(RESULT_KEY, kind="stable").reset_index(drop=True)
+
+
+def steps_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """Rows -> steps table, sorted by episode and step."""
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return pd.DataFrame({c: pd.Series(dtype="object") for c in STEP_KEY})
+    for col in ("scenario", "variant", "solver", "episode_id", "solver_status", "native_status"):
+        if col in df:
+            df[col] = df[col].astype("string")
+    return df.sort_values(STEP_KEY, kind="stable").reset_index(drop=True)
+
+
+def _atomic(path: Path, write: Callable[[Path], None]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _jsonable(value: Any) -> Any:
+    """JSON has no infinity: write +-inf as strings."""
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` as indented JSON, atomically."""
+    text = json.dumps(_jsonable(data), indent=2, sort_keys=True, default=str) + "\n"
+    _atomic(path, lambda p: p.write_text(text))
+
+
+def write_table(path: Path, df: pd.DataFrame) -> None:
+    """Write a DataFrame as parquet, atomically."""
+    _atomic(path, lambda p: df.to_parquet(p, index=False))
+
+
+def write_run(out: Path, run: Run) -> None:
+    """Write every table of ``run`` and its metadata into ``out`` (created if needed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_table(out / RESULTS, run.results)
+    write_table(out / STEPS, run.steps)
+    for name, table in run.tables.items():
+        write_table(out / f"{name}.parquet", table)
+    write_json(out / META, run.meta | {"tables": sorted(run.tables)})
+
+
+def load_run(path: Path) -> Run:
+    """Read a run folder written by ``write_run``."""
+    if not (path / META).is_file() or not (path / RESULTS).is_file():
+        raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
+    try:
+        meta = json.loads((path / META).read_text())
+        results = pd.read_parquet(path / RESULTS)
+        steps = pd.read_parquet(path / STEPS) if (path / STEPS).is_file() else steps_frame([])
+        tables = {n: pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
+    except (OSError, ValueError) as exc:
+        raise RunError(f"run = '{path}': unreadable ({exc})") from None
+    return Run(results=results, steps=steps, meta=meta, tables=tables)

@@ -1,0 +1,9 @@
+"""What is compared: the shared optimal control problem and the backends that solve it.
+
+This layer knows nothing of scenarios, files or reports.
+"""
+
+from solvers.base import Backend, ProblemError, SolverNotFound, StepResult
+from solvers.problem import Obstacle, OcpProblem
+
+__all__ = ["Backend", "Obstacle", "OcpProblem", "ProblemError", "SolverNotFound", "StepResult"]

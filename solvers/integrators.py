@@ -1,0 +1,82 @@
+"""Discretization of a model: Euler, the textbook RK4, and the plant used in closed loop.
+
+The paper's eq. (7) prints ``k2 = X_k + dt/2 k1 + f(...)``, which is not a Runge-Kutta
+stage; we use the classical RK4 (each stage evaluates ``f`` at the intermediate state).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from solvers.models import Model
+
+Rhs = Callable[[Any, Any], Any]
+
+
+def euler(f: Rhs, x: Any, u: Any, dt: Any) -> Any:
+    """One explicit Euler step."""
+    return x + dt * f(x, u)
+
+
+def rk4(f: Rhs, x: Any, u: Any, dt: Any) -> Any:
+    """One classical fourth-order Runge-Kutta step."""
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u)
+    k3 = f(x + dt / 2 * k2, u)
+    k4 = f(x + dt * k3, u)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+INTEGRATORS: dict[str, Callable[[Rhs, Any, Any, Any], Any]] = {"euler": euler, "rk4": rk4}
+PLANT_METHODS = ("exact", "euler", "rk4")
+
+
+def discretize(model: Model, integrator: str, dt: float | None = None) -> ca.Function:
+    """Discrete dynamics ``F(x, u) -> x+`` as an SX function.
+
+    With ``dt=None`` the step length is a third input: ``F(x, u, h)``.
+    """
+    step = INTEGRATORS[integrator]
+    x = ca.SX.sym("x", model.nx)
+    u = ca.SX.sym("u", model.nu)
+    if dt is None:
+        h = ca.SX.sym("h")
+        return ca.Function("F", [x, u, h], [step(model.rhs, x, u, h)], ["x", "u", "h"], ["xf"])
+    return ca.Function("F", [x, u], [step(model.rhs, x, u, dt)], ["x", "u"], ["xf"])
+
+
+class Plant:
+    """The simulated robot: integrates the model independently of any controller.
+
+    ``method="exact"`` uses the model's closed-form flow (the default for the unicycle);
+    ``"euler"`` or ``"rk4"`` integrate one step of length ``dt`` with that scheme.
+    """
+
+    def __init__(self, model: Model, method: str, dt: float) -> None:
+        if method not in PLANT_METHODS:
+            raise ValueError(f"plant = {method!r}: expected one of {', '.join(PLANT_METHODS)}")
+        if method == "exact" and model.exact_flow is None:
+            raise ValueError(f"plant = 'exact': model {model.name!r} has no exact solution")
+        self.model = model
+        self.method = method
+        self.dt = dt
+        self._F = None if method == "exact" else discretize(model, method)
+
+    def flow(self, x: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+        """State after holding ``u`` for ``tau`` seconds from ``x`` (0 <= tau <= dt)."""
+        if self._F is None:
+            assert self.model.exact_flow is not None
+            return self.model.exact_flow(x, u, tau)
+        return np.asarray(self._F(x, u, tau)).ravel()
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """State one sample period later."""
+        return self.flow(x, u, self.dt)
+
+    def path(self, x: np.ndarray, u: np.ndarray, samples: int) -> np.ndarray:
+        """States at ``samples + 1`` evenly spaced times over one period, both ends included."""
+        return np.array([self.flow(x, u, self.dt * i / samples) for i in range(samples + 1)])

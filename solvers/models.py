@@ -1,0 +1,80 @@
+"""Dynamics written once as CasADi expressions; more models plug into ``MODELS``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Model:
+    """A continuous-time model ``xdot = rhs(x, u)``.
+
+    Attributes
+    ----------
+    name : registry key
+    states, controls : component names, in order
+    rhs : builds the right-hand side from CasADi (SX, MX or DM) state and control vectors
+    exact_flow : closed-form solution ``x(t + tau)`` for a constant control, if known
+    position : indices of the planar position (x, y) within the state
+    """
+
+    name: str
+    states: tuple[str, ...]
+    controls: tuple[str, ...]
+    rhs: Callable[[Any, Any], Any]
+    exact_flow: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None = None
+    position: tuple[int, int] = (0, 1)
+
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return len(self.states)
+
+    @property
+    def nu(self) -> int:
+        """Number of controls."""
+        return len(self.controls)
+
+    def function(self) -> ca.Function:
+        """The right-hand side as a CasADi SX function ``f(x, u)``."""
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        return ca.Function("f", [x, u], [self.rhs(x, u)], ["x", "u"], ["xdot"])
+
+
+def _unicycle_rhs(x: Any, u: Any) -> Any:
+    return ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1])
+
+
+def _unicycle_exact(x: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+    """Exact unicycle flow for constant (v, omega) over ``tau`` seconds.
+
+    The robot moves on a circular arc; written with ``sinc`` so that omega -> 0
+    (a straight line) needs no special case.
+    """
+    v, omega = float(u[0]), float(u[1])
+    half = 0.5 * omega * tau
+    chord = v * tau * np.sinc(half / np.pi)  # np.sinc(z) = sin(pi z) / (pi z)
+    heading = x[2] + half
+    return np.array([x[0] + chord * np.cos(heading), x[1] + chord * np.sin(heading), x[2] + omega * tau])
+
+
+UNICYCLE = Model(
+    name="unicycle",
+    states=("x", "y", "theta"),
+    controls=("v", "omega"),
+    rhs=_unicycle_rhs,
+    exact_flow=_unicycle_exact,
+)
+
+MODELS: dict[str, Model] = {UNICYCLE.name: UNICYCLE}
+
+
+def get_model(name: str) -> Model:
+    """Return the model registered under ``name``."""
+    return MODELS[name]

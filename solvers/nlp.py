@@ -1,0 +1,233 @@
+"""IPOPT (and other CasADi ``nlpsol`` plugins) on single- and multiple-shooting NLPs.
+
+The NLP is built once per episode with SX expressions, parametric in the current state
+and the goal (``p = [x0; goal]``), and solved with ``casadi.nlpsol`` directly (no Opti in
+the timed loop). Each solve is warm-started with the previous solution shifted by one
+stage (last stage repeated), as in the paper's reference code; in multiple shooting the
+first node of the guess is set to the measured state.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from solvers.base import ACCEPTABLE, FAILED, INFEASIBLE, MAX_ITER, SOLVED, StepResult
+from solvers.integrators import discretize
+from solvers.problem import OcpProblem
+
+# Native IPOPT return statuses -> the shared vocabulary; anything else is FAILED.
+IPOPT_STATUS_MAP = {
+    "Solve_Succeeded": SOLVED,
+    "Solved_To_Acceptable_Level": ACCEPTABLE,
+    "Feasible_Point_Found": ACCEPTABLE,
+    "Maximum_Iterations_Exceeded": MAX_ITER,
+    "Maximum_CpuTime_Exceeded": MAX_ITER,
+    "Maximum_WallTime_Exceeded": MAX_ITER,
+    "Infeasible_Problem_Detected": INFEASIBLE,
+    "Restoration_Failed": FAILED,
+}
+
+# The reference code's IPOPT settings (DESIGN.md): its max_iter is 100.
+IPOPT_DEFAULTS: dict[str, Any] = {
+    "ipopt.max_iter": 100,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "ipopt.acceptable_tol": 1e-8,
+    "ipopt.acceptable_obj_change_tol": 1e-6,
+}
+
+
+def stage_cost(problem: OcpProblem, x: Any, u: Any, goal: Any) -> Any:
+    """Weighted squared deviation from the goal and the reference control."""
+    dx = x - goal
+    du = u - ca.DM(problem.u_ref)
+    return ca.dot(ca.DM(problem.Q) * dx, dx) + ca.dot(ca.DM(problem.R) * du, du)
+
+
+def terminal_cost(problem: OcpProblem, x: Any, goal: Any) -> Any:
+    """``(x_N - goal)' P (x_N - goal)``, zero without a terminal weight."""
+    if problem.terminal_weight is None:
+        return 0
+    dx = x - goal
+    return ca.dot(ca.DM(problem.terminal_weight) * dx, dx)
+
+
+def obstacle_rows(problem: OcpProblem, x: Any) -> list[Any]:
+    """``||p - c|| - (r_obs + r_robot) >= 0`` for every obstacle (paper eq. 11)."""
+    ix, iy = problem.dynamics.position
+    return [
+        ca.sqrt((x[ix] - o.x) ** 2 + (x[iy] - o.y) ** 2) - (o.radius + problem.robot_radius)
+        for o in problem.obstacles
+    ]
+
+
+def shift(traj: np.ndarray) -> np.ndarray:
+    """Drop the first row and repeat the last: the warm start for the next step."""
+    return np.vstack([traj[1:], traj[-1:]])
+
+
+class NlpBackend:
+    """A CasADi ``nlpsol`` backend; ``transcription`` is ``"single"`` or ``"multiple"``.
+
+    Parameters
+    ----------
+    name : registry name
+    transcription : ``"single"`` (controls only) or ``"multiple"`` (states and controls,
+        variables ordered stage by stage: x0, u0, x1, u1, ..., xN)
+    solver : CasADi nlpsol plugin (``"ipopt"``)
+    warm_start_multipliers : also pass the previous multipliers as the initial guess
+    options : extra nlpsol options, merged over the defaults
+    """
+
+    def __init__(
+        self,
+        name: str,
+        transcription: str = "multiple",
+        solver: str = "ipopt",
+        warm_start_multipliers: bool = False,
+        options: dict[str, Any] | None = None,
+    ) -> None:
+        if transcription not in ("single", "multiple"):
+            raise ValueError(f"transcription = {transcription!r}: expected 'single' or 'multiple'")
+        self.name = name
+        self.transcription = transcription
+        self.solver_name = solver
+        self.warm_start_multipliers = warm_start_multipliers
+        base = dict(IPOPT_DEFAULTS) if solver == "ipopt" else {}
+        self.options = {"print_time": False, "error_on_fail": False, **base, **(options or {})}
+        self.status_map = IPOPT_STATUS_MAP
+
+    # -- build -------------------------------------------------------------------------------
+    def setup(self, problem: OcpProblem) -> None:
+        """Build the NLP and the solver once for this problem."""
+        self.problem = problem
+        model = problem.dynamics
+        nx, nu, n = model.nx, model.nu, problem.horizon
+        F = discretize(model, problem.integrator, problem.dt)
+        p = ca.SX.sym("p", 2 * nx)
+        x0, goal = p[:nx], p[nx:]
+        if self.transcription == "single":
+            w, xs, us, g, lbg, ubg = self._single(problem, F, x0)
+        else:
+            w, xs, us, g, lbg, ubg = self._multiple(problem, F, x0)
+        cost = sum((stage_cost(problem, xs[k], us[k], goal) for k in range(n)), ca.SX(0))
+        cost += terminal_cost(problem, xs[n], goal)
+        nlp = {"x": w, "f": cost, "g": ca.vertcat(*g), "p": p}
+        self._solver = ca.nlpsol("mpc", self.solver_name, nlp, self.options)
+        self._trajectory = ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
+        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        self._lbx, self._ubx = self._variable_bounds(problem)
+        self._nx, self._nu = nx, nu
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._lam: tuple[Any, Any] | None = None
+
+    def _single(self, problem: OcpProblem, F: ca.Function, x0: Any) -> tuple[Any, ...]:
+        n, nu = problem.horizon, problem.dynamics.nu
+        u_all = ca.SX.sym("U", nu, n)
+        xs, us = [x0], [u_all[:, k] for k in range(n)]
+        for k in range(n):
+            xs.append(F(xs[k], us[k]))
+        g, lbg, ubg = [], [], []
+        lo, hi = problem.state_min, problem.state_max
+        for x in xs:
+            rows = obstacle_rows(problem, x)
+            g += rows
+            lbg += [0.0] * len(rows)
+            ubg += [np.inf] * len(rows)
+            if lo is not None and hi is not None:  # state bounds become constraint rows here
+                for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
+                    if np.isfinite(a) or np.isfinite(b):
+                        g.append(x[i])
+                        lbg.append(a)
+                        ubg.append(b)
+        return ca.vec(u_all), xs, us, g, lbg, ubg
+
+    def _multiple(self, problem: OcpProblem, F: ca.Function, x0: Any) -> tuple[Any, ...]:
+        n, nx, nu = problem.horizon, problem.dynamics.nx, problem.dynamics.nu
+        xs = [ca.SX.sym(f"X{k}", nx) for k in range(n + 1)]
+        us = [ca.SX.sym(f"U{k}", nu) for k in range(n)]
+        w = [v for k in range(n) for v in (xs[k], us[k])] + [xs[n]]
+        # Stage by stage: (initial condition), path constraints, then the gap to the next node.
+        g: list[Any] = [xs[0] - x0]
+        lbg, ubg = [0.0] * nx, [0.0] * nx
+        for k in range(n + 1):
+            rows = obstacle_rows(problem, xs[k])
+            g += rows
+            lbg += [0.0] * len(rows)
+            ubg += [np.inf] * len(rows)
+            if k < n:
+                g.append(xs[k + 1] - F(xs[k], us[k]))
+                lbg += [0.0] * nx
+                ubg += [0.0] * nx
+        return ca.vertcat(*w), xs, us, g, lbg, ubg
+
+    def _variable_bounds(self, problem: OcpProblem) -> tuple[np.ndarray, np.ndarray]:
+        n, nx = problem.horizon, problem.dynamics.nx
+        ulo, uhi = np.array(problem.u_min), np.array(problem.u_max)
+        if self.transcription == "single":
+            return np.tile(ulo, n), np.tile(uhi, n)
+        xlo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
+        xhi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
+        lo = np.concatenate([np.tile(np.concatenate([xlo, ulo]), n), xlo])
+        hi = np.concatenate([np.tile(np.concatenate([xhi, uhi]), n), xhi])
+        return lo, hi
+
+    # -- solve -------------------------------------------------------------------------------
+    def _guess(self, state: np.ndarray) -> np.ndarray:
+        n, nx, nu = self.problem.horizon, self._nx, self._nu
+        if self._prev is None:
+            xs, us = np.tile(state, (n + 1, 1)), np.zeros((n, nu))
+        else:
+            xs, us = shift(self._prev[0]), shift(self._prev[1])
+            xs[0] = state
+        if self.transcription == "single":
+            return us.ravel()
+        stages = np.hstack([xs[:n], us]).ravel()
+        return np.concatenate([stages, xs[n]])
+
+    def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
+        """Solve the NLP from ``state``, warm-started from the shifted previous solution."""
+        t0 = time.perf_counter()
+        args: dict[str, Any] = {
+            "x0": self._guess(state),
+            "p": np.concatenate([state, goal]),
+            "lbx": self._lbx,
+            "ubx": self._ubx,
+            "lbg": self._lbg,
+            "ubg": self._ubg,
+        }
+        if self.warm_start_multipliers and self._lam is not None:
+            args["lam_x0"], args["lam_g0"] = self._lam
+        t1 = time.perf_counter()
+        sol = self._solver(**args)
+        t2 = time.perf_counter()
+        stats = self._solver.stats()
+        xs_dm, us_dm = self._trajectory(sol["x"], args["p"])
+        xs, us = np.array(xs_dm), np.array(us_dm)
+        native = str(stats.get("return_status", "unknown"))
+        status = self.status_map.get(native, FAILED)
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+            status = FAILED
+        else:
+            self._prev = (xs, us)
+            self._lam = (sol["lam_x"], sol["lam_g"])
+        t3 = time.perf_counter()
+        return StepResult(
+            u=us[0].copy(),
+            u_plan=us,
+            x_plan=xs,
+            status=status,
+            native_status=native,
+            iterations=int(stats.get("iter_count", 0)),
+            cost=float(sol["f"]),
+            time_prepare=(t1 - t0) + (t3 - t2),
+            time_solve=t2 - t1,
+        )
+
+    def versions(self) -> dict[str, str]:
+        """CasADi's version (the NLP solver plugins ship with it)."""
+        return {"casadi": ca.__version__}

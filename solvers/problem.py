@@ -1,0 +1,162 @@
+"""The one problem definition every backend solves."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from solvers.base import ProblemError
+from solvers.integrators import INTEGRATORS
+from solvers.models import MODELS, Model
+
+INF = math.inf
+
+
+def _floats(name: str, value: Any, length: int | None, *, allow_inf: bool = False) -> tuple[float, ...]:
+    """Coerce ``value`` to a tuple of floats of ``length``, or raise ``ProblemError``."""
+    if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
+        raise ProblemError(name, value, "expected a list of numbers")
+    try:
+        out = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ProblemError(name, value, "expected a list of numbers") from None
+    if length is not None and len(out) != length:
+        raise ProblemError(name, value, f"expected {length} numbers, got {len(out)}")
+    if any(math.isnan(v) or (not allow_inf and math.isinf(v)) for v in out):
+        raise ProblemError(name, value, "numbers must be finite")
+    return out
+
+
+def _number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ProblemError(name, value, "expected a finite number")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A circular obstacle centred at (x, y)."""
+
+    x: float
+    y: float
+    radius: float
+
+    def __post_init__(self) -> None:
+        for name in ("x", "y", "radius"):
+            object.__setattr__(self, name, _number(f"obstacle.{name}", getattr(self, name)))
+        if self.radius <= 0:
+            raise ProblemError("obstacle.radius", self.radius, "must be positive")
+
+
+@dataclass(frozen=True)
+class OcpProblem:
+    """A point-stabilization optimal control problem, validated on construction.
+
+    The stage cost is ``(x - goal)' Q (x - goal) + (u - u_ref)' R (u - u_ref)`` summed over
+    nodes 0..N-1, plus ``(x_N - goal)' P (x_N - goal)`` when ``terminal_weight`` is given.
+    Weights are diagonals. The angle error is not wrapped (as in the paper's reference code).
+    Obstacles are kept at a distance ``robot_radius + radius`` at all N + 1 nodes.
+
+    Attributes
+    ----------
+    horizon : N, number of control intervals
+    dt : sampling time [s]
+    integrator : ``"euler"`` or ``"rk4"``, the controller's prediction model
+    Q, R, terminal_weight : diagonal weights
+    u_min, u_max : control bounds (v, omega)
+    state_min, state_max : optional state bounds (use +-inf for free components)
+    obstacles : circular obstacles
+    robot_radius : radius of the robot's bounding circle [m]
+    goal : target state
+    u_ref : reference control
+    """
+
+    horizon: int = 30
+    dt: float = 0.2
+    model: str = "unicycle"
+    integrator: str = "rk4"
+    Q: tuple[float, ...] = (1.0, 5.0, 0.1)
+    R: tuple[float, ...] = (0.5, 0.05)
+    terminal_weight: tuple[float, ...] | None = None
+    u_min: tuple[float, ...] = (-0.6, -math.pi / 4)
+    u_max: tuple[float, ...] = (0.6, math.pi / 4)
+    state_min: tuple[float, ...] | None = None
+    state_max: tuple[float, ...] | None = None
+    obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+    robot_radius: float = 0.15
+    goal: tuple[float, ...] = (1.5, 1.5, 0.0)
+    u_ref: tuple[float, ...] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        if self.model not in MODELS:
+            raise ProblemError("model", self.model, f"expected one of {', '.join(MODELS)}")
+        model = MODELS[self.model]
+        nx, nu = model.nx, model.nu
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon <= 0:
+            raise ProblemError("horizon", self.horizon, "must be a positive integer")
+        if _number("dt", self.dt) <= 0:
+            raise ProblemError("dt", self.dt, "must be positive")
+        set_(self, "dt", float(self.dt))
+        if self.integrator not in INTEGRATORS:
+            raise ProblemError("integrator", self.integrator, f"expected one of {', '.join(INTEGRATORS)}")
+        for name, n in (("Q", nx), ("R", nu), ("terminal_weight", nx)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            weights = _floats(name, value, n)
+            if min(weights) < 0:
+                raise ProblemError(name, list(weights), "weights must be non-negative")
+            set_(self, name, weights)
+        self._check_bounds("u_min", "u_max", nu, required=True)
+        self._check_bounds("state_min", "state_max", nx, required=False)
+        set_(self, "goal", _floats("goal", self.goal, nx))
+        set_(self, "u_ref", _floats("u_ref", self.u_ref, nu))
+        if _number("robot_radius", self.robot_radius) < 0:
+            raise ProblemError("robot_radius", self.robot_radius, "must be non-negative")
+        obstacles = tuple(o if isinstance(o, Obstacle) else Obstacle(**o) for o in self.obstacles)
+        set_(self, "obstacles", obstacles)
+        self.check_free("goal", self.goal)
+
+    def _check_bounds(self, lo_name: str, hi_name: str, n: int, *, required: bool) -> None:
+        lo_raw, hi_raw = getattr(self, lo_name), getattr(self, hi_name)
+        if not required and lo_raw is None and hi_raw is None:
+            return
+        lo = _floats(lo_name, [-INF] * n if lo_raw is None else lo_raw, n, allow_inf=True)
+        hi = _floats(hi_name, [INF] * n if hi_raw is None else hi_raw, n, allow_inf=True)
+        for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
+            if a > b:
+                raise ProblemError(f"{lo_name}[{i}]", a, f"lower bound above {hi_name}[{i}] = {b}")
+        object.__setattr__(self, lo_name, lo)
+        object.__setattr__(self, hi_name, hi)
+
+    @property
+    def dynamics(self) -> Model:
+        """The model object named by ``model``."""
+        return MODELS[self.model]
+
+    def clearance(self, x: float, y: float) -> float:
+        """Smallest distance between robot and obstacle boundaries (inf without obstacles)."""
+        return min(
+            (math.hypot(x - o.x, y - o.y) - o.radius - self.robot_radius for o in self.obstacles),
+            default=INF,
+        )
+
+    def check_free(self, name: str, state: tuple[float, ...]) -> None:
+        """Raise ``ProblemError`` if the robot at ``state`` overlaps an obstacle."""
+        ix, iy = self.dynamics.position
+        if self.clearance(state[ix], state[iy]) < 0:
+            raise ProblemError(name, list(state), "the robot there overlaps an obstacle")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (JSON/TOML friendly)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "obstacles":
+                value = [{"x": o.x, "y": o.y, "radius": o.radius} for o in value]
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return out
