@@ -14,7 +14,7 @@ from solvers.problem import Obstacle, OcpProblem
 
 PI = math.pi
 # The paper's reference [1] (DESIGN.md): weights, |omega| <= pi/4, map limits |x|, |y| <= 2.
-REFERENCE = {
+REFERENCE: dict[str, Any] = {
     "Q": (1.0, 5.0, 0.1),
     "R": (0.5, 0.05),
     "state_min": (-2.0, -2.0, -math.inf),
@@ -46,6 +46,7 @@ class Scenario:
     figure : the paper figure this reproduces, if any
     description : one line
     assumptions : what the paper leaves open and we chose
+
     """
 
     name: str
@@ -124,7 +125,9 @@ def episode_id(scenario: Scenario, solver: str, version: str) -> str:
 # -- built-in sets ---------------------------------------------------------------------------
 def _paper(name: str, figure: str, description: str, assumptions: tuple[str, ...] = (),
            solvers: tuple[str, ...] = ("ipopt-ms",), **problem: Any) -> Scenario:
-    base: dict[str, Any] = {"horizon": 30, "dt": 0.2, "integrator": "rk4", **REFERENCE}
+    # Sec. V-A: dt = 0.2 s, robot diameter = obstacle diameter = 0.2 m.
+    base: dict[str, Any] = {"horizon": 30, "dt": 0.2, "integrator": "rk4", "robot_radius": 0.1,
+                            **REFERENCE}
     base.update(problem)
     notes = (
         REFERENCE_NOTE,
@@ -137,8 +140,8 @@ def _paper(name: str, figure: str, description: str, assumptions: tuple[str, ...
 
 
 def _builtin() -> dict[str, list[Scenario]]:
-    v16 = {"u_min": (-1.6, -PI / 4), "u_max": (1.6, PI / 4)}
-    v06 = {"u_min": (-0.6, -PI / 4), "u_max": (0.6, PI / 4)}
+    v16: dict[str, Any] = {"u_min": (-1.6, -PI / 4), "u_max": (1.6, PI / 4)}
+    v06: dict[str, Any] = {"u_min": (-0.6, -PI / 4), "u_max": (0.6, PI / 4)}
     fig7 = _paper("fig7", "Fig. 7", "multiple shooting, |v| <= 1.6, goal (1.8, 1.2, 0)",
                   goal=(1.8, 1.2, 0.0), **v16)
     obstacle = Obstacle(0.9, 0.6, 0.1)
@@ -152,8 +155,7 @@ def _builtin() -> dict[str, list[Scenario]]:
                ("The obstacle position is not given in the paper: we put its centre at (0.9, 0.6), "
                 "the midpoint of the straight segment from start to goal.",),
                solvers=("ipopt-ss", "ipopt-ms"), horizon=50, goal=(1.8, 1.2, PI / 2),
-               u_min=(-1.6, -PI / 4), u_max=(0.6, PI / 4), obstacles=(obstacle,),
-               robot_radius=0.1),
+               u_min=(-1.6, -PI / 4), u_max=(0.6, PI / 4), obstacles=(obstacle,)),
         *[
             fig7.with_(name="euler-vs-rk4", variant=f"{integ}-N{n}", horizon=n, integrator=integ,
                        figure="Sec. II-B",

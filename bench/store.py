@@ -17,6 +17,9 @@ from typing import Any
 
 import pandas as pd
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 RESULTS = "results.parquet"
 STEPS = "steps.parquet"
 META = "run.json"
@@ -101,11 +104,12 @@ def steps_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
     return df.sort_values(STEP_KEY, kind="stable").reset_index(drop=True)
 
 
-def _atomic(path: Path, write: Callable[[Path], None]) -> None:
+def _atomic(path: Path, write: Callable[[Path], object]) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file ordinary permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -60,6 +60,7 @@ class StepResult:
     cost : objective value of the returned plan
     time_prepare : seconds spent building the solver's inputs (linearization, updates)
     time_solve : seconds spent inside the solver itself
+
     """
 
     u: np.ndarray

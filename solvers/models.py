@@ -21,6 +21,7 @@ class Model:
     rhs : builds the right-hand side from CasADi (SX, MX or DM) state and control vectors
     exact_flow : closed-form solution ``x(t + tau)`` for a constant control, if known
     position : indices of the planar position (x, y) within the state
+
     """
 
     name: str

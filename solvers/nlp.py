@@ -10,6 +10,7 @@ first node of the guess is set to the measured state.
 from __future__ import annotations
 
 import time
+from importlib import metadata
 from typing import Any
 
 import casadi as ca
@@ -81,6 +82,7 @@ class NlpBackend:
     solver : CasADi nlpsol plugin (``"ipopt"``)
     warm_start_multipliers : also pass the previous multipliers as the initial guess
     options : extra nlpsol options, merged over the defaults
+
     """
 
     def __init__(
@@ -178,7 +180,7 @@ class NlpBackend:
 
     # -- solve -------------------------------------------------------------------------------
     def _guess(self, state: np.ndarray) -> np.ndarray:
-        n, nx, nu = self.problem.horizon, self._nx, self._nu
+        n, nu = self.problem.horizon, self._nu
         if self._prev is None:
             xs, us = np.tile(state, (n + 1, 1)), np.zeros((n, nu))
         else:
@@ -230,4 +232,4 @@ class NlpBackend:
 
     def versions(self) -> dict[str, str]:
         """CasADi's version (the NLP solver plugins ship with it)."""
-        return {"casadi": ca.__version__}
+        return {"casadi": metadata.version("casadi")}

@@ -70,6 +70,7 @@ class OcpProblem:
     robot_radius : radius of the robot's bounding circle [m]
     goal : target state
     u_ref : reference control
+
     """
 
     horizon: int = 30
@@ -146,7 +147,7 @@ class OcpProblem:
     def check_free(self, name: str, state: tuple[float, ...]) -> None:
         """Raise ``ProblemError`` if the robot at ``state`` overlaps an obstacle."""
         ix, iy = self.dynamics.position
-        if self.clearance(state[ix], state[iy]) < 0:
+        if self.clearance(state[ix], state[iy]) < -1e-9:  # touching is allowed
             raise ProblemError(name, list(state), "the robot there overlaps an obstacle")
 
     def to_dict(self) -> dict[str, Any]:

@@ -22,6 +22,7 @@ class BackendSpec:
     requires : importable module names the backend needs
     extra : the ``pip install 'mpcbench[extra]'`` that brings them
     description : one line for ``mpcbench solvers``
+
     """
 
     factory: str

@@ -1,0 +1,206 @@
+"""Command line: mpcbench run | paper | report | solvers | scenarios.
+
+Bad input ends with one line on stderr naming the field and the value, exit status 2,
+and nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from bench import grid as gridlib
+from bench import meta as metalib
+from bench import paper, store
+from bench.runner import EpisodeSpec, expand, run_all
+from bench.scenarios import BUILTIN_SETS, Scenario, builtin
+from solvers import registry
+from solvers.base import ProblemError, SolverNotFound
+
+USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError)
+
+
+class UsageError(ValueError):
+    """A command-line value that cannot be used."""
+
+
+def _csv(text: str | None) -> list[str] | None:
+    return None if text is None else [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]:
+    scenarios: list[Scenario] = []
+    solvers = _csv(args.solvers)
+    if args.grid:
+        g = gridlib.load(Path(args.grid))
+        scenarios += g.scenarios
+        solvers = solvers if solvers is not None else g.solvers
+    for name in _csv(args.scenarios) or []:
+        scenarios += builtin(name)
+    if not scenarios:
+        raise UsageError("scenarios: none given (pass a GRID.toml or --scenarios NAME[,NAME])")
+    return scenarios, solvers
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"out = '{out}': exists and is not a folder")
+    if (out / store.RESULTS).exists() and not overwrite:
+        raise UsageError(f"out = '{out}': already holds a run; choose another folder or pass "
+                         "--overwrite")
+
+
+def _progress(quiet: bool) -> Any:
+    def report(done: int, total: int, row: dict[str, Any]) -> None:
+        if quiet:
+            return
+        label = f"{row['scenario']}[{row['variant']}]" if row["variant"] else row["scenario"]
+        extra = f"{row.get('steps', 0)} steps, error {row.get('final_error', float('nan')):.4f}"
+        if row["status"] == "crashed":
+            extra = row.get("message", "")
+        print(f"[{done}/{total}] {label} {row['solver']}: {row['status']} ({extra})",
+              file=sys.stderr, flush=True)
+    return report
+
+
+def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = False,
+            with_prediction: bool = False) -> store.Run:
+    """Run ``specs``, write the run and its report into ``out``."""
+    t0 = time.perf_counter()
+    results, steps, versions = run_all(specs, _progress(quiet))
+    tables = {}
+    if with_prediction or any(s.scenario.name == "euler-vs-rk4" for s in specs):
+        tables[paper.PREDICTION_TABLE] = paper.prediction_error_study()
+    configs = {s.scenario.label: s.scenario.config() | {
+        "description": s.scenario.description, "figure": s.scenario.figure,
+        "assumptions": list(s.scenario.assumptions)} for s in specs}
+    meta = metalib.collect(versions) | {
+        "command": command,
+        "solvers": sorted({s.solver for s in specs}),
+        "scenarios": configs,
+        "episodes": len(specs),
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    run = store.Run(store.results_frame(results), store.steps_frame(steps), meta, tables)
+    store.write_run(out, run)
+    render(out, run)
+    return run
+
+
+def render(out: Path, run: store.Run) -> None:
+    """Write report.md and report.html for a stored run."""
+    from reports import html, markdown
+    from reports.report import build
+
+    prediction = run.tables.get(paper.PREDICTION_TABLE)
+    claims = paper.claims_table(run.results, run.steps, prediction)
+    claims = claims[claims.verdict != paper.NOT_RUN].reset_index(drop=True)
+    is_paper = str(run.meta.get("command", "")).startswith("mpcbench paper")
+    doc = build(run.results, run.steps, run.meta, claims, prediction,
+                title="mpcbench: paper reproduction" if is_paper else "mpcbench report")
+    markdown.write(doc, out / "report.md")
+    html.write(doc, out / "report.html")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run a grid or built-in scenarios against backends."""
+    scenarios, solvers = _select(args)
+    if solvers is not None:
+        solvers = registry.resolve(solvers)
+    specs = expand(scenarios, solvers)
+    for s in specs:
+        registry.check_name(s.solver)
+    out = Path(args.out)
+    _check_out(out, args.overwrite)
+    execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet)
+    print(f"wrote {out / 'report.html'}")
+    return 0
+
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    """Run the paper and reference scenarios and write the reproduction report."""
+    out = Path(args.out)
+    _check_out(out, args.overwrite)
+    scenarios = BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"]
+    run = execute(expand(scenarios, None), out, "mpcbench " + shlex.join(sys.argv[1:]),
+                  args.quiet, with_prediction=True)
+    print(f"wrote {out / 'report.html'} ({run.meta['wall_time_s']:.1f} s)")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Re-render the reports of a stored run."""
+    out = Path(args.run)
+    render(out, store.load_run(out))
+    print(f"wrote {out / 'report.html'}")
+    return 0
+
+
+def cmd_solvers(_args: argparse.Namespace) -> int:
+    """List every backend with its availability."""
+    for name, spec in registry.REGISTRY.items():
+        missing = registry.missing_modules(name)
+        state = "available" if not missing else (
+            f"missing {', '.join(missing)}: pip install 'mpcbench[{spec.extra}]'" if spec.extra
+            else f"missing {', '.join(missing)}")
+        print(f"{name:28s} {state:12s}  {spec.description}")
+    return 0
+
+
+def cmd_scenarios(_args: argparse.Namespace) -> int:
+    """List the built-in scenario sets."""
+    for set_name, scenarios in BUILTIN_SETS.items():
+        print(f"set {set_name}:")
+        for s in scenarios:
+            p = s.problem
+            print(f"  {s.label:26s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
+                  f"obstacles={len(p.obstacles)} solvers={','.join(s.solvers)}  {s.description}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mpcbench``."""
+    ap = argparse.ArgumentParser(prog="mpcbench", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run scenarios x backends in closed loop")
+    run.add_argument("grid", nargs="?", help="a TOML grid file")
+    run.add_argument("--scenarios", help="built-in scenarios or sets, comma separated")
+    run.add_argument("--solvers", help="backends, comma separated, or 'all'")
+    run.add_argument("--out", required=True, help="output folder")
+    run.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    run.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
+    run.set_defaults(func=cmd_run)
+    pap = sub.add_parser("paper", help="reproduce the paper: its scenarios and the reference's")
+    pap.add_argument("--out", default="runs/paper")
+    pap.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    pap.add_argument("--quiet", action="store_true")
+    pap.set_defaults(func=cmd_paper)
+    rep = sub.add_parser("report", help="re-render report.md and report.html of a stored run")
+    rep.add_argument("run", help="a run folder")
+    rep.set_defaults(func=cmd_report)
+    sub.add_parser("solvers", help="list backends and whether they are installed").set_defaults(
+        func=cmd_solvers)
+    sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(func=cmd_scenarios)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``mpcbench`` console script."""
+    args = parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+        return code
+    except (*USER_ERRORS, UsageError) as exc:
+        print(f"mpcbench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mpcbench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""The paper's claims, evaluated against measured results, and the Euler-vs-RK4 prediction study.
+
+Every number in the "ours" column comes from a results table or the prediction study;
+nothing is typed in. A claim whose episodes were not run is reported as ``not run``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from bench.scenarios import builtin
+from solvers import registry
+from solvers.integrators import discretize
+
+REPRODUCED, DIFFERS, NOT_REPRODUCED, NOT_RUN = "reproduced", "differs", "not reproduced", "not run"
+PREDICTION_HORIZONS = (5, 10, 20, 30, 50, 75, 100)
+PREDICTION_TABLE = "prediction_error"
+
+
+def step_tolerance(paper: int) -> int:
+    """How far a step count may be from the paper's and still count as reproduced."""
+    return max(2, round(0.1 * paper))
+
+
+ERROR_TOLERANCE = 0.25  # relative, for final errors (all of them sit just under tol = 1e-2)
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One statement of the paper and how to check it."""
+
+    figure: str
+    claim: str
+    paper: str
+    check: Callable[[pd.DataFrame, pd.DataFrame | None, pd.DataFrame | None], tuple[str, str, str]]
+
+
+def _ep(results: pd.DataFrame, scenario: str, solver: str, variant: str = "") -> pd.Series | None:
+    rows = results[(results.scenario == scenario) & (results.solver == solver)
+                   & (results.variant == variant)]
+    return None if rows.empty else rows.iloc[0]
+
+
+def _describe(ep: pd.Series) -> str:
+    return f"{ep.status}, {ep.steps} steps, error {ep.final_error:.4f}"
+
+
+def _steps(scenario: str, solver: str, paper: int) -> Callable[..., tuple[str, str, str]]:
+    def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
+        ep = _ep(results, scenario, solver)
+        if ep is None:
+            return "-", NOT_RUN, f"{scenario} with {solver} is not in this run"
+        if not ep.converged:
+            return _describe(ep), NOT_REPRODUCED, f"did not converge ({ep.termination})"
+        tol = step_tolerance(paper)
+        if abs(int(ep.steps) - paper) <= tol:
+            return f"{ep.steps} steps", REPRODUCED, f"within {tol} steps of the paper's {paper}"
+        return f"{ep.steps} steps", DIFFERS, f"{int(ep.steps) - paper:+d} steps (tolerance {tol})"
+    return check
+
+
+def _error(scenario: str, solver: str, paper: float) -> Callable[..., tuple[str, str, str]]:
+    def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
+        ep = _ep(results, scenario, solver)
+        if ep is None:
+            return "-", NOT_RUN, f"{scenario} with {solver} is not in this run"
+        ours = f"{ep.final_error:.4f}"
+        if not ep.converged:
+            return ours, NOT_REPRODUCED, f"did not converge ({ep.termination})"
+        if abs(ep.final_error - paper) <= ERROR_TOLERANCE * paper:
+            return ours, REPRODUCED, f"within {ERROR_TOLERANCE:.0%} of {paper}"
+        return ours, DIFFERS, f"{ep.final_error / paper:.2f} x the paper's {paper}"
+    return check
+
+
+def _compare(first: tuple[str, str], second: tuple[str, str], column: str
+             ) -> Callable[..., tuple[str, str, str]]:
+    """The claim that ``first`` has a smaller ``column`` than ``second``."""
+    def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
+        a, b = _ep(results, *first), _ep(results, *second)
+        if a is None or b is None:
+            return "-", NOT_RUN, "an episode of this comparison is not in this run"
+        va, vb = float(a[column]), float(b[column])
+        fmt = (lambda v: f"{v:.0f}") if column == "steps" else (lambda v: f"{v:.4f}")
+        ours = f"{first[0]}/{first[1]} {fmt(va)} vs {second[0]}/{second[1]} {fmt(vb)}"
+        if not (a.converged and b.converged):
+            return ours, NOT_REPRODUCED, "not both converged"
+        if va < vb:
+            return ours, REPRODUCED, f"{column}: {fmt(va)} < {fmt(vb)}"
+        if va == vb:
+            return ours, DIFFERS, f"equal {column}"
+        return ours, NOT_REPRODUCED, f"the opposite: {fmt(va)} > {fmt(vb)}"
+    return check
+
+
+def _same_path(steps: pd.DataFrame | None, scenario: str, solvers: tuple[str, str]
+               ) -> tuple[str, str, str]:
+    if steps is None or steps.empty:
+        return "-", NOT_RUN, "no step trace"
+    paths = [steps[(steps.scenario == scenario) & (steps.solver == s) & (steps.variant == "")]
+             for s in solvers]
+    if any(p.empty for p in paths):
+        return "-", NOT_RUN, f"{scenario} with {' and '.join(solvers)} is not in this run"
+    n = min(len(p) for p in paths)
+    gap = float(np.max(np.hypot(paths[0].x.to_numpy()[:n] - paths[1].x.to_numpy()[:n],
+                                paths[0].y.to_numpy()[:n] - paths[1].y.to_numpy()[:n])))
+    ours = f"largest distance between the paths at equal steps: {gap:.2e} m"
+    if gap < 0.05:
+        return ours, REPRODUCED, "the paths coincide (< 5 cm apart)"
+    return ours, NOT_REPRODUCED, "the paths differ by 5 cm or more"
+
+
+def _stuck(scenario: str, solver: str, expect_converged: bool) -> Callable[..., tuple[str, str, str]]:
+    def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
+        ep = _ep(results, scenario, solver)
+        if ep is None:
+            return "-", NOT_RUN, f"{scenario} with {solver} is not in this run"
+        ours = f"{_describe(ep)}, clearance {ep.min_clearance:.4f} m"
+        ok = bool(ep.converged) and not bool(ep.collided) if expect_converged else not ep.converged
+        other = _ep(results, scenario, "ipopt-ms" if solver == "ipopt-ss" else "ipopt-ss")
+        if (not expect_converged and ok and other is not None and not other.converged
+                and abs(other.final_x - ep.final_x) + abs(other.final_y - ep.final_y) < 1e-3):
+            return ours, DIFFERS, (f"{other.solver} stops at the same point: the stall is shared, "
+                                   "not a single-shooting local minimum")
+        if ok:
+            return ours, REPRODUCED, "converged, no collision" if expect_converged else (
+                f"did not reach the goal ({ep.termination})")
+        if expect_converged:
+            why = ("collided between samples" if ep.converged
+                   else f"did not converge ({ep.termination} at error {ep.final_error:.4f})")
+        else:
+            why = "it converged"
+        return ours, NOT_REPRODUCED, why
+    return check
+
+
+def _euler_rk4(_results: pd.DataFrame, _steps: pd.DataFrame | None, pred: pd.DataFrame | None
+               ) -> tuple[str, str, str]:
+    if pred is None or pred.empty:
+        return "-", NOT_RUN, "the prediction study is not in this run"
+    turn = pred[pred.maneuver == PRIMARY_MANEUVER].set_index(["integrator", "horizon"])
+    n_lo, n_hi = int(pred.horizon.min()), int(pred.horizon.max())
+    e_lo, e_hi = turn.loc[("euler", n_lo), "max_position_error"], turn.loc[("euler", n_hi), "max_position_error"]
+    r_hi = turn.loc[("rk4", n_hi), "max_position_error"]
+    ours = (f"Euler position error {e_lo:.1e} m at N={n_lo}, {e_hi:.1e} m at N={n_hi}; "
+            f"RK4 {r_hi:.1e} m at N={n_hi}")
+    growth, ratio = e_hi / e_lo, e_hi / r_hi
+    if growth >= 5 and ratio >= 100:
+        return ours, REPRODUCED, f"Euler's error grows {growth:.1f}x with N and is {ratio:.0e}x RK4's"
+    if ratio >= 100:
+        return ours, DIFFERS, (f"Euler is {ratio:.0e}x worse than RK4, but its error grows only "
+                               f"{growth:.1f}x from N={n_lo} to N={n_hi}: it levels off once the "
+                               "plan stops turning (straight segments are exact for Euler)")
+    return ours, NOT_REPRODUCED, "Euler's prediction is not much worse than RK4's"
+
+
+CLAIMS: tuple[Claim, ...] = (
+    Claim("Figs. 3-5", "single shooting steps to the goal", "37", _steps("fig3", "ipopt-ss", 37)),
+    Claim("Figs. 3-5", "multiple shooting steps to the goal", "32", _steps("fig3", "ipopt-ms", 32)),
+    Claim("Figs. 3-5", "multiple shooting converges faster than single shooting", "32 < 37",
+          _compare(("fig3", "ipopt-ms"), ("fig3", "ipopt-ss"), "steps")),
+    Claim("Fig. 3", "single and multiple shooting take the same trajectory", "same path",
+          lambda _r, s, _p: _same_path(s, "fig3", ("ipopt-ss", "ipopt-ms"))),
+    Claim("Fig. 6", "|v| <= 0.6: steps to the goal", "30", _steps("fig6", "ipopt-ms", 30)),
+    Claim("Fig. 6", "|v| <= 0.6: final error", "0.008", _error("fig6", "ipopt-ms", 0.008)),
+    Claim("Fig. 7", "|v| <= 1.6: steps to the goal", "32", _steps("fig7", "ipopt-ms", 32)),
+    Claim("Fig. 7", "|v| <= 1.6: final error", "0.01", _error("fig7", "ipopt-ms", 0.01)),
+    Claim("Figs. 6-7", "the wider velocity range takes more steps", "30 < 32",
+          _compare(("fig6", "ipopt-ms"), ("fig7", "ipopt-ms"), "steps")),
+    Claim("Figs. 6-7", "the wider velocity range ends with a larger error", "0.008 < 0.01",
+          _compare(("fig6", "ipopt-ms"), ("fig7", "ipopt-ms"), "final_error")),
+    Claim("Fig. 8", "single shooting with the obstacle is stuck in a local minimum", "stuck",
+          _stuck("fig8-9", "ipopt-ss", expect_converged=False)),
+    Claim("Fig. 9", "multiple shooting with the obstacle converges", "converges",
+          _stuck("fig8-9", "ipopt-ms", expect_converged=True)),
+    Claim("Sec. II-B", "Euler prediction deteriorates as N grows, RK4 does not", "qualitative",
+          _euler_rk4),
+    Claim("eq. (8)", "the cost as printed (identity weights) gives Fig. 7's 32 steps", "32",
+          _steps("eq8-unweighted", "ipopt-ms", 32)),
+)
+
+
+def claims_table(results: pd.DataFrame, steps: pd.DataFrame | None,
+                 prediction: pd.DataFrame | None) -> pd.DataFrame:
+    """Paper vs mpcbench: one row per claim with the paper's figure, ours and a verdict."""
+    rows = []
+    for c in CLAIMS:
+        ours, verdict, reason = c.check(results, steps, prediction)
+        rows.append({"figure": c.figure, "claim": c.claim, "paper": c.paper, "mpcbench": ours,
+                     "verdict": verdict, "reason": reason})
+    return pd.DataFrame(rows)
+
+
+# -- Euler vs RK4 open-loop prediction error -------------------------------------------------
+PRIMARY_MANEUVER = "fig7 first MPC plan"
+
+
+def _maneuvers(n: int) -> dict[str, np.ndarray]:
+    """Control sequences of length ``n`` whose predictions are compared.
+
+    The verdict uses the MPC's own first plan of fig7 at that N (what the controller
+    predicts in practice); a constant turn is shown beside it.
+    """
+    turn = np.tile([0.6, math.pi / 8], (n, 1))
+    return {PRIMARY_MANEUVER: _fig7_plan(n), "constant turn (v=0.6, omega=pi/8)": turn}
+
+
+def _fig7_plan(n: int) -> np.ndarray:
+    """The first open-loop plan of fig7 (ipopt-ms) at horizon ``n``."""
+    sc = builtin("fig7")[0].with_(horizon=n)
+    backend = registry.create("ipopt-ms")
+    backend.setup(sc.problem)
+    return np.asarray(backend.solve(np.array(sc.start), np.array(sc.problem.goal)).u_plan)
+
+
+def prediction_error_study(horizons: tuple[int, ...] = PREDICTION_HORIZONS) -> pd.DataFrame:
+    """Open-loop prediction error of Euler and RK4 against the exact unicycle solution.
+
+    For each horizon N and control sequence, the states predicted by each integrator are
+    compared with the exact flow at every node; the table keeps the largest and the final
+    position error.
+    """
+    sc = builtin("fig7")[0]
+    model, dt = sc.problem.dynamics, sc.problem.dt
+    assert model.exact_flow is not None
+    steppers = {name: discretize(model, name, dt) for name in ("euler", "rk4")}
+    rows: list[dict[str, Any]] = []
+    for n in horizons:
+        for maneuver, us in _maneuvers(n).items():
+            exact = [np.array(sc.start)]
+            for u in us:
+                exact.append(model.exact_flow(exact[-1], u, dt))
+            for name, F in steppers.items():
+                pred = [np.array(sc.start)]
+                for u in us:
+                    pred.append(np.asarray(F(pred[-1], u)).ravel())
+                err = np.hypot(*(np.array(pred)[:, :2] - np.array(exact)[:, :2]).T)
+                rows.append({"maneuver": maneuver, "integrator": name, "horizon": n,
+                             "max_position_error": float(err.max()),
+                             "final_position_error": float(err[-1])})
+    return pd.DataFrame(rows)

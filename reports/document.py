@@ -1,0 +1,67 @@
+"""A report as a list of blocks, rendered the same way to markdown and to HTML."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import pandas as pd
+
+
+@dataclass
+class Heading:
+    """A section title."""
+
+    text: str
+    level: int = 2
+
+
+@dataclass
+class Text:
+    """A paragraph; ``code`` spans in backticks are kept in both renderings."""
+
+    text: str
+
+
+@dataclass
+class Bullets:
+    """A bulleted list."""
+
+    items: list[str]
+
+
+@dataclass
+class Table:
+    """A table with a one-line title, so two reports diff cleanly."""
+
+    title: str
+    frame: pd.DataFrame
+    floatfmt: str = ".4g"
+
+
+@dataclass
+class Figure:
+    """A PNG figure; ``name`` is its file name in the markdown rendering."""
+
+    title: str
+    name: str
+    png: bytes
+    caption: str = ""
+
+
+Block = Heading | Text | Bullets | Table | Figure
+
+
+@dataclass
+class Document:
+    """A titled list of blocks."""
+
+    title: str
+    blocks: list[Block] = field(default_factory=list)
+
+    def add(self, *blocks: Block) -> None:
+        """Append blocks in order."""
+        self.blocks.extend(blocks)
+
+    def figures(self) -> list[Figure]:
+        """Every figure, in order."""
+        return [b for b in self.blocks if isinstance(b, Figure)]

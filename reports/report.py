@@ -1,0 +1,140 @@
+"""Build the run report (and the paper reproduction report) as a Document."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from reports import plots
+from reports.document import Bullets, Document, Figure, Heading, Table, Text
+
+EPISODE_COLUMNS = {
+    "scenario": "scenario",
+    "variant": "variant",
+    "solver": "solver",
+    "horizon": "N",
+    "integrator": "integrator",
+    "status": "status",
+    "converged": "converged",
+    "steps": "steps",
+    "final_error": "final_error",
+    "min_clearance": "min_clearance",
+    "path_length": "path_length",
+    "build_time_s": "build_time_s",
+    "first_solve_time_s": "first_solve_time_s",
+    "solve_time_median_s": "solve_time_median_s",
+    "solve_time_p95_s": "solve_time_p95_s",
+    "solver_iterations_mean": "iterations_mean",
+    "solver_failures": "solver_failures",
+    "deadline_misses": "deadline_misses",
+}
+
+
+def header_table(meta: dict[str, Any]) -> pd.DataFrame:
+    """Run metadata as a two-column table: version, commit, date, machine, package versions."""
+    git = meta.get("git", {})
+    commit = git.get("commit") or "not a git checkout"
+    if git.get("dirty"):
+        commit += " (dirty tree)"
+    machine = meta.get("machine", {})
+    rows = [
+        ("mpcbench", meta.get("mpcbench_version", "?")),
+        ("git commit", commit),
+        ("date (UTC)", meta.get("date", "?")),
+        ("CPU", f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"),
+        ("platform", machine.get("platform", "?")),
+        ("Python", machine.get("python", "?")),
+        ("command", meta.get("command", "")),
+        ("run wall time [s]", f"{meta.get('wall_time_s', float('nan')):.1f}"),
+    ]
+    rows += [(f"package {k}", v) for k, v in sorted(meta.get("packages", {}).items())]
+    return pd.DataFrame(rows, columns=["field", "value"])
+
+
+def episodes_table(results: pd.DataFrame) -> pd.DataFrame:
+    """One row per episode with the headline metrics."""
+    cols = [c for c in EPISODE_COLUMNS if c in results]
+    return results[cols].rename(columns=EPISODE_COLUMNS)
+
+
+def _assumptions(meta: dict[str, Any]) -> list[str]:
+    seen: dict[str, None] = {}
+    for cfg in meta.get("scenarios", {}).values():
+        for a in cfg.get("assumptions", []):
+            seen.setdefault(a, None)
+    return list(seen)
+
+
+def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
+                      meta: dict[str, Any]) -> list[Figure]:
+    sub = results[results.scenario == name]
+    configs = meta.get("scenarios", {})
+    first = sub.iloc[0]
+    label = f"{name}[{first.variant}]" if first.variant else name
+    if label not in configs:
+        return []
+    config = configs[label]
+    paths, stairs = [], []
+    for _, ep in sub.iterrows():
+        trace = steps[steps.episode_id == ep.episode_id]
+        if trace.empty:
+            continue
+        tag = f"{ep.solver} [{ep.variant}]" if ep.variant else str(ep.solver)
+        final = np.array([ep.get("final_x", np.nan), ep.get("final_y", np.nan)])
+        paths.append((tag, trace, final))
+        stairs.append((tag, trace))
+    if not paths:
+        return []
+    figure = config.get("figure") or name
+    out = [Figure(f"{name}: closed-loop trajectories ({figure})", f"{name}-trajectory.png",
+                  plots.trajectory(config, paths, show_predictions=len(paths) <= 2),
+                  "dashed: predicted horizons; circles: robot (hollow) and obstacle (filled), "
+                  "dotted: obstacle grown by the robot radius")]
+    if len(stairs) <= 3:
+        out.append(Figure(f"{name}: control actions", f"{name}-controls.png",
+                          plots.controls(config, stairs)))
+    return out
+
+
+def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
+          claims: pd.DataFrame | None = None, prediction: pd.DataFrame | None = None,
+          title: str = "mpcbench report") -> Document:
+    """The report: header, paper comparison, episodes, figures, prediction study."""
+    doc = Document(title)
+    doc.add(Heading("Run"), Table("Run metadata", header_table(meta)))
+    if claims is not None and not claims.empty:
+        counts = claims.verdict.value_counts().to_dict()
+        doc.add(Heading("Paper vs mpcbench"),
+                Text("Each of the paper's claims beside what this run measured. "
+                     + ", ".join(f"{v}: {n}" for v, n in counts.items()) + "."),
+                Table("Paper vs mpcbench", claims))
+    assumptions = _assumptions(meta)
+    if assumptions:
+        doc.add(Heading("Assumptions"),
+                Text("What the paper leaves open and this run chose:"), Bullets(assumptions))
+    doc.add(Heading("Episodes"),
+            Text("`steps`: closed-loop MPC steps until ||x - goal|| <= tol or a stop; "
+                 "`min_clearance`: smallest robot-to-obstacle boundary distance along the plant "
+                 "path, checked between samples (negative = collision); solve times are per "
+                 "`Backend.solve` call, the median and p95 without the first solve."),
+            Table("All episodes", episodes_table(results)))
+    for name in dict.fromkeys(results.scenario):
+        figs = _scenario_figures(str(name), results, steps, meta)
+        if figs:
+            doc.add(Heading(f"Scenario {name}", 3), *figs)
+    if not steps.empty and "solve_time_s" in steps:
+        dts = results.dt.dropna().unique()
+        doc.add(Heading("Solve time per step"),
+                Figure("Solve time of every step", "solve-times.png",
+                       plots.solve_times(steps, float(dts[0]) if len(dts) == 1 else None),
+                       "dotted red: the sampling time (deadline)"))
+    if prediction is not None and not prediction.empty:
+        doc.add(Heading("Euler vs RK4 prediction error"),
+                Text("Open-loop prediction of the same control sequence by each integrator, "
+                     "against the exact unicycle solution, for growing N (dt = 0.2 s)."),
+                Figure("Prediction error against N", "prediction-error.png",
+                       plots.prediction_error(prediction)),
+                Table("Prediction error [m]", prediction, floatfmt=".3g"))
+    return doc

@@ -1,0 +1,26 @@
+"""Backends that misbehave on purpose; registered only by the tests that use them."""
+
+import numpy as np
+
+from solvers import registry
+
+
+class CrashingBackend:
+    """Delegates to ipopt-ms and raises at the third step."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._inner = registry.create("ipopt-ms")
+        self._calls = 0
+
+    def setup(self, problem):
+        self._inner.setup(problem)
+
+    def solve(self, state: np.ndarray, goal: np.ndarray):
+        if self._calls == 2:
+            raise RuntimeError("deliberate crash at step 2")
+        self._calls += 1
+        return self._inner.solve(state, goal)
+
+    def versions(self):
+        return {}
