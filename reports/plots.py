@@ -74,7 +74,7 @@ def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -
         for ax, col in zip(axes, ("v", "omega"), strict=True):
             t = np.append(steps.t.to_numpy(), steps.t.to_numpy()[-1] + prob["dt"])
             vals = steps[col].to_numpy()
-            ax.stairs(vals, t, label=label, lw=1.4)
+            ax.stairs(vals, t, label=label, lw=1.4, baseline=None)
     for ax, i, unit in ((axes[0], 0, "v [m/s]"), (axes[1], 1, "omega [rad/s]")):
         for bound in (prob["u_min"][i], prob["u_max"][i]):
             ax.axhline(bound, ls=":", color="0.5", lw=0.8)
