@@ -1,4 +1,4 @@
-"""IPOPT (and other CasADi ``nlpsol`` plugins) on single- and multiple-shooting NLPs.
+"""IPOPT and fatrop (CasADi ``nlpsol`` plugins) on single- and multiple-shooting NLPs.
 
 The NLP is built once per episode with SX expressions, parametric in the current state
 and the goal (``p = [x0; goal]``), and solved with ``casadi.nlpsol`` directly (no Opti in
@@ -30,6 +30,13 @@ IPOPT_STATUS_MAP = {
     "Maximum_WallTime_Exceeded": MAX_ITER,
     "Infeasible_Problem_Detected": INFEASIBLE,
     "Restoration_Failed": FAILED,
+}
+
+# CasADi's unified return status (used for fatrop) -> the shared vocabulary.
+UNIFIED_STATUS_MAP = {
+    "SOLVER_RET_SUCCESS": SOLVED,
+    "SOLVER_RET_LIMITED": MAX_ITER,
+    "SOLVER_RET_INFEASIBLE": INFEASIBLE,
 }
 
 # The reference code's IPOPT settings (DESIGN.md): its max_iter is 100.
@@ -79,7 +86,8 @@ class NlpBackend:
     name : registry name
     transcription : ``"single"`` (controls only) or ``"multiple"`` (states and controls,
         variables ordered stage by stage: x0, u0, x1, u1, ..., xN)
-    solver : CasADi nlpsol plugin (``"ipopt"``)
+    solver : CasADi nlpsol plugin: ``"ipopt"``, or ``"fatrop"`` (multiple shooting only; its
+        structure detection sees one stage per (x_k, u_k) block)
     warm_start_multipliers : also pass the previous multipliers as the initial guess
     options : extra nlpsol options, merged over the defaults
 
@@ -99,9 +107,12 @@ class NlpBackend:
         self.transcription = transcription
         self.solver_name = solver
         self.warm_start_multipliers = warm_start_multipliers
-        base = dict(IPOPT_DEFAULTS) if solver == "ipopt" else {}
+        if solver == "fatrop" and transcription != "multiple":
+            raise ValueError("fatrop needs the multiple-shooting transcription")
+        base = dict(IPOPT_DEFAULTS) if solver == "ipopt" else {"fatrop.print_level": 0}
         self.options = {"print_time": False, "error_on_fail": False, **base, **(options or {})}
-        self.status_map = IPOPT_STATUS_MAP
+        self.status_key = "return_status" if solver == "ipopt" else "unified_return_status"
+        self.status_map = IPOPT_STATUS_MAP if solver == "ipopt" else UNIFIED_STATUS_MAP
 
     # -- build -------------------------------------------------------------------------------
     def setup(self, problem: OcpProblem) -> None:
@@ -119,7 +130,11 @@ class NlpBackend:
         cost = sum((stage_cost(problem, xs[k], us[k], goal) for k in range(n)), ca.SX(0))
         cost += terminal_cost(problem, xs[n], goal)
         nlp = {"x": w, "f": cost, "g": ca.vertcat(*g), "p": p}
-        self._solver = ca.nlpsol("mpc", self.solver_name, nlp, self.options)
+        options = dict(self.options)
+        if self.solver_name == "fatrop":  # exploit the stage structure (see _multiple)
+            options |= {"structure_detection": "auto", "expand": True,
+                        "equality": [bool(a == b) for a, b in zip(lbg, ubg, strict=True)]}
+        self._solver = ca.nlpsol("mpc", self.solver_name, nlp, options)
         self._trajectory = ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
         self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         self._lbx, self._ubx = self._variable_bounds(problem)
@@ -153,18 +168,24 @@ class NlpBackend:
         xs = [ca.SX.sym(f"X{k}", nx) for k in range(n + 1)]
         us = [ca.SX.sym(f"U{k}", nu) for k in range(n)]
         w = [v for k in range(n) for v in (xs[k], us[k])] + [xs[n]]
-        # Stage by stage: (initial condition), path constraints, then the gap to the next node.
-        g: list[Any] = [xs[0] - x0]
-        lbg, ubg = [0.0] * nx, [0.0] * nx
+        # Stage by stage, the dynamics gap first, then (at stage 0) the initial condition and
+        # the path constraints: the layout fatrop's structure detection recognises.
+        g: list[Any] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
         for k in range(n + 1):
-            rows = obstacle_rows(problem, xs[k])
-            g += rows
-            lbg += [0.0] * len(rows)
-            ubg += [np.inf] * len(rows)
             if k < n:
                 g.append(xs[k + 1] - F(xs[k], us[k]))
                 lbg += [0.0] * nx
                 ubg += [0.0] * nx
+            if k == 0:
+                g.append(xs[0] - x0)
+                lbg += [0.0] * nx
+                ubg += [0.0] * nx
+            rows = obstacle_rows(problem, xs[k])
+            g += rows
+            lbg += [0.0] * len(rows)
+            ubg += [np.inf] * len(rows)
         return ca.vertcat(*w), xs, us, g, lbg, ubg
 
     def _variable_bounds(self, problem: OcpProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -210,7 +231,7 @@ class NlpBackend:
         stats = self._solver.stats()
         xs_dm, us_dm = self._trajectory(sol["x"], args["p"])
         xs, us = np.array(xs_dm), np.array(us_dm)
-        native = str(stats.get("return_status", "unknown"))
+        native = str(stats.get(self.status_key, "unknown"))
         status = self.status_map.get(native, FAILED)
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
             status = FAILED

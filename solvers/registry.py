@@ -45,6 +45,12 @@ REGISTRY: dict[str, BackendSpec] = {
         ("casadi",),
         description="IPOPT on the multiple-shooting NLP (states and controls)",
     ),
+    "fatrop-ms": BackendSpec(
+        "solvers.nlp:NlpBackend",
+        {"transcription": "multiple", "solver": "fatrop"},
+        ("casadi",),
+        description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP",
+    ),
 }
 
 

@@ -103,7 +103,7 @@ def _bad(tmp_path, capsys, argv):
     ("argv", "expect"),
     [
         (["run", "--scenarios", "fig77"], "scenario = 'fig77': unknown scenario; did you mean fig7"),
-        (["run", "--scenarios", "fig7", "--solvers", "ipopt-mss"], "did you mean ipopt-ss, ipopt-ms?"),
+        (["run", "--scenarios", "fig7", "--solvers", "ipopt-mss"], "unknown backend; did you mean ipopt-ss"),
         (["run"], "scenarios: none given"),
         (["report", "/nonexistent/run"], "not an mpcbench run"),
     ],
