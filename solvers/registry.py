@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from solvers.base import Backend, SolverNotFound
+from solvers.qp import form_of
 
 
 @dataclass(frozen=True)
@@ -35,15 +36,15 @@ class BackendSpec:
 REGISTRY: dict[str, BackendSpec] = {
     "ipopt-ss": BackendSpec(
         "solvers.nlp:NlpBackend",
-        {"transcription": "single", "solver": "ipopt"},
+        {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
         ("casadi",),
-        description="IPOPT on the single-shooting NLP (controls only)",
+        description="IPOPT on the single-shooting NLP (controls only), primal-dual warm start",
     ),
     "ipopt-ms": BackendSpec(
         "solvers.nlp:NlpBackend",
-        {"transcription": "multiple", "solver": "ipopt"},
+        {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
         ("casadi",),
-        description="IPOPT on the multiple-shooting NLP (states and controls)",
+        description="IPOPT on the multiple-shooting NLP (states and controls), primal-dual warm start",
     ),
     "fatrop-ms": BackendSpec(
         "solvers.nlp:NlpBackend",
@@ -52,6 +53,45 @@ REGISTRY: dict[str, BackendSpec] = {
         description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP",
     ),
 }
+
+
+# qpsolvers solver name -> the module that brings it.
+QPSOLVERS_MODULES = {
+    "clarabel": "clarabel",
+    "daqp": "daqp",
+    "highs": "highspy",
+    "osqp": "osqp",
+    "piqp": "piqp",
+    "proxqp": "proxsuite",
+    "quadprog": "quadprog",
+    "scs": "scs",
+}
+CVXPY_SOLVERS = ("osqp", "clarabel")
+
+
+def _qp_backends() -> dict[str, BackendSpec]:
+    out: dict[str, BackendSpec] = {}
+    for mode, what in (("sqp", "SQP to convergence"), ("rti", "real-time iteration")):
+        out[f"{mode}-osqp"] = BackendSpec(
+            "solvers.sqp:SqpBackend", {"qp": "osqp", "mode": mode}, ("casadi", "osqp", "scipy"), "osqp",
+            f"{what}, sparse QP through the OSQP API (in-place updates, warm start)")
+        out[f"{mode}-hpipm"] = BackendSpec(
+            "solvers.sqp:SqpBackend", {"qp": "hpipm", "mode": mode}, ("casadi", "scipy"), "",
+            f"{what}, stage-structured QP through CasADi's conic interface to HPIPM")
+        for solver, module in QPSOLVERS_MODULES.items():
+            out[f"{mode}-qpsolvers-{solver}"] = BackendSpec(
+                "solvers.sqp:SqpBackend", {"qp": f"qpsolvers-{solver}", "mode": mode},
+                ("casadi", "qpsolvers", module), "qpsolvers",
+                f"{what}, {form_of(solver)} QP through qpsolvers -> {solver}")
+    for solver in CVXPY_SOLVERS:
+        out[f"cvxpy-{solver}"] = BackendSpec(
+            "solvers.sqp:SqpBackend", {"qp": f"cvxpy-{solver}", "mode": "rti"},
+            ("casadi", "cvxpy", solver), "cvxpy",
+            f"real-time iteration, the QP built once in cvxpy with Parameters (DPP) -> {solver}")
+    return out
+
+
+REGISTRY.update(_qp_backends())
 
 
 def register(name: str, spec: BackendSpec) -> None:

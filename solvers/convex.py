@@ -1,0 +1,101 @@
+"""The linearized QP through cvxpy, built once with Parameters (DPP).
+
+The problem is the sparse multiple-shooting QP of ``solvers/qp/forms.py``: states and
+controls as variables, the linearized dynamics ``x_{k+1} = A_k x_k + B_k u_k + c_k`` and the
+obstacle half-planes with their data as cvxpy Parameters. It is DPP, so cvxpy compiles it
+once; a step only assigns parameter values and calls ``solve`` again.
+"""
+
+from __future__ import annotations
+
+import time
+from importlib import metadata
+from typing import Any
+
+import numpy as np
+
+from solvers.qp.forms import Layout, QpSolution, StageData
+
+SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
+    "OSQP": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polish": True},
+}
+
+
+class CvxpyRoute:
+    """A cvxpy Problem with Parameters, solved by ``solver`` (any cvxpy QP solver)."""
+
+    form = "sparse"
+
+    def __init__(self, solver: str) -> None:
+        import cvxpy  # imported here, outside the timed setup
+
+        self._cp = cvxpy
+        self.solver = solver.upper()
+
+    def setup(self, layout: Layout) -> None:
+        """Build and compile (DPP) the parametric problem."""
+        cp = self._cp
+
+        N, nx, nu, M = layout.N, layout.nx, layout.nu, layout.n_obs
+        self.layout = layout
+        X, U = cp.Variable((N + 1, nx)), cp.Variable((N, nu))
+        self._x0, self._goal = cp.Parameter(nx), cp.Parameter(nx)
+        self._A = [cp.Parameter((nx, nx)) for _ in range(N)]
+        self._B = [cp.Parameter((nx, nu)) for _ in range(N)]
+        self._c = cp.Parameter((N, nx))
+        cons = [X[0] == self._x0]
+        self._dyn = [X[k + 1] == self._A[k] @ X[k] + self._B[k] @ U[k] + self._c[k] for k in range(N)]
+        cons += self._dyn
+        ones = np.ones((N, 1))
+        goal_rows = ones @ cp.reshape(self._goal, (1, nx), order="C")
+        cost = cp.sum(cp.multiply(np.tile(layout.q_diag, (N, 1)), cp.square(X[:-1] - goal_rows)))
+        cost += cp.sum(cp.multiply(np.tile(layout.r_diag, (N, 1)), cp.square(U - np.tile(layout.u_ref, (N, 1)))))
+        if np.any(layout.p_diag):
+            cost += cp.sum(cp.multiply(layout.p_diag, cp.square(X[N] - self._goal)))
+        cons += [U >= np.tile(layout.u_lo, (N, 1)), U <= np.tile(layout.u_hi, (N, 1))]
+        for i in range(nx):
+            if np.isfinite(layout.x_lo[i]):
+                cons.append(X[1:, i] >= layout.x_lo[i])
+            if np.isfinite(layout.x_hi[i]):
+                cons.append(X[1:, i] <= layout.x_hi[i])
+        self._obs: list[Any] = []
+        if M:
+            self._n = [cp.Parameter((M, 2)) for _ in range(N)]
+            self._d = cp.Parameter((N, M))
+            pos = list(layout.pos)
+            self._obs = [self._n[k] @ X[k + 1, pos] >= self._d[k] for k in range(N)]
+            cons += self._obs
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        assert self.problem.is_dpp()
+        self._X, self._U = X, U
+
+    def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
+        """Assign the parameters of this linearization and solve."""
+        self._x0.value, self._goal.value = stage.x0, stage.goal
+        for k in range(self.layout.N):
+            self._A[k].value, self._B[k].value = stage.A[k], stage.B[k]
+        self._c.value = stage.c
+        if self._obs:
+            for k in range(self.layout.N):
+                self._n[k].value = stage.obs_n[k]
+            self._d.value = stage.obs_d
+        self._X.value, self._U.value = guess
+        t0 = time.perf_counter()
+        try:
+            self.problem.solve(solver=self.solver, warm_start=True, **SOLVER_OPTIONS.get(self.solver, {}))
+        except Exception as exc:  # cvxpy raises SolverError for a solver failure: a status, not a crash
+            return QpSolution(False, *guess, 0.0, -1, time.perf_counter() - t0, f"error: {exc}")
+        wall = time.perf_counter() - t0
+        stats = self.problem.solver_stats
+        ok = self.problem.status in ("optimal", "optimal_inaccurate") and self._U.value is not None
+        if not ok:
+            return QpSolution(False, *guess, 0.0, -1, wall, str(self.problem.status))
+        duals = [c.dual_value for c in self._dyn + self._obs]
+        mult = max((float(np.max(np.abs(d))) for d in duals if d is not None), default=0.0)
+        iters = int(stats.num_iters) if stats.num_iters is not None else -1
+        return QpSolution(True, np.array(self._X.value), np.array(self._U.value), mult, iters, wall,
+                          str(self.problem.status))
+
+    def versions(self) -> dict[str, str]:
+        """cvxpy's version."""
+        return {"cvxpy": metadata.version("cvxpy")}

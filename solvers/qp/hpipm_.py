@@ -1,0 +1,106 @@
+"""The sparse QP through CasADi's ``conic`` interface to HPIPM (Riccati-based interior point).
+
+HPIPM needs the OCP structure spelled out: variables stage by stage ``[x_k, u_k]``, and the
+rows interleaved per stage: the dynamics of stage k (``[-A_k -B_k I]``) followed by that
+stage's general constraints (the initial condition at stage 0, the obstacle rows of node k
+afterwards); ``N``, ``nx``, ``nu``, ``ng`` per stage are passed as options. Infinite bounds
+are replaced by ``INF`` (HPIPM's relative stopping tests never pass with 1e8-sized bounds).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from collections.abc import Iterator
+from importlib import metadata
+
+import numpy as np
+import scipy.sparse as sp
+
+from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, linear_cost, variable_bounds, weights
+
+INF = 1e3
+OPTIONS = {"mode": "speed", "iter_max": 100}
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence file descriptor 1: CasADi's HPIPM interface prints its dimensions from C++."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class HpipmRoute:
+    """HPIPM through ``casadi.conic`` on the stage-structured sparse QP."""
+
+    form = "sparse"
+
+    def __init__(self) -> None:
+        import casadi  # imported here, outside the timed setup
+
+        self._ca = casadi
+
+    def setup(self, layout: Layout) -> None:
+        """Order rows as HPIPM expects and build the conic solver for this pattern."""
+        ca = self._ca
+        N, nx, M = layout.N, layout.nx, layout.n_obs
+        self.layout = layout
+        self.pattern = SparsePattern(layout, with_bounds=False)
+        n_eq = self.pattern.n_eq
+        order: list[int] = []
+        for k in range(N):
+            order += range(nx + k * nx, nx + (k + 1) * nx)  # dynamics of stage k
+            order += range(nx) if k == 0 else range(n_eq + (k - 1) * M, n_eq + k * M)
+        order += range(n_eq + (N - 1) * M, n_eq + N * M)  # obstacles of node N
+        self.order = np.array(order, dtype=int)
+        ids = sp.csc_matrix((np.arange(1, len(self.pattern.perm) + 1, dtype=float), self.pattern.indices,
+                             self.pattern.indptr), shape=self.pattern.shape)[self.order].tocsc()
+        ids.sort_indices()
+        self._slot = ids.data.astype(np.int64) - 1  # CSC slot of the reordered A -> slot of A
+        self._A_sp = ca.Sparsity(ids.shape[0], ids.shape[1], ids.indptr.tolist(), ids.indices.tolist())
+        H = sp.diags(weights(layout)).tocsc()
+        self._H = ca.DM(H)
+        self._lbx, self._ubx = variable_bounds(layout)
+        opts = {"N": N, "nx": [nx] * (N + 1), "nu": [layout.nu] * N + [0], "ng": [nx] + [M] * N,
+                "inf": INF, "error_on_fail": False, "print_problem": False, "hpipm": dict(OPTIONS)}
+        with _quiet_stdout():  # construction and the first call (memory set-up) print
+            self.solver = ca.conic("hpipm", "hpipm", {"h": self._H.sparsity(), "a": self._A_sp}, opts)
+            self.solver(h=self._H, a=ca.DM(self._A_sp, 0.0))
+        self._goal: np.ndarray | None = None
+        self._g = np.zeros(layout.nz)
+
+    def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
+        """Solve the QP of this linearization with HPIPM."""
+        ca = self._ca
+        if self._goal is None or not np.array_equal(self._goal, stage.goal):
+            self._g = linear_cost(self.layout, stage.goal)
+            self._goal = stage.goal.copy()
+        A = ca.DM(self._A_sp, self.pattern.data(stage)[self._slot])
+        lo, hi = self.pattern.bounds(stage)
+        t0 = time.perf_counter()
+        res = self.solver(h=self._H, g=self._g, a=A, lba=lo[self.order], uba=hi[self.order],
+                          lbx=self._lbx, ubx=self._ubx, x0=self.layout.stack(*guess))
+        t1 = time.perf_counter()
+        stats = self.solver.stats()
+        z = np.asarray(res["x"]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(z)))
+        if not ok:
+            return QpSolution(False, *guess, 0.0, int(stats.get("iter_count", -1)), t1 - t0,
+                              str(stats.get("return_status", "failed")))
+        xs, us = self.layout.unstack(z)
+        mult = float(np.max(np.abs(np.asarray(res["lam_a"])), initial=0.0))
+        return QpSolution(True, xs, us, mult, int(stats.get("iter_count", -1)), t1 - t0,
+                          str(stats.get("return_status", "")))
+
+    def versions(self) -> dict[str, str]:
+        """CasADi's version (HPIPM ships in its wheel)."""
+        return {"casadi": metadata.version("casadi")}

@@ -1,0 +1,255 @@
+"""Linearized SQP and real-time iteration (RTI) over a QP route.
+
+Each iteration linearizes the dynamics (and their Jacobians) over the whole horizon in one
+mapped CasADi call, linearizes every obstacle into a half-plane per node, and solves the
+resulting QP (``solvers/qp/forms.py``) with the chosen route. The cost is quadratic, so the
+QP Hessian is the exact cost Hessian; the constraints' curvature is left out (Gauss-Newton).
+
+``mode="sqp"`` iterates to convergence. Steps are accepted by a backtracking line search on
+the l1 merit function ``phi = J + mu * (||dynamics gaps||_1 + sum max(0, -h_obs))`` with the
+Armijo condition ``phi(z + a d) <= phi(z) + 1e-4 a D``, ``D = grad J . d - mu * violation``
+and ``mu`` kept above 1.1 times the largest QP multiplier; it stops when the accepted step's
+infinity norm is below ``tol``.
+
+``mode="rti"`` solves one QP per control step, linearized around the previous solution
+shifted by one stage, and applies the full step. The very first control step, where no
+previous solution exists, is solved by SQP to convergence (the robot is at rest; it is
+reported apart as the first solve).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+
+from solvers.base import FAILED, MAX_ITER, SOLVED, StepResult
+from solvers.integrators import discretize
+from solvers.nlp import shift
+from solvers.problem import OcpProblem
+from solvers.qp.forms import Layout, QpSolution, StageData
+
+ARMIJO = 1e-4
+MIN_STEP = 2.0**-12
+
+
+class QpRoute(Protocol):
+    """A QP solver route for the linearized problem."""
+
+    form: str
+
+    def setup(self, layout: Layout) -> None:
+        """Build what stays fixed over an episode."""
+        ...
+
+    def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
+        """Solve the QP of this linearization."""
+        ...
+
+    def versions(self) -> dict[str, str]:
+        """Versions of the packages used."""
+        ...
+
+
+def make_route(qp: str, mode: str = "sqp") -> QpRoute:
+    """``"osqp"``, ``"hpipm"``, ``"qpsolvers-<solver>"`` or ``"cvxpy-<solver>"`` -> a route."""
+    if qp == "osqp":
+        from solvers.qp.osqp_ import RTI_SETTINGS, SETTINGS, OsqpRoute
+
+        return OsqpRoute(RTI_SETTINGS if mode == "rti" else SETTINGS)
+    if qp.startswith("qpsolvers-"):
+        from solvers.qp.qpsolvers_ import QpsolversRoute
+
+        return QpsolversRoute(qp.removeprefix("qpsolvers-"))
+    if qp == "hpipm":
+        from solvers.qp.hpipm_ import HpipmRoute
+
+        return HpipmRoute()
+    if qp.startswith("cvxpy-"):
+        from solvers.convex import CvxpyRoute
+
+        return CvxpyRoute(qp.removeprefix("cvxpy-"))
+    raise ValueError(f"qp = {qp!r}: unknown QP route")
+
+
+class _Buffered:
+    """A CasADi function of one dense vector, called through ``Function.buffer``.
+
+    The buffer API evaluates into preallocated numpy memory, without the DM conversions
+    of an ordinary call (about 12 us instead of 60 us for the horizon's linearization).
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self._fn = fn  # keep the function alive as long as its buffer
+        self.arg = np.zeros(fn.nnz_in(0))
+        self.res = np.zeros(fn.nnz_out(0))
+        self._buf, self._eval = fn.buffer()
+        # CasADi's typing stubs ask for a size argument the Python binding does not take.
+        self._buf.set_arg(0, memoryview(self.arg))  # type: ignore[call-arg, arg-type]
+        self._buf.set_res(0, memoryview(self.res))  # type: ignore[call-arg, arg-type]
+
+    def __call__(self, *parts: np.ndarray) -> np.ndarray:
+        np.concatenate([p.ravel() for p in parts], out=self.arg)
+        self._eval()
+        return self.res
+
+
+class Linearizer:
+    """Dynamics values and Jacobians over the horizon in one mapped CasADi call."""
+
+    def __init__(self, problem: OcpProblem) -> None:
+        model = problem.dynamics
+        N, nx, nu = problem.horizon, model.nx, model.nu
+        F = discretize(model, problem.integrator, problem.dt)
+        x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        fx = F(x, u)
+        jac = ca.Function("lin", [x, u], [fx, ca.jacobian(fx, x), ca.jacobian(fx, u)]).map(N)
+        X, U = ca.SX.sym("X", nx, N), ca.SX.sym("U", nu, N)
+        v = ca.vertcat(ca.vec(X), ca.vec(U))  # = [xs[:-1].ravel(), us.ravel()] in numpy order
+        f, a, b = jac(X, U)
+        lin_all = ca.densify(ca.vertcat(ca.vec(f), ca.vec(a), ca.vec(b)))
+        self._lin = _Buffered(ca.Function("lin_all", [v], [lin_all]))
+        self._F = _Buffered(ca.Function("step_all", [v], [ca.densify(ca.vec(F.map(N)(X, U)))]))
+        self.nx, self.nu, self.N = nx, nu, N
+
+    def __call__(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(F, A, B) at the N stages of (xs[:-1], us): shapes (N, nx), (N, nx, nx), (N, nx, nu)."""
+        N, nx, nu = self.N, self.nx, self.nu
+        out = self._lin(xs[:-1], us)
+        f = out[: N * nx].reshape(N, nx)
+        # vec() of an (nx, N nx) matrix is column-major: stage k, column j, row i.
+        A = out[N * nx: N * nx * (1 + nx)].reshape(N, nx, nx).transpose(0, 2, 1)
+        B = out[N * nx * (1 + nx):].reshape(N, nu, nx).transpose(0, 2, 1)
+        return f.copy(), A.copy(), B.copy()
+
+    def step(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """F(x_k, u_k) for every stage, shape (N, nx)."""
+        return self._F(xs[:-1], us).reshape(self.N, self.nx).copy()
+
+
+class SqpBackend:
+    """Linearized SQP (``mode="sqp"``) or RTI (``mode="rti"``) over the QP route ``qp``.
+
+    Parameters
+    ----------
+    name : registry name
+    qp : QP route: ``"osqp"``, ``"qpsolvers-<solver>"``, ``"cvxpy-<solver>"``
+    mode : ``"sqp"`` or ``"rti"``
+    max_iter : SQP iterations per control step (and for RTI's first step)
+    tol : step size (infinity norm) at which SQP stops
+
+    """
+
+    def __init__(self, name: str, qp: str = "osqp", mode: str = "sqp", max_iter: int = 50,
+                 tol: float = 1e-6) -> None:
+        if mode not in ("sqp", "rti"):
+            raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
+        self.name, self.qp, self.mode = name, qp, mode
+        self.max_iter, self.tol = max_iter, tol
+        self.route = make_route(qp, mode)  # imports the QP library now, not in the timed setup
+
+    def setup(self, problem: OcpProblem) -> None:
+        """Build the linearizer and the QP route."""
+        self.problem = problem
+        self.layout = Layout.from_problem(problem)
+        self.lin = Linearizer(problem)
+        self.route.setup(self.layout)
+        self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
+        self._radii = np.array([o.radius + problem.robot_radius for o in problem.obstacles])
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+
+    # -- pieces of an iteration --------------------------------------------------------------
+    def _stage(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray, goal: np.ndarray) -> StageData:
+        f, A, B = self.lin(xs, us)
+        c = f - np.einsum("kij,kj->ki", A, xs[:-1]) - np.einsum("kij,kj->ki", B, us)
+        p = xs[1:, list(self.layout.pos)]  # nodes 1..N
+        diff = p[:, None, :] - self._centers[None, :, :]
+        dist = np.linalg.norm(diff, axis=2, keepdims=True)
+        normal = np.where(dist > 1e-9, diff / np.maximum(dist, 1e-9), np.array([1.0, 0.0]))
+        d = np.einsum("kjp,jp->kj", normal, self._centers) + self._radii[None, :]
+        return StageData(state, goal, A, B, c, normal, d)
+
+    def cost(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
+        """The problem's objective of a trajectory."""
+        L = self.layout
+        dx, du = xs - goal, us - L.u_ref
+        stage = np.sum(dx[:-1] ** 2 * L.q_diag) + np.sum(du**2 * L.r_diag)
+        return float(stage + np.sum(dx[-1] ** 2 * L.p_diag))
+
+    def _cost_gradient(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, ...]:
+        L = self.layout
+        gx = 2.0 * (xs - goal) * np.vstack([np.tile(L.q_diag, (L.N, 1)), L.p_diag])
+        return gx, 2.0 * (us - L.u_ref) * L.r_diag
+
+    def violation(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray) -> float:
+        """l1 norm of the nonlinear constraint violation (dynamics gaps, obstacles)."""
+        gaps = np.abs(xs[1:] - self.lin.step(xs, us)).sum() + np.abs(xs[0] - state).sum()
+        if len(self._radii):
+            p = xs[1:, list(self.layout.pos)]
+            dist = np.linalg.norm(p[:, None, :] - self._centers[None, :, :], axis=2)
+            gaps += np.maximum(0.0, self._radii[None, :] - dist).sum()
+        return float(gaps)
+
+    def _line_search(self, xs: np.ndarray, us: np.ndarray, dx: np.ndarray, du: np.ndarray,
+                     state: np.ndarray, goal: np.ndarray, mu: float) -> float:
+        phi0 = self.cost(xs, us, goal) + mu * self.violation(xs, us, state)
+        gx, gu = self._cost_gradient(xs, us, goal)
+        slope = float(np.sum(gx * dx) + np.sum(gu * du)) - mu * self.violation(xs, us, state)
+        alpha = 1.0
+        while alpha > MIN_STEP:
+            xt, ut = xs + alpha * dx, us + alpha * du
+            phi = self.cost(xt, ut, goal) + mu * self.violation(xt, ut, state)
+            if phi <= phi0 + ARMIJO * alpha * min(slope, 0.0):
+                return alpha
+            alpha *= 0.5
+        return alpha
+
+    # -- solve -------------------------------------------------------------------------------
+    def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
+        """One control step: RTI's single QP, or SQP iterations to convergence."""
+        t0 = time.perf_counter()
+        L = self.layout
+        if self._prev is None:
+            xs, us = np.tile(state, (L.N + 1, 1)), np.clip(np.zeros((L.N, L.nu)), L.u_lo, L.u_hi)
+        else:
+            xs, us = shift(self._prev[0]), shift(self._prev[1])
+            xs[0] = state
+        one_qp = self.mode == "rti" and self._prev is not None
+        qp_iters, t_solve, mu, status, native, it = 0, 0.0, 0.0, MAX_ITER, "max_iter", 0
+        known_iters = True
+        for it in range(1, (1 if one_qp else self.max_iter) + 1):
+            stage = self._stage(xs, us, state, goal)
+            sol = self.route.solve(stage, (xs, us), new_step=it == 1)
+            t_solve += sol.time_solve
+            known_iters &= sol.iterations >= 0
+            qp_iters += max(sol.iterations, 0)
+            native = sol.status
+            if not sol.ok:
+                status = FAILED
+                break
+            dx, du = sol.xs - xs, sol.us - us
+            if one_qp:
+                xs, us, status = sol.xs, sol.us, SOLVED
+                break
+            mu = max(mu, 1.1 * sol.multiplier_norm + 1e-3)
+            alpha = self._line_search(xs, us, dx, du, state, goal, mu)
+            xs, us = xs + alpha * dx, us + alpha * du
+            if alpha * max(np.max(np.abs(dx)), np.max(np.abs(du))) < self.tol:
+                status, native = SOLVED, f"converged in {it} SQP iterations"
+                break
+        if np.all(np.isfinite(xs)) and np.all(np.isfinite(us)):
+            self._prev = (xs, us)
+        total = time.perf_counter() - t0
+        return StepResult(
+            u=us[0].copy(), u_plan=us, x_plan=xs, status=status, native_status=native,
+            iterations=qp_iters if known_iters else -1, cost=self.cost(xs, us, goal),
+            time_prepare=total - t_solve, time_solve=t_solve, extra={"sqp_iterations": float(it)},
+        )
+
+    def versions(self) -> dict[str, str]:
+        """Versions of CasADi and of the QP route's packages."""
+        from importlib import metadata
+
+        return {"casadi": metadata.version("casadi")} | self.route.versions()
