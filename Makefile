@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: paper test lint pytest install clean
+.PHONY: paper test lint pytest install bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ lint: $(STAMP)
 
 pytest: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Micro-benchmarks of one warm-started MPC step per backend (not part of `make test`).
+bench: $(STAMP)
+	$(BIN)/python -m pytest tests/benchmarks --benchmark-only -q --benchmark-sort=mean \
+		--benchmark-columns=median,min,max,rounds
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -15,7 +15,7 @@ from typing import Any
 
 from bench import grid as gridlib
 from bench import meta as metalib
-from bench import paper, store
+from bench import paper, speed, store
 from bench.runner import EpisodeSpec, expand, run_all
 from bench.scenarios import BUILTIN_SETS, Scenario, builtin
 from solvers import registry
@@ -68,11 +68,15 @@ def _progress(quiet: bool) -> Any:
 
 
 def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = False,
-            with_prediction: bool = False) -> store.Run:
+            with_prediction: bool = False, scaling: bool = False) -> store.Run:
     """Run ``specs``, write the run and its report into ``out``."""
     t0 = time.perf_counter()
     results, steps, versions = run_all(specs, _progress(quiet))
     tables = {}
+    if scaling:
+        solvers = list(dict.fromkeys(s.solver for s in specs))
+        say = None if quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+        tables[speed.SCALING_TABLE] = speed.scaling_study(solvers, progress=say)
     if with_prediction or any(s.scenario.name == "euler-vs-rk4" for s in specs):
         tables[paper.PREDICTION_TABLE] = paper.prediction_error_study()
     configs = {s.scenario.label: s.scenario.config() | {
@@ -101,7 +105,8 @@ def render(out: Path, run: store.Run) -> None:
     claims = claims[claims.verdict != paper.NOT_RUN].reset_index(drop=True)
     is_paper = str(run.meta.get("command", "")).startswith("mpcbench paper")
     doc = build(run.results, run.steps, run.meta, claims, prediction,
-                title="mpcbench: paper reproduction" if is_paper else "mpcbench report")
+                title="mpcbench: paper reproduction" if is_paper else "mpcbench report",
+                scaling=run.tables.get(speed.SCALING_TABLE))
     markdown.write(doc, out / "report.md")
     html.write(doc, out / "report.html")
 
@@ -116,7 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         registry.check_name(s.solver)
     out = Path(args.out)
     _check_out(out, args.overwrite)
-    execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet)
+    execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet, scaling=args.scaling)
     print(f"wrote {out / 'report.html'}")
     return 0
 
@@ -173,6 +178,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     run.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
+    run.add_argument("--scaling", action="store_true",
+                     help="also measure per-step time against N (10..200) for every backend")
     run.set_defaults(func=cmd_run)
     pap = sub.add_parser("paper", help="reproduce the paper: its scenarios and the reference's")
     pap.add_argument("--out", default="runs/paper")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -11,8 +12,9 @@ import numpy as np
 from bench import metrics
 from bench.scenarios import Scenario
 from solvers import registry
-from solvers.base import SUCCESS_STATUSES, Backend
+from solvers.base import SUCCESS_STATUSES, Backend, StepResult
 from solvers.integrators import Plant
+from solvers.problem import OcpProblem
 
 CLEARANCE_SAMPLES = 16  # plant states checked per sample period, between the samples too
 COLLISION_TOL = 1e-6  # [m] clearance below -COLLISION_TOL is a collision (solver tolerances)
@@ -36,92 +38,114 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
     plant path entering an obstacle, checked between samples) does not stop the run: it
     sets ``status`` to ``collision`` while ``termination`` keeps why the loop ended and
     ``converged`` whether the goal was met.
+
+    Only the solve, the plant step and the stop tests run inside the loop; the dense path,
+    clearances and per-step rows are computed afterwards, so that the harness adds as little
+    as possible to each step (``overhead_per_step_s`` reports what it adds).
     """
     problem = scenario.problem
     model = problem.dynamics
     backend = backend or registry.create(solver)
-    wall0 = time.perf_counter_ns()
+    t_build = time.perf_counter_ns()
     backend.setup(problem)
-    build_time = (time.perf_counter_ns() - wall0) * 1e-9
+    build_time = (time.perf_counter_ns() - t_build) * 1e-9
     plant = Plant(model, scenario.plant, problem.dt)
     goal = np.array(problem.goal)
     x = np.array(scenario.start)
-    ix, iy = model.position
+    states, results, times = [x], [], []
     errors = [float(np.linalg.norm(x - goal))]
-    rows: list[dict[str, Any]] = []
-    positions = [x[[ix, iy]]]
-    clearances: list[float] = []
-    cost = 0.0
     status = "max_steps"
-    for k in range(scenario.max_steps):
+    perf = time.perf_counter_ns
+    t_loop = perf()
+    for _ in range(scenario.max_steps):
         if errors[-1] <= scenario.tol:
             status = "converged"
             break
-        t0 = time.perf_counter_ns()
+        t0 = perf()
         res = backend.solve(x, goal)
-        solve_time = (time.perf_counter_ns() - t0) * 1e-9
+        times.append(perf() - t0)
+        results.append(res)
         u = np.asarray(res.u, dtype=float)
-        row = _row(k, problem.dt, x, u, errors[-1], solve_time, res, model.states, model.controls)
-        if not np.all(np.isfinite(u)):
-            rows.append(row | {"clearance": float("nan")})
+        if not all(map(math.isfinite, u)):
             status = "solver_failed"
             break
-        cost += float(_stage_cost(problem, x, u, goal))
-        path = plant.path(x, u, CLEARANCE_SAMPLES)
-        seg_clear = min(problem.clearance(p[ix], p[iy]) for p in path)
-        clearances.append(seg_clear)
-        positions.extend(path[1:, [ix, iy]])
-        rows.append(row | {"clearance": seg_clear})
-        x = path[-1]
-        errors.append(float(np.linalg.norm(x - goal)))
+        x = plant.step(x, u)
+        states.append(x)
+        errors.append(math.dist(x, goal))
         if metrics.is_stuck(errors, scenario.stuck_window, scenario.stuck_tol):
             status = "stuck"
             break
     else:
         if errors[-1] <= scenario.tol:
             status = "converged"
-    wall = (time.perf_counter_ns() - wall0) * 1e-9
-    termination = status
-    clear = np.array(clearances)
+    loop_time = (perf() - t_loop) * 1e-9
+    solve_times = np.array(times, dtype=float) * 1e-9
+    return Episode(*_summarize(scenario, plant, states, results, solve_times, errors, status,
+                               build_time, loop_time))
+
+
+def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], results: list[StepResult],
+               solve_times: np.ndarray, errors: list[float], termination: str, build_time: float,
+               loop_time: float) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    problem = scenario.problem
+    model = problem.dynamics
+    applied = len(states) - 1  # steps whose control reached the plant
+    xs = np.array(states)
+    us = np.array([r.u for r in results[:applied]], dtype=float).reshape(applied, model.nu)
+    clear = np.zeros(0)
+    positions = xs[:, list(model.position)]
+    if applied:
+        path = plant.paths(xs[:-1], us, CLEARANCE_SAMPLES)
+        positions = np.vstack([path[0, :1], path[:, 1:].reshape(-1, model.nx)])[:, list(model.position)]
+        clear = _clearance(problem, path[..., list(model.position)]).min(axis=1)
     collided = bool(clear.size and np.min(clear) < -COLLISION_TOL)
-    solve_times = np.array([r["solve_time_s"] for r in rows])
+    rows = [_row(k, problem, states[k], res, errors[k], float(solve_times[k]),
+                 float(clear[k]) if k < applied else float("nan")) for k, res in enumerate(results)]
+    steps = len(results)
     summary: dict[str, Any] = {
         "status": "collision" if collided else termination,
         "converged": termination == "converged",
         "termination": termination,
         "collided": collided,
-        "steps": len(rows),
+        "steps": steps,
         "final_error": errors[-1],
-        **{f"final_{n}": float(v) for n, v in zip(model.states, x, strict=True)},
-        **metrics.path_summary(np.array(positions), np.array([r_u(r, model.controls) for r in rows]),
-                               problem.dt, clear),
-        "closed_loop_cost": cost,
+        **{f"final_{n}": float(v) for n, v in zip(model.states, xs[-1], strict=True)},
+        **metrics.path_summary(positions, us, problem.dt, clear),
+        "closed_loop_cost": float(sum(_stage_cost(problem, xs[k], us[k]) for k in range(applied))),
         "build_time_s": build_time,
         **metrics.timing_summary(solve_times, problem.dt),
-        **metrics.iteration_summary(np.array([r["solver_iterations"] for r in rows]),
-                                    [r["solver_status"] for r in rows], set(SUCCESS_STATUSES)),
-        "wall_time_s": wall,
+        **metrics.iteration_summary(np.array([r.iterations for r in results], dtype=float),
+                                    [r.status for r in results], set(SUCCESS_STATUSES)),
+        "loop_time_s": loop_time,
+        "overhead_per_step_s": (loop_time - float(np.sum(solve_times))) / steps if steps else float("nan"),
     }
-    return Episode(summary=summary, steps=rows)
+    return summary, rows
 
 
-def r_u(row: dict[str, Any], controls: tuple[str, ...]) -> list[float]:
-    """The applied control of a step row."""
-    return [row[c] for c in controls]
+def _clearance(problem: OcpProblem, points: np.ndarray) -> np.ndarray:
+    """Robot-to-obstacle boundary distance at every point (..., 2); inf without obstacles."""
+    if not problem.obstacles:
+        return np.full(points.shape[:-1], np.inf)
+    centers = np.array([[o.x, o.y] for o in problem.obstacles])
+    radii = np.array([o.radius for o in problem.obstacles]) + problem.robot_radius
+    dist = np.linalg.norm(points[..., None, :] - centers, axis=-1) - radii
+    return dist.min(axis=-1)
 
 
-def _stage_cost(problem: Any, x: np.ndarray, u: np.ndarray, goal: np.ndarray) -> float:
-    dx, du = x - goal, u - np.array(problem.u_ref)
+def _stage_cost(problem: OcpProblem, x: np.ndarray, u: np.ndarray) -> float:
+    dx, du = x - np.array(problem.goal), u - np.array(problem.u_ref)
     return float(np.dot(np.array(problem.Q) * dx, dx) + np.dot(np.array(problem.R) * du, du))
 
 
-def _row(k: int, dt: float, x: np.ndarray, u: np.ndarray, error: float, solve_time: float,
-         res: Any, states: tuple[str, ...], controls: tuple[str, ...]) -> dict[str, Any]:
-    row: dict[str, Any] = {"step": k, "t": k * dt}
-    row |= {s: float(v) for s, v in zip(states, x, strict=True)}
-    row |= {c: float(v) for c, v in zip(controls, u, strict=True)}
+def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,
+         clearance: float) -> dict[str, Any]:
+    model = problem.dynamics
+    row: dict[str, Any] = {"step": k, "t": k * problem.dt}
+    row |= {s: float(v) for s, v in zip(model.states, x, strict=True)}
+    row |= {c: float(v) for c, v in zip(model.controls, np.asarray(res.u, dtype=float), strict=True)}
     row |= {
         "error": error,
+        "clearance": clearance,
         "solve_time_s": solve_time,
         "time_prepare_s": float(res.time_prepare),
         "time_solve_s": float(res.time_solve),
@@ -130,6 +154,7 @@ def _row(k: int, dt: float, x: np.ndarray, u: np.ndarray, error: float, solve_ti
         "native_status": res.native_status,
         "plan_cost": float(res.cost),
     }
+    row |= {k: float(v) for k, v in res.extra.items()}
     plan = np.asarray(res.x_plan, dtype=float)
-    row |= {f"pred_{s}": plan[:, i].tolist() for i, s in enumerate(states)}
+    row |= {f"pred_{s}": plan[:, i].tolist() for i, s in enumerate(model.states)}
     return row

@@ -62,11 +62,16 @@ def is_stuck(errors: list[float], window: int, tol: float) -> bool:
 
 
 def iteration_summary(iterations: np.ndarray, statuses: list[str], success: set[str]) -> dict[str, Any]:
-    """Mean and max solver iterations, and how many steps the solver did not succeed."""
+    """Mean and max solver iterations, and how many steps the solver did not succeed.
+
+    A negative count means the solver does not report iterations: such steps are left out
+    (the mean is NaN and the max -1 when no step reported any).
+    """
     failures = [i for i, s in enumerate(statuses) if s not in success]
+    known = iterations[iterations >= 0]
     return {
-        "solver_iterations_mean": float(np.mean(iterations)) if iterations.size else float("nan"),
-        "solver_iterations_max": int(np.max(iterations)) if iterations.size else 0,
+        "solver_iterations_mean": float(np.mean(known)) if known.size else float("nan"),
+        "solver_iterations_max": int(np.max(known)) if known.size else -1,
         "solver_failures": len(failures),
         "first_failed_step": failures[0] if failures else -1,
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -53,6 +54,7 @@ def _identity(spec: EpisodeSpec) -> dict[str, Any]:
 def run_one(spec: EpisodeSpec) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, str]]:
     """Run one episode; any exception becomes a ``crashed`` row with its message."""
     ident = _identity(spec)
+    t0 = time.perf_counter()
     try:
         backend = registry.create(spec.solver)
         episode = run_episode(spec.scenario, spec.solver, backend)
@@ -64,7 +66,8 @@ def run_one(spec: EpisodeSpec) -> tuple[dict[str, Any], list[dict[str, Any]], di
         return ident | {"status": "crashed", "termination": "crashed", "message": msg}, [], {}
     steps = [ident_step | row for row in episode.steps
              for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
-    return ident | episode.summary | {"message": ""}, steps, versions
+    wall = {"wall_time_s": time.perf_counter() - t0}
+    return ident | episode.summary | wall | {"message": ""}, steps, versions
 
 
 def run_all(

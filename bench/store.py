@@ -56,6 +56,8 @@ RESULT_DTYPES: dict[str, str] = {
     "solver_failures": "int64",
     "first_failed_step": "int64",
     "deadline_misses": "int64",
+    "loop_time_s": "float64",
+    "overhead_per_step_s": "float64",
     "wall_time_s": "float64",
     "message": "string",
 }

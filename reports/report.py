@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from reports import plots
+from reports import plots, speed
 from reports.document import Bullets, Document, Figure, Heading, Table, Text
 
 EPISODE_COLUMNS = {
@@ -100,7 +100,7 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
 
 def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
           claims: pd.DataFrame | None = None, prediction: pd.DataFrame | None = None,
-          title: str = "mpcbench report") -> Document:
+          title: str = "mpcbench report", scaling: pd.DataFrame | None = None) -> Document:
     """The report: header, paper comparison, episodes, figures, prediction study."""
     doc = Document(title)
     doc.add(Heading("Run"), Table("Run metadata", header_table(meta)))
@@ -130,6 +130,9 @@ def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
                 Figure("Solve time of every step", "solve-times.png",
                        plots.solve_times(steps, float(dts[0]) if len(dts) == 1 else None),
                        "dotted red: the sampling time (deadline)"))
+    machine = meta.get("machine", {})
+    where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
+    doc.add(*speed.section(results, steps, scaling, where))
     if prediction is not None and not prediction.empty:
         doc.add(Heading("Euler vs RK4 prediction error"),
                 Text("Open-loop prediction of the same control sequence by each integrator, "

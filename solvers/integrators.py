@@ -79,4 +79,12 @@ class Plant:
 
     def path(self, x: np.ndarray, u: np.ndarray, samples: int) -> np.ndarray:
         """States at ``samples + 1`` evenly spaced times over one period, both ends included."""
-        return np.array([self.flow(x, u, self.dt * i / samples) for i in range(samples + 1)])
+        return self.paths(np.asarray(x)[None], np.asarray(u)[None], samples)[0]
+
+    def paths(self, xs: np.ndarray, us: np.ndarray, samples: int) -> np.ndarray:
+        """``path`` for K periods at once: (K, nx), (K, nu) -> (K, samples + 1, nx)."""
+        taus = self.dt * np.arange(samples + 1) / samples
+        if self._F is None:
+            assert self.model.exact_flow is not None
+            return self.model.exact_flow(xs[:, None, :], us[:, None, :], taus[None, :])
+        return np.array([[self.flow(x, u, tau) for tau in taus] for x, u in zip(xs, us, strict=True)])

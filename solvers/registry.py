@@ -73,10 +73,10 @@ def _qp_backends() -> dict[str, BackendSpec]:
     out: dict[str, BackendSpec] = {}
     for mode, what in (("sqp", "SQP to convergence"), ("rti", "real-time iteration")):
         out[f"{mode}-osqp"] = BackendSpec(
-            "solvers.sqp:SqpBackend", {"qp": "osqp", "mode": mode}, ("casadi", "osqp", "scipy"), "osqp",
+            "solvers.sqp:SqpBackend", {"qp": "osqp", "mode": mode}, ("casadi", "osqp"), "osqp",
             f"{what}, sparse QP through the OSQP API (in-place updates, warm start)")
         out[f"{mode}-hpipm"] = BackendSpec(
-            "solvers.sqp:SqpBackend", {"qp": "hpipm", "mode": mode}, ("casadi", "scipy"), "",
+            "solvers.sqp:SqpBackend", {"qp": "hpipm", "mode": mode}, ("casadi",), "",
             f"{what}, stage-structured QP through CasADi's conic interface to HPIPM")
         for solver, module in QPSOLVERS_MODULES.items():
             out[f"{mode}-qpsolvers-{solver}"] = BackendSpec(

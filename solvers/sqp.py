@@ -217,12 +217,13 @@ class SqpBackend:
             xs, us = shift(self._prev[0]), shift(self._prev[1])
             xs[0] = state
         one_qp = self.mode == "rti" and self._prev is not None
-        qp_iters, t_solve, mu, status, native, it = 0, 0.0, 0.0, MAX_ITER, "max_iter", 0
+        qp_iters, t_solve, t_own, mu, status, native, it = 0, 0.0, 0.0, 0.0, MAX_ITER, "max_iter", 0
         known_iters = True
         for it in range(1, (1 if one_qp else self.max_iter) + 1):
             stage = self._stage(xs, us, state, goal)
             sol = self.route.solve(stage, (xs, us), new_step=it == 1)
             t_solve += sol.time_solve
+            t_own += sol.time_own
             known_iters &= sol.iterations >= 0
             qp_iters += max(sol.iterations, 0)
             native = sol.status
@@ -245,7 +246,8 @@ class SqpBackend:
         return StepResult(
             u=us[0].copy(), u_plan=us, x_plan=xs, status=status, native_status=native,
             iterations=qp_iters if known_iters else -1, cost=self.cost(xs, us, goal),
-            time_prepare=total - t_solve, time_solve=t_solve, extra={"sqp_iterations": float(it)},
+            time_prepare=total - t_solve, time_solve=t_solve,
+            extra={"sqp_iterations": float(it), "qp_own_time_s": t_own},
         )
 
     def versions(self) -> dict[str, str]:

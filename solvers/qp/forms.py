@@ -94,7 +94,7 @@ class QpSolution:
     iterations: int  # -1 where the solver does not report them
     time_solve: float
     status: str
-
+    time_own: float = float("nan")  # the solver's own time where a wrapper reports it
 
 def weights(layout: Layout) -> np.ndarray:
     """Diagonal of the sparse form's Hessian: 2 diag(Q, R, ..., Q, R, P)."""

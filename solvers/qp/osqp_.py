@@ -15,13 +15,13 @@ SETTINGS: dict[str, Any] = {
     "verbose": False,
     "eps_abs": 1e-6,
     "eps_rel": 1e-6,
-    "polish": True,  # an active-set refinement: exact solutions for the SQP's fixed point
+    "polishing": True,  # an active-set refinement: exact solutions for the SQP's fixed point
     "warm_starting": True,
     "max_iter": 10000,
 }
 # RTI applies one QP per step: polishing and the last digits cost time and change nothing
 # measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4).
-RTI_SETTINGS: dict[str, Any] = SETTINGS | {"polish": False, "eps_abs": 1e-5, "eps_rel": 1e-5,
+RTI_SETTINGS: dict[str, Any] = SETTINGS | {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5,
                                            "check_termination": 5}
 
 
@@ -73,7 +73,7 @@ class OsqpRoute:
             else:
                 self.solver.warm_start(x=z)
         t0 = time.perf_counter()
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)
         t1 = time.perf_counter()
         ok = res.info.status_val in (1, 2)  # solved, solved inaccurate
         x = np.asarray(res.x)

@@ -21,8 +21,10 @@ PACKAGES = {"proxqp": "proxsuite", "highs": "highspy", "clarabel": "clarabel", "
 # Options that keep each solver quiet and as accurate as the OSQP route.
 OPTIONS: dict[str, dict[str, Any]] = {
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-    "highs": {"output_flag": False},
-    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polish": True},
+    # HiGHS's QP solver was seen to cycle without end on one fig6 QP: bound it, so that a
+    # hang becomes a failed step rather than a stuck run.
+    "highs": {"output_flag": False, "time_limit": 1.0, "qp_iteration_limit": 20000},
+    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True},
     "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
     "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7},
 }
@@ -90,6 +92,7 @@ class QpsolversRoute:
         ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
         if not ok:
             return QpSolution(False, *guess, 0.0, _iterations(sol), t1 - t0, "not found")
+        own = float(getattr(sol, "build_time", 0.0) or 0.0) + float(getattr(sol, "solve_time", 0.0) or 0.0)
         z = np.asarray(sol.z) if sol.z is not None else np.zeros(0)
         if cq is not None:
             xs, us = forms.expand(self.layout, stage, cq, np.asarray(sol.x))
@@ -99,7 +102,7 @@ class QpsolversRoute:
             xs, us = self.layout.unstack(np.asarray(sol.x))
             y = np.asarray(sol.y) if sol.y is not None else np.zeros(0)
             mult = max(float(np.max(np.abs(y), initial=0.0)), float(np.max(np.abs(z), initial=0.0)))
-        return QpSolution(True, xs, us, mult, _iterations(sol), t1 - t0, "found")
+        return QpSolution(True, xs, us, mult, _iterations(sol), t1 - t0, "found", own or float("nan"))
 
     def versions(self) -> dict[str, str]:
         """qpsolvers' and the solver package's versions."""

@@ -1,0 +1,90 @@
+"""Every backend against ipopt-ms on the paper's scenarios; unavailable ones are skipped with why."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from bench.episode import run_episode
+from bench.scenarios import builtin
+from solvers import registry
+from solvers.base import SolverNotFound
+
+warnings.filterwarnings("ignore", message=".*warm-start values.*")
+
+ALL = list(registry.REGISTRY)
+LINEARIZED = [n for n in ALL if n.startswith(("sqp-", "rti-", "cvxpy-"))]
+SQP = [n for n in ALL if n.startswith("sqp-")]
+_reference: dict[str, dict] = {}
+
+
+def _require(name: str) -> None:
+    missing = registry.missing_modules(name)
+    if missing:
+        pytest.skip(f"{name}: not installed (missing {', '.join(missing)})")
+
+
+def _ipopt(scenario: str) -> dict:
+    if scenario not in _reference:
+        ep = run_episode(builtin(scenario)[0], "ipopt-ms")
+        _reference[scenario] = {"summary": ep.summary, "first": ep.steps[0]}
+    return _reference[scenario]
+
+
+@pytest.mark.parametrize("scenario", ["fig6", "fig7"])
+@pytest.mark.parametrize("name", ALL)
+def test_same_closed_loop_outcome_as_ipopt(name, scenario):
+    _require(name)
+    ref = _ipopt(scenario)["summary"]
+    s = run_episode(builtin(scenario)[0], name).summary
+    assert s["status"] == "converged", (name, s["status"])
+    assert abs(s["steps"] - ref["steps"]) <= 3, (name, s["steps"], ref["steps"])
+    assert s["final_error"] <= 1e-2
+
+
+@pytest.mark.parametrize("scenario", ["fig7", "fig8-9"])
+@pytest.mark.parametrize("name", SQP)
+def test_sqp_first_plan_matches_ipopt(name, scenario):
+    _require(name)
+    sc = builtin(scenario)[0]
+    ref = registry.create("ipopt-ms")
+    ref.setup(sc.problem)
+    want = ref.solve(np.array(sc.start), np.array(sc.problem.goal))
+    backend = registry.create(name)
+    backend.setup(sc.problem)
+    got = backend.solve(np.array(sc.start), np.array(sc.problem.goal))
+    assert got.status == "solved", got.native_status
+    np.testing.assert_allclose(got.u_plan, want.u_plan, atol=1e-4)
+    assert got.cost == pytest.approx(want.cost, rel=1e-6)
+
+
+@pytest.mark.parametrize("name", LINEARIZED)
+def test_linearized_obstacle_keeps_the_robot_out(name):
+    _require(name)
+    sc = builtin("fig8-9")[0]
+    ref = _ipopt("fig8-9")["summary"]
+    ep = run_episode(sc, name)
+    at_samples = [sc.problem.clearance(r["x"], r["y"]) for r in ep.steps]
+    assert min(at_samples) >= -1e-4  # the half-planes are inner approximations: safe at nodes
+    # Between samples the arcs cut the corner like the exact NLP's do, no deeper.
+    assert ep.summary["min_clearance"] >= ref["min_clearance"] - 2e-3
+
+
+def test_missing_package_names_the_extra(capsys):
+    registry.register("rti-qpsolvers-nothere", registry.BackendSpec(
+        "solvers.sqp:SqpBackend", {"qp": "qpsolvers-nothere", "mode": "rti"},
+        ("qpsolvers", "nothere_solver_pkg"), "qpsolvers"))
+    try:
+        with pytest.raises(SolverNotFound) as err:
+            registry.check_name("rti-qpsolvers-nothere")
+        assert "missing nothere_solver_pkg" in str(err.value)
+        assert "pip install 'mpcbench[qpsolvers]'" in str(err.value)
+        assert "rti-qpsolvers-nothere" not in registry.available()
+        assert "rti-qpsolvers-nothere" not in registry.resolve(["all"])
+        from bench.cli import main
+
+        assert main(["solvers"]) == 0
+        line = next(x for x in capsys.readouterr().out.splitlines() if "nothere" in x)
+        assert "missing nothere_solver_pkg" in line and "mpcbench[qpsolvers]" in line
+    finally:
+        registry.unregister("rti-qpsolvers-nothere")

@@ -1,0 +1,98 @@
+"""The sparse and condensed QPs are one QP; the linearization is what CasADi says it is."""
+
+import casadi as ca
+import numpy as np
+import osqp
+import pytest
+import qpsolvers
+
+from bench.scenarios import builtin
+from solvers import registry
+from solvers.integrators import discretize
+from solvers.qp import forms
+from solvers.sqp import Linearizer, SqpBackend
+
+
+@pytest.fixture
+def stage_data():
+    sc = builtin("fig8-9")[0]
+    b = SqpBackend("t", "osqp", "sqp")
+    b.setup(sc.problem)
+    ref = registry.create("ipopt-ms")
+    ref.setup(sc.problem)
+    plan = ref.solve(np.array(sc.start), np.array(sc.problem.goal))
+    rng = np.random.default_rng(3)  # linearize near, not at, the NLP optimum
+    xs = plan.x_plan + 0.01 * rng.normal(size=plan.x_plan.shape)
+    us = plan.u_plan + 0.05 * rng.normal(size=plan.u_plan.shape)
+    return b.layout, b._stage(xs, us, np.array(sc.start), np.array(sc.problem.goal))
+
+
+def test_linearizer_matches_casadi_jacobians():
+    sc = builtin("fig7")[0]
+    lin = Linearizer(sc.problem)
+    rng = np.random.default_rng(0)
+    xs, us = rng.normal(size=(31, 3)), rng.normal(size=(30, 2))
+    f, A, B = lin(xs, us)
+    F = discretize(sc.problem.dynamics, "rk4", 0.2)
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    J = ca.Function("J", [x, u], [F(x, u), ca.jacobian(F(x, u), x), ca.jacobian(F(x, u), u)])
+    for k in (0, 13, 29):
+        fk, ak, bk = (np.array(v) for v in J(xs[k], us[k]))
+        np.testing.assert_allclose(f[k], fk.ravel(), atol=1e-12)
+        np.testing.assert_allclose(A[k], ak, atol=1e-12)
+        np.testing.assert_allclose(B[k], bk, atol=1e-12)
+    np.testing.assert_allclose(lin.step(xs, us), f)
+
+
+def _sparse_solution(layout, stage):
+    pat = forms.SparsePattern(layout, with_bounds=True)
+    solver = osqp.OSQP()
+    lo, hi = pat.bounds(stage)
+    import scipy.sparse as sp
+
+    solver.setup(P=sp.diags(forms.weights(layout), format="csc"), q=forms.linear_cost(layout, stage.goal),
+                 A=pat.matrix(stage), l=lo, u=hi, verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
+                 max_iter=100000)
+    res = solver.solve(raise_error=False)
+    assert res.info.status_val == 1
+    return pat, res
+
+
+def test_condensed_and_sparse_forms_agree(stage_data):
+    layout, stage = stage_data
+    _pat, res = _sparse_solution(layout, stage)
+    xs_sparse, us_sparse = layout.unstack(res.x)
+    cq = forms.condense(layout, stage)
+    sol = qpsolvers.solve_qp(cq.H, cq.f, cq.G, cq.h, lb=cq.lb, ub=cq.ub, solver="daqp")
+    xs, us = forms.expand(layout, stage, cq, sol)
+    np.testing.assert_allclose(us, us_sparse, atol=1e-6)
+    np.testing.assert_allclose(xs, xs_sparse, atol=1e-6)
+    # Every sparse solution satisfies the linearized dynamics and the half-planes.
+    for k in range(layout.N):
+        np.testing.assert_allclose(xs_sparse[k + 1], stage.A[k] @ xs_sparse[k] + stage.B[k] @ us_sparse[k]
+                                   + stage.c[k], atol=1e-6)
+    p = xs_sparse[1:, :2]
+    assert np.all(np.einsum("kjp,kp->kj", stage.obs_n, p) >= stage.obs_d - 1e-6)
+
+
+def test_recovered_dynamics_multipliers_match_the_sparse_duals(stage_data):
+    layout, stage = stage_data
+    pat, res = _sparse_solution(layout, stage)
+    cq = forms.condense(layout, stage)
+    problem = qpsolvers.Problem(cq.H, cq.f, cq.G, cq.h, lb=cq.lb, ub=cq.ub)
+    sol = qpsolvers.solve_problem(problem, solver="daqp")
+    xs, _ = forms.expand(layout, stage, cq, sol.x)
+    lam = forms.dynamics_multipliers(layout, stage, cq, xs, sol.z)
+    y_dyn = np.asarray(res.y)[layout.nx:pat.n_eq].reshape(layout.N, layout.nx)
+    np.testing.assert_allclose(np.abs(lam), np.abs(y_dyn), atol=1e-5)
+
+
+def test_shifted_duals_move_one_stage(stage_data):
+    layout, _stage = stage_data
+    pat = forms.SparsePattern(layout, with_bounds=True)
+    y = np.arange(pat.n_rows, dtype=float)
+    s = pat.shift_duals(y)
+    nx = layout.nx
+    np.testing.assert_array_equal(s[nx:2 * nx], y[2 * nx:3 * nx])  # dynamics k <- k+1
+    np.testing.assert_array_equal(s[:nx], y[nx:2 * nx])  # initial <- old first dynamics
+    np.testing.assert_array_equal(s[pat.n_eq - nx:pat.n_eq], y[pat.n_eq - nx:pat.n_eq])  # last repeated
