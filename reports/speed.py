@@ -42,9 +42,10 @@ def growth_exponent(table: pd.DataFrame) -> dict[str, float]:
 
 
 def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
-    """Per backend: step-time median / p95 / max, shifted geometric mean relative to the
-    fastest (an episode whose solver failed is counted at the deadline dt), goal and
-    solver success rates, deadline misses.
+    """Per backend: step-time statistics, relative shifted geometric mean, success rates.
+
+    The shifted geometric mean is taken over episodes of the per-step median, relative to the
+    fastest backend; an episode whose solver failed is counted at the deadline dt.
     """
     steady = steps[steps.step > 0]
     rows = []
