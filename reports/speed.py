@@ -139,17 +139,24 @@ def distribution_figure(steps: pd.DataFrame, dt: float | None) -> bytes:
 
 def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
     """Per-step median solve time against N, log-log, with each backend's growth exponent."""
-    fig, ax = plt.subplots(figsize=(8.0, 5.5))
-    for solver, sub in table.dropna(subset=["solve_time_median_s"]).groupby("solver", sort=False):
-        p = exponents.get(str(solver))
-        label = f"{solver} (~N^{p:.1f})" if p is not None else str(solver)
-        ax.plot(sub.horizon, sub.solve_time_median_s * 1e3, marker="o", ms=3, lw=1, label=label)
+    fig, ax = plt.subplots(figsize=(9.0, 6.0))
+    styles = {"sqp-": ":", "rti-": "-", "cvxpy-": "-."}  # NLP backends: thick solid
+    colors = plt.get_cmap("tab20").colors
+    groups = table.dropna(subset=["solve_time_median_s"]).groupby("solver", sort=False)
+    for i, (solver, sub) in enumerate(groups):
+        name = str(solver)
+        p = exponents.get(name)
+        label = f"{name} (~N^{p:.1f})" if p is not None else name
+        style = next((ls for prefix, ls in styles.items() if name.startswith(prefix)), "-")
+        nlp = not any(name.startswith(prefix) for prefix in styles)
+        ax.plot(sub.horizon, sub.solve_time_median_s * 1e3, ls=style, marker="o", ms=3,
+                lw=2.2 if nlp else 1.1, color=colors[i % len(colors)], label=label)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("horizon N")
     ax.set_ylabel("median solve time per step [ms]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6, ncol=2, loc="upper left")
+    ax.legend(fontsize=6, ncol=3, loc="upper left")
     return _png(fig)
 
 
