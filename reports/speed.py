@@ -141,7 +141,7 @@ def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
     """Per-step median solve time against N, log-log, with each backend's growth exponent."""
     fig, ax = plt.subplots(figsize=(9.0, 6.0))
     styles = {"sqp-": ":", "rti-": "-", "cvxpy-": "-."}  # NLP backends: thick solid
-    colors = plt.get_cmap("tab20").colors
+    colors = [plt.get_cmap("tab20")(i) for i in range(20)]
     groups = table.dropna(subset=["solve_time_median_s"]).groupby("solver", sort=False)
     for i, (solver, sub) in enumerate(groups):
         name = str(solver)

@@ -28,8 +28,11 @@ OPTIONS: dict[str, dict[str, Any]] = {
     "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
     "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7},
 }
-# HiGHS (through qpsolvers) reports no solution when a bound is infinite; 1e30 is its infinity.
+# HiGHS (through qpsolvers) reports no solution when a bound is infinite (1e30 is its
+# infinity), takes only sparse matrices and has no warm start.
 FINITE_BOUNDS = frozenset({"highs"})
+SPARSE_ONLY = frozenset({"highs"})
+NO_WARM_START = frozenset({"highs"})
 
 
 def _iterations(solution: Any) -> int:
@@ -71,9 +74,10 @@ class QpsolversRoute:
         """The qpsolvers Problem for this linearization (and the condensed data, if used)."""
         if self.form == "condensed":
             cq = forms.condense(self.layout, stage)
-            G = cq.G if len(cq.h) else None
-            h = cq.h if len(cq.h) else None
-            return self._qp.Problem(cq.H, cq.f, G, h, None, None, cq.lb, cq.ub), cq
+            H, G = (sp.csc_matrix(cq.H), sp.csc_matrix(cq.G)) if self.solver in SPARSE_ONLY else (cq.H, cq.G)
+            if not len(cq.h):
+                G = None
+            return self._qp.Problem(H, cq.f, G, cq.h if len(cq.h) else None, None, None, cq.lb, cq.ub), cq
         A = self.pattern.matrix(stage)
         lo, _ = self.pattern.bounds(stage)
         n_eq, n_obs = self.pattern.n_eq, self.pattern.n_obs_rows
@@ -85,7 +89,9 @@ class QpsolversRoute:
     def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
         """Build the problem for this linearization and solve it with qpsolvers."""
         problem, cq = self.problem(stage)
-        init = guess[1].ravel() if cq is not None else self.layout.stack(*guess)
+        init: np.ndarray | None = guess[1].ravel() if cq is not None else self.layout.stack(*guess)
+        if self.solver in NO_WARM_START:
+            init = None
         t0 = time.perf_counter()
         sol = self._qp.solve_problem(problem, solver=self.solver, initvals=init, **self.options)
         t1 = time.perf_counter()
