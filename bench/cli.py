@@ -7,13 +7,17 @@ and nothing written.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
+import sqlite3
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from bench import compare as comparelib
 from bench import grid as gridlib
+from bench import history as historylib
 from bench import meta as metalib
 from bench import paper, speed, store
 from bench.runner import EpisodeSpec, expand, run_all
@@ -21,7 +25,8 @@ from bench.scenarios import BUILTIN_SETS, Scenario, builtin
 from solvers import registry
 from solvers.base import ProblemError, SolverNotFound
 
-USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError)
+USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
+               historylib.HistoryError)
 
 
 class UsageError(ValueError):
@@ -67,8 +72,17 @@ def _progress(quiet: bool) -> Any:
     return report
 
 
+def history_path(args: argparse.Namespace) -> Path | None:
+    """Where this command records its run: --history, $MPCBENCH_HISTORY, or the default."""
+    if getattr(args, "no_history", False):
+        return None
+    given = getattr(args, "history", None) or os.environ.get("MPCBENCH_HISTORY")
+    return Path(given) if given else historylib.DEFAULT_PATH
+
+
 def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = False,
-            with_prediction: bool = False, scaling: bool = False) -> store.Run:
+            with_prediction: bool = False, scaling: bool = False, history: Path | None = None
+            ) -> store.Run:
     """Run ``specs``, write the run and its report into ``out``."""
     t0 = time.perf_counter()
     results, steps, versions = run_all(specs, _progress(quiet))
@@ -91,11 +105,31 @@ def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = Fal
     }
     run = store.Run(store.results_frame(results), store.steps_frame(steps), meta, tables)
     store.write_run(out, run)
-    render(out, run)
+    if history is not None:
+        try:
+            run_id = historylib.record(history, run.results, run.meta)
+            if not quiet:
+                print(f"recorded run {run_id} in {history}", file=sys.stderr)
+        except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
+            print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
+    render(out, run, history)
     return run
 
 
-def render(out: Path, run: store.Run) -> None:
+def _trend(history: Path | None, run: store.Run) -> Any:
+    """History rows of this run's (scenario, solver) pairs, when at least two runs hold them."""
+    if history is None or not history.is_file():
+        return None
+    try:
+        df = historylib.trend(history)
+    except (historylib.HistoryError, sqlite3.Error, ValueError):
+        return None
+    keys = set(zip(run.results.scenario, run.results.solver, strict=True))
+    df = df[[k in keys for k in zip(df.scenario, df.solver, strict=True)]]
+    return df if df.run_id.nunique() >= 2 else None
+
+
+def render(out: Path, run: store.Run, history: Path | None = None) -> None:
     """Write report.md and report.html for a stored run."""
     from reports import html, markdown
     from reports.report import build
@@ -106,7 +140,7 @@ def render(out: Path, run: store.Run) -> None:
     is_paper = str(run.meta.get("command", "")).startswith("mpcbench paper")
     doc = build(run.results, run.steps, run.meta, claims, prediction,
                 title="mpcbench: paper reproduction" if is_paper else "mpcbench report",
-                scaling=run.tables.get(speed.SCALING_TABLE))
+                scaling=run.tables.get(speed.SCALING_TABLE), trend=_trend(history, run))
     markdown.write(doc, out / "report.md")
     html.write(doc, out / "report.html")
 
@@ -121,7 +155,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         registry.check_name(s.solver)
     out = Path(args.out)
     _check_out(out, args.overwrite)
-    execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet, scaling=args.scaling)
+    execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet, scaling=args.scaling,
+            history=history_path(args))
     print(f"wrote {out / 'report.html'}")
     return 0
 
@@ -132,7 +167,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
     _check_out(out, args.overwrite)
     scenarios = BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"]
     run = execute(expand(scenarios, None), out, "mpcbench " + shlex.join(sys.argv[1:]),
-                  args.quiet, with_prediction=True)
+                  args.quiet, with_prediction=True, history=history_path(args))
     print(f"wrote {out / 'report.html'} ({run.meta['wall_time_s']:.1f} s)")
     return 0
 
@@ -140,8 +175,51 @@ def cmd_paper(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
-    render(out, store.load_run(out))
+    render(out, store.load_run(out), history_path(args))
     print(f"wrote {out / 'report.html'}")
+    return 0
+
+
+def _fraction(text: str) -> float:
+    value = text.strip()
+    try:
+        out = float(value[:-1]) / 100 if value.endswith("%") else float(value)
+    except ValueError:
+        raise UsageError(f"time-tolerance = {text!r}: expected a fraction or a percentage") from None
+    if not 0 <= out < 10:
+        raise UsageError(f"time-tolerance = {text!r}: expected a value between 0 and 1000%")
+    return out
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Compare two runs; exit 1 when something regressed."""
+    from reports import compare as report_compare
+    from reports import html, markdown
+
+    tol = comparelib.Tolerances(time=_fraction(args.time_tolerance))
+    base, new = store.load_run(Path(args.base)), store.load_run(Path(args.new))
+    result = comparelib.compare(base, new, tol, fail_on_speed=not args.no_fail_on_speed)
+    lines = comparelib.verdict_lines(result)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        doc = report_compare.build(result, base.meta, new.meta, tol.time, lines)
+        markdown.write(doc, out / "compare.md")
+        html.write(doc, out / "compare.html")
+    print("\n".join(lines))
+    return 1 if result.failed else 0
+
+
+def cmd_history(args: argparse.Namespace) -> int:
+    """Print the recorded trend of summaries."""
+    path = Path(args.db) if args.db else (history_path(args) or historylib.DEFAULT_PATH)
+    df = historylib.trend(path, args.scenario, args.solver)
+    if df.empty:
+        print("no recorded runs match")
+        return 0
+    df["median_ms"] = df.solve_time_median_s * 1e3
+    cols = ["date", "commit", "scenario", "variant", "solver", "status", "steps", "final_error", "median_ms"]
+    print(df[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     return 0
 
 
@@ -167,6 +245,12 @@ def cmd_scenarios(_args: argparse.Namespace) -> int:
     return 0
 
 
+def _history_flags(p: argparse.ArgumentParser) -> None:
+    default = f"$MPCBENCH_HISTORY or {historylib.DEFAULT_PATH}"
+    p.add_argument("--history", help=f"record the run here (default {default})")
+    p.add_argument("--no-history", action="store_true", help="do not record the run")
+
+
 def parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpcbench``."""
     ap = argparse.ArgumentParser(prog="mpcbench", description=__doc__.splitlines()[0])
@@ -180,15 +264,31 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")
+    _history_flags(run)
     run.set_defaults(func=cmd_run)
     pap = sub.add_parser("paper", help="reproduce the paper: its scenarios and the reference's")
     pap.add_argument("--out", default="runs/paper")
     pap.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     pap.add_argument("--quiet", action="store_true")
+    _history_flags(pap)
     pap.set_defaults(func=cmd_paper)
     rep = sub.add_parser("report", help="re-render report.md and report.html of a stored run")
     rep.add_argument("run", help="a run folder")
+    rep.add_argument("--history", help="history database for the trend plots")
     rep.set_defaults(func=cmd_report)
+    cmp = sub.add_parser("compare", help="compare two runs: regressions, speed, verdict")
+    cmp.add_argument("base", help="the baseline run folder")
+    cmp.add_argument("new", help="the run folder to check")
+    cmp.add_argument("--time-tolerance", default="10%", help="slowdown allowed beyond noise (default 10%%)")
+    cmp.add_argument("--no-fail-on-speed", action="store_true",
+                     help="report slowdowns but fail only on quality (for CI machines that differ)")
+    cmp.add_argument("--out", help="write compare.md and compare.html here")
+    cmp.set_defaults(func=cmd_compare)
+    his = sub.add_parser("history", help="print the trend of recorded runs")
+    his.add_argument("--scenario")
+    his.add_argument("--solver")
+    his.add_argument("--db", help=f"history database (default $MPCBENCH_HISTORY or {historylib.DEFAULT_PATH})")
+    his.set_defaults(func=cmd_history)
     sub.add_parser("solvers", help="list backends and whether they are installed").set_defaults(
         func=cmd_solvers)
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(func=cmd_scenarios)

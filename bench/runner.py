@@ -40,6 +40,7 @@ def _identity(spec: EpisodeSpec) -> dict[str, Any]:
     sc, p = spec.scenario, spec.scenario.problem
     return {
         "episode_id": spec.id,
+        "config_key": episode_id(sc, spec.solver, None),
         "scenario": sc.name,
         "variant": sc.variant,
         "solver": spec.solver,

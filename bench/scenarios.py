@@ -112,13 +112,16 @@ class Scenario:
         return replace(self, problem=problem, **rest)
 
 
-def episode_id(scenario: Scenario, solver: str, version: str) -> str:
-    """Stable id: a hash of the full configuration, the backend and the mpcbench version."""
-    blob = json.dumps(
-        {"scenario": scenario.config(), "solver": solver, "version": version},
-        sort_keys=True,
-        default=str,
-    )
+def episode_id(scenario: Scenario, solver: str, version: str | None) -> str:
+    """Stable id: a hash of the full configuration, the backend and the mpcbench version.
+
+    With ``version=None`` the hash leaves the version out: the ``config_key`` by which
+    ``mpcbench compare`` matches episodes of runs made by different versions.
+    """
+    payload: dict[str, Any] = {"scenario": scenario.config(), "solver": solver}
+    if version is not None:
+        payload["version"] = version
+    blob = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

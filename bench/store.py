@@ -27,6 +27,7 @@ META = "run.json"
 # Declared dtypes of results.parquet; columns a model adds (final_<state>) are float.
 RESULT_DTYPES: dict[str, str] = {
     "episode_id": "string",
+    "config_key": "string",
     "scenario": "string",
     "variant": "string",
     "solver": "string",

@@ -123,3 +123,23 @@ def prediction_error(table: pd.DataFrame) -> bytes:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     return _png(fig)
+
+
+def trend(history: pd.DataFrame) -> bytes:
+    """Median step time and steps per (scenario, backend) across recorded runs."""
+    runs = list(dict.fromkeys(history.run_id))
+    first = history.drop_duplicates("run_id").set_index("run_id")
+    labels = [f"{first.loc[r, 'commit'] or '-'}\n{str(first.loc[r, 'date'])[5:16]}" for r in runs]
+    fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.5), sharex=True)
+    for (scenario, solver), sub in history.groupby(["scenario", "solver"], sort=True):
+        x = [runs.index(r) for r in sub.run_id]
+        axes[0].plot(x, sub.solve_time_median_s * 1e3, marker="o", ms=3, lw=1, label=f"{scenario} {solver}")
+        axes[1].plot(x, sub.steps, marker="o", ms=3, lw=1)
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("median step [ms]")
+    axes[1].set_ylabel("steps")
+    axes[1].set_xticks(range(len(runs)), labels, fontsize=6)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=6, ncol=2)
+    return _png(fig)

@@ -100,7 +100,8 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
 
 def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
           claims: pd.DataFrame | None = None, prediction: pd.DataFrame | None = None,
-          title: str = "mpcbench report", scaling: pd.DataFrame | None = None) -> Document:
+          title: str = "mpcbench report", scaling: pd.DataFrame | None = None,
+          trend: pd.DataFrame | None = None) -> Document:
     """The report: header, paper comparison, episodes, figures, prediction study."""
     doc = Document(title)
     doc.add(Heading("Run"), Table("Run metadata", header_table(meta)))
@@ -133,6 +134,10 @@ def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
     machine = meta.get("machine", {})
     where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
     doc.add(*speed.section(results, steps, scaling, where))
+    if trend is not None and not trend.empty:
+        doc.add(Heading("History"),
+                Text(f"{trend.run_id.nunique()} recorded runs of these scenarios and backends, oldest first."),
+                Figure("Trend across recorded runs", "history-trend.png", plots.trend(trend)))
     if prediction is not None and not prediction.empty:
         doc.add(Heading("Euler vs RK4 prediction error"),
                 Text("Open-loop prediction of the same control sequence by each integrator, "

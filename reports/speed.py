@@ -64,7 +64,7 @@ def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
             "goal_reached": float(eps.converged.mean()),
             "steps_solved": float(solved.mean()) if len(solved) else np.nan,
             "deadline_misses": int(eps.deadline_misses.sum()),
-            "overhead_us": float(np.nanmedian(eps.overhead_per_step_s)) * 1e6
+            "overhead_us": float(eps.overhead_per_step_s.median()) * 1e6
             if "overhead_per_step_s" in eps else np.nan,
         })
     df = pd.DataFrame(rows)
@@ -124,7 +124,8 @@ def distribution_figure(steps: pd.DataFrame, dt: float | None) -> bytes:
     for ax, name in zip(axes[0], names, strict=True):
         sub = steady[steady.scenario == name]
         data = [sub[sub.solver == s].solve_time_s.to_numpy() * 1e3 for s in order]
-        ax.boxplot([d if d.size else [np.nan] for d in data], vert=False, tick_labels=order, showfliers=True,
+        ax.boxplot([d if d.size else [np.nan] for d in data], orientation="horizontal", tick_labels=order,
+                   showfliers=True,
                    flierprops={"markersize": 2})
         if dt is not None:
             ax.axvline(dt * 1e3, ls=":", color="tab:red", lw=0.8)

@@ -17,7 +17,7 @@ import numpy as np
 from solvers.qp.forms import Layout, QpSolution, StageData
 
 SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
-    "OSQP": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polish": True},
+    "OSQP": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True},
 }
 
 

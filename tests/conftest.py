@@ -17,3 +17,9 @@ def fig7_start(fig7):
 
 
 PI = math.pi
+
+
+@pytest.fixture(autouse=True)
+def _history_in_tmp(tmp_path, monkeypatch):
+    """Runs made by tests record their history in a temporary database, not in the project."""
+    monkeypatch.setenv("MPCBENCH_HISTORY", str(tmp_path / "history.sqlite"))

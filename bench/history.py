@@ -1,0 +1,101 @@
+"""History of runs in SQLite: one row per run, one per (run, scenario, variant, solver).
+
+Each record is one transaction (``BEGIN IMMEDIATE`` ... ``COMMIT``): a writer killed half-way
+leaves nothing of its run and everything before it; concurrent writers wait for each other
+(WAL journal, busy timeout) instead of failing.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+DEFAULT_PATH = Path("runs/history.sqlite")
+METRICS = ("status", "converged", "steps", "final_error", "min_clearance", "solve_time_median_s",
+           "solve_time_p95_s", "first_solve_time_s", "solver_iterations_mean", "deadline_misses")
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run_id TEXT PRIMARY KEY, date TEXT, git_commit TEXT, git_dirty INTEGER, machine TEXT,
+    packages TEXT, command TEXT, mpcbench_version TEXT);
+CREATE TABLE IF NOT EXISTS summaries (
+    run_id TEXT REFERENCES runs(run_id), scenario TEXT, variant TEXT, solver TEXT,
+    status TEXT, converged INTEGER, steps INTEGER, final_error REAL, min_clearance REAL,
+    solve_time_median_s REAL, solve_time_p95_s REAL, first_solve_time_s REAL,
+    solver_iterations_mean REAL, deadline_misses INTEGER,
+    PRIMARY KEY (run_id, scenario, variant, solver));
+"""
+
+
+class HistoryError(ValueError):
+    """A history database that cannot be used."""
+
+
+def connect(path: Path) -> sqlite3.Connection:
+    """Open (creating if needed) the history database at ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        conn = sqlite3.connect(path, timeout=30.0, isolation_level=None)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA busy_timeout=30000")
+        conn.executescript(SCHEMA)
+    except sqlite3.DatabaseError as exc:
+        raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
+    return conn
+
+
+def record(path: Path, results: pd.DataFrame, meta: dict[str, Any]) -> str:
+    """Add one run's summaries in a single transaction; returns the new run id."""
+    run_id = uuid.uuid4().hex[:12]
+    git = meta.get("git", {})
+    machine = meta.get("machine", {})
+    rows = []
+    for r in results.to_dict("records"):
+        rows.append((run_id, r["scenario"], r["variant"], r["solver"],
+                     *(_plain(r.get(m)) for m in METRICS)))
+    conn = connect(path)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        conn.execute("INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                     (run_id, meta.get("date"), git.get("commit"), int(bool(git.get("dirty"))),
+                      f"{machine.get('cpu')} ({machine.get('cores')} cores)",
+                      json.dumps(meta.get("packages", {}), sort_keys=True), meta.get("command", ""),
+                      meta.get("mpcbench_version")))
+        conn.executemany(f"INSERT INTO summaries VALUES ({', '.join('?' * (4 + len(METRICS)))})", rows)
+        conn.execute("COMMIT")
+    except BaseException:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise
+    finally:
+        conn.close()
+    return run_id
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, bool):
+        return int(value)
+    if isinstance(value, float) and value != value:  # NaN
+        return None
+    return value
+
+
+def trend(path: Path, scenario: str | None = None, solver: str | None = None) -> pd.DataFrame:
+    """Every recorded summary joined with its run, oldest first (optionally filtered)."""
+    if not path.is_file():
+        raise HistoryError(f"history = '{path}': no such database (run with history recording first)")
+    conn = connect(path)
+    try:
+        query = ("SELECT r.date, r.run_id, substr(r.git_commit, 1, 10) AS commit_, r.git_dirty, s.* "
+                 "FROM summaries s JOIN runs r USING (run_id) WHERE (? IS NULL OR s.scenario = ?) "
+                 "AND (? IS NULL OR s.solver = ?) ORDER BY r.date, r.rowid, s.scenario, s.variant, s.solver")
+        df = pd.read_sql_query(query, conn, params=(scenario, scenario, solver, solver))
+    finally:
+        conn.close()
+    return df.loc[:, ~df.columns.duplicated()].rename(columns={"commit_": "commit"})

@@ -1,0 +1,74 @@
+"""The compare report: verdict, regressions, improvements, speed ratios with intervals."""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from reports.document import Bullets, Document, Figure, Heading, Table, Text
+
+
+def _run_row(name: str, meta: dict[str, Any]) -> dict[str, Any]:
+    git = meta.get("git", {})
+    return {"run": name, "commit": (git.get("commit") or "-")[:12] + (" (dirty)" if git.get("dirty") else ""),
+            "date": meta.get("date", "?"), "cpu": meta.get("machine", {}).get("cpu", "?"),
+            "mpcbench": meta.get("mpcbench_version", "?"), "command": meta.get("command", "")}
+
+
+def ratio_figure(speed: pd.DataFrame, tolerance: float) -> bytes:
+    """Speed ratio new/base per (scenario, backend) with its 95 % interval, log scale."""
+    df = speed.sort_values("ratio").reset_index(drop=True)
+    fig, ax = plt.subplots(figsize=(7.0, 0.25 * len(df) + 1.5))
+    y = np.arange(len(df))
+    colors = df.verdict.map({"slower": "tab:red", "faster": "tab:green"}).fillna("tab:gray")
+    ax.errorbar(df.ratio, y, xerr=[df.ratio - df.ci_low, df.ci_high - df.ratio], fmt="none", ecolor=colors)
+    ax.scatter(df.ratio, y, c=colors, s=12, zorder=3)
+    for x in (1.0, 1 + tolerance, 1 / (1 + tolerance)):
+        ax.axvline(x, ls=":" if x != 1.0 else "-", color="0.5", lw=0.8)
+    ax.set_yticks(y, [f"{r.scenario} {r.solver}" for r in df.itertuples()], fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("median step time, new / base")
+    ax.grid(alpha=0.3, axis="x", which="both")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def build(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], tolerance: float,
+          verdict: list[str]) -> Document:
+    """The compare document for a ``bench.compare.Comparison``."""
+    doc = Document("mpcbench compare")
+    doc.add(Heading("Verdict"), Bullets(verdict),
+            Table("Runs compared", pd.DataFrame([_run_row("base", base_meta), _run_row("new", new_meta)])))
+    if c.warnings:
+        doc.add(Heading("Warnings"), Bullets(list(c.warnings)))
+    doc.add(Heading("Regressions"),
+            Text("Quality regressions fail the comparison: an episode that no longer converges, a worse status, "
+                 "more steps than the tolerance, a larger final error, a smaller obstacle clearance, a new "
+                 "collision."),
+            Table("Regressions", c.regressions), Heading("Improvements"), Table("Improvements", c.improvements))
+    if not c.speed.empty:
+        doc.add(Heading("Speed"),
+                Text(f"Ratio of median per-step solve times (new / base) with a 95 % bootstrap interval from the "
+                     f"per-step samples. A backend is `slower` only when the whole interval lies above "
+                     f"1 + {tolerance:g}."),
+                Table("Speed ratios", c.speed, floatfmt=".3g"),
+                Figure("Speed ratios with 95 % intervals", "compare-speed.png", ratio_figure(c.speed, tolerance),
+                       "red: slower beyond the tolerance, green: faster, grey: within noise"))
+    if not c.config_changes.empty:
+        doc.add(Heading("Configuration changes"),
+                Text("Episodes paired by scenario and backend whose configuration differs:"),
+                Table("Configuration changes", c.config_changes))
+    cols = ["scenario", "variant", "solver", "status", "steps"]
+    if len(c.only_base) or len(c.only_new):
+        doc.add(Heading("Episodes in one run only"),
+                Table("Only in base", c.only_base[cols]), Table("Only in new", c.only_new[cols]))
+    return doc
