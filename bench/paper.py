@@ -51,32 +51,39 @@ def _describe(ep: pd.Series) -> str:
     return f"{ep.status}, {ep.steps} steps, error {ep.final_error:.4f}"
 
 
-def _steps(scenario: str, solver: str, paper: int) -> Callable[..., tuple[str, str, str]]:
+Judge = Callable[[pd.Series, pd.DataFrame], tuple[str, str, str]]
+
+
+def _on_episode(scenario: str, solver: str, judge: Judge) -> Callable[..., tuple[str, str, str]]:
+    """A claim check about one episode; ``not run`` when the run does not hold it."""
     def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
         ep = _ep(results, scenario, solver)
         if ep is None:
             return "-", NOT_RUN, f"{scenario} with {solver} is not in this run"
+        return judge(ep, results)
+    return check
+
+
+def _steps(scenario: str, solver: str, paper: int) -> Callable[..., tuple[str, str, str]]:
+    def judge(ep: pd.Series, _results: pd.DataFrame) -> tuple[str, str, str]:
         if not ep.converged:
             return _describe(ep), NOT_REPRODUCED, f"did not converge ({ep.termination})"
         tol = step_tolerance(paper)
         if abs(int(ep.steps) - paper) <= tol:
             return f"{ep.steps} steps", REPRODUCED, f"within {tol} steps of the paper's {paper}"
         return f"{ep.steps} steps", DIFFERS, f"{int(ep.steps) - paper:+d} steps (tolerance {tol})"
-    return check
+    return _on_episode(scenario, solver, judge)
 
 
 def _error(scenario: str, solver: str, paper: float) -> Callable[..., tuple[str, str, str]]:
-    def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
-        ep = _ep(results, scenario, solver)
-        if ep is None:
-            return "-", NOT_RUN, f"{scenario} with {solver} is not in this run"
+    def judge(ep: pd.Series, _results: pd.DataFrame) -> tuple[str, str, str]:
         ours = f"{ep.final_error:.4f}"
         if not ep.converged:
             return ours, NOT_REPRODUCED, f"did not converge ({ep.termination})"
         if abs(ep.final_error - paper) <= ERROR_TOLERANCE * paper:
             return ours, REPRODUCED, f"within {ERROR_TOLERANCE:.0%} of {paper}"
         return ours, DIFFERS, f"{ep.final_error / paper:.2f} x the paper's {paper}"
-    return check
+    return _on_episode(scenario, solver, judge)
 
 
 def _compare(first: tuple[str, str], second: tuple[str, str], column: str
@@ -117,10 +124,7 @@ def _same_path(steps: pd.DataFrame | None, scenario: str, solvers: tuple[str, st
 
 
 def _stuck(scenario: str, solver: str, expect_converged: bool) -> Callable[..., tuple[str, str, str]]:
-    def check(results: pd.DataFrame, *_: pd.DataFrame | None) -> tuple[str, str, str]:
-        ep = _ep(results, scenario, solver)
-        if ep is None:
-            return "-", NOT_RUN, f"{scenario} with {solver} is not in this run"
+    def judge(ep: pd.Series, results: pd.DataFrame) -> tuple[str, str, str]:
         ours = f"{_describe(ep)}, clearance {ep.min_clearance:.4f} m"
         ok = bool(ep.converged) and not bool(ep.collided) if expect_converged else not ep.converged
         other = _ep(results, scenario, "ipopt-ms" if solver == "ipopt-ss" else "ipopt-ss")
@@ -137,7 +141,7 @@ def _stuck(scenario: str, solver: str, expect_converged: bool) -> Callable[..., 
         else:
             why = "it converged"
         return ours, NOT_REPRODUCED, why
-    return check
+    return _on_episode(scenario, solver, judge)
 
 
 def _euler_rk4(_results: pd.DataFrame, _steps: pd.DataFrame | None, pred: pd.DataFrame | None
