@@ -19,14 +19,14 @@ from bench import compare as comparelib
 from bench import grid as gridlib
 from bench import history as historylib
 from bench import meta as metalib
-from bench import paper, speed, store
-from bench.runner import EpisodeSpec, expand, run_all
+from bench import paper, runner, speed, store
+from bench.runner import EpisodeSpec, expand
 from bench.scenarios import BUILTIN_SETS, Scenario, builtin
 from solvers import registry
 from solvers.base import ProblemError, SolverNotFound
 
 USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
-               historylib.HistoryError)
+               historylib.HistoryError, runner.RunFolderError)
 
 
 class UsageError(ValueError):
@@ -51,14 +51,6 @@ def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]
     return scenarios, solvers
 
 
-def _check_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"out = '{out}': exists and is not a folder")
-    if (out / store.RESULTS).exists() and not overwrite:
-        raise UsageError(f"out = '{out}': already holds a run; choose another folder or pass "
-                         "--overwrite")
-
-
 def _progress(quiet: bool) -> Any:
     def report(done: int, total: int, row: dict[str, Any]) -> None:
         if quiet:
@@ -81,30 +73,47 @@ def history_path(args: argparse.Namespace) -> Path | None:
 
 
 def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = False,
-            with_prediction: bool = False, scaling: bool = False, history: Path | None = None
-            ) -> store.Run:
-    """Run ``specs``, write the run and its report into ``out``."""
+            with_prediction: bool = False, scaling: bool = False, history: Path | None = None,
+            opts: runner.RunOptions | None = None) -> store.Run | None:
+    """Run ``specs`` into ``out`` (isolated, incremental, resumable), then write the run and its report.
+
+    Returns ``None`` when ``--resume`` finds the grid already complete (nothing is done).
+    """
+    opts = opts or runner.RunOptions()
+    todo = runner.prepare(out, specs, opts)  # raises before anything is written
+    if opts.resume and not todo and (out / store.RESULTS).is_file():
+        print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}", file=sys.stderr)
+        return None
     t0 = time.perf_counter()
-    results, steps, versions = run_all(specs, _progress(quiet))
+    interrupted = False
+    try:
+        runner.run_grid(specs, todo, out, opts, quiet)
+    except KeyboardInterrupt:
+        interrupted = True
     tables = {}
-    if scaling:
+    if not interrupted and (with_prediction or any(s.scenario.name == "euler-vs-rk4" for s in specs)):
+        tables[paper.PREDICTION_TABLE] = paper.prediction_error_study()
+    if not interrupted and scaling:
         solvers = list(dict.fromkeys(s.solver for s in specs))
         say = None if quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
         tables[speed.SCALING_TABLE] = speed.scaling_study(solvers, progress=say)
-    if with_prediction or any(s.scenario.name == "euler-vs-rk4" for s in specs):
-        tables[paper.PREDICTION_TABLE] = paper.prediction_error_study()
     configs = {s.scenario.label: s.scenario.config() | {
         "description": s.scenario.description, "figure": s.scenario.figure,
         "assumptions": list(s.scenario.assumptions)} for s in specs}
-    meta = metalib.collect(versions) | {
+    meta = metalib.collect() | {
         "command": command,
         "solvers": sorted({s.solver for s in specs}),
         "scenarios": configs,
         "episodes": len(specs),
+        "executor": opts.executor,
+        "jobs": opts.jobs,
         "wall_time_s": time.perf_counter() - t0,
     }
-    run = store.Run(store.results_frame(results), store.steps_frame(steps), meta, tables)
-    store.write_run(out, run)
+    run = store.consolidate(out, [s.id for s in specs], meta, tables)
+    if interrupted:
+        print(f"interrupted: {len(run.results)} of {len(specs)} episodes are stored in {out}; "
+              "finish with --resume", file=sys.stderr)
+        raise KeyboardInterrupt
     if history is not None:
         try:
             run_id = historylib.record(history, run.results, run.meta)
@@ -112,8 +121,28 @@ def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = Fal
                 print(f"recorded run {run_id} in {history}", file=sys.stderr)
         except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
             print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
-    render(out, run, history)
+    render(out, store.load_run(out, _report_columns(out, len(specs))), history)
+    if not quiet:
+        print(summary_table(run.results), file=sys.stderr)
     return run
+
+
+def _report_columns(out: Path, episodes: int) -> list[str] | None:
+    """The step columns a report needs; large grids leave the predicted horizons out."""
+    if episodes <= 200:
+        return None
+    import pyarrow.parquet as pq
+
+    return [c for c in pq.read_schema(out / store.STEPS).names if not c.startswith("pred_")]
+
+
+def summary_table(results: Any) -> str:
+    """Per backend: episodes, converged, failed, median step time."""
+    failed = results.status.isin(["crashed", "timeout", "solver_failed"])
+    table = results.assign(failed=failed, median_ms=results.solve_time_median_s * 1e3).groupby("solver").agg(
+        episodes=("episode_id", "size"), converged=("converged", "sum"), failed=("failed", "sum"),
+        median_step_ms=("median_ms", "median"))
+    return table.to_string(float_format=lambda v: f"{v:.3g}")
 
 
 def _trend(history: Path | None, run: store.Run) -> Any:
@@ -153,22 +182,32 @@ def cmd_run(args: argparse.Namespace) -> int:
     specs = expand(scenarios, solvers)
     for s in specs:
         registry.check_name(s.solver)
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"jobs = {args.jobs}: must be at least 1")
+    if args.episode_timeout <= 0:
+        raise UsageError(f"episode-timeout = {args.episode_timeout}: must be positive")
+    if args.executor == "dask" and not args.scheduler:
+        raise UsageError("scheduler: --executor dask needs --scheduler ADDRESS")
+    opts = runner.RunOptions(jobs=args.jobs or os.cpu_count() or 1, executor=args.executor,
+                             scheduler=args.scheduler, episode_timeout=args.episode_timeout,
+                             resume=args.resume, overwrite=args.overwrite)
     out = Path(args.out)
-    _check_out(out, args.overwrite)
-    execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet, scaling=args.scaling,
-            history=history_path(args))
-    print(f"wrote {out / 'report.html'}")
+    if execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet, scaling=args.scaling,
+               history=history_path(args), opts=opts) is not None:
+        print(f"wrote {out / 'report.html'}")
     return 0
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
     """Run the paper and reference scenarios and write the reproduction report."""
     out = Path(args.out)
-    _check_out(out, args.overwrite)
     scenarios = BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"]
+    # One job: the paper's timings are measured with the machine otherwise idle.
+    opts = runner.RunOptions(jobs=1, overwrite=args.overwrite)
     run = execute(expand(scenarios, None), out, "mpcbench " + shlex.join(sys.argv[1:]),
-                  args.quiet, with_prediction=True, history=history_path(args))
-    print(f"wrote {out / 'report.html'} ({run.meta['wall_time_s']:.1f} s)")
+                  args.quiet, with_prediction=True, history=history_path(args), opts=opts)
+    if run is not None:
+        print(f"wrote {out / 'report.html'} ({run.meta['wall_time_s']:.1f} s)")
     return 0
 
 
@@ -235,13 +274,20 @@ def cmd_solvers(_args: argparse.Namespace) -> int:
 
 
 def cmd_scenarios(_args: argparse.Namespace) -> int:
-    """List the built-in scenario sets."""
+    """List the built-in scenario sets and the generators with their parameters."""
     for set_name, scenarios in BUILTIN_SETS.items():
         print(f"set {set_name}:")
         for s in scenarios:
             p = s.problem
             print(f"  {s.label:26s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
                   f"obstacles={len(p.obstacles)} solvers={','.join(s.solvers)}  {s.description}")
+    from bench import generators
+
+    print("generators ([[generator]] tables in a grid file, kind = NAME):")
+    for kind in generators.BUILDERS:
+        print(f"  {kind}")
+        for name, param in generators.parameters(kind).items():
+            print(f"    {name:13s} {param.default!s:24s} {param.help}")
     return 0
 
 
@@ -262,6 +308,12 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     run.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
+    run.add_argument("--jobs", type=int, help="episodes in parallel on this machine (default: all cores)")
+    run.add_argument("--executor", choices=["local", "dask"], default="local")
+    run.add_argument("--scheduler", help="Dask scheduler address, with --executor dask")
+    run.add_argument("--episode-timeout", type=float, default=300.0,
+                     help="wall-clock limit of one episode [s]; beyond it the episode is 'timeout'")
+    run.add_argument("--resume", action="store_true", help="run only the episodes --out does not hold yet")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")
     _history_flags(run)

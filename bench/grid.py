@@ -16,6 +16,16 @@ Schema::
     [scenario.grid]                 # optional axes: one variant per combination
     horizon = [10, 20]
     integrator = ["euler", "rk4"]
+
+    [[generator]]                   # seeded scenarios: random-poses, obstacle-field, trap,
+    kind = "obstacle-field"         # narrow-gap (``mpcbench scenarios`` lists the parameters)
+    name = "field"
+    count = 100
+    seed = 7
+
+    [grid]                          # axes over every scenario above (cartesian product)
+    horizon = [15, 30]
+    repeats = 2                     # each combination this many times (variant ``rep=k``)
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from bench.generators import GeneratorError, generate
 from bench.scenarios import Scenario, builtin
 from solvers.base import ProblemError
 from solvers.problem import OcpProblem
@@ -34,7 +45,7 @@ PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
 SCENARIO_KEYS = {f.name for f in fields(Scenario)} - {"problem", "name", "variant", "assumptions",
                                                       "figure"}
 ENTRY_KEYS = PROBLEM_KEYS | SCENARIO_KEYS | {"name", "base", "grid", "assumptions"}
-TOP_KEYS = {"solvers", "scenarios", "scenario"}
+TOP_KEYS = {"solvers", "scenarios", "scenario", "generator", "grid"}
 
 
 class GridError(ValueError):
@@ -59,6 +70,46 @@ def _unknown(where: str, keys: set[str], known: set[str]) -> None:
     extra = sorted(keys - known)
     if extra:
         raise GridError(f"{where}: unknown key {extra[0]!r}; known: {', '.join(sorted(known))}")
+
+
+def _axes(where: str, axes: Any, known: set[str]) -> list[dict[str, Any]]:
+    """Every combination of the axes' values, as dicts (one empty dict without axes)."""
+    if not isinstance(axes, dict):
+        raise GridError(f"{where}: grid = {axes!r}: expected a table of lists")
+    _unknown(f"{where} grid", set(axes), known)
+    for key, values in axes.items():
+        if not isinstance(values, list) or not values:
+            raise GridError(f"{where}: grid.{key} = {values!r}: expected a non-empty list")
+    keys = list(axes)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(axes[k] for k in keys))]
+
+
+def _vary(where: str, scenario: Scenario, combos: list[dict[str, Any]]) -> list[Scenario]:
+    if combos == [{}]:
+        return [scenario]
+    out = []
+    for combo in combos:
+        label = ",".join(f"{k.lstrip('_')}={v}" for k, v in combo.items())  # _rep -> rep=k
+        variant = f"{scenario.variant},{label}" if scenario.variant else label
+        changes = {k: v for k, v in combo.items() if not k.startswith("_")}
+        try:
+            out.append(scenario.with_(variant=variant, **changes))
+        except (ProblemError, TypeError) as exc:
+            raise GridError(f"{where} {scenario.label!r}: {exc}") from None
+    return out
+
+
+def _generator(where: str, entry: Any) -> list[Scenario]:
+    if not isinstance(entry, dict):
+        raise GridError(f"{where}: expected a [[generator]] table")
+    kind, name = entry.get("kind"), entry.get("name", entry.get("kind"))
+    if not isinstance(kind, str) or not isinstance(name, str):
+        raise GridError(f"{where}: kind = {kind!r}: every generator needs a kind (and a name)")
+    params = {k: v for k, v in entry.items() if k not in ("kind", "name")}
+    try:
+        return generate(kind, name, **params)
+    except GeneratorError as exc:
+        raise GridError(f"{where} {name!r}: {exc}") from None
 
 
 def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
@@ -89,21 +140,7 @@ def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
             problem = OcpProblem(**{k: v for k, v in settings.items() if k in PROBLEM_KEYS})
             scenario = Scenario(name=name, problem=problem,
                                 **{k: v for k, v in settings.items() if k not in PROBLEM_KEYS})
-        axes = entry.get("grid", {})
-        if not isinstance(axes, dict):
-            raise GridError(f"{where}: grid = {axes!r}: expected a table of lists")
-        _unknown(f"{where} grid", set(axes), PROBLEM_KEYS | SCENARIO_KEYS)
-        for key, values in axes.items():
-            if not isinstance(values, list) or not values:
-                raise GridError(f"{where}: grid.{key} = {values!r}: expected a non-empty list")
-        if not axes:
-            return [scenario]
-        keys = list(axes)
-        return [
-            scenario.with_(variant=",".join(f"{k}={v}" for k, v in zip(keys, combo, strict=True)),
-                           **dict(zip(keys, combo, strict=True)))
-            for combo in itertools.product(*(axes[k] for k in keys))
-        ]
+        return _vary(where, scenario, _axes(where, entry.get("grid", {}), PROBLEM_KEYS | SCENARIO_KEYS))
     except (ProblemError, TypeError) as exc:
         raise GridError(f"{where}: {exc}") from None
 
@@ -129,6 +166,19 @@ def load(path: Path) -> Grid:
         raise GridError(f"{path}: scenario = {entries!r}: expected [[scenario]] tables")
     for i, entry in enumerate(entries):
         scenarios += _scenario(f"{path}: scenario[{i}]", entry)
+    gens = data.get("generator", [])
+    if not isinstance(gens, list):
+        raise GridError(f"{path}: generator = {gens!r}: expected [[generator]] tables")
+    for i, entry in enumerate(gens):
+        scenarios += _generator(f"{path}: generator[{i}]", entry)
+    axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
+    repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise GridError(f"{path}: grid.repeats = {repeats!r}: expected a positive integer")
+    combos = _axes(str(path), axes, PROBLEM_KEYS | SCENARIO_KEYS)
+    if repeats > 1:
+        combos = [c | {"_rep": r} for c in combos for r in range(1, repeats + 1)]
+    scenarios = [v for sc in scenarios for v in _vary(str(path), sc, combos)]
     if not scenarios:
         raise GridError(f"{path}: no scenarios (add scenarios = [...] or [[scenario]] tables)")
     labels = [s.label for s in scenarios]

@@ -10,7 +10,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-PACKAGES = ("mpcbench", "casadi", "numpy", "pandas", "pyarrow", "matplotlib")
+PACKAGES = ("mpcbench", "casadi", "numpy", "scipy", "pandas", "pyarrow", "matplotlib")
+# Every package a backend may use; run.json records those installed.
+SOLVER_PACKAGES = ("osqp", "qpsolvers", "clarabel", "daqp", "highspy", "piqp", "proxsuite", "quadprog", "scs",
+                   "cvxpy", "distributed")
 
 
 def version() -> str:
@@ -61,7 +64,7 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def collect(solver_versions: dict[str, str]) -> dict[str, Any]:
+def collect() -> dict[str, Any]:
     """Everything run.json records about the environment."""
     import os
 
@@ -75,5 +78,6 @@ def collect(solver_versions: dict[str, str]) -> dict[str, Any]:
             "platform": platform.platform(),
             "python": sys.version.split()[0],
         },
-        "packages": package_versions() | solver_versions,
+        "packages": package_versions() | {k: v for k, v in package_versions(SOLVER_PACKAGES).items()
+                                          if v != "missing"},
     }

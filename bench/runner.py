@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import sys
 import time
 import traceback
-from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from bench import store
 from bench.episode import run_episode
 from bench.meta import version
 from bench.scenarios import Scenario, episode_id
@@ -49,10 +54,19 @@ def _identity(spec: EpisodeSpec) -> dict[str, Any]:
         "integrator": p.integrator,
         "dt": p.dt,
         "plant": sc.plant,
+        "seed": sc.seed,
     }
 
 
-def run_one(spec: EpisodeSpec) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, str]]:
+Result = tuple[dict[str, Any], list[dict[str, Any]], dict[str, str]]
+
+
+def failed_row(spec: EpisodeSpec, status: str, message: str) -> Result:
+    """The result of an episode that produced none: ``crashed`` or ``timeout``, with why."""
+    return _identity(spec) | {"status": status, "termination": status, "message": message}, [], {}
+
+
+def run_one(spec: EpisodeSpec) -> Result:
     """Run one episode; any exception becomes a ``crashed`` row with its message."""
     ident = _identity(spec)
     t0 = time.perf_counter()
@@ -63,27 +77,94 @@ def run_one(spec: EpisodeSpec) -> tuple[dict[str, Any], list[dict[str, Any]], di
     except Exception as exc:  # a crashing backend is a result, not the end of the run
         last = traceback.extract_tb(exc.__traceback__)[-1:]
         where = f" at {last[0].filename}:{last[0].lineno}" if last else ""
-        msg = f"{type(exc).__name__}: {exc}{where}"
-        return ident | {"status": "crashed", "termination": "crashed", "message": msg}, [], {}
+        return failed_row(spec, "crashed", f"{type(exc).__name__}: {exc}{where}")
     steps = [ident_step | row for row in episode.steps
              for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
     wall = {"wall_time_s": time.perf_counter() - t0}
     return ident | episode.summary | wall | {"message": ""}, steps, versions
 
 
-def run_all(
-    specs: list[EpisodeSpec],
-    progress: Callable[[int, int, dict[str, Any]], None] | None = None,
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, str]]:
-    """Run every episode in turn; returns result rows, step rows and solver versions."""
-    results: list[dict[str, Any]] = []
-    steps: list[dict[str, Any]] = []
-    versions: dict[str, str] = {}
-    for i, spec in enumerate(specs):
-        row, rows, ver = run_one(spec)
-        results.append(row)
-        steps.extend(rows)
-        versions |= ver
-        if progress:
-            progress(i + 1, len(specs), row)
-    return results, steps, versions
+# -- running a grid into a folder: isolation, incremental results, resume -------------------
+class RunFolderError(ValueError):
+    """An output folder that cannot take this run."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a grid is executed."""
+
+    jobs: int = os.cpu_count() or 1
+    executor: str = "local"
+    scheduler: str | None = None
+    episode_timeout: float = 300.0
+    resume: bool = False
+    overwrite: bool = False
+
+
+def grid_id(specs: list[EpisodeSpec]) -> str:
+    """Identity of a grid: the hash of its sorted episode ids."""
+    return hashlib.sha256("\n".join(sorted(s.id for s in specs)).encode()).hexdigest()[:16]
+
+
+def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[EpisodeSpec]:
+    """Check ``out`` can take this grid and return the episodes still to run. Writes nothing."""
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"out = '{out}': exists and is not a folder")
+    ids = {s.id for s in specs}
+    if len(ids) != len(specs):
+        raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
+    marker = out / store.GRID
+    if opts.overwrite:
+        return specs
+    if marker.is_file():
+        held = json.loads(marker.read_text())
+        if held.get("grid") != grid_id(specs):
+            raise RunFolderError(f"out = '{out}': holds the results of a different grid "
+                                 f"({held.get('episodes', '?')} episodes); choose another folder or pass "
+                                 "--overwrite")
+        done = store.done_ids(out) & ids
+        if not opts.resume:
+            raise RunFolderError(f"out = '{out}': already holds this grid ({len(done)} of {len(specs)} episodes "
+                                 "done); pass --resume to finish it or --overwrite to start again")
+        return [s for s in specs if s.id not in done]
+    if (out / store.RESULTS).exists():
+        raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
+    return specs
+
+
+def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts: RunOptions,
+             quiet: bool = False) -> None:
+    """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes."""
+    from tqdm import tqdm
+
+    from bench.pool import LocalPool, run_dask
+
+    if opts.overwrite:
+        store.clear_run(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in (out / store.PARTS).glob(".*.tmp"):  # a write cut short by a kill; never a result
+        stale.unlink(missing_ok=True)
+    if not (out / store.GRID).is_file():
+        store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
+                                            "ids": sorted(s.id for s in specs)})
+    failures = 0
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=quiet, unit="ep",
+               dynamic_ncols=True, file=sys.stderr)
+
+    def on_result(result: Result) -> None:
+        nonlocal failures
+        row, steps, _ = result
+        store.write_part(out, row, steps)
+        failures += row["status"] in ("crashed", "timeout", "solver_failed")
+        bar.set_postfix_str(f"failures {failures}", refresh=False)
+        bar.update(1)
+
+    try:
+        if opts.executor == "dask":
+            if not opts.scheduler:
+                raise RunFolderError("scheduler: --executor dask needs --scheduler ADDRESS")
+            run_dask(todo, opts.scheduler, opts.episode_timeout, on_result)
+        else:
+            LocalPool(opts.jobs, opts.episode_timeout).run(todo, on_result)
+    finally:
+        bar.close()

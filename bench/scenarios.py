@@ -43,6 +43,7 @@ class Scenario:
     stuck_tol : see ``stuck_window`` [same units as the error]
     solvers : backends run when the user names none
     variant : label of a grid point (``""`` for the base scenario)
+    seed : the generator seed that made this scenario (-1 for hand-written ones)
     figure : the paper figure this reproduces, if any
     description : one line
     assumptions : what the paper leaves open and we chose
@@ -59,6 +60,7 @@ class Scenario:
     stuck_tol: float = 1e-3
     solvers: tuple[str, ...] = ("ipopt-ms",)
     variant: str = ""
+    seed: int = -1
     figure: str = ""
     description: str = ""
     assumptions: tuple[str, ...] = field(default_factory=tuple)
@@ -94,6 +96,7 @@ class Scenario:
         return {
             "name": self.name,
             "variant": self.variant,
+            "seed": self.seed,
             "start": list(self.start),
             "plant": self.plant,
             "max_steps": self.max_steps,

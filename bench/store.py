@@ -36,6 +36,7 @@ RESULT_DTYPES: dict[str, str] = {
     "integrator": "string",
     "dt": "float64",
     "plant": "string",
+    "seed": "int64",
     "status": "string",
     "termination": "string",
     "converged": "bool",
@@ -151,15 +152,92 @@ def write_run(out: Path, run: Run) -> None:
     write_json(out / META, run.meta | {"tables": sorted(run.tables)})
 
 
-def load_run(path: Path) -> Run:
-    """Read a run folder written by ``write_run``."""
+def load_run(path: Path, step_columns: list[str] | None = None) -> Run:
+    """Read a run folder written by ``write_run`` (``step_columns``: read only those)."""
     if not (path / META).is_file() or not (path / RESULTS).is_file():
         raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
     try:
         meta = json.loads((path / META).read_text())
         results = pd.read_parquet(path / RESULTS)
-        steps = pd.read_parquet(path / STEPS) if (path / STEPS).is_file() else steps_frame([])
+        has_steps = (path / STEPS).is_file()
+        steps = pd.read_parquet(path / STEPS, columns=step_columns) if has_steps else steps_frame([])
         tables = {n: pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
     except (OSError, ValueError) as exc:
         raise RunError(f"run = '{path}': unreadable ({exc})") from None
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+# -- incremental results: one part per finished episode ----------------------------------------
+PARTS = "parts"
+GRID = "grid.json"
+
+
+def write_part(out: Path, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
+    """Store one finished episode: its steps, then its summary row (the row marks it done)."""
+    parts = out / PARTS
+    parts.mkdir(parents=True, exist_ok=True)
+    eid = row["episode_id"]
+    if steps:
+        write_table(parts / f"{eid}.steps.parquet", steps_frame(steps))
+    write_json(parts / f"{eid}.json", row)
+
+
+def done_ids(out: Path) -> set[str]:
+    """Ids of the episodes whose part is complete."""
+    parts = out / PARTS
+    if not parts.is_dir():
+        return set()
+    return {p.name[: -len(".json")] for p in parts.glob("*.json") if not p.name.startswith(".")}
+
+
+def _read_row(path: Path) -> dict[str, Any]:
+    row: dict[str, Any] = json.loads(path.read_text())
+    return {k: (float(v) if v in ("inf", "-inf") else v) for k, v in row.items()}
+
+
+def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame]) -> Run:
+    """results.parquet, steps.parquet and run.json from the parts of ``ids``.
+
+    Steps are streamed part by part (sorted like the results), so memory does not grow with
+    the number of episodes. Returns the run with an empty steps frame; read it with
+    ``load_run`` when needed.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    parts = out / PARTS
+    results = results_frame([_read_row(parts / f"{i}.json") for i in ids if (parts / f"{i}.json").is_file()])
+    files = [parts / f"{i}.steps.parquet" for i in results.episode_id]
+    files = [f for f in files if f.is_file()]
+    schema = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
+
+    def write(path: Path) -> None:
+        if schema is None:
+            steps_frame([]).to_parquet(path, index=False)
+            return
+        with pq.ParquetWriter(path, schema) as writer:
+            for f in files:
+                table = pq.read_table(f)
+                for name in schema.names:
+                    if name not in table.column_names:
+                        table = table.append_column(name, pa.nulls(len(table), schema.field(name).type))
+                writer.write_table(table.select(schema.names).cast(schema))
+
+    write_table(out / RESULTS, results)
+    _atomic(out / STEPS, write)
+    for name, table in tables.items():
+        write_table(out / f"{name}.parquet", table)
+    write_json(out / META, meta | {"tables": sorted(tables)})
+    return Run(results=results, steps=steps_frame([]), meta=meta, tables=tables)
+
+
+def clear_run(out: Path) -> None:
+    """Remove what a run wrote into ``out`` (and nothing else)."""
+    import shutil
+
+    for name in (RESULTS, STEPS, META, GRID, "report.md", "report.html"):
+        (out / name).unlink(missing_ok=True)
+    for folder in (PARTS, "figures"):
+        shutil.rmtree(out / folder, ignore_errors=True)
+    for table in out.glob("*.parquet"):
+        table.unlink()

@@ -24,3 +24,28 @@ class CrashingBackend:
 
     def versions(self):
         return {}
+
+
+class HangingBackend(CrashingBackend):
+    """Never returns from its second solve."""
+
+    def solve(self, state, goal):
+        if self._calls == 1:
+            import time
+
+            time.sleep(3600)
+        self._calls += 1
+        return self._inner.solve(state, goal)
+
+
+class SegfaultBackend(CrashingBackend):
+    """Kills its own process with SIGSEGV at the second solve, as a native crash would."""
+
+    def solve(self, state, goal):
+        if self._calls == 1:
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGSEGV)
+        self._calls += 1
+        return self._inner.solve(state, goal)

@@ -138,7 +138,9 @@ def test_existing_run_is_not_overwritten(tmp_path, capsys):
                  "--quiet"]) == 0
     before = (out / "results.parquet").read_bytes()
     assert main(["run", "--scenarios", "fig6", "--out", str(out), "--quiet"]) == 2
-    assert "already holds a run" in capsys.readouterr().err
+    assert "holds the results of a different grid" in capsys.readouterr().err
+    assert main(["run", "--scenarios", "fig7", "--solvers", "ipopt-ms", "--out", str(out), "--quiet"]) == 2
+    assert "pass --resume" in capsys.readouterr().err
     assert (out / "results.parquet").read_bytes() == before
 
 

@@ -1,0 +1,154 @@
+"""Grids at scale: isolation, timeouts, crashes, SIGKILL and resume, Dask, generators."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench.cli import main
+from bench.generators import GeneratorError, generate, reachable
+from bench.grid import GridError, load
+from solvers import registry
+from solvers.registry import BackendSpec
+
+TIMING = {"build_time_s", "first_solve_time_s", "solve_time_median_s", "solve_time_p95_s", "solve_time_max_s",
+          "solve_time_total_s", "wall_time_s", "loop_time_s", "overhead_per_step_s", "deadline_misses",
+          "episode_id"}
+
+
+def _grid(tmp_path: Path, count: int, solvers: str = '"rti-osqp"', extra: str = "") -> Path:
+    path = tmp_path / "grid.toml"
+    path.write_text(f'solvers = [{solvers}]\n{extra}\n[[generator]]\nkind = "random-poses"\nname = "poses"\n'
+                    f'count = {count}\nseed = 11\nbase = "mehrez-free"\n')
+    return path
+
+
+def test_hanging_and_segfaulting_backends_end_as_timeout_and_crashed(tmp_path):
+    registry.register("test-hang", BackendSpec("tests.helpers:HangingBackend"))
+    registry.register("test-segv", BackendSpec("tests.helpers:SegfaultBackend"))
+    try:
+        out = tmp_path / "run"
+        t0 = time.monotonic()
+        assert main(["run", "--scenarios", "fig7", "--solvers", "test-hang,test-segv,rti-osqp,ipopt-ms",
+                     "--out", str(out), "--episode-timeout", "4", "--jobs", "2", "--quiet", "--no-history"]) == 0
+        assert time.monotonic() - t0 < 60
+    finally:
+        registry.unregister("test-hang")
+        registry.unregister("test-segv")
+    r = pd.read_parquet(out / "results.parquet").set_index("solver")
+    assert r.loc["test-hang", "status"] == "timeout" and "within 4 s" in r.loc["test-hang", "message"]
+    assert r.loc["test-segv", "status"] == "crashed" and "SIGSEGV" in r.loc["test-segv", "message"]
+    assert r.loc["rti-osqp", "status"] == "converged" and r.loc["ipopt-ms", "status"] == "converged"
+
+
+def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
+    grid = _grid(tmp_path, 30)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "bench.cli", "run", str(grid), "--out", str(out), "--jobs", "2", "--quiet",
+           "--no-history"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    parts = out / "parts"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(parts.glob("*.json"))) < 8:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = {p.name for p in parts.glob("*.json")}
+    assert 8 <= len(done_before) < 30 and not (out / "results.parquet").exists()
+    for p in parts.glob("*.json"):  # every stored part is whole
+        json.loads(p.read_text())
+    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2  # needs --resume
+    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+    r = pd.read_parquet(out / "results.parquet")
+    assert len(r) == 30 and r.episode_id.is_unique
+    ids = set(json.loads((out / "grid.json").read_text())["ids"])
+    assert set(r.episode_id) == ids
+    steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id", "step"])
+    assert not steps.duplicated().any() and set(steps.episode_id) <= ids
+
+
+def test_resuming_a_complete_grid_does_nothing_and_says_so(tmp_path, capsys):
+    grid = _grid(tmp_path, 2)
+    out = tmp_path / "run"
+    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 0
+    before = (out / "results.parquet").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+    assert "nothing to do: all 2 episodes" in capsys.readouterr().err
+    assert (out / "results.parquet").stat().st_mtime_ns == before
+
+
+def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    grid = _grid(tmp_path, 3, '"rti-osqp", "fatrop-ms"')
+    local, remote = tmp_path / "local", tmp_path / "dask"
+    assert main(["run", str(grid), "--out", str(local), "--jobs", "2", "--quiet", "--no-history"]) == 0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+        assert main(["run", str(grid), "--out", str(remote), "--executor", "dask", "--scheduler",
+                     c.scheduler_address, "--quiet", "--no-history"]) == 0
+    a, b = (pd.read_parquet(d / "results.parquet") for d in (local, remote))
+    cols = [c for c in a.columns if c not in TIMING]
+    pd.testing.assert_frame_equal(a[cols], b[cols])
+    sa = pd.read_parquet(local / "steps.parquet", columns=["episode_id", "step", "x", "y", "v", "omega"])
+    sb = pd.read_parquet(remote / "steps.parquet", columns=["episode_id", "step", "x", "y", "v", "omega"])
+    pd.testing.assert_frame_equal(sa.drop(columns="episode_id"), sb.drop(columns="episode_id"))
+
+
+@pytest.mark.parametrize("kind", ["random-poses", "obstacle-field", "trap", "narrow-gap"])
+def test_generators_are_deterministic_for_a_seed(kind):
+    a = [s.config() for s in generate(kind, "g", count=4, seed=3)]
+    b = [s.config() for s in generate(kind, "g", count=4, seed=3)]
+    c = [s.config() for s in generate(kind, "g", count=4, seed=4)]
+    assert a == b and a != c
+    assert all(s["seed"] == 3 for s in a)
+    assert [s["variant"] for s in a] == ["0000", "0001", "0002", "0003"]
+
+
+def test_obstacle_fields_have_free_reachable_starts_and_goals():
+    for s in generate("obstacle-field", "f", count=10, seed=1, obstacles=6):
+        p = s.problem
+        assert p.clearance(*s.start[:2]) >= 0.1 and p.clearance(*p.goal[:2]) >= 0.1
+        assert reachable(s.start, p.goal, p.obstacles, p.robot_radius, [-1.5, 1.5, -1.5, 1.5])
+
+
+def test_reachability_sees_a_closed_ring():
+    from solvers.problem import Obstacle
+
+    ring = tuple(Obstacle(0.6 * __import__("math").cos(a), 0.6 * __import__("math").sin(a), 0.12)
+                 for a in [i * 2 * 3.14159 / 24 for i in range(24)])
+    assert not reachable((0.0, 0.0, 0.0), (1.2, 1.2, 0.0), ring, 0.05, [-1.5, 1.5, -1.5, 1.5])
+    assert reachable((1.0, 1.2, 0.0), (1.2, 1.2, 0.0), ring, 0.05, [-1.5, 1.5, -1.5, 1.5])
+
+
+@pytest.mark.parametrize(("table", "expect"), [
+    ('kind = "obstacle-field"\nobstacles = 60\nradius = [0.4, 0.5]\nattempts = 3',
+     "could not place a free, reachable start and goal"),
+    ('kind = "random-poses"\nmin_distance = 9.0\nattempts = 5', "min_distance = 9.0"),
+    ('kind = "spiral"', "unknown generator"),
+    ('kind = "trap"\ncolour = 1', "colour = 1: not a parameter of 'trap'"),
+    ('kind = "random-poses"\ncount = 0', "count = 0"),
+])
+def test_bad_generators_name_file_field_and_value(tmp_path, table, expect):
+    path = tmp_path / "g.toml"
+    path.write_text(f"[[generator]]\n{table}\n")
+    with pytest.raises(GridError) as err:
+        load(path)
+    assert str(path) in str(err.value) and expect in str(err.value)
+
+
+def test_generator_failures_and_missing_scheduler_exit_2(tmp_path, capsys):
+    path = tmp_path / "g.toml"
+    path.write_text('[[generator]]\nkind = "random-poses"\nmin_distance = 9.0\nattempts = 2\n')
+    assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert main(["run", "--scenarios", "fig7", "--executor", "dask", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "min_distance = 9.0" in err and "needs --scheduler" in err
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(GeneratorError):
+        generate("trap", "t", count=1, width=-1.0, seed=0, min_distance=0.0)
