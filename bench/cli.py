@@ -7,6 +7,7 @@ and nothing written.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sqlite3
@@ -214,7 +215,10 @@ def cmd_paper(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
-    render(out, store.load_run(out), history_path(args))
+    meta_file = out / store.META
+    episodes = len(json.loads(meta_file.read_text()).get("scenarios", {})) if meta_file.is_file() else 0
+    columns = _report_columns(out, episodes) if (out / store.STEPS).is_file() else None
+    render(out, store.load_run(out, columns), history_path(args))
     print(f"wrote {out / 'report.html'}")
     return 0
 

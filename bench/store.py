@@ -170,6 +170,7 @@ def load_run(path: Path, step_columns: list[str] | None = None) -> Run:
 # -- incremental results: one part per finished episode ----------------------------------------
 PARTS = "parts"
 GRID = "grid.json"
+ROW_GROUP = 4_000  # steps per row group of the consolidated steps.parquet
 
 
 def write_part(out: Path, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
@@ -216,12 +217,20 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
             steps_frame([]).to_parquet(path, index=False)
             return
         with pq.ParquetWriter(path, schema) as writer:
+            batch: list[Any] = []
+            rows = 0
             for f in files:
                 table = pq.read_table(f)
                 for name in schema.names:
                     if name not in table.column_names:
                         table = table.append_column(name, pa.nulls(len(table), schema.field(name).type))
-                writer.write_table(table.select(schema.names).cast(schema))
+                batch.append(table.select(schema.names).cast(schema))
+                rows += len(table)
+                if rows >= ROW_GROUP:  # bounded memory, and few row groups for fast reads
+                    writer.write_table(pa.concat_tables(batch))
+                    batch, rows = [], 0
+            if batch:
+                writer.write_table(pa.concat_tables(batch))
 
     write_table(out / RESULTS, results)
     _atomic(out / STEPS, write)

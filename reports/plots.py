@@ -93,9 +93,16 @@ def solve_times(steps: pd.DataFrame, dt: float | None = None) -> bytes:
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names, strict=False):
         sub = steps[steps.scenario == name]
-        for (variant, solver), ep in sub.groupby(["variant", "solver"], sort=True):
-            label = f"{solver} [{variant}]" if variant else solver
-            ax.plot(ep.step, ep.solve_time_s * 1e3, lw=1, label=label)
+        episodes = sub.groupby(["variant", "solver"], sort=True)
+        if episodes.ngroups <= 12:
+            for (variant, solver), ep in episodes:
+                label = f"{solver} [{variant}]" if variant else solver
+                ax.plot(ep.step, ep.solve_time_s * 1e3, lw=1, label=label)
+        else:  # many episodes: per backend, the median over episodes and a 10-90 % band
+            for solver, ep in sub.groupby("solver", sort=True):
+                q = ep.groupby("step").solve_time_s.quantile([0.1, 0.5, 0.9]).unstack() * 1e3
+                line = ax.plot(q.index, q[0.5], lw=1, label=f"{solver} (median of {ep.variant.nunique()})")
+                ax.fill_between(q.index, q[0.1], q[0.9], color=line[0].get_color(), alpha=0.2)
         if dt is not None:
             ax.axhline(dt * 1e3, ls=":", color="tab:red", lw=0.8)
         ax.set_yscale("log")

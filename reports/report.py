@@ -53,10 +53,13 @@ def header_table(meta: dict[str, Any]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["field", "value"])
 
 
+MAX_EPISODE_ROWS = 300
+
+
 def episodes_table(results: pd.DataFrame) -> pd.DataFrame:
-    """One row per episode with the headline metrics."""
+    """One row per episode with the headline metrics (the first MAX_EPISODE_ROWS)."""
     cols = [c for c in EPISODE_COLUMNS if c in results]
-    return results[cols].rename(columns=EPISODE_COLUMNS)
+    return results[cols].head(MAX_EPISODE_ROWS).rename(columns=EPISODE_COLUMNS)
 
 
 def _assumptions(meta: dict[str, Any]) -> list[str]:
@@ -67,17 +70,31 @@ def _assumptions(meta: dict[str, Any]) -> list[str]:
     return list(seen)
 
 
+MAX_PATHS = 8  # trajectories drawn in one figure
+
+
+def _geometry(config: dict[str, Any]) -> Any:
+    prob = config.get("problem", {})
+    return (tuple(config.get("start", ())), tuple(prob.get("goal", ())), str(prob.get("obstacles", [])))
+
+
 def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
                       meta: dict[str, Any]) -> list[Figure]:
+    """Trajectory and control figures of one scenario name.
+
+    Variants with the same start, goal and obstacles (integrator or horizon sweeps) share a
+    figure; generated scenarios, whose geometry differs per variant, show their first variant.
+    """
     sub = results[results.scenario == name]
     configs = meta.get("scenarios", {})
-    first = sub.iloc[0]
-    label = f"{name}[{first.variant}]" if first.variant else name
-    if label not in configs:
+    labels = [f"{name}[{v}]" if v else name for v in sub.variant]
+    if labels[0] not in configs:
         return []
-    config = configs[label]
+    config = configs[labels[0]]
+    same = [_geometry(configs.get(lbl, {})) == _geometry(config) for lbl in labels]
+    shown = sub[same].head(MAX_PATHS)
     paths, stairs = [], []
-    for _, ep in sub.iterrows():
+    for _, ep in shown.iterrows():
         trace = steps[steps.episode_id == ep.episode_id]
         if trace.empty:
             continue
@@ -88,7 +105,8 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
     if not paths:
         return []
     figure = config.get("figure") or name
-    out = [Figure(f"{name}: closed-loop trajectories ({figure})", f"{name}-trajectory.png",
+    note = f" ({len(paths)} of {len(sub)} episodes)" if len(paths) < len(sub) else ""
+    out = [Figure(f"{name}: closed-loop trajectories ({figure}){note}", f"{name}-trajectory.png",
                   plots.trajectory(config, paths, show_predictions=len(paths) <= 2),
                   "dashed: predicted horizons; circles: robot (hollow) and obstacle (filled), "
                   "dotted: obstacle grown by the robot radius")]
@@ -120,7 +138,9 @@ def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
                  "`min_clearance`: smallest robot-to-obstacle boundary distance along the plant "
                  "path, checked between samples (negative = collision); solve times are per "
                  "`Backend.solve` call, the median and p95 without the first solve."),
-            Table("All episodes", episodes_table(results)))
+            Table("All episodes" if len(results) <= MAX_EPISODE_ROWS else
+                  f"Episodes (the first {MAX_EPISODE_ROWS} of {len(results)}; all are in results.parquet)",
+                  episodes_table(results)))
     for name in dict.fromkeys(results.scenario):
         figs = _scenario_figures(str(name), results, steps, meta)
         if figs:
