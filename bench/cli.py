@@ -52,19 +52,6 @@ def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]
     return scenarios, solvers
 
 
-def _progress(quiet: bool) -> Any:
-    def report(done: int, total: int, row: dict[str, Any]) -> None:
-        if quiet:
-            return
-        label = f"{row['scenario']}[{row['variant']}]" if row["variant"] else row["scenario"]
-        extra = f"{row.get('steps', 0)} steps, error {row.get('final_error', float('nan')):.4f}"
-        if row["status"] == "crashed":
-            extra = row.get("message", "")
-        print(f"[{done}/{total}] {label} {row['solver']}: {row['status']} ({extra})",
-              file=sys.stderr, flush=True)
-    return report
-
-
 def history_path(args: argparse.Namespace) -> Path | None:
     """Where this command records its run: --history, $MPCBENCH_HISTORY, or the default."""
     if getattr(args, "no_history", False):

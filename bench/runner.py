@@ -58,12 +58,12 @@ def _identity(spec: EpisodeSpec) -> dict[str, Any]:
     }
 
 
-Result = tuple[dict[str, Any], list[dict[str, Any]], dict[str, str]]
+Result = tuple[dict[str, Any], list[dict[str, Any]]]  # summary row, step rows
 
 
 def failed_row(spec: EpisodeSpec, status: str, message: str) -> Result:
     """The result of an episode that produced none: ``crashed`` or ``timeout``, with why."""
-    return _identity(spec) | {"status": status, "termination": status, "message": message}, [], {}
+    return _identity(spec) | {"status": status, "termination": status, "message": message}, []
 
 
 def run_one(spec: EpisodeSpec) -> Result:
@@ -73,7 +73,6 @@ def run_one(spec: EpisodeSpec) -> Result:
     try:
         backend = registry.create(spec.solver)
         episode = run_episode(spec.scenario, spec.solver, backend)
-        versions = backend.versions()
     except Exception as exc:  # a crashing backend is a result, not the end of the run
         last = traceback.extract_tb(exc.__traceback__)[-1:]
         where = f" at {last[0].filename}:{last[0].lineno}" if last else ""
@@ -81,7 +80,7 @@ def run_one(spec: EpisodeSpec) -> Result:
     steps = [ident_step | row for row in episode.steps
              for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
     wall = {"wall_time_s": time.perf_counter() - t0}
-    return ident | episode.summary | wall | {"message": ""}, steps, versions
+    return ident | episode.summary | wall | {"message": ""}, steps
 
 
 # -- running a grid into a folder: isolation, incremental results, resume -------------------
@@ -153,7 +152,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
 
     def on_result(result: Result) -> None:
         nonlocal failures
-        row, steps, _ = result
+        row, steps = result
         store.write_part(out, row, steps)
         failures += row["status"] in ("crashed", "timeout", "solver_failed")
         bar.set_postfix_str(f"failures {failures}", refresh=False)

@@ -97,7 +97,3 @@ class Backend(Protocol):
     def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
         """Solve the OCP from ``state`` towards ``goal``."""
         ...
-
-    def versions(self) -> dict[str, str]:
-        """Versions of the packages this backend uses."""
-        ...

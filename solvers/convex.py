@@ -9,7 +9,6 @@ once; a step only assigns parameter values and calls ``solve`` again.
 from __future__ import annotations
 
 import time
-from importlib import metadata
 from typing import Any
 
 import numpy as np
@@ -96,6 +95,3 @@ class CvxpyRoute:
         return QpSolution(True, np.array(self._X.value), np.array(self._U.value), mult, iters, wall,
                           str(self.problem.status))
 
-    def versions(self) -> dict[str, str]:
-        """cvxpy's version."""
-        return {"cvxpy": metadata.version("cvxpy")}

@@ -43,12 +43,6 @@ class Model:
         """Number of controls."""
         return len(self.controls)
 
-    def function(self) -> ca.Function:
-        """The right-hand side as a CasADi SX function ``f(x, u)``."""
-        x = ca.SX.sym("x", self.nx)
-        u = ca.SX.sym("u", self.nu)
-        return ca.Function("f", [x, u], [self.rhs(x, u)], ["x", "u"], ["xdot"])
-
 
 def _unicycle_rhs(x: Any, u: Any) -> Any:
     return ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1])
@@ -90,8 +84,3 @@ UNICYCLE = Model(
 )
 
 MODELS: dict[str, Model] = {UNICYCLE.name: UNICYCLE}
-
-
-def get_model(name: str) -> Model:
-    """Return the model registered under ``name``."""
-    return MODELS[name]

@@ -10,7 +10,6 @@ first node of the guess is set to the measured state.
 from __future__ import annotations
 
 import time
-from importlib import metadata
 from typing import Any
 
 import casadi as ca
@@ -151,7 +150,7 @@ class NlpBackend:
         self._trajectory = ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
         self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         self._lbx, self._ubx = self._variable_bounds(problem)
-        self._nx, self._nu = nx, nu
+        self._nu = nu
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._lam: tuple[Any, Any] | None = None
 
@@ -264,6 +263,3 @@ class NlpBackend:
             time_solve=t2 - t1,
         )
 
-    def versions(self) -> dict[str, str]:
-        """CasADi's version (the NLP solver plugins ship with it)."""
-        return {"casadi": metadata.version("casadi")}

@@ -48,10 +48,6 @@ class QpRoute(Protocol):
         """Solve the QP of this linearization."""
         ...
 
-    def versions(self) -> dict[str, str]:
-        """Versions of the packages used."""
-        ...
-
 
 def make_route(qp: str, mode: str = "sqp") -> QpRoute:
     """``"osqp"``, ``"hpipm"``, ``"qpsolvers-<solver>"`` or ``"cvxpy-<solver>"`` -> a route."""
@@ -250,8 +246,3 @@ class SqpBackend:
             extra={"sqp_iterations": float(it), "qp_own_time_s": t_own},
         )
 
-    def versions(self) -> dict[str, str]:
-        """Versions of CasADi and of the QP route's packages."""
-        from importlib import metadata
-
-        return {"casadi": metadata.version("casadi")} | self.route.versions()

@@ -22,9 +22,6 @@ class CrashingBackend:
         self._calls += 1
         return self._inner.solve(state, goal)
 
-    def versions(self):
-        return {}
-
 
 class HangingBackend(CrashingBackend):
     """Never returns from its second solve."""

@@ -54,10 +54,6 @@ class Layout:
         """Number of variables of the sparse form."""
         return self.N * (self.nx + self.nu) + self.nx
 
-    def x_index(self, k: int) -> int:
-        """First index of x_k in the stage-ordered vector z = [x0, u0, x1, u1, ..., xN]."""
-        return k * (self.nx + self.nu)
-
     def stack(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
         """(N+1, nx) states and (N, nu) controls -> z."""
         return np.concatenate([np.hstack([xs[:-1], us]).ravel(), xs[-1]])
@@ -155,7 +151,6 @@ class SparsePattern:
         cols.append(self.bounded)
         self.n_rows = first_bound + len(self.bounded)
         r, c = np.concatenate(rows), np.concatenate(cols)
-        self._n_fixed_head = nx  # the initial identity
         self._sizes = [nx, N * nx * nx, N * nx * nu, N * nx, N * M * 2, len(self.bounded)]
         ids = sp.coo_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)),
                             shape=(self.n_rows, layout.nz)).tocsc()

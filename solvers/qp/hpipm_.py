@@ -14,7 +14,6 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from importlib import metadata
 
 import numpy as np
 import scipy.sparse as sp
@@ -101,6 +100,3 @@ class HpipmRoute:
         return QpSolution(True, xs, us, mult, int(stats.get("iter_count", -1)), t1 - t0,
                           str(stats.get("return_status", "")))
 
-    def versions(self) -> dict[str, str]:
-        """CasADi's version (HPIPM ships in its wheel)."""
-        return {"casadi": metadata.version("casadi")}

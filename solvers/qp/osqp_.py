@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from importlib import metadata
 from typing import Any
 
 import numpy as np
@@ -85,6 +84,3 @@ class OsqpRoute:
             mult = float(np.max(np.abs(self._y[: self.pattern.n_eq + self.pattern.n_obs_rows]), initial=0.0))
         return QpSolution(ok, xs, us, mult, int(res.info.iter), t1 - t0, str(res.info.status))
 
-    def versions(self) -> dict[str, str]:
-        """OSQP's version."""
-        return {"osqp": metadata.version("osqp")}

@@ -7,7 +7,6 @@ the sparse multiple-shooting QP with its equality-constrained dynamics.
 from __future__ import annotations
 
 import time
-from importlib import metadata
 from typing import Any
 
 import numpy as np
@@ -110,12 +109,3 @@ class QpsolversRoute:
             mult = max(float(np.max(np.abs(y), initial=0.0)), float(np.max(np.abs(z), initial=0.0)))
         return QpSolution(True, xs, us, mult, _iterations(sol), t1 - t0, "found", own or float("nan"))
 
-    def versions(self) -> dict[str, str]:
-        """qpsolvers' and the solver package's versions."""
-        out = {"qpsolvers": metadata.version("qpsolvers")}
-        pkg = PACKAGES.get(self.solver, self.solver)
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            pass
-        return out
