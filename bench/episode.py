@@ -97,7 +97,8 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
     if applied:
         path = plant.paths(xs[:-1], us, CLEARANCE_SAMPLES)
         positions = np.vstack([path[0, :1], path[:, 1:].reshape(-1, model.nx)])[:, list(model.position)]
-        clear = _clearance(problem, path[..., list(model.position)]).min(axis=1)
+        ix, iy = model.position
+        clear = problem.clearance(path[..., ix], path[..., iy]).min(axis=1)
     collided = bool(clear.size and np.min(clear) < -COLLISION_TOL)
     rows = [_row(k, problem, states[k], res, errors[k], float(solve_times[k]),
                  float(clear[k]) if k < applied else float("nan")) for k, res in enumerate(results)]
@@ -120,16 +121,6 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         "overhead_per_step_s": (loop_time - float(np.sum(solve_times))) / steps if steps else float("nan"),
     }
     return summary, rows
-
-
-def _clearance(problem: OcpProblem, points: np.ndarray) -> np.ndarray:
-    """Robot-to-obstacle boundary distance at every point (..., 2); inf without obstacles."""
-    if not problem.obstacles:
-        return np.full(points.shape[:-1], np.inf)
-    centers = np.array([[o.x, o.y] for o in problem.obstacles])
-    radii = np.array([o.radius for o in problem.obstacles]) + problem.robot_radius
-    dist = np.linalg.norm(points[..., None, :] - centers, axis=-1) - radii
-    return dist.min(axis=-1)
 
 
 def _stage_cost(problem: OcpProblem, x: np.ndarray, u: np.ndarray) -> float:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 from typing import Any
 
 import matplotlib
@@ -13,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from reports.document import Bullets, Document, Figure, Heading, Table, Text
+from reports.plots import png
 
 
 def _run_row(name: str, meta: dict[str, Any]) -> dict[str, Any]:
@@ -36,10 +36,7 @@ def ratio_figure(speed: pd.DataFrame, tolerance: float) -> bytes:
     ax.set_xscale("log")
     ax.set_xlabel("median step time, new / base")
     ax.grid(alpha=0.3, axis="x", which="both")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return png(fig)
 
 
 def build(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], tolerance: float,

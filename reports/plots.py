@@ -17,7 +17,8 @@ from matplotlib.patches import Circle
 DPI = 100
 
 
-def _png(fig: Figure) -> bytes:
+def png(fig: Figure) -> bytes:
+    """Render and close ``fig``; its PNG bytes."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
     plt.close(fig)
@@ -63,7 +64,7 @@ def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, n
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
-    return _png(fig)
+    return png(fig)
 
 
 def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -> bytes:
@@ -82,7 +83,7 @@ def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     axes[1].set_xlabel("t [s]")
-    return _png(fig)
+    return png(fig)
 
 
 def solve_times(steps: pd.DataFrame, dt: float | None = None) -> bytes:
@@ -114,7 +115,7 @@ def solve_times(steps: pd.DataFrame, dt: float | None = None) -> bytes:
     for ax in list(axes.flat)[len(names):]:
         ax.set_visible(False)
     fig.tight_layout()
-    return _png(fig)
+    return png(fig)
 
 
 def prediction_error(table: pd.DataFrame) -> bytes:
@@ -129,7 +130,7 @@ def prediction_error(table: pd.DataFrame) -> bytes:
     ax.set_ylabel("max position error [m]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    return _png(fig)
+    return png(fig)
 
 
 def trend(history: pd.DataFrame) -> bytes:
@@ -149,4 +150,4 @@ def trend(history: pd.DataFrame) -> bytes:
     for ax in axes:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=6, ncol=2)
-    return _png(fig)
+    return png(fig)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import io
-from typing import Any
-
 import matplotlib
 
 matplotlib.use("Agg")
@@ -13,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from reports.document import Block, Figure, Heading, Table, Text
+from reports.plots import png
 
 SHIFT_S = 1e-4  # shift of the shifted geometric mean [s]
 FAILED = {"solver_failed", "crashed", "timeout"}
@@ -107,13 +105,6 @@ def own_time_table(steps: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _png(fig: Any) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
-
-
 def distribution_figure(steps: pd.DataFrame, dt: float | None) -> bytes:
     """Box plots of steady-state per-step solve times, one panel per scenario."""
     steady = steps[steps.step > 0]
@@ -135,7 +126,7 @@ def distribution_figure(steps: pd.DataFrame, dt: float | None) -> bytes:
         ax.grid(alpha=0.3, which="both", axis="x")
     axes[0][0].tick_params(axis="y", labelsize=7)
     fig.tight_layout()
-    return _png(fig)
+    return png(fig)
 
 
 def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
@@ -158,7 +149,7 @@ def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
     ax.set_ylabel("median solve time per step [ms]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=6, ncol=3, loc="upper left")
-    return _png(fig)
+    return png(fig)
 
 
 def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | None,

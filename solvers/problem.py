@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
 from solvers.base import ProblemError
 from solvers.integrators import INTEGRATORS
 from solvers.models import MODELS, Model
@@ -137,12 +139,19 @@ class OcpProblem:
         """The model object named by ``model``."""
         return MODELS[self.model]
 
-    def clearance(self, x: float, y: float) -> float:
-        """Smallest distance between robot and obstacle boundaries (inf without obstacles)."""
-        return min(
-            (math.hypot(x - o.x, y - o.y) - o.radius - self.robot_radius for o in self.obstacles),
-            default=INF,
-        )
+    def clearance(self, x: Any, y: Any) -> Any:
+        """Smallest distance between robot and obstacle boundaries (inf without obstacles).
+
+        Takes scalars (returns a float) or arrays of positions (returns an array).
+        """
+        if np.ndim(x) == 0:
+            return min((math.hypot(x - o.x, y - o.y) - o.radius - self.robot_radius for o in self.obstacles),
+                       default=INF)
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        out = np.full(x.shape, INF)
+        for o in self.obstacles:
+            out = np.minimum(out, np.hypot(x - o.x, y - o.y) - o.radius - self.robot_radius)
+        return out
 
     def check_free(self, name: str, state: tuple[float, ...]) -> None:
         """Raise ``ProblemError`` if the robot at ``state`` overlaps an obstacle."""

@@ -151,7 +151,8 @@ class SparsePattern:
         cols.append(self.bounded)
         self.n_rows = first_bound + len(self.bounded)
         r, c = np.concatenate(rows), np.concatenate(cols)
-        self._sizes = [nx, N * nx * nx, N * nx * nu, N * nx, N * M * 2, len(self.bounded)]
+        sizes = [nx, N * nx * nx, N * nx * nu, N * nx, N * M * 2, len(self.bounded)]
+        self._offsets = np.cumsum([0, *sizes])  # where each block's values sit in the COO order
         ids = sp.coo_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)),
                             shape=(self.n_rows, layout.nz)).tocsc()
         self.perm = ids.data.astype(np.int64) - 1  # CSC slot -> COO entry
@@ -164,7 +165,7 @@ class SparsePattern:
 
     def data(self, stage: StageData) -> np.ndarray:
         """CSC data of A for this linearization."""
-        s = np.cumsum([0, *self._sizes])
+        s = self._offsets
         v = self._values
         v[s[1]:s[2]] = -stage.A.ravel()
         v[s[2]:s[3]] = -stage.B.ravel()
