@@ -190,9 +190,10 @@ class SqpBackend:
 
     def _line_search(self, xs: np.ndarray, us: np.ndarray, dx: np.ndarray, du: np.ndarray,
                      state: np.ndarray, goal: np.ndarray, mu: float) -> float:
-        phi0 = self.cost(xs, us, goal) + mu * self.violation(xs, us, state)
+        viol0 = self.violation(xs, us, state)
+        phi0 = self.cost(xs, us, goal) + mu * viol0
         gx, gu = self._cost_gradient(xs, us, goal)
-        slope = float(np.sum(gx * dx) + np.sum(gu * du)) - mu * self.violation(xs, us, state)
+        slope = float(np.sum(gx * dx) + np.sum(gu * du)) - mu * viol0
         alpha = 1.0
         while alpha > MIN_STEP:
             xt, ut = xs + alpha * dx, us + alpha * du
