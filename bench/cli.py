@@ -174,8 +174,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"jobs = {args.jobs}: must be at least 1")
     if args.episode_timeout <= 0:
         raise UsageError(f"episode-timeout = {args.episode_timeout}: must be positive")
-    if args.executor == "dask" and not args.scheduler:
-        raise UsageError("scheduler: --executor dask needs --scheduler ADDRESS")
     opts = runner.RunOptions(jobs=args.jobs or os.cpu_count() or 1, executor=args.executor,
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
                              resume=args.resume, overwrite=args.overwrite)

@@ -109,6 +109,8 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[Episo
     """Check ``out`` can take this grid and return the episodes still to run. Writes nothing."""
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"out = '{out}': exists and is not a folder")
+    if opts.executor == "dask" and not opts.scheduler:
+        raise RunFolderError("scheduler: --executor dask needs --scheduler ADDRESS")
     ids = {s.id for s in specs}
     if len(ids) != len(specs):
         raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
@@ -160,8 +162,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
 
     try:
         if opts.executor == "dask":
-            if not opts.scheduler:
-                raise RunFolderError("scheduler: --executor dask needs --scheduler ADDRESS")
+            assert opts.scheduler is not None  # checked by prepare()
             run_dask(todo, opts.scheduler, opts.episode_timeout, on_result)
         else:
             LocalPool(opts.jobs, opts.episode_timeout).run(todo, on_result)
