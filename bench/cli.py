@@ -201,7 +201,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
     meta_file = out / store.META
-    episodes = len(json.loads(meta_file.read_text()).get("scenarios", {})) if meta_file.is_file() else 0
+    episodes = int(json.loads(meta_file.read_text()).get("episodes", 0)) if meta_file.is_file() else 0
     columns = _report_columns(out, episodes) if (out / store.STEPS).is_file() else None
     render(out, store.load_run(out, columns), history_path(args))
     print(f"wrote {out / 'report.html'}")
