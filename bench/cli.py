@@ -1,30 +1,27 @@
-"""Command line: mpcbench run | paper | report | solvers | scenarios.
+"""Command line: mpcbench run | paper | report | compare | history | solvers | scenarios.
 
-Bad input ends with one line on stderr naming the field and the value, exit status 2,
-and nothing written.
+A thin argparse layer over the Python API (``bench/api.py``). Bad input ends with one line on
+stderr naming the field and the value, exit status 2, and nothing written.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
-import sqlite3
 import sys
-import time
 from pathlib import Path
-from typing import Any
 
+from bench import api, runner, store
 from bench import compare as comparelib
 from bench import grid as gridlib
 from bench import history as historylib
-from bench import meta as metalib
-from bench import paper, runner, speed, store
-from bench.runner import EpisodeSpec, expand
+from bench.jobs import expand
 from bench.scenarios import BUILTIN_SETS, Scenario, builtin
+from bench.status import Status
 from solvers import registry
-from solvers.base import ProblemError, SolverNotFound
+from solvers.base import SolverNotFound
+from solvers.problem import ProblemError
 
 USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
                historylib.HistoryError, runner.RunFolderError)
@@ -60,108 +57,6 @@ def history_path(args: argparse.Namespace) -> Path | None:
     return Path(given) if given else historylib.DEFAULT_PATH
 
 
-def execute(specs: list[EpisodeSpec], out: Path, command: str, quiet: bool = False,
-            with_prediction: bool = False, scaling: bool = False, history: Path | None = None,
-            opts: runner.RunOptions | None = None) -> store.Run | None:
-    """Run ``specs`` into ``out`` (isolated, incremental, resumable), then write the run and its report.
-
-    Returns ``None`` when ``--resume`` finds the grid already complete (nothing is done).
-    """
-    opts = opts or runner.RunOptions()
-    todo = runner.prepare(out, specs, opts)  # raises before anything is written
-    if opts.resume and not todo and (out / store.RESULTS).is_file():
-        print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}", file=sys.stderr)
-        return None
-    t0 = time.perf_counter()
-    interrupted = False
-    try:
-        runner.run_grid(specs, todo, out, opts, quiet)
-    except KeyboardInterrupt:
-        interrupted = True
-    tables = {}
-    if not interrupted and (with_prediction or any(s.scenario.name == "euler-vs-rk4" for s in specs)):
-        tables[paper.PREDICTION_TABLE] = paper.prediction_error_study()
-    if not interrupted and scaling:
-        solvers = list(dict.fromkeys(s.solver for s in specs))
-        say = None if quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
-        tables[speed.SCALING_TABLE] = speed.scaling_study(solvers, progress=say)
-    configs = {s.scenario.label: s.scenario.config() | {
-        "description": s.scenario.description, "figure": s.scenario.figure,
-        "assumptions": list(s.scenario.assumptions)} for s in specs}
-    meta = metalib.collect() | {
-        "command": command,
-        "solvers": sorted({s.solver for s in specs}),
-        "scenarios": configs,
-        "episodes": len(specs),
-        "executor": opts.executor,
-        "jobs": opts.jobs,
-        "wall_time_s": time.perf_counter() - t0,
-    }
-    run = store.consolidate(out, [s.id for s in specs], meta, tables)
-    if interrupted:
-        print(f"interrupted: {len(run.results)} of {len(specs)} episodes are stored in {out}; "
-              "finish with --resume", file=sys.stderr)
-        raise KeyboardInterrupt
-    if history is not None:
-        try:
-            run_id = historylib.record(history, run.results, run.meta)
-            if not quiet:
-                print(f"recorded run {run_id} in {history}", file=sys.stderr)
-        except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
-            print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
-    render(out, store.load_run(out, _report_columns(out, len(specs))), history)
-    if not quiet:
-        print(summary_table(run.results), file=sys.stderr)
-    return run
-
-
-def _report_columns(out: Path, episodes: int) -> list[str] | None:
-    """The step columns a report needs; large grids leave the predicted horizons out."""
-    if episodes <= 200:
-        return None
-    import pyarrow.parquet as pq
-
-    return [c for c in pq.read_schema(out / store.STEPS).names if not c.startswith("pred_")]
-
-
-def summary_table(results: Any) -> str:
-    """Per backend: episodes, converged, failed, median step time."""
-    failed = results.status.isin(["crashed", "timeout", "solver_failed"])
-    table = results.assign(failed=failed, median_ms=results.solve_time_median_s * 1e3).groupby("solver").agg(
-        episodes=("episode_id", "size"), converged=("converged", "sum"), failed=("failed", "sum"),
-        median_step_ms=("median_ms", "median"))
-    return table.to_string(float_format=lambda v: f"{v:.3g}")
-
-
-def _trend(history: Path | None, run: store.Run) -> Any:
-    """History rows of this run's (scenario, solver) pairs, when at least two runs hold them."""
-    if history is None or not history.is_file():
-        return None
-    try:
-        df = historylib.trend(history)
-    except (historylib.HistoryError, sqlite3.Error, ValueError):
-        return None
-    keys = set(zip(run.results.scenario, run.results.solver, strict=True))
-    df = df[[k in keys for k in zip(df.scenario, df.solver, strict=True)]]
-    return df if df.run_id.nunique() >= 2 else None
-
-
-def render(out: Path, run: store.Run, history: Path | None = None) -> None:
-    """Write report.md and report.html for a stored run."""
-    from reports import html, markdown
-    from reports.report import build
-
-    prediction = run.tables.get(paper.PREDICTION_TABLE)
-    claims = paper.claims_table(run.results, run.steps, prediction)
-    claims = claims[claims.verdict != paper.NOT_RUN].reset_index(drop=True)
-    is_paper = str(run.meta.get("command", "")).startswith("mpcbench paper")
-    doc = build(run.results, run.steps, run.meta, claims, prediction,
-                title="mpcbench: paper reproduction" if is_paper else "mpcbench report",
-                scaling=run.tables.get(speed.SCALING_TABLE), trend=_trend(history, run))
-    markdown.write(doc, out / "report.md")
-    html.write(doc, out / "report.html")
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a grid or built-in scenarios against backends."""
     scenarios, solvers = _select(args)
@@ -178,32 +73,35 @@ def cmd_run(args: argparse.Namespace) -> int:
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
                              resume=args.resume, overwrite=args.overwrite)
     out = Path(args.out)
-    if execute(specs, out, "mpcbench " + shlex.join(sys.argv[1:]), args.quiet, scaling=args.scaling,
-               history=history_path(args), opts=opts) is not None:
+    result = api.run(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
+                     history=history_path(args), opts=opts, quiet=args.quiet)
+    if result is not None:
+        if not args.quiet:
+            print(api.summary_table(result.results), file=sys.stderr)
         print(f"wrote {out / 'report.html'}")
     return 0
+
+
+def _command() -> str:
+    return "mpcbench " + shlex.join(sys.argv[1:])
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
     """Run the paper and reference scenarios and write the reproduction report."""
     out = Path(args.out)
-    scenarios = BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"]
-    # One job: the paper's timings are measured with the machine otherwise idle.
-    opts = runner.RunOptions(jobs=1, overwrite=args.overwrite)
-    run = execute(expand(scenarios, None), out, "mpcbench " + shlex.join(sys.argv[1:]),
-                  args.quiet, with_prediction=True, history=history_path(args), opts=opts)
-    if run is not None:
-        print(f"wrote {out / 'report.html'} ({run.meta['wall_time_s']:.1f} s)")
+    result = api.reproduce(out, overwrite=args.overwrite, command=_command(), history=history_path(args),
+                           quiet=args.quiet)
+    if result is not None:
+        if not args.quiet:
+            print(api.summary_table(result.results), file=sys.stderr)
+        print(f"wrote {out / 'report.html'} ({result.meta['wall_time_s']:.1f} s)")
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
-    meta_file = out / store.META
-    episodes = int(json.loads(meta_file.read_text()).get("episodes", 0)) if meta_file.is_file() else 0
-    columns = _report_columns(out, episodes) if (out / store.STEPS).is_file() else None
-    render(out, store.load_run(out, columns), history_path(args))
+    api.render(out, api.load(out), history_path(args))
     print(f"wrote {out / 'report.html'}")
     return 0
 
@@ -231,7 +129,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        doc = report_compare.build(result, base.meta, new.meta, tol.time, lines)
+        doc = report_compare.build_compare(result, base.meta, new.meta, tol.time, lines)
         markdown.write(doc, out / "compare.md")
         html.write(doc, out / "compare.html")
     print("\n".join(lines))
@@ -255,9 +153,7 @@ def cmd_solvers(_args: argparse.Namespace) -> int:
     """List every backend with its availability."""
     for name, spec in registry.REGISTRY.items():
         missing = registry.missing_modules(name)
-        state = "available" if not missing else (
-            f"missing {', '.join(missing)}: pip install 'mpcbench[{spec.extra}]'" if spec.extra
-            else f"missing {', '.join(missing)}")
+        state = "available" if not missing else f"missing {', '.join(missing)}: {registry.install_hint(name)}"
         print(f"{name:28s} {state:12s}  {spec.description}")
     return 0
 
@@ -301,7 +197,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--executor", choices=["local", "dask"], default="local")
     run.add_argument("--scheduler", help="Dask scheduler address, with --executor dask")
     run.add_argument("--episode-timeout", type=float, default=300.0,
-                     help="wall-clock limit of one episode [s]; beyond it the episode is 'timeout'")
+                     help=f"wall-clock limit of one episode [s]; beyond it the episode is '{Status.TIMEOUT}'")
     run.add_argument("--resume", action="store_true", help="run only the episodes --out does not hold yet")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")

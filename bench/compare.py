@@ -2,7 +2,8 @@
 
 Episodes are paired by ``config_key`` (configuration and backend, not the mpcbench version);
 what is left is paired by (scenario, variant, solver), and the configuration fields that
-differ are listed. Quality regressions always fail. A slowdown fails only when the whole
+differ are listed. Quality regressions always fail; which change of which column is one is
+the column's rule in ``bench/schema.py``. A slowdown fails only when the whole
 bootstrap confidence interval of the ratio of median per-step solve times lies beyond the
 tolerance, so machine noise does not fail a build.
 """
@@ -15,11 +16,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from bench import schema, store
 from bench.store import Run
 
-# Worse status = higher rank.
-SEVERITY = {"converged": 0, "max_steps": 1, "stuck": 2, "collision": 3, "solver_failed": 4,
-            "timeout": 5, "crashed": 6}
 LABEL = ["scenario", "variant", "solver"]
 BOOTSTRAP = 2000
 
@@ -30,12 +29,9 @@ class CompareError(ValueError):
 
 @dataclass(frozen=True)
 class Tolerances:
-    """How much worse something may get before it counts as a regression."""
+    """How much slower a backend may get before it counts as a regression (quality: the schema's rules)."""
 
     time: float = 0.10  # relative, on the ratio of median step times
-    steps: int = 2  # absolute extra steps (or 10 % of the base, whichever is larger)
-    error: float = 0.01  # [m] absolute increase of the final error (plus 10 %)
-    clearance: float = 1e-3  # [m] loss of obstacle clearance
 
 
 @dataclass
@@ -87,41 +83,35 @@ def pair(base: pd.DataFrame, new: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFr
     return pairs, only_b.reset_index(drop=True), only_n.reset_index(drop=True)
 
 
-def _quality(pairs: pd.DataFrame, tol: Tolerances) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def _quality(pairs: pd.DataFrame) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Every schema rule applied to every pair; a column one of the runs lacks is not judged."""
     worse: list[dict[str, Any]] = []
     better: list[dict[str, Any]] = []
-
-    def note(out: list[dict[str, Any]], row: pd.Series, kind: str, b: Any, n: Any) -> None:
-        out.append({"episode": _label(row), "kind": kind, "base": b, "new": n})
-
+    rules = [c for c in schema.rules() if f"{c.name}_base" in pairs and f"{c.name}_new" in pairs]
+    by_name = schema.by_name(schema.EPISODE)
     for _, r in pairs.iterrows():
-        sb, sn = SEVERITY.get(r.status_base, 6), SEVERITY.get(r.status_new, 6)
-        if r.converged_base and not r.converged_new:
-            note(worse, r, "no longer converges", r.status_base, r.status_new)
-        elif not r.converged_base and r.converged_new:
-            note(better, r, "now converges", r.status_base, r.status_new)
-        if sn > sb:
-            note(worse, r, "status worse", r.status_base, r.status_new)
-        elif sn < sb:
-            note(better, r, "status better", r.status_base, r.status_new)
-        if not r.collided_base and r.collided_new:
-            note(worse, r, "new collision", f"{r.min_clearance_base:.4f}", f"{r.min_clearance_new:.4f}")
-        step_tol = max(tol.steps, round(0.1 * r.steps_base))
-        if r.converged_base and r.converged_new:
-            if r.steps_new > r.steps_base + step_tol:
-                note(worse, r, f"more steps (> +{step_tol})", int(r.steps_base), int(r.steps_new))
-            elif r.steps_new < r.steps_base - step_tol:
-                note(better, r, "fewer steps", int(r.steps_base), int(r.steps_new))
-        if r.final_error_new > r.final_error_base * 1.1 + tol.error:
-            note(worse, r, "larger final error", f"{r.final_error_base:.4f}", f"{r.final_error_new:.4f}")
-        cb, cn = r.min_clearance_base, r.min_clearance_new
-        if np.isfinite(cb) and np.isfinite(cn) and cn < cb - tol.clearance:
-            note(worse, r, "smaller clearance", f"{cb:.4f}", f"{cn:.4f}")
+        both_converged = bool(r.converged_base) and bool(r.converged_new)
+        for col in rules:
+            rule = col.rule
+            assert rule is not None
+            if isinstance(rule, schema.Threshold) and rule.converged_only and not both_converged:
+                continue
+            b, n = r[f"{col.name}_base"], r[f"{col.name}_new"]
+            verdict, tol = rule.judge(b, n, integer=col.dtype == "int64")
+            if verdict == 0:
+                continue
+            shown_col = by_name.get(col.shown_by, col)
+            shown = (r[f"{shown_col.name}_base"], r[f"{shown_col.name}_new"])
+            if shown_col.fmt:
+                shown = (format(shown[0], shown_col.fmt), format(shown[1], shown_col.fmt))
+            label = (rule.worse if verdict > 0 else rule.better or "").format(tol=tol)
+            (worse if verdict > 0 else better).append(
+                {"episode": _label(r), "kind": label, "base": shown[0], "new": shown[1]})
     return worse, better
 
 
 def _samples(steps: pd.DataFrame, episode: str) -> np.ndarray:
-    sub = steps[(steps.episode_id == episode) & (steps.step > 0)]
+    sub = steps[(steps.episode_id == episode) & steps.steady]
     return sub.solve_time_s.to_numpy(dtype=float)
 
 
@@ -190,10 +180,13 @@ def _environment_warnings(base: Run, new: Run) -> list[str]:
 def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: bool = True) -> Comparison:
     """Compare ``new`` against ``base``."""
     tol = tol or Tolerances()
+    # in today's schema whatever made them (older versions, hand-built tables)
+    base = Run(store.results_frame(base.results), store.steps_frame(base.steps), base.meta, base.tables)
+    new = Run(store.results_frame(new.results), store.steps_frame(new.steps), new.meta, new.tables)
     pairs, only_b, only_n = pair(base.results, new.results)
     if pairs.empty:
         raise CompareError("runs = base, new: no episode in common (different grids?)")
-    worse, better = _quality(pairs, tol)
+    worse, better = _quality(pairs)
     cols = ["episode", "kind", "base", "new"]
     return Comparison(
         pairs=pairs, only_base=only_b, only_new=only_n,

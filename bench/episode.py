@@ -11,8 +11,9 @@ import numpy as np
 
 from bench import metrics
 from bench.scenarios import Scenario
+from bench.status import Status
 from solvers import registry
-from solvers.base import SUCCESS_STATUSES, Backend, StepResult
+from solvers.base import Backend, StepResult
 from solvers.integrators import Plant
 from solvers.problem import OcpProblem
 
@@ -54,12 +55,12 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
     x = np.array(scenario.start)
     states, results, times = [x], [], []
     errors = [float(np.linalg.norm(x - goal))]
-    status = "max_steps"
+    status = Status.MAX_STEPS
     perf = time.perf_counter_ns
     t_loop = perf()
     for _ in range(scenario.max_steps):
         if errors[-1] <= scenario.tol:
-            status = "converged"
+            status = Status.CONVERGED
             break
         t0 = perf()
         res = backend.solve(x, goal)
@@ -67,17 +68,17 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
         results.append(res)
         u = np.asarray(res.u, dtype=float)
         if not all(map(math.isfinite, u)):
-            status = "solver_failed"
+            status = Status.SOLVER_FAILED
             break
         x = plant.step(x, u)
         states.append(x)
         errors.append(math.dist(x, goal))
         if metrics.is_stuck(errors, scenario.stuck_window, scenario.stuck_tol):
-            status = "stuck"
+            status = Status.STUCK
             break
     else:
         if errors[-1] <= scenario.tol:
-            status = "converged"
+            status = Status.CONVERGED
     loop_time = (perf() - t_loop) * 1e-9
     solve_times = np.array(times, dtype=float) * 1e-9
     return Episode(*_summarize(scenario, plant, states, results, solve_times, errors, status,
@@ -85,7 +86,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
 
 
 def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], results: list[StepResult],
-               solve_times: np.ndarray, errors: list[float], termination: str, build_time: float,
+               solve_times: np.ndarray, errors: list[float], termination: Status, build_time: float,
                loop_time: float) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     problem = scenario.problem
     model = problem.dynamics
@@ -100,13 +101,17 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         ix, iy = model.position
         clear = problem.clearance(path[..., ix], path[..., iy]).min(axis=1)
     collided = bool(clear.size and np.min(clear) < -COLLISION_TOL)
+    steady = metrics.steady_mask(len(results))
     rows = [_row(k, problem, states[k], res, errors[k], float(solve_times[k]),
-                 float(clear[k]) if k < applied else float("nan")) for k, res in enumerate(results)]
+                 float(clear[k]) if k < applied else float("nan"), bool(steady[k]))
+            for k, res in enumerate(results)]
     steps = len(results)
+    status = Status.COLLISION if collided else termination
     summary: dict[str, Any] = {
-        "status": "collision" if collided else termination,
-        "converged": termination == "converged",
-        "termination": termination,
+        "status": str(status),
+        "failed": status.failed,
+        "converged": termination is Status.CONVERGED,
+        "termination": str(termination),
         "collided": collided,
         "steps": steps,
         "final_error": errors[-1],
@@ -114,9 +119,9 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         **metrics.path_summary(positions, us, problem.dt, clear),
         "closed_loop_cost": float(sum(_stage_cost(problem, xs[k], us[k]) for k in range(applied))),
         "build_time_s": build_time,
-        **metrics.timing_summary(solve_times, problem.dt),
+        **metrics.timing_summary(solve_times, steady, problem.dt),
         **metrics.iteration_summary(np.array([r.iterations for r in results], dtype=float),
-                                    [r.status for r in results], set(SUCCESS_STATUSES)),
+                                    [r.success for r in results]),
         "loop_time_s": loop_time,
         "overhead_per_step_s": (loop_time - float(np.sum(solve_times))) / steps if steps else float("nan"),
     }
@@ -129,19 +134,20 @@ def _stage_cost(problem: OcpProblem, x: np.ndarray, u: np.ndarray) -> float:
 
 
 def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,
-         clearance: float) -> dict[str, Any]:
+         clearance: float, steady: bool) -> dict[str, Any]:
     model = problem.dynamics
-    row: dict[str, Any] = {"step": k, "t": k * problem.dt}
+    row: dict[str, Any] = {"step": k, "steady": steady, "t": k * problem.dt}
     row |= {s: float(v) for s, v in zip(model.states, x, strict=True)}
     row |= {c: float(v) for c, v in zip(model.controls, np.asarray(res.u, dtype=float), strict=True)}
     row |= {
         "error": error,
         "clearance": clearance,
         "solve_time_s": solve_time,
-        "time_prepare_s": float(res.time_prepare),
-        "time_solve_s": float(res.time_solve),
+        "prepare_time_s": float(res.prepare_time),
+        "inner_time_s": float(res.inner_time),
         "solver_iterations": int(res.iterations),
-        "solver_status": res.status,
+        "solver_status": str(res.status),
+        "solver_ok": res.success,
         "native_status": res.native_status,
         "plan_cost": float(res.cost),
     }

@@ -15,8 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from bench.scenarios import Scenario, builtin
-from solvers.base import ProblemError
-from solvers.problem import Obstacle
+from solvers.problem import Obstacle, ProblemError
 
 
 class GeneratorError(ValueError):

@@ -12,7 +12,7 @@ Schema::
     horizon = 20                    # terminal_weight, u_min, u_max, state_min, state_max,
     obstacles = [{x = 0.5, y = 0.5, radius = 0.1}]   # robot_radius, goal, u_ref, model)
     start = [0.0, 0.0, 0.0]         # and any Scenario field (start, plant, max_steps, tol,
-                                    # stuck_window, stuck_tol, solvers, description)
+                                    # stuck_window, stuck_tol, solvers, description, studies)
     [scenario.grid]                 # optional axes: one variant per combination
     horizon = [10, 20]
     integrator = ["euler", "rk4"]
@@ -36,10 +36,10 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from bench import studies
 from bench.generators import GeneratorError, generate
 from bench.scenarios import Scenario, builtin
-from solvers.base import ProblemError
-from solvers.problem import OcpProblem
+from solvers.problem import OcpProblem, ProblemError
 
 PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
 SCENARIO_KEYS = {f.name for f in fields(Scenario)} - {"problem", "name", "variant", "assumptions",
@@ -129,6 +129,11 @@ def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
                 raise GridError(f"{where}: obstacle {o!r}: needs x, y and radius")
     if "solvers" in settings:
         _names(where, "solvers", settings["solvers"])
+    if "studies" in settings:
+        try:
+            studies.check(_names(where, "studies", settings["studies"]))
+        except ValueError as exc:
+            raise GridError(f"{where}: {exc}") from None
     for key in ("description", "plant", "integrator", "model"):
         if key in settings and not isinstance(settings[key], str):
             raise GridError(f"{where}: {key} = {settings[key]!r}: expected a string")

@@ -1,5 +1,9 @@
 """History of runs in SQLite: one row per run, one per (run, scenario, variant, solver).
 
+The summary columns are the episode columns the result schema marks ``history``
+(``bench/schema.py``). A database made by an older version gets the columns it lacks by
+``ALTER TABLE ... ADD COLUMN`` when it is opened; its old rows read NULL there.
+
 Each record is one transaction (``BEGIN IMMEDIATE`` ... ``COMMIT``): a writer killed half-way
 leaves nothing of its run and everything before it; concurrent writers wait for each other
 (WAL journal, busy timeout) instead of failing.
@@ -15,20 +19,44 @@ from typing import Any
 
 import pandas as pd
 
+from bench import schema
+
 DEFAULT_PATH = Path("runs/history.sqlite")
-METRICS = ("status", "converged", "steps", "final_error", "min_clearance", "solve_time_median_s",
-           "solve_time_p95_s", "first_solve_time_s", "solver_iterations_mean", "deadline_misses")
-SCHEMA = """
+RUNS = """
 CREATE TABLE IF NOT EXISTS runs (
     run_id TEXT PRIMARY KEY, date TEXT, git_commit TEXT, git_dirty INTEGER, machine TEXT,
     packages TEXT, command TEXT, mpcbench_version TEXT);
-CREATE TABLE IF NOT EXISTS summaries (
-    run_id TEXT REFERENCES runs(run_id), scenario TEXT, variant TEXT, solver TEXT,
-    status TEXT, converged INTEGER, steps INTEGER, final_error REAL, min_clearance REAL,
-    solve_time_median_s REAL, solve_time_p95_s REAL, first_solve_time_s REAL,
-    solver_iterations_mean REAL, deadline_misses INTEGER,
-    PRIMARY KEY (run_id, scenario, variant, solver));
 """
+IDENTITY = "run_id TEXT REFERENCES runs(run_id), scenario TEXT, variant TEXT, solver TEXT"
+
+
+def _summaries_sql() -> str:
+    cols = ", ".join(f"{c.name} {schema.SQL_TYPES[c.dtype]}" for c in schema.history_columns())
+    return (f"CREATE TABLE IF NOT EXISTS summaries ({IDENTITY}, {cols}, "
+            "PRIMARY KEY (run_id, scenario, variant, solver));")
+
+
+def _missing(conn: sqlite3.Connection) -> list[schema.Column]:
+    have = {row[1] for row in conn.execute("PRAGMA table_info(summaries)")}
+    return [c for c in schema.history_columns() if c.name not in have]
+
+
+def migrate(conn: sqlite3.Connection) -> list[str]:
+    """Add the history columns an older database lacks, in one transaction; returns their names."""
+    if not _missing(conn):
+        return []
+    conn.execute("BEGIN IMMEDIATE")  # another process may be migrating too: look again inside
+    try:
+        added = []
+        for c in _missing(conn):
+            conn.execute(f"ALTER TABLE summaries ADD COLUMN {c.name} {schema.SQL_TYPES[c.dtype]}")
+            added.append(c.name)
+        conn.execute("COMMIT")
+    except BaseException:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise
+    return added
 
 
 class HistoryError(ValueError):
@@ -42,7 +70,8 @@ def connect(path: Path) -> sqlite3.Connection:
         conn = sqlite3.connect(path, timeout=30.0, isolation_level=None)
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA busy_timeout=30000")
-        conn.executescript(SCHEMA)
+        conn.executescript(RUNS + _summaries_sql())
+        migrate(conn)
     except sqlite3.DatabaseError as exc:
         raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
     return conn
@@ -53,10 +82,10 @@ def record(path: Path, results: pd.DataFrame, meta: dict[str, Any]) -> str:
     run_id = uuid.uuid4().hex[:12]
     git = meta.get("git", {})
     machine = meta.get("machine", {})
+    metrics = [c.name for c in schema.history_columns()]
     rows = []
     for r in results.to_dict("records"):
-        rows.append((run_id, r["scenario"], r["variant"], r["solver"],
-                     *(_plain(r.get(m)) for m in METRICS)))
+        rows.append((run_id, r["scenario"], r["variant"], r["solver"], *(_plain(r.get(m)) for m in metrics)))
     conn = connect(path)
     try:
         conn.execute("BEGIN IMMEDIATE")
@@ -65,7 +94,8 @@ def record(path: Path, results: pd.DataFrame, meta: dict[str, Any]) -> str:
                       f"{machine.get('cpu')} ({machine.get('cores')} cores)",
                       json.dumps(meta.get("packages", {}), sort_keys=True), meta.get("command", ""),
                       meta.get("mpcbench_version")))
-        conn.executemany(f"INSERT INTO summaries VALUES ({', '.join('?' * (4 + len(METRICS)))})", rows)
+        names = ", ".join(["run_id", "scenario", "variant", "solver", *metrics])
+        conn.executemany(f"INSERT INTO summaries ({names}) VALUES ({', '.join('?' * (4 + len(metrics)))})", rows)
         conn.execute("COMMIT")
     except BaseException:
         if conn.in_transaction:

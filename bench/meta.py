@@ -10,10 +10,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from solvers import registry
+
 PACKAGES = ("mpcbench", "casadi", "numpy", "scipy", "pandas", "pyarrow", "matplotlib")
-# Every package a backend may use; run.json records those installed.
-SOLVER_PACKAGES = ("osqp", "qpsolvers", "clarabel", "daqp", "highspy", "piqp", "proxsuite", "quadprog", "scs",
-                   "cvxpy", "distributed")
+EXECUTOR_PACKAGES = ("distributed",)
 
 
 def version() -> str:
@@ -78,6 +78,7 @@ def collect() -> dict[str, Any]:
             "platform": platform.platform(),
             "python": sys.version.split()[0],
         },
-        "packages": package_versions() | {k: v for k, v in package_versions(SOLVER_PACKAGES).items()
-                                          if v != "missing"},
+        # every package a backend may use (from the registry's records), where installed
+        "packages": package_versions() | {k: v for k, v in package_versions(
+            [*registry.packages(), *EXECUTOR_PACKAGES]).items() if v != "missing"},
     }

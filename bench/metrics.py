@@ -7,9 +7,15 @@ from typing import Any
 import numpy as np
 
 
-def steady(values: np.ndarray) -> np.ndarray:
-    """Per-step samples without the first solve (which is reported on its own)."""
-    return values[1:]
+def steady_mask(steps: int) -> np.ndarray:
+    """Which steps are steady-state samples: every one but the first solve.
+
+    The one place the rule is written: it becomes the ``steady`` step column, which the
+    summaries, compare and the report all select by.
+    """
+    mask = np.ones(steps, dtype=bool)
+    mask[:1] = False
+    return mask
 
 
 def _stat(values: np.ndarray, fn: str) -> float:
@@ -22,12 +28,12 @@ def _stat(values: np.ndarray, fn: str) -> float:
     return float(np.max(values))
 
 
-def timing_summary(solve_times: np.ndarray, dt: float) -> dict[str, float | int]:
+def timing_summary(solve_times: np.ndarray, steady: np.ndarray, dt: float) -> dict[str, float | int]:
     """First solve, steady-state median / p95 / max, and deadline misses (solve_time > dt).
 
     Deadline misses count every step, the first included: a controller has to answer then too.
     """
-    rest = steady(solve_times)
+    rest = solve_times[steady]
     return {
         "first_solve_time_s": float(solve_times[0]) if solve_times.size else float("nan"),
         "solve_time_median_s": _stat(rest, "median"),
@@ -61,13 +67,13 @@ def is_stuck(errors: list[float], window: int, tol: float) -> bool:
     return min(errors[-window:]) > min(errors[:-window]) - tol
 
 
-def iteration_summary(iterations: np.ndarray, statuses: list[str], success: set[str]) -> dict[str, Any]:
+def iteration_summary(iterations: np.ndarray, success: list[bool]) -> dict[str, Any]:
     """Mean and max solver iterations, and how many steps the solver did not succeed.
 
     A negative count means the solver does not report iterations: such steps are left out
     (the mean is NaN and the max -1 when no step reported any).
     """
-    failures = [i for i, s in enumerate(statuses) if s not in success]
+    failures = [i for i, ok in enumerate(success) if not ok]
     known = iterations[iterations >= 0]
     return {
         "solver_iterations_mean": float(np.mean(known)) if known.size else float("nan"),

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from bench.scenarios import builtin
+from bench.status import Status
 from solvers import registry
 from solvers.integrators import discretize
 
@@ -179,7 +180,7 @@ CLAIMS: tuple[Claim, ...] = (
           _compare(("fig6", "ipopt-ms"), ("fig7", "ipopt-ms"), "steps")),
     Claim("Figs. 6-7", "the wider velocity range ends with a larger error", "0.008 < 0.01",
           _compare(("fig6", "ipopt-ms"), ("fig7", "ipopt-ms"), "final_error")),
-    Claim("Fig. 8", "single shooting with the obstacle is stuck in a local minimum", "stuck",
+    Claim("Fig. 8", "single shooting with the obstacle is stuck in a local minimum", str(Status.STUCK),
           _stuck("fig8-9", "ipopt-ss", expect_converged=False)),
     Claim("Fig. 9", "multiple shooting with the obstacle converges", "converges",
           _stuck("fig8-9", "ipopt-ms", expect_converged=True)),

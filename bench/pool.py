@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from bench.runner import EpisodeSpec, Result, failed_row, run_one
+from bench.jobs import EpisodeSpec, Result, failed_row, run_one
+from bench.status import Status
 
 OnResult = Callable[[Result], None]
 
@@ -103,10 +104,11 @@ class LocalPool:
                             continue
                     if slot.process.sentinel in ready or not slot.process.is_alive():
                         slot.process.join(timeout=1)
-                        on_result(failed_row(spec, "crashed", f"worker {_signal_name(slot.process.exitcode)}"))
+                        why = f"worker {_signal_name(slot.process.exitcode)}"
+                        on_result(failed_row(spec, Status.CRASHED, why))
                     elif time.monotonic() - slot.started >= self.timeout:
                         why = f"no result within {self.timeout:g} s; worker killed"
-                        on_result(failed_row(spec, "timeout", why))
+                        on_result(failed_row(spec, Status.TIMEOUT, why))
                     else:
                         continue
                     self._retire(slot, kill=True)
@@ -142,7 +144,7 @@ def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
             if left <= 0 or not select.select([f], [], [], left)[0]:
                 os.kill(pid, signal.SIGKILL)
                 os.waitpid(pid, 0)
-                return failed_row(spec, "timeout", f"no result within {timeout:g} s; child killed")
+                return failed_row(spec, Status.TIMEOUT, f"no result within {timeout:g} s; child killed")
             chunk = f.read(1 << 16)
             if not chunk:
                 break
@@ -150,7 +152,7 @@ def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
     _, status = os.waitpid(pid, 0)
     if not chunks:
         code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-        return failed_row(spec, "crashed", f"child {_signal_name(code)}")
+        return failed_row(spec, Status.CRASHED, f"child {_signal_name(code)}")
     result: Result = pickle.loads(b"".join(chunks))
     return result
 
@@ -167,5 +169,5 @@ def run_dask(specs: list[EpisodeSpec], scheduler: str, timeout: float, on_result
             try:
                 result = fut.result()
             except Exception as exc:  # a worker lost twice: the episode is a result, not the end
-                result = failed_row(spec, "crashed", f"lost worker ({type(exc).__name__}: {exc})")
+                result = failed_row(spec, Status.CRASHED, f"lost worker ({type(exc).__name__}: {exc})")
             on_result(result)

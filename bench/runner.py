@@ -1,4 +1,4 @@
-"""Execute a list of episodes; the one place where a backend's exception becomes a result row."""
+"""Run a grid into a folder: checks before anything is written, isolation, incremental results, resume."""
 
 from __future__ import annotations
 
@@ -6,81 +6,12 @@ import hashlib
 import json
 import os
 import sys
-import time
-import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from bench import store
-from bench.episode import run_episode
-from bench.meta import version
-from bench.scenarios import Scenario, episode_id
-from solvers import registry
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    """One (scenario, backend) pair to run."""
-
-    scenario: Scenario
-    solver: str
-
-    @property
-    def id(self) -> str:
-        """Stable episode id (hash of the configuration and mpcbench version)."""
-        return episode_id(self.scenario, self.solver, version())
-
-
-def expand(scenarios: list[Scenario], solvers: list[str] | None) -> list[EpisodeSpec]:
-    """Cartesian product of scenarios and backends (each scenario's own list when ``None``)."""
-    specs: list[EpisodeSpec] = []
-    for sc in scenarios:
-        for solver in solvers if solvers is not None else list(sc.solvers):
-            specs.append(EpisodeSpec(sc, solver))
-    return specs
-
-
-def _identity(spec: EpisodeSpec) -> dict[str, Any]:
-    sc, p = spec.scenario, spec.scenario.problem
-    return {
-        "episode_id": spec.id,
-        "config_key": episode_id(sc, spec.solver, None),
-        "scenario": sc.name,
-        "variant": sc.variant,
-        "solver": spec.solver,
-        "figure": sc.figure,
-        "horizon": p.horizon,
-        "integrator": p.integrator,
-        "dt": p.dt,
-        "plant": sc.plant,
-        "seed": sc.seed,
-    }
-
-
-Result = tuple[dict[str, Any], list[dict[str, Any]]]  # summary row, step rows
-
-
-def failed_row(spec: EpisodeSpec, status: str, message: str) -> Result:
-    """The result of an episode that produced none: ``crashed`` or ``timeout``, with why."""
-    return _identity(spec) | {"status": status, "termination": status, "message": message}, []
-
-
-def run_one(spec: EpisodeSpec) -> Result:
-    """Run one episode; any exception becomes a ``crashed`` row with its message."""
-    ident = _identity(spec)
-    t0 = time.perf_counter()
-    try:
-        backend = registry.create(spec.solver)
-        episode = run_episode(spec.scenario, spec.solver, backend)
-    except Exception as exc:  # a crashing backend is a result, not the end of the run
-        last = traceback.extract_tb(exc.__traceback__)[-1:]
-        where = f" at {last[0].filename}:{last[0].lineno}" if last else ""
-        return failed_row(spec, "crashed", f"{type(exc).__name__}: {exc}{where}")
-    steps = [ident_step | row for row in episode.steps
-             for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
-    wall = {"wall_time_s": time.perf_counter() - t0}
-    return ident | episode.summary | wall | {"message": ""}, steps
+from bench.jobs import EpisodeSpec, Result
+from bench.pool import LocalPool, run_dask
 
 
 # -- running a grid into a folder: isolation, incremental results, resume -------------------
@@ -138,8 +69,6 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes."""
     from tqdm import tqdm
 
-    from bench.pool import LocalPool, run_dask
-
     if opts.overwrite:
         store.clear_run(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -156,7 +85,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
         nonlocal failures
         row, steps = result
         store.write_part(out, row, steps)
-        failures += row["status"] in ("crashed", "timeout", "solver_failed")
+        failures += bool(row.get("failed"))
         bar.set_postfix_str(f"failures {failures}", refresh=False)
         bar.update(1)
 

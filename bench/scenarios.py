@@ -1,4 +1,7 @@
-"""Scenarios (an OcpProblem plus a start and closed-loop settings), built-in sets, TOML loading."""
+"""Scenarios (an OcpProblem plus a start and closed-loop settings) and the built-in sets.
+
+TOML grid files are read by ``bench/grid.py``; seeded generators live in ``bench/generators.py``.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +11,8 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
-from solvers.base import ProblemError
 from solvers.integrators import PLANT_METHODS
-from solvers.problem import Obstacle, OcpProblem
+from solvers.problem import Obstacle, OcpProblem, ProblemError
 
 PI = math.pi
 # The paper's reference [1] (DESIGN.md): weights, |omega| <= pi/4, map limits |x|, |y| <= 2.
@@ -47,6 +49,8 @@ class Scenario:
     figure : the paper figure this reproduces, if any
     description : one line
     assumptions : what the paper leaves open and we chose
+    studies : side studies a run of this scenario carries (``bench/studies.py``); they do not
+        change the episode, so they are not part of its configuration
 
     """
 
@@ -64,6 +68,7 @@ class Scenario:
     figure: str = ""
     description: str = ""
     assumptions: tuple[str, ...] = field(default_factory=tuple)
+    studies: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         nx = self.problem.dynamics.nx
@@ -85,6 +90,7 @@ class Scenario:
                 raise ProblemError(name, value, "must be a positive number")
         object.__setattr__(self, "solvers", tuple(self.solvers))
         object.__setattr__(self, "assumptions", tuple(self.assumptions))
+        object.__setattr__(self, "studies", tuple(self.studies))
 
     @property
     def label(self) -> str:
@@ -164,7 +170,7 @@ def _builtin() -> dict[str, list[Scenario]]:
                u_min=(-1.6, -PI / 4), u_max=(0.6, PI / 4), obstacles=(obstacle,)),
         *[
             fig7.with_(name="euler-vs-rk4", variant=f"{integ}-N{n}", horizon=n, integrator=integ,
-                       figure="Sec. II-B",
+                       figure="Sec. II-B", studies=("prediction_error",),
                        description="fig7 closed loop with Euler or RK4 prediction as N grows")
             for integ in ("euler", "rk4")
             for n in (10, 20, 30, 50)

@@ -17,6 +17,8 @@ from typing import Any
 
 import pandas as pd
 
+from bench import schema
+
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -24,47 +26,7 @@ RESULTS = "results.parquet"
 STEPS = "steps.parquet"
 META = "run.json"
 
-# Declared dtypes of results.parquet; columns a model adds (final_<state>) are float.
-RESULT_DTYPES: dict[str, str] = {
-    "episode_id": "string",
-    "config_key": "string",
-    "scenario": "string",
-    "variant": "string",
-    "solver": "string",
-    "figure": "string",
-    "horizon": "int64",
-    "integrator": "string",
-    "dt": "float64",
-    "plant": "string",
-    "seed": "int64",
-    "status": "string",
-    "termination": "string",
-    "converged": "bool",
-    "collided": "bool",
-    "steps": "int64",
-    "final_error": "float64",
-    "min_clearance": "float64",
-    "path_length": "float64",
-    "control_effort": "float64",
-    "closed_loop_cost": "float64",
-    "build_time_s": "float64",
-    "first_solve_time_s": "float64",
-    "solve_time_median_s": "float64",
-    "solve_time_p95_s": "float64",
-    "solve_time_max_s": "float64",
-    "solve_time_total_s": "float64",
-    "solver_iterations_mean": "float64",
-    "solver_iterations_max": "int64",
-    "solver_failures": "int64",
-    "first_failed_step": "int64",
-    "deadline_misses": "int64",
-    "loop_time_s": "float64",
-    "overhead_per_step_s": "float64",
-    "wall_time_s": "float64",
-    "message": "string",
-}
-RESULT_KEY = ["scenario", "variant", "solver", "episode_id"]
-STEP_KEY = ["scenario", "variant", "solver", "episode_id", "step"]
+RESULT_KEY, STEP_KEY = schema.RESULT_KEY, schema.STEP_KEY
 
 
 class RunError(ValueError):
@@ -81,30 +43,18 @@ class Run:
     tables: dict[str, pd.DataFrame] = field(default_factory=dict)
 
 
-def _defaults(dtype: str) -> Any:
-    return {"string": "", "int64": -1, "bool": False}.get(dtype, math.nan)
-
-
-def results_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
-    """Rows -> results table with the declared dtypes, missing fields filled, sorted."""
-    df = pd.DataFrame(rows)
-    for col, dtype in RESULT_DTYPES.items():
-        if col not in df:
-            df[col] = _defaults(dtype)
-        df[col] = df[col].fillna(_defaults(dtype)).astype(dtype)
-    extra = [c for c in df.columns if c not in RESULT_DTYPES]
-    df = df[[*RESULT_DTYPES, *extra]]
+def results_frame(rows: list[dict[str, Any]] | pd.DataFrame) -> pd.DataFrame:
+    """Rows -> results table with the schema's columns and dtypes, missing fields filled, sorted."""
+    df = schema.conform(pd.DataFrame(rows), schema.EPISODE)
     return df.sort_values(RESULT_KEY, kind="stable").reset_index(drop=True)
 
 
-def steps_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
-    """Rows -> steps table, sorted by episode and step."""
+def steps_frame(rows: list[dict[str, Any]] | pd.DataFrame) -> pd.DataFrame:
+    """Rows -> steps table with the schema's dtypes, sorted by episode and step."""
     df = pd.DataFrame(rows)
     if df.empty:
-        return pd.DataFrame({c: pd.Series(dtype="object") for c in STEP_KEY})
-    for col in ("scenario", "variant", "solver", "episode_id", "solver_status", "native_status"):
-        if col in df:
-            df[col] = df[col].astype("string")
+        return pd.DataFrame({c: pd.Series(dtype=schema.dtypes(schema.STEP)[c]) for c in STEP_KEY})
+    df = schema.conform(df, schema.STEP)
     return df.sort_values(STEP_KEY, kind="stable").reset_index(drop=True)
 
 
@@ -142,29 +92,29 @@ def write_table(path: Path, df: pd.DataFrame) -> None:
     _atomic(path, lambda p: df.to_parquet(p, index=False))
 
 
-def write_run(out: Path, run: Run) -> None:
-    """Write every table of ``run`` and its metadata into ``out`` (created if needed)."""
-    out.mkdir(parents=True, exist_ok=True)
-    write_table(out / RESULTS, run.results)
-    write_table(out / STEPS, run.steps)
-    for name, table in run.tables.items():
-        write_table(out / f"{name}.parquet", table)
-    write_json(out / META, run.meta | {"tables": sorted(run.tables)})
-
-
 def load_run(path: Path, step_columns: list[str] | None = None) -> Run:
-    """Read a run folder written by ``write_run`` (``step_columns``: read only those)."""
+    """Read a run folder (``step_columns``: read only those); older runs are read in today's schema."""
     if not (path / META).is_file() or not (path / RESULTS).is_file():
         raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
     try:
         meta = json.loads((path / META).read_text())
-        results = pd.read_parquet(path / RESULTS)
+        results = results_frame(pd.read_parquet(path / RESULTS))
         has_steps = (path / STEPS).is_file()
-        steps = pd.read_parquet(path / STEPS, columns=step_columns) if has_steps else steps_frame([])
+        if has_steps and step_columns is not None:
+            names = pq_names(path / STEPS)
+            step_columns = [c for c in step_columns if c in names]
+        steps = steps_frame(pd.read_parquet(path / STEPS, columns=step_columns)) if has_steps else steps_frame([])
         tables = {n: pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
     except (OSError, ValueError) as exc:
         raise RunError(f"run = '{path}': unreadable ({exc})") from None
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+def pq_names(path: Path) -> list[str]:
+    """Column names of a parquet file, read from its footer."""
+    import pyarrow.parquet as pq
+
+    return list(pq.read_schema(path).names)
 
 
 # -- incremental results: one part per finished episode ----------------------------------------
@@ -196,12 +146,13 @@ def _read_row(path: Path) -> dict[str, Any]:
     return {k: (float(v) if v in ("inf", "-inf") else v) for k, v in row.items()}
 
 
-def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame]) -> Run:
+def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
+                keep: Callable[[str], bool] | None = None) -> Run:
     """results.parquet, steps.parquet and run.json from the parts of ``ids``.
 
-    Steps are streamed part by part (sorted like the results), so memory does not grow with
-    the number of episodes. Returns the run with an empty steps frame; read it with
-    ``load_run`` when needed.
+    Steps are streamed part by part (sorted like the results) in bounded row groups. The
+    returned run holds the step columns ``keep`` accepts (all by default), gathered on the
+    way, so the report needs no second read of steps.parquet.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -210,34 +161,42 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     results = results_frame([_read_row(parts / f"{i}.json") for i in ids if (parts / f"{i}.json").is_file()])
     files = [parts / f"{i}.steps.parquet" for i in results.episode_id]
     files = [f for f in files if f.is_file()]
-    schema = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
+    arrow = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
+
+    kept: list[Any] = []
 
     def write(path: Path) -> None:
-        if schema is None:
+        if arrow is None:
             steps_frame([]).to_parquet(path, index=False)
             return
-        with pq.ParquetWriter(path, schema) as writer:
+        names = [n for n in arrow.names if keep is None or keep(n)]
+        with pq.ParquetWriter(path, arrow) as writer:
             batch: list[Any] = []
             rows = 0
             for f in files:
                 table = pq.read_table(f)
-                for name in schema.names:
+                for name in arrow.names:
                     if name not in table.column_names:
-                        table = table.append_column(name, pa.nulls(len(table), schema.field(name).type))
-                batch.append(table.select(schema.names).cast(schema))
+                        table = table.append_column(name, pa.nulls(len(table), arrow.field(name).type))
+                batch.append(table.select(arrow.names).cast(arrow))
                 rows += len(table)
                 if rows >= ROW_GROUP:  # bounded memory, and few row groups for fast reads
-                    writer.write_table(pa.concat_tables(batch))
+                    merged = pa.concat_tables(batch)
+                    writer.write_table(merged)
+                    kept.append(merged.select(names))
                     batch, rows = [], 0
             if batch:
-                writer.write_table(pa.concat_tables(batch))
+                merged = pa.concat_tables(batch)
+                writer.write_table(merged)
+                kept.append(merged.select(names))
 
     write_table(out / RESULTS, results)
     _atomic(out / STEPS, write)
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
     write_json(out / META, meta | {"tables": sorted(tables)})
-    return Run(results=results, steps=steps_frame([]), meta=meta, tables=tables)
+    steps = steps_frame(pa.concat_tables(kept).to_pandas()) if kept else steps_frame([])
+    return Run(results=results, steps=steps, meta=meta | {"tables": sorted(tables)}, tables=tables)
 
 
 def clear_run(out: Path) -> None:

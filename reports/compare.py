@@ -39,7 +39,7 @@ def ratio_figure(speed: pd.DataFrame, tolerance: float) -> bytes:
     return png(fig)
 
 
-def build(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], tolerance: float,
+def build_compare(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], tolerance: float,
           verdict: list[str]) -> Document:
     """The compare document for a ``bench.compare.Comparison``."""
     doc = Document("mpcbench compare")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -9,27 +10,6 @@ import pandas as pd
 
 from reports import plots, speed
 from reports.document import Bullets, Document, Figure, Heading, Table, Text
-
-EPISODE_COLUMNS = {
-    "scenario": "scenario",
-    "variant": "variant",
-    "solver": "solver",
-    "horizon": "N",
-    "integrator": "integrator",
-    "status": "status",
-    "converged": "converged",
-    "steps": "steps",
-    "final_error": "final_error",
-    "min_clearance": "min_clearance",
-    "path_length": "path_length",
-    "build_time_s": "build_time_s",
-    "first_solve_time_s": "first_solve_time_s",
-    "solve_time_median_s": "solve_time_median_s",
-    "solve_time_p95_s": "solve_time_p95_s",
-    "solver_iterations_mean": "iterations_mean",
-    "solver_failures": "solver_failures",
-    "deadline_misses": "deadline_misses",
-}
 
 
 def header_table(meta: dict[str, Any]) -> pd.DataFrame:
@@ -56,10 +36,21 @@ def header_table(meta: dict[str, Any]) -> pd.DataFrame:
 MAX_EPISODE_ROWS = 300
 
 
-def episodes_table(results: pd.DataFrame) -> pd.DataFrame:
-    """One row per episode with the headline metrics (the first MAX_EPISODE_ROWS)."""
-    cols = [c for c in EPISODE_COLUMNS if c in results]
-    return results[cols].head(MAX_EPISODE_ROWS).rename(columns=EPISODE_COLUMNS)
+def episodes_table(results: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
+    """One row per episode with the schema's report columns (the first MAX_EPISODE_ROWS)."""
+    cols = [c for c in columns if c in results]
+    return results[cols].head(MAX_EPISODE_ROWS).rename(columns=columns)
+
+
+def settings_table(meta: dict[str, Any]) -> pd.DataFrame:
+    """Every backend's route and effective solver settings, as run.json records them."""
+    rows = []
+    for name, b in sorted(meta.get("backends", {}).items()):
+        settings = ", ".join(f"{k}={v}" for k, v in sorted(b.get("settings", {}).items()))
+        options = ", ".join(f"{k}={v}" for k, v in sorted(b.get("options", {}).items()))
+        rows.append({"backend": name, "route": b.get("route", ""), "qp_form": b.get("qp_form", ""),
+                     "options": options, "settings": settings, "quirks": ", ".join(b.get("quirks", []))})
+    return pd.DataFrame(rows)
 
 
 def _assumptions(meta: dict[str, Any]) -> list[str]:
@@ -116,13 +107,23 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
     return out
 
 
-def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
-          claims: pd.DataFrame | None = None, prediction: pd.DataFrame | None = None,
-          title: str = "mpcbench report", scaling: pd.DataFrame | None = None,
-          trend: pd.DataFrame | None = None) -> Document:
-    """The report: header, paper comparison, episodes, figures, prediction study."""
+def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any], columns: dict[str, str],
+                 title: str = "mpcbench report") -> Document:
+    """The report of a run from its tables by name.
+
+    ``results`` and ``steps`` are required; ``claims`` (paper vs ours), ``prediction_error``,
+    ``scaling`` and ``trend`` add their sections when present. ``columns`` maps the results
+    columns shown in the episode table to their labels (the result schema's ``report``).
+    """
+    results, steps = tables["results"], tables["steps"]
+    assert results is not None and steps is not None
+    claims, prediction = tables.get("claims"), tables.get("prediction_error")
+    scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
     doc.add(Heading("Run"), Table("Run metadata", header_table(meta)))
+    settings = settings_table(meta)
+    if not settings.empty:
+        doc.add(Table("Backend settings (effective, as passed to each solver)", settings))
     if claims is not None and not claims.empty:
         counts = claims.verdict.value_counts().to_dict()
         doc.add(Heading("Paper vs mpcbench"),
@@ -140,7 +141,7 @@ def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
                  "`Backend.solve` call, the median and p95 without the first solve."),
             Table("All episodes" if len(results) <= MAX_EPISODE_ROWS else
                   f"Episodes (the first {MAX_EPISODE_ROWS} of {len(results)}; all are in results.parquet)",
-                  episodes_table(results)))
+                  episodes_table(results, columns)))
     for name in dict.fromkeys(results.scenario):
         figs = _scenario_figures(str(name), results, steps, meta)
         if figs:
@@ -153,7 +154,7 @@ def build(results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
                        "dotted red: the sampling time (deadline)"))
     machine = meta.get("machine", {})
     where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
-    doc.add(*speed.section(results, steps, scaling, where))
+    doc.add(*speed.section(results, steps, scaling, where, meta.get("backends", {})))
     if trend is not None and not trend.empty:
         doc.add(Heading("History"),
                 Text(f"{trend.run_id.nunique()} recorded runs of these scenarios and backends, oldest first."),

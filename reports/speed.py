@@ -5,6 +5,8 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
+from typing import Any
+
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
@@ -13,16 +15,6 @@ from reports.document import Block, Figure, Heading, Table, Text
 from reports.plots import png
 
 SHIFT_S = 1e-4  # shift of the shifted geometric mean [s]
-FAILED = {"solver_failed", "crashed", "timeout"}
-# Ratios the issue asks for: (label, numerator backend, denominator backend).
-RATIOS = (
-    ("rti-osqp : ipopt-ms", "rti-osqp", "ipopt-ms"),
-    ("fatrop-ms : ipopt-ms", "fatrop-ms", "ipopt-ms"),
-    ("sqp-osqp : ipopt-ms", "sqp-osqp", "ipopt-ms"),
-    ("rti-qpsolvers-osqp : rti-osqp (qpsolvers route : direct API)", "rti-qpsolvers-osqp", "rti-osqp"),
-    ("cvxpy-osqp : rti-osqp (cvxpy route : direct API)", "cvxpy-osqp", "rti-osqp"),
-    ("rti-hpipm : rti-osqp", "rti-hpipm", "rti-osqp"),
-)
 
 
 def shifted_geomean(values: np.ndarray, shift: float = SHIFT_S) -> float:
@@ -45,13 +37,12 @@ def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
     The shifted geometric mean is taken over episodes of the per-step median, relative to the
     fastest backend; an episode whose solver failed is counted at the deadline dt.
     """
-    steady = steps[steps.step > 0]
+    steady = steps[steps.steady]
     rows = []
     for solver, eps in results.groupby("solver", sort=False):
         times = steady[steady.solver == solver].solve_time_s.to_numpy()
-        per_episode = np.where(eps.status.isin(FAILED) | eps.solve_time_median_s.isna(), eps.dt,
-                               eps.solve_time_median_s)
-        solved = steps[steps.solver == solver].solver_status.isin(["solved", "acceptable"])
+        per_episode = np.where(eps.failed | eps.solve_time_median_s.isna(), eps.dt, eps.solve_time_median_s)
+        solved = steps[steps.solver == solver].solver_ok
         rows.append({
             "solver": solver,
             "episodes": len(eps),
@@ -70,13 +61,19 @@ def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
     return df.drop(columns="sgm_s").sort_values("sgm_relative").reset_index(drop=True)
 
 
-def ratio_table(results: pd.DataFrame) -> pd.DataFrame:
-    """Per scenario, ratios of per-step median solve times measured in this run."""
+def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame:
+    """Per scenario, each backend's per-step median solve time against its reference's, in this run.
+
+    ``backends`` is run.json's record of each backend; its ``reference`` names the backend it
+    is measured against (the direct API for a wrapper, IPOPT for the fastest routes).
+    """
     med = results.pivot_table(index="scenario", columns="solver", values="solve_time_median_s",
                               aggfunc="median")
     rows = []
-    for label, num, den in RATIOS:
+    pairs = [(num, str(b["reference"])) for num, b in sorted(backends.items()) if b.get("reference")]
+    for num, den in pairs:
         if num in med and den in med:
+            label = f"{num} : {den}"
             for scenario in med.index:
                 rows.append({"ratio": label, "scenario": scenario,
                              "numerator_ms": med.loc[scenario, num] * 1e3,
@@ -94,20 +91,20 @@ def ratio_table(results: pd.DataFrame) -> pd.DataFrame:
 
 
 def own_time_table(steps: pd.DataFrame) -> pd.DataFrame:
-    """qpsolvers routes: the route's time in the QP against the solver's own (build + solve)."""
-    if "qp_own_time_s" not in steps:
+    """Routes whose wrapper reports the solver's own time: the route's time in the QP against it."""
+    if "reported_time_s" not in steps:
         return pd.DataFrame()
-    sub = steps[steps.solver.str.contains("qpsolvers") & (steps.qp_own_time_s > 0)]
-    rows = [{"solver": s, "route_ms": g.time_solve_s.median() * 1e3,
-             "solver_own_ms": g.qp_own_time_s.median() * 1e3,
-             "ratio": float((g.time_solve_s / g.qp_own_time_s).median())}
+    sub = steps[steps.reported_time_s > 0]
+    rows = [{"solver": s, "route_ms": g.inner_time_s.median() * 1e3,
+             "solver_own_ms": g.reported_time_s.median() * 1e3,
+             "ratio": float((g.inner_time_s / g.reported_time_s).median())}
             for s, g in sub.groupby("solver", sort=True)]
     return pd.DataFrame(rows)
 
 
 def distribution_figure(steps: pd.DataFrame, dt: float | None) -> bytes:
     """Box plots of steady-state per-step solve times, one panel per scenario."""
-    steady = steps[steps.step > 0]
+    steady = steps[steps.steady]
     names = list(dict.fromkeys(steady.scenario))
     fig, axes = plt.subplots(1, len(names), figsize=(5.0 * len(names), 0.28 * steady.solver.nunique() + 1.5),
                              squeeze=False, sharey=True)
@@ -153,7 +150,7 @@ def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
 
 
 def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | None,
-            machine: str) -> list[Block]:
+            machine: str, backends: dict[str, Any]) -> list[Block]:
     """The report's speed section (empty with fewer than two backends)."""
     if results.solver.nunique() < 2 or steps.empty:
         return []
@@ -171,7 +168,7 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
              "exact distance; node 0 (the measured state) carries no obstacle row in the QPs."),
         Table("Speed per backend", backend_table(results, steps), floatfmt=".3g"),
     ]
-    ratios = ratio_table(results)
+    ratios = ratio_table(results, backends)
     if not ratios.empty:
         blocks.append(Table("Speed ratios (same run)", ratios, floatfmt=".3g"))
     own = own_time_table(steps)

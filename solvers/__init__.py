@@ -3,7 +3,7 @@
 This layer knows nothing of scenarios, files or reports.
 """
 
-from solvers.base import Backend, ProblemError, SolverNotFound, StepResult
-from solvers.problem import Obstacle, OcpProblem
+from solvers.base import Backend, SolverNotFound, StepResult, StepStatus
+from solvers.problem import Obstacle, OcpProblem, ProblemError
 
-__all__ = ["Backend", "Obstacle", "OcpProblem", "ProblemError", "SolverNotFound", "StepResult"]
+__all__ = ["Backend", "Obstacle", "OcpProblem", "ProblemError", "SolverNotFound", "StepResult", "StepStatus"]

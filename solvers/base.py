@@ -1,44 +1,33 @@
-"""Backend protocol, per-step result, status vocabulary and exceptions."""
+"""Backend protocol, per-step result, the step-status vocabulary and the lookup error."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from enum import StrEnum
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 if TYPE_CHECKING:
     from solvers.problem import OcpProblem
 
-# Outcome of one solver call, mapped from each solver's native codes.
-SOLVED = "solved"
-ACCEPTABLE = "acceptable"  # converged to a looser tolerance
-MAX_ITER = "max_iter"
-INFEASIBLE = "infeasible"
-FAILED = "failed"
-STEP_STATUSES = (SOLVED, ACCEPTABLE, MAX_ITER, INFEASIBLE, FAILED)
-SUCCESS_STATUSES = frozenset({SOLVED, ACCEPTABLE})
 
-# Outcome of a closed-loop episode (DESIGN.md vocabulary).
-EPISODE_STATUSES = (
-    "converged",
-    "max_steps",
-    "stuck",
-    "collision",
-    "solver_failed",
-    "timeout",
-    "crashed",
-)
+class StepStatus(StrEnum):
+    """Outcome of one solver call; every route maps its native codes to these (a STATUS_MAP)."""
+
+    SOLVED = "solved"
+    ACCEPTABLE = "acceptable"  # converged to a looser tolerance
+    MAX_ITER = "max_iter"  # an iteration or time limit
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+
+    @property
+    def success(self) -> bool:
+        """Whether the solver reported a (possibly loosely) converged solution."""
+        return self in SUCCESS
 
 
-class ProblemError(ValueError):
-    """Invalid problem or scenario input; the message names the field and the value."""
-
-    def __init__(self, field: str, value: Any, reason: str) -> None:
-        self.field = field
-        self.value = value
-        self.reason = reason
-        super().__init__(f"{field} = {value!r}: {reason}")
+SUCCESS = frozenset({StepStatus.SOLVED, StepStatus.ACCEPTABLE})
 
 
 class SolverNotFound(LookupError):
@@ -54,30 +43,31 @@ class StepResult:
     u : first control of the plan, applied to the plant, shape (nu,)
     u_plan : planned controls, shape (N, nu)
     x_plan : predicted states, shape (N + 1, nx), node 0 is the current state
-    status : one of ``STEP_STATUSES``
-    native_status : the solver's own status string
-    iterations : NLP iterations (or QP iterations summed over SQP iterations)
+    status : the step status, mapped from the solver's own
+    native_status : the solver's own status, as it reported it
+    iterations : NLP iterations (or QP iterations summed over SQP iterations); -1 if unknown
     cost : objective value of the returned plan
-    time_prepare : seconds spent building the solver's inputs (linearization, updates)
-    time_solve : seconds spent inside the solver itself
+    prepare_time : seconds spent building the solver's inputs (linearization, updates)
+    inner_time : seconds spent inside the solver library itself
+    extra : further per-step figures, each a step column declared in the result schema
 
     """
 
     u: np.ndarray
     u_plan: np.ndarray
     x_plan: np.ndarray
-    status: str
+    status: StepStatus
     native_status: str
     iterations: int
     cost: float
-    time_prepare: float = 0.0
-    time_solve: float = 0.0
+    prepare_time: float = 0.0
+    inner_time: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
 
     @property
     def success(self) -> bool:
         """Whether the solver reported a (possibly loosely) converged solution."""
-        return self.status in SUCCESS_STATUSES
+        return self.status in SUCCESS
 
 
 class Backend(Protocol):
@@ -97,3 +87,6 @@ class Backend(Protocol):
     def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
         """Solve the OCP from ``state`` towards ``goal``."""
         ...
+
+
+__all__ = ["SUCCESS", "Backend", "SolverNotFound", "StepResult", "StepStatus"]

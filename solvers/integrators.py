@@ -77,12 +77,11 @@ class Plant:
         """State one sample period later."""
         return self.flow(x, u, self.dt)
 
-    def path(self, x: np.ndarray, u: np.ndarray, samples: int) -> np.ndarray:
-        """States at ``samples + 1`` evenly spaced times over one period, both ends included."""
-        return self.paths(np.asarray(x)[None], np.asarray(u)[None], samples)[0]
-
     def paths(self, xs: np.ndarray, us: np.ndarray, samples: int) -> np.ndarray:
-        """``path`` for K periods at once: (K, nx), (K, nu) -> (K, samples + 1, nx)."""
+        """States at ``samples + 1`` evenly spaced times over each of K periods, both ends included.
+
+        Shapes: (K, nx), (K, nu) -> (K, samples + 1, nx).
+        """
         taus = self.dt * np.arange(samples + 1) / samples
         if self._F is None:
             assert self.model.exact_flow is not None

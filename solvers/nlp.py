@@ -15,46 +15,27 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from solvers.base import ACCEPTABLE, FAILED, INFEASIBLE, MAX_ITER, SOLVED, StepResult
+from solvers.base import StepResult, StepStatus
 from solvers.integrators import discretize
 from solvers.problem import OcpProblem
 
-# Native IPOPT return statuses -> the shared vocabulary; anything else is FAILED.
+# Native IPOPT return statuses -> the step-status vocabulary; anything else is FAILED.
 IPOPT_STATUS_MAP = {
-    "Solve_Succeeded": SOLVED,
-    "Solved_To_Acceptable_Level": ACCEPTABLE,
-    "Feasible_Point_Found": ACCEPTABLE,
-    "Maximum_Iterations_Exceeded": MAX_ITER,
-    "Maximum_CpuTime_Exceeded": MAX_ITER,
-    "Maximum_WallTime_Exceeded": MAX_ITER,
-    "Infeasible_Problem_Detected": INFEASIBLE,
-    "Restoration_Failed": FAILED,
+    "Solve_Succeeded": StepStatus.SOLVED,
+    "Solved_To_Acceptable_Level": StepStatus.ACCEPTABLE,
+    "Feasible_Point_Found": StepStatus.ACCEPTABLE,
+    "Maximum_Iterations_Exceeded": StepStatus.MAX_ITER,
+    "Maximum_CpuTime_Exceeded": StepStatus.MAX_ITER,
+    "Maximum_WallTime_Exceeded": StepStatus.MAX_ITER,
+    "Infeasible_Problem_Detected": StepStatus.INFEASIBLE,
+    "Restoration_Failed": StepStatus.FAILED,
 }
 
-# CasADi's unified return status (used for fatrop) -> the shared vocabulary.
+# CasADi's unified return status (used for fatrop) -> the step-status vocabulary.
 UNIFIED_STATUS_MAP = {
-    "SOLVER_RET_SUCCESS": SOLVED,
-    "SOLVER_RET_LIMITED": MAX_ITER,
-    "SOLVER_RET_INFEASIBLE": INFEASIBLE,
-}
-
-# IPOPT warm started from the shifted previous primal-dual solution: measured on fig7 and
-# fig8-9 it cuts the median step time by 25-30% with the same closed-loop outcome, where JIT
-# code generation saved nothing (IPOPT's own overhead dominates) and cost seconds of build.
-IPOPT_WARM = {
-    "ipopt.warm_start_init_point": "yes",
-    "ipopt.mu_init": 1e-4,
-    "ipopt.warm_start_bound_push": 1e-6,
-    "ipopt.warm_start_mult_bound_push": 1e-6,
-}
-
-# The reference code's IPOPT settings (DESIGN.md): its max_iter is 100.
-IPOPT_DEFAULTS: dict[str, Any] = {
-    "ipopt.max_iter": 100,
-    "ipopt.print_level": 0,
-    "ipopt.sb": "yes",
-    "ipopt.acceptable_tol": 1e-8,
-    "ipopt.acceptable_obj_change_tol": 1e-6,
+    "SOLVER_RET_SUCCESS": StepStatus.SOLVED,
+    "SOLVER_RET_LIMITED": StepStatus.MAX_ITER,
+    "SOLVER_RET_INFEASIBLE": StepStatus.INFEASIBLE,
 }
 
 
@@ -97,9 +78,10 @@ class NlpBackend:
         variables ordered stage by stage: x0, u0, x1, u1, ..., xN)
     solver : CasADi nlpsol plugin: ``"ipopt"``, or ``"fatrop"`` (multiple shooting only; its
         structure detection sees one stage per (x_k, u_k) block)
-    warm_start_multipliers : also pass the previous multipliers as the initial guess (with
-        IPOPT's warm-start options, ``IPOPT_WARM``)
-    options : extra nlpsol options, merged over the defaults
+    warm_start_multipliers : also pass the previous multipliers as the initial guess (the
+        registry's IPOPT settings switch IPOPT's warm-start options on with it)
+    settings : nlpsol options, as the registry record gives them; fatrop's structure
+        detection (``structure_detection``, ``equality``, ``expand``) is added at setup
 
     """
 
@@ -109,20 +91,17 @@ class NlpBackend:
         transcription: str = "multiple",
         solver: str = "ipopt",
         warm_start_multipliers: bool = False,
-        options: dict[str, Any] | None = None,
+        settings: dict[str, Any] | None = None,
     ) -> None:
         if transcription not in ("single", "multiple"):
             raise ValueError(f"transcription = {transcription!r}: expected 'single' or 'multiple'")
+        if solver == "fatrop" and transcription != "multiple":
+            raise ValueError("fatrop needs the multiple-shooting transcription")
         self.name = name
         self.transcription = transcription
         self.solver_name = solver
         self.warm_start_multipliers = warm_start_multipliers
-        if solver == "fatrop" and transcription != "multiple":
-            raise ValueError("fatrop needs the multiple-shooting transcription")
-        base = dict(IPOPT_DEFAULTS) if solver == "ipopt" else {"fatrop.print_level": 0}
-        if solver == "ipopt" and warm_start_multipliers:
-            base |= IPOPT_WARM
-        self.options = {"print_time": False, "error_on_fail": False, **base, **(options or {})}
+        self.options = dict(settings or {})
         self.status_key = "return_status" if solver == "ipopt" else "unified_return_status"
         self.status_map = IPOPT_STATUS_MAP if solver == "ipopt" else UNIFIED_STATUS_MAP
 
@@ -244,9 +223,9 @@ class NlpBackend:
         xs_dm, us_dm = self._trajectory(sol["x"], args["p"])
         xs, us = np.array(xs_dm), np.array(us_dm)
         native = str(stats.get(self.status_key, "unknown"))
-        status = self.status_map.get(native, FAILED)
+        status = self.status_map.get(native, StepStatus.FAILED)
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
-            status = FAILED
+            status = StepStatus.FAILED
         else:
             self._prev = (xs, us)
             self._lam = (sol["lam_x"], sol["lam_g"])
@@ -259,7 +238,7 @@ class NlpBackend:
             native_status=native,
             iterations=int(stats.get("iter_count", 0)),
             cost=float(sol["f"]),
-            time_prepare=(t1 - t0) + (t3 - t2),
-            time_solve=t2 - t1,
+            prepare_time=(t1 - t0) + (t3 - t2),
+            inner_time=t2 - t1,
         )
 

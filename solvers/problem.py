@@ -8,11 +8,20 @@ from typing import Any
 
 import numpy as np
 
-from solvers.base import ProblemError
 from solvers.integrators import INTEGRATORS
 from solvers.models import MODELS, Model
 
 INF = math.inf
+
+
+class ProblemError(ValueError):
+    """Invalid problem or scenario input; the message names the field and the value."""
+
+    def __init__(self, field: str, value: Any, reason: str) -> None:
+        self.field = field
+        self.value = value
+        self.reason = reason
+        super().__init__(f"{field} = {value!r}: {reason}")
 
 
 def _floats(name: str, value: Any, length: int | None, *, allow_inf: bool = False) -> tuple[float, ...]:

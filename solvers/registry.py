@@ -1,97 +1,232 @@
-"""Backend names -> factories, availability without importing native libraries."""
+"""One record per backend: everything else about a backend is derived from it.
+
+A ``BackendSpec`` holds how to build the backend (its route), the packages it needs and the
+extra that installs them, its QP form, its solver settings per tolerance profile and its
+quirks as data. Availability (``importlib.util.find_spec``, no native library imported), the
+install hints, the package versions in run.json, the settings table of the report and the
+speed ratios all read these records.
+
+QP backends come from ``QP_ROUTES``: one row per QP route, expanded to ``sqp-<route>`` and
+``rti-<route>`` (cvxpy routes: real-time iteration only, named ``cvxpy-<solver>``). Adding a
+QP route is one module under ``solvers/qp/`` and one row here.
+"""
 
 from __future__ import annotations
 
 import difflib
 import importlib
 import importlib.util
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from solvers.base import Backend, SolverNotFound
-from solvers.qp import form_of
+
+PROFILES = ("default",)  # tolerance profiles; every record has settings for each
+Settings = Mapping[str, Mapping[str, Any]]  # profile -> solver settings
+
+
+@dataclass(frozen=True)
+class Package:
+    """A Python package a backend needs: its import name and its distribution name."""
+
+    module: str
+    dist: str = ""
+
+    @property
+    def name(self) -> str:
+        """The distribution name (what pip installs, what run.json versions)."""
+        return self.dist or self.module
+
+
+CASADI = Package("casadi")
+
+
+@dataclass(frozen=True)
+class QpRoute:
+    """A QP solver route for the linearized problem: one row of ``QP_ROUTES``.
+
+    Attributes
+    ----------
+    name : route name, the ``<qp>`` of ``sqp-<qp>`` / ``rti-<qp>``
+    factory : ``"module:Class"``, constructed as ``Class(settings, quirks, **args)``
+    form : ``"sparse"`` (states and controls) or ``"condensed"`` (controls only)
+    requires : packages beyond CasADi
+    extra : the ``pip install 'mpcbench[extra]'`` that brings them
+    settings : the solver's settings
+    rti_settings : overrides in real-time iteration (one QP per step)
+    args : further constructor arguments (which solver a wrapper calls, ...)
+    quirks : what the route must work around, as flags its module reads
+    reference : the route this one's speed is reported against (``None``: IPOPT's multiple
+        shooting; ``DIRECT``: the direct route of the solver a wrapper calls, else OSQP's)
+    modes : ``("sqp", "rti")``, or ``("rti",)`` for routes named by themselves
+    what : one line for ``mpcbench solvers``
+
+    """
+
+    name: str
+    factory: str
+    form: str
+    requires: tuple[Package, ...] = ()
+    extra: str = ""
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    rti_settings: Mapping[str, Any] = field(default_factory=dict)
+    args: Mapping[str, Any] = field(default_factory=dict)
+    quirks: frozenset[str] = frozenset()
+    reference: str | None = "osqp"
+    modes: tuple[str, ...] = ("sqp", "rti")
+    what: str = ""
 
 
 @dataclass(frozen=True)
 class BackendSpec:
-    """How to build one named backend.
+    """Everything known about one named backend.
 
     Attributes
     ----------
-    factory : ``"module:Class"``, imported only when the backend is created
-    options : keyword arguments for the factory (variants are rows, not copied modules)
-    requires : importable module names the backend needs
+    route : ``"module:Class"`` of the backend, imported only when it is created
+    options : structural keyword arguments of the backend (transcription, mode, ...)
+    settings : solver settings per tolerance profile (``PROFILES``), passed as ``settings=``
+    requires : packages the backend needs (CasADi included)
     extra : the ``pip install 'mpcbench[extra]'`` that brings them
+    qp : the QP route, for the linearized backends
+    quirks : flags the backend's module reads
+    reference : the backend whose speed this one is reported against in the same run
     description : one line for ``mpcbench solvers``
 
     """
 
-    factory: str
-    options: dict[str, Any] = field(default_factory=dict)
-    requires: tuple[str, ...] = ()
+    route: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+    settings: Settings = field(default_factory=lambda: {p: {} for p in PROFILES})
+    requires: tuple[Package, ...] = (CASADI,)
     extra: str = ""
+    qp: QpRoute | None = None
+    quirks: frozenset[str] = frozenset()
+    reference: str | None = None
     description: str = ""
 
+    @property
+    def qp_form(self) -> str:
+        """The QP form (``sparse``/``condensed``), or ``nlp`` for the NLP backends."""
+        return self.qp.form if self.qp else "nlp"
+
+    def settings_for(self, profile: str = "default") -> dict[str, Any]:
+        """The effective solver settings under ``profile``."""
+        if profile not in self.settings:
+            raise SolverNotFound(f"profile = {profile!r}: expected one of {', '.join(self.settings)}")
+        return dict(self.settings[profile])
+
+    def describe(self) -> dict[str, Any]:
+        """Plain data for run.json and the report's settings table."""
+        return {"route": self.qp.factory if self.qp else self.route, "qp_form": self.qp_form,
+                "packages": [p.name for p in self.requires], "extra": self.extra,
+                "options": dict(self.options), "settings": self.settings_for(),
+                "quirks": sorted(self.quirks | (self.qp.quirks if self.qp else frozenset())),
+                "reference": self.reference}
+
+
+# -- the NLP backends ---------------------------------------------------------------------------
+# The reference code's IPOPT settings (DESIGN.md): its max_iter is 100.
+_IPOPT = {"print_time": False, "error_on_fail": False, "ipopt.max_iter": 100, "ipopt.print_level": 0,
+          "ipopt.sb": "yes", "ipopt.acceptable_tol": 1e-8, "ipopt.acceptable_obj_change_tol": 1e-6}
+# IPOPT warm started from the shifted previous primal-dual solution: measured on fig7 and
+# fig8-9 it cuts the median step time by 25-30% with the same closed-loop outcome, where JIT
+# code generation saved nothing (IPOPT's own overhead dominates) and cost seconds of build.
+_IPOPT_WARM = _IPOPT | {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                        "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6}
+_FATROP = {"print_time": False, "error_on_fail": False, "fatrop.print_level": 0}
 
 REGISTRY: dict[str, BackendSpec] = {
     "ipopt-ss": BackendSpec(
-        "solvers.nlp:NlpBackend",
-        {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
-        ("casadi",),
-        description="IPOPT on the single-shooting NLP (controls only), primal-dual warm start",
-    ),
+        "solvers.nlp:NlpBackend", {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
+        {"default": _IPOPT_WARM}, reference="ipopt-ms",
+        description="IPOPT on the single-shooting NLP (controls only), primal-dual warm start"),
     "ipopt-ms": BackendSpec(
-        "solvers.nlp:NlpBackend",
-        {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
-        ("casadi",),
-        description="IPOPT on the multiple-shooting NLP (states and controls), primal-dual warm start",
-    ),
+        "solvers.nlp:NlpBackend", {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
+        {"default": _IPOPT_WARM},
+        description="IPOPT on the multiple-shooting NLP (states and controls), primal-dual warm start"),
     "fatrop-ms": BackendSpec(
-        "solvers.nlp:NlpBackend",
-        {"transcription": "multiple", "solver": "fatrop"},
-        ("casadi",),
-        description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP",
-    ),
+        "solvers.nlp:NlpBackend", {"transcription": "multiple", "solver": "fatrop"}, {"default": _FATROP},
+        reference="ipopt-ms",
+        description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP"),
 }
 
-
-# qpsolvers solver name -> the module that brings it.
-QPSOLVERS_MODULES = {
-    "clarabel": "clarabel",
-    "daqp": "daqp",
-    "highs": "highspy",
-    "osqp": "osqp",
-    "piqp": "piqp",
-    "proxqp": "proxsuite",
-    "quadprog": "quadprog",
-    "scs": "scs",
-}
-CVXPY_SOLVERS = ("osqp", "clarabel")
+# -- the QP routes ----------------------------------------------------------------------------------
+_OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
+         "polishing": True,  # an active-set refinement: exact solutions for the SQP's fixed point
+         "warm_starting": True, "max_iter": 10000}
+# RTI applies one QP per step: polishing and the last digits cost time and change nothing
+# measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4).
+_OSQP_RTI = {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "check_termination": 5}
 
 
-def _qp_backends() -> dict[str, BackendSpec]:
-    out: dict[str, BackendSpec] = {}
-    for mode, what in (("sqp", "SQP to convergence"), ("rti", "real-time iteration")):
-        out[f"{mode}-osqp"] = BackendSpec(
-            "solvers.sqp:SqpBackend", {"qp": "osqp", "mode": mode}, ("casadi", "osqp"), "osqp",
-            f"{what}, sparse QP through the OSQP API (in-place updates, warm start)")
-        out[f"{mode}-hpipm"] = BackendSpec(
-            "solvers.sqp:SqpBackend", {"qp": "hpipm", "mode": mode}, ("casadi",), "",
-            f"{what}, stage-structured QP through CasADi's conic interface to HPIPM")
-        for solver, module in QPSOLVERS_MODULES.items():
-            out[f"{mode}-qpsolvers-{solver}"] = BackendSpec(
-                "solvers.sqp:SqpBackend", {"qp": f"qpsolvers-{solver}", "mode": mode},
-                ("casadi", "qpsolvers", module), "qpsolvers",
-                f"{what}, {form_of(solver)} QP through qpsolvers -> {solver}")
-    for solver in CVXPY_SOLVERS:
-        out[f"cvxpy-{solver}"] = BackendSpec(
-            "solvers.sqp:SqpBackend", {"qp": f"cvxpy-{solver}", "mode": "rti"},
-            ("casadi", "cvxpy", solver), "cvxpy",
-            f"real-time iteration, the QP built once in cvxpy with Parameters (DPP) -> {solver}")
+DIRECT = "<direct>"  # a wrapper's reference: the solver's own direct route where there is one, else OSQP's
+
+
+def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping[str, Any] | None = None,
+               quirks: frozenset[str] = frozenset(), why: str = "") -> QpRoute:
+    """A row for one solver behind qpsolvers; its speed is reported against its direct route if any."""
+    return QpRoute(f"qpsolvers-{solver}", "solvers.qp.qpsolvers_:QpsolversRoute", form,
+                   (Package("qpsolvers"), Package(module)), "qpsolvers", settings or {},
+                   args={"solver": solver, "form": form}, quirks=quirks, reference=DIRECT,
+                   what=f"{form} QP through qpsolvers -> {solver}{why}")
+
+
+# Which QP each qpsolvers solver gets: dense active-set solvers (daqp, quadprog) and ProxQP's
+# dense backend are built for small dense QPs, so they get the condensed QP; the interior-point
+# and first-order solvers get the sparse one. HiGHS's active-set QP solver reports a solve error
+# on the sparse form (its Hessian is only semidefinite: x_N carries no weight) and solves the
+# condensed one; through qpsolvers it reports no solution when a bound is infinite, takes only
+# sparse matrices and has no warm start. It was seen to cycle without end on one fig6 QP:
+# bounded, so that a hang becomes a failed step rather than a stuck run.
+QP_ROUTES: tuple[QpRoute, ...] = (
+    QpRoute("osqp", "solvers.qp.osqp_:OsqpRoute", "sparse", (Package("osqp"),), "osqp", _OSQP, _OSQP_RTI,
+            reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)"),
+    QpRoute("hpipm", "solvers.qp.hpipm_:HpipmRoute", "sparse", (), "", {"mode": "speed", "iter_max": 100},
+            what="stage-structured QP through CasADi's conic interface to HPIPM"),
+    _qpsolvers("clarabel", "clarabel", settings={"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}),
+    _qpsolvers("daqp", "daqp", "condensed"),
+    _qpsolvers("highs", "highspy", "condensed",
+               {"output_flag": False, "time_limit": 1.0, "qp_iteration_limit": 20000},
+               frozenset({"finite_bounds", "sparse_only", "no_warm_start"})),
+    _qpsolvers("osqp", "osqp", settings={"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}),
+    _qpsolvers("piqp", "piqp"),
+    _qpsolvers("proxqp", "proxsuite", "condensed", {"eps_abs": 1e-9, "eps_rel": 0.0}),
+    _qpsolvers("quadprog", "quadprog", "condensed"),
+    _qpsolvers("scs", "scs", settings={"eps_abs": 1e-7, "eps_rel": 1e-7}),
+    *(QpRoute(f"cvxpy-{solver}", "solvers.qp.cvxpy_:CvxpyRoute", "sparse", (Package("cvxpy"), Package(solver)),
+              "cvxpy", settings, args={"solver": solver}, modes=("rti",),
+              what=f"the QP built once in cvxpy with Parameters (DPP) -> {solver}")
+      for solver, settings in (("osqp", {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}), ("clarabel", {}))),
+)
+_MODES = {"sqp": "SQP to convergence", "rti": "real-time iteration"}
+
+
+def _reference(route: QpRoute, mode: str) -> str:
+    if route.reference is None:
+        return "ipopt-ms"
+    if route.reference == DIRECT:
+        solver = route.args.get("solver")
+        direct = any(r.name == solver and r.reference != DIRECT for r in QP_ROUTES)
+        return f"{mode}-{solver if direct else 'osqp'}"
+    return f"{mode}-{route.reference}"
+
+
+def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
+    out = {}
+    for mode in route.modes:
+        name = route.name if route.modes == ("rti",) else f"{mode}-{route.name}"
+        reference = _reference(route, mode)
+        settings = dict(route.settings) | (dict(route.rti_settings) if mode == "rti" else {})
+        out[name] = BackendSpec("solvers.sqp:SqpBackend", {"mode": mode}, {"default": settings},
+                                (CASADI, *route.requires), route.extra, route, reference=reference,
+                                description=f"{_MODES[mode]}, {route.what}")
     return out
 
 
-REGISTRY.update(_qp_backends())
+for _route in QP_ROUTES:
+    REGISTRY.update(_qp_backends(_route))
 
 
 def register(name: str, spec: BackendSpec) -> None:
@@ -104,9 +239,14 @@ def unregister(name: str) -> None:
     REGISTRY.pop(name, None)
 
 
+def packages() -> list[str]:
+    """Distribution names of every package any backend may use (run.json records their versions)."""
+    return sorted({p.name for spec in REGISTRY.values() for p in spec.requires})
+
+
 def missing_modules(name: str) -> list[str]:
     """Modules the backend needs that cannot be found (empty when available)."""
-    return [m for m in REGISTRY[name].requires if importlib.util.find_spec(m) is None]
+    return [p.module for p in REGISTRY[name].requires if importlib.util.find_spec(p.module) is None]
 
 
 def is_available(name: str) -> bool:
@@ -119,6 +259,12 @@ def available() -> list[str]:
     return [n for n in REGISTRY if is_available(n)]
 
 
+def install_hint(name: str) -> str:
+    """How to install what ``name`` is missing."""
+    spec, missing = REGISTRY[name], missing_modules(name)
+    return f"pip install 'mpcbench[{spec.extra}]'" if spec.extra else f"pip install {' '.join(missing)}"
+
+
 def check_name(name: str) -> None:
     """Raise ``SolverNotFound`` for an unknown or uninstalled backend, with close matches or install hint."""
     if name not in REGISTRY:
@@ -127,11 +273,9 @@ def check_name(name: str) -> None:
         raise SolverNotFound(f"solver = {name!r}: unknown backend{hint}")
     missing = missing_modules(name)
     if missing:
-        extra = REGISTRY[name].extra
-        how = f"pip install 'mpcbench[{extra}]'" if extra else f"pip install {' '.join(missing)}"
         raise SolverNotFound(
             f"solver = {name!r}: not installed (missing {', '.join(missing)}); "
-            f"install with {how}; installed: {', '.join(available())}"
+            f"install with {install_hint(name)}; installed: {', '.join(available())}"
         )
 
 
@@ -146,11 +290,25 @@ def resolve(names: list[str]) -> list[str]:
     return out
 
 
-def create(name: str) -> Backend:
-    """Instantiate the backend registered under ``name``."""
+def _load(factory: str) -> Any:
+    module_name, cls_name = factory.split(":")
+    return getattr(importlib.import_module(module_name), cls_name)
+
+
+def create(name: str, profile: str = "default") -> Backend:
+    """Instantiate the backend registered under ``name`` with its settings for ``profile``."""
     check_name(name)
     spec = REGISTRY[name]
-    module_name, cls_name = spec.factory.split(":")
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    backend: Backend = cls(name=name, **spec.options)
+    settings = spec.settings_for(profile)
+    cls = _load(spec.route)
+    if spec.qp is not None:
+        route = _load(spec.qp.factory)(settings, spec.qp.quirks, **spec.qp.args)
+        backend: Backend = cls(name=name, route=route, **spec.options)
+    else:
+        backend = cls(name=name, settings=settings, **spec.options)
     return backend
+
+
+def describe(names: list[str]) -> dict[str, dict[str, Any]]:
+    """The records of ``names`` as plain data (run.json's ``backends``)."""
+    return {n: REGISTRY[n].describe() for n in names if n in REGISTRY}

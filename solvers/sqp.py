@@ -20,12 +20,12 @@ reported apart as the first solve).
 from __future__ import annotations
 
 import time
-from typing import Protocol
+from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
 
-from solvers.base import FAILED, MAX_ITER, SOLVED, StepResult
+from solvers.base import StepResult, StepStatus
 from solvers.integrators import discretize
 from solvers.nlp import shift
 from solvers.problem import OcpProblem
@@ -36,9 +36,14 @@ MIN_STEP = 2.0**-12
 
 
 class QpRoute(Protocol):
-    """A QP solver route for the linearized problem."""
+    """A QP solver route for the linearized problem (one row of ``registry.QP_ROUTES``).
+
+    Constructed as ``Route(settings, quirks, **args)``; it imports its library there, outside
+    the timed setup, and keeps the settings it passes to the solver in ``settings``.
+    """
 
     form: str
+    settings: dict[str, Any]
 
     def setup(self, layout: Layout) -> None:
         """Build what stays fixed over an episode."""
@@ -47,27 +52,6 @@ class QpRoute(Protocol):
     def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
         """Solve the QP of this linearization."""
         ...
-
-
-def make_route(qp: str, mode: str = "sqp") -> QpRoute:
-    """``"osqp"``, ``"hpipm"``, ``"qpsolvers-<solver>"`` or ``"cvxpy-<solver>"`` -> a route."""
-    if qp == "osqp":
-        from solvers.qp.osqp_ import RTI_SETTINGS, SETTINGS, OsqpRoute
-
-        return OsqpRoute(RTI_SETTINGS if mode == "rti" else SETTINGS)
-    if qp.startswith("qpsolvers-"):
-        from solvers.qp.qpsolvers_ import QpsolversRoute
-
-        return QpsolversRoute(qp.removeprefix("qpsolvers-"))
-    if qp == "hpipm":
-        from solvers.qp.hpipm_ import HpipmRoute
-
-        return HpipmRoute()
-    if qp.startswith("cvxpy-"):
-        from solvers.convex import CvxpyRoute
-
-        return CvxpyRoute(qp.removeprefix("cvxpy-"))
-    raise ValueError(f"qp = {qp!r}: unknown QP route")
 
 
 class _Buffered:
@@ -131,20 +115,19 @@ class SqpBackend:
     Parameters
     ----------
     name : registry name
-    qp : QP route: ``"osqp"``, ``"qpsolvers-<solver>"``, ``"cvxpy-<solver>"``
+    route : the QP route, built by the registry from its row
     mode : ``"sqp"`` or ``"rti"``
     max_iter : SQP iterations per control step (and for RTI's first step)
     tol : step size (infinity norm) at which SQP stops
 
     """
 
-    def __init__(self, name: str, qp: str = "osqp", mode: str = "sqp", max_iter: int = 50,
+    def __init__(self, name: str, route: QpRoute, mode: str = "sqp", max_iter: int = 50,
                  tol: float = 1e-6) -> None:
         if mode not in ("sqp", "rti"):
             raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
-        self.name, self.qp, self.mode = name, qp, mode
+        self.name, self.route, self.mode = name, route, mode
         self.max_iter, self.tol = max_iter, tol
-        self.route = make_route(qp, mode)  # imports the QP library now, not in the timed setup
 
     def setup(self, problem: OcpProblem) -> None:
         """Build the linearizer and the QP route."""
@@ -214,36 +197,39 @@ class SqpBackend:
             xs, us = shift(self._prev[0]), shift(self._prev[1])
             xs[0] = state
         one_qp = self.mode == "rti" and self._prev is not None
-        qp_iters, t_solve, t_own, mu, status, native, it = 0, 0.0, 0.0, 0.0, MAX_ITER, "max_iter", 0
+        qp_iters, t_solve, t_own, mu, it = 0, 0.0, 0.0, 0.0, 0
+        status, native = StepStatus.MAX_ITER, ""
         known_iters = True
         for it in range(1, (1 if one_qp else self.max_iter) + 1):
             stage = self._stage(xs, us, state, goal)
             sol = self.route.solve(stage, (xs, us), new_step=it == 1)
-            t_solve += sol.time_solve
-            t_own += sol.time_own
+            t_solve += sol.inner_time
+            t_own += sol.reported_time
             known_iters &= sol.iterations >= 0
             qp_iters += max(sol.iterations, 0)
-            native = sol.status
+            native = sol.native_status
             if not sol.ok:
-                status = FAILED
+                status = sol.status
                 break
             dx, du = sol.xs - xs, sol.us - us
             if one_qp:
-                xs, us, status = sol.xs, sol.us, SOLVED
+                xs, us, status = sol.xs, sol.us, sol.status
                 break
             mu = max(mu, 1.1 * sol.multiplier_norm + 1e-3)
             alpha = self._line_search(xs, us, dx, du, state, goal, mu)
             xs, us = xs + alpha * dx, us + alpha * du
             if alpha * max(np.max(np.abs(dx)), np.max(np.abs(du))) < self.tol:
-                status, native = SOLVED, f"converged in {it} SQP iterations"
+                status, native = StepStatus.SOLVED, f"converged in {it} SQP iterations"
                 break
+        else:
+            native = f"no convergence in {it} SQP iterations (last QP: {native})"
         if np.all(np.isfinite(xs)) and np.all(np.isfinite(us)):
             self._prev = (xs, us)
         total = time.perf_counter() - t0
         return StepResult(
             u=us[0].copy(), u_plan=us, x_plan=xs, status=status, native_status=native,
             iterations=qp_iters if known_iters else -1, cost=self.cost(xs, us, goal),
-            time_prepare=total - t_solve, time_solve=t_solve,
-            extra={"sqp_iterations": float(it), "qp_own_time_s": t_own},
+            prepare_time=total - t_solve, inner_time=t_solve,
+            extra={"sqp_iterations": float(it), "reported_time_s": t_own},
         )
 

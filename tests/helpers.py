@@ -8,7 +8,7 @@ from solvers import registry
 class CrashingBackend:
     """Delegates to ipopt-ms and raises at the third step."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, settings: dict | None = None) -> None:
         self.name = name
         self._inner = registry.create("ipopt-ms")
         self._calls = 0

@@ -71,9 +71,12 @@ def test_linearized_obstacle_keeps_the_robot_out(name):
 
 
 def test_missing_package_names_the_extra(capsys):
+    route = registry.QpRoute("qpsolvers-nothere", "solvers.qp.qpsolvers_:QpsolversRoute", "sparse",
+                             (registry.Package("qpsolvers"), registry.Package("nothere_solver_pkg")), "qpsolvers",
+                             args={"solver": "nothere"})
     registry.register("rti-qpsolvers-nothere", registry.BackendSpec(
-        "solvers.sqp:SqpBackend", {"qp": "qpsolvers-nothere", "mode": "rti"},
-        ("qpsolvers", "nothere_solver_pkg"), "qpsolvers"))
+        "solvers.sqp:SqpBackend", {"mode": "rti"}, requires=(registry.CASADI, *route.requires),
+        extra="qpsolvers", qp=route))
     try:
         with pytest.raises(SolverNotFound) as err:
             registry.check_name("rti-qpsolvers-nothere")

@@ -4,8 +4,8 @@ import re
 import pandas as pd
 import pytest
 
+from bench import schema
 from bench.cli import main
-from bench.store import RESULT_DTYPES
 from solvers import registry
 from solvers.registry import BackendSpec
 
@@ -29,7 +29,7 @@ def test_run_writes_every_output(tmp_path, capsys):
     assert list(results.solver) == ["ipopt-ms", "ipopt-ss"]  # sorted
     assert list(results.status) == ["converged", "converged"]
     assert list(results.steps) == [32, 32]
-    for col, dtype in RESULT_DTYPES.items():
+    for col, dtype in schema.dtypes(schema.EPISODE).items():
         assert str(results[col].dtype).lower().startswith(dtype.split("[")[0][:3]), col
     steps = pd.read_parquet(out / "steps.parquet")
     assert len(steps) == 64

@@ -12,7 +12,7 @@ import pytest
 from bench import compare as cmp
 from bench import history
 from bench.cli import main
-from bench.store import Run, load_run, write_run
+from bench.store import META, RESULTS, STEPS, Run, load_run, write_json, write_table
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,10 @@ def _copy(src, dst, edit=None):
     run = load_run(src)
     if edit:
         edit(run)
-    write_run(dst, run)
+    dst.mkdir(parents=True)
+    write_table(dst / RESULTS, run.results)
+    write_table(dst / STEPS, run.steps)
+    write_json(dst / META, run.meta)
     return dst
 
 

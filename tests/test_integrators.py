@@ -48,7 +48,7 @@ def test_exact_flow_is_a_circular_arc():
 @pytest.mark.parametrize("method", ["exact", "euler", "rk4"])
 def test_plant_path_ends_at_step(method):
     plant = Plant(UNICYCLE, method, 0.2)
-    path = plant.path(X0, U, 8)
+    path = plant.paths(X0[None], U[None], 8)[0]
     assert path.shape == (9, 3)
     np.testing.assert_allclose(path[0], X0)
     np.testing.assert_allclose(path[-1], plant.step(X0, U))

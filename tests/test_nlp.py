@@ -3,7 +3,7 @@ import pytest
 
 from bench.scenarios import builtin
 from solvers import registry
-from solvers.base import SUCCESS_STATUSES
+from solvers.base import SUCCESS as SUCCESS_STATUSES
 
 
 def _first_step(name, scenario):

@@ -2,8 +2,7 @@ import math
 
 import pytest
 
-from solvers.base import ProblemError
-from solvers.problem import Obstacle, OcpProblem
+from solvers.problem import Obstacle, OcpProblem, ProblemError
 
 
 def test_defaults_are_valid_and_normalized():

@@ -16,7 +16,8 @@ from solvers.sqp import Linearizer, SqpBackend
 @pytest.fixture
 def stage_data():
     sc = builtin("fig8-9")[0]
-    b = SqpBackend("t", "osqp", "sqp")
+    b = registry.create("sqp-osqp")
+    assert isinstance(b, SqpBackend)
     b.setup(sc.problem)
     ref = registry.create("ipopt-ms")
     ref.setup(sc.problem)

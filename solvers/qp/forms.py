@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from solvers.base import StepStatus
 from solvers.problem import OcpProblem
 
 
@@ -83,14 +84,31 @@ class StageData:
 class QpSolution:
     """A QP route's answer, in trajectory form."""
 
-    ok: bool
+    status: StepStatus  # mapped through the route's STATUS_MAP
+    native_status: str  # the solver's own code or message
     xs: np.ndarray
     us: np.ndarray
     multiplier_norm: float  # largest |multiplier| of the dynamics and obstacle rows
     iterations: int  # -1 where the solver does not report them
-    time_solve: float
-    status: str
-    time_own: float = float("nan")  # the solver's own time where a wrapper reports it
+    inner_time: float  # seconds inside the solver call
+    reported_time: float = float("nan")  # the solver's own time where a wrapper reports it
+
+    @property
+    def ok(self) -> bool:
+        """Whether the QP was solved (possibly to a looser tolerance) with a finite solution."""
+        return self.status.success
+
+
+def failed(native: str, guess: tuple[np.ndarray, np.ndarray], iterations: int, inner_time: float,
+           status: StepStatus = StepStatus.FAILED) -> QpSolution:
+    """The answer of a QP that gave no usable solution: the guess back, with why."""
+    return QpSolution(status, native, guess[0], guess[1], 0.0, iterations, inner_time)
+
+
+def checked(status: StepStatus, z: np.ndarray) -> StepStatus:
+    """``status``, or FAILED when a 'successful' solution holds a NaN or an infinity."""
+    return status if not status.success or bool(np.all(np.isfinite(z))) else StepStatus.FAILED
+
 
 def weights(layout: Layout) -> np.ndarray:
     """Diagonal of the sparse form's Hessian: 2 diag(Q, R, ..., Q, R, P)."""

@@ -4,7 +4,7 @@ HPIPM needs the OCP structure spelled out: variables stage by stage ``[x_k, u_k]
 rows interleaved per stage: the dynamics of stage k (``[-A_k -B_k I]``) followed by that
 stage's general constraints (the initial condition at stage 0, the obstacle rows of node k
 afterwards); ``N``, ``nx``, ``nu``, ``ng`` per stage are passed as options. Infinite bounds
-are replaced by ``INF`` (HPIPM's relative stopping tests never pass with 1e8-sized bounds).
+are capped at ``BOUND_CAP`` (HPIPM's relative stopping tests never pass with 1e8-sized bounds).
 """
 
 from __future__ import annotations
@@ -14,14 +14,30 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, linear_cost, variable_bounds, weights
+from solvers.base import StepStatus
+from solvers.qp.forms import (
+    Layout,
+    QpSolution,
+    SparsePattern,
+    StageData,
+    checked,
+    failed,
+    linear_cost,
+    variable_bounds,
+    weights,
+)
 
-INF = 1e3
-OPTIONS = {"mode": "speed", "iter_max": 100}
+BOUND_CAP = 1e3  # what HPIPM is told infinity is
+# HPIPM's own return codes (hpipm_common.h: SUCCESS, MAX_ITER, MIN_STEP, NAN_SOL, INCONS_EQ)
+# -> the step-status vocabulary.
+STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.MAX_ITER, 2: StepStatus.FAILED, 3: StepStatus.FAILED,
+              4: StepStatus.INFEASIBLE}
+NATIVE = {0: "SUCCESS", 1: "MAX_ITER", 2: "MIN_STEP", 3: "NAN_SOL", 4: "INCONS_EQ"}
 
 
 @contextlib.contextmanager
@@ -43,10 +59,11 @@ class HpipmRoute:
 
     form = "sparse"
 
-    def __init__(self) -> None:
+    def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset()) -> None:
         import casadi  # imported here, outside the timed setup
 
         self._ca = casadi
+        self.settings = dict(settings)
 
     def setup(self, layout: Layout) -> None:
         """Order rows as HPIPM expects and build the conic solver for this pattern."""
@@ -70,7 +87,7 @@ class HpipmRoute:
         self._H = ca.DM(H)
         self._lbx, self._ubx = variable_bounds(layout)
         opts = {"N": N, "nx": [nx] * (N + 1), "nu": [layout.nu] * N + [0], "ng": [nx] + [M] * N,
-                "inf": INF, "error_on_fail": False, "print_problem": False, "hpipm": dict(OPTIONS)}
+                "inf": BOUND_CAP, "error_on_fail": False, "print_problem": False, "hpipm": dict(self.settings)}
         with _quiet_stdout():  # construction and the first call (memory set-up) print
             self.solver = ca.conic("hpipm", "hpipm", {"h": self._H.sparsity(), "a": self._A_sp}, opts)
             self.solver(h=self._H, a=ca.DM(self._A_sp, 0.0))
@@ -91,12 +108,12 @@ class HpipmRoute:
         t1 = time.perf_counter()
         stats = self.solver.stats()
         z = np.asarray(res["x"]).ravel()
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(z)))
-        if not ok:
-            return QpSolution(False, *guess, 0.0, int(stats.get("iter_count", -1)), t1 - t0,
-                              str(stats.get("return_status", "failed")))
+        code = stats.get("return_status", -1)
+        status = checked(STATUS_MAP.get(code, StepStatus.FAILED), z)
+        native, iters = NATIVE.get(code, str(code)), int(stats.get("iter_count", -1))
+        if not status.success:
+            return failed(native, guess, iters, t1 - t0, status)
         xs, us = self.layout.unstack(z)
         mult = float(np.max(np.abs(np.asarray(res["lam_a"])), initial=0.0))
-        return QpSolution(True, xs, us, mult, int(stats.get("iter_count", -1)), t1 - t0,
-                          str(stats.get("return_status", "")))
+        return QpSolution(status, native, xs, us, mult, iters, t1 - t0)
 

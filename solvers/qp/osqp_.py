@@ -8,20 +8,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, linear_cost, weights
-
-SETTINGS: dict[str, Any] = {
-    "verbose": False,
-    "eps_abs": 1e-6,
-    "eps_rel": 1e-6,
-    "polishing": True,  # an active-set refinement: exact solutions for the SQP's fixed point
-    "warm_starting": True,
-    "max_iter": 10000,
-}
-# RTI applies one QP per step: polishing and the last digits cost time and change nothing
-# measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4).
-RTI_SETTINGS: dict[str, Any] = SETTINGS | {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5,
-                                           "check_termination": 5}
+from solvers.base import StepStatus
+from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, checked, linear_cost, weights
 
 
 class OsqpRoute:
@@ -34,11 +22,21 @@ class OsqpRoute:
 
     form = "sparse"
 
-    def __init__(self, settings: dict[str, Any] | None = None) -> None:
+    def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset()) -> None:
         import osqp  # imported here, outside the timed setup
 
         self._osqp = osqp
-        self.settings = SETTINGS | (settings or {})
+        self.settings = dict(settings)
+        S = osqp.SolverStatus
+        # OSQP's own status constants -> the step-status vocabulary; anything else is FAILED.
+        self.status_map = {
+            int(S.OSQP_SOLVED): StepStatus.SOLVED,
+            int(S.OSQP_SOLVED_INACCURATE): StepStatus.ACCEPTABLE,
+            int(S.OSQP_MAX_ITER_REACHED): StepStatus.MAX_ITER,
+            int(S.OSQP_TIME_LIMIT_REACHED): StepStatus.MAX_ITER,
+            int(S.OSQP_PRIMAL_INFEASIBLE): StepStatus.INFEASIBLE,
+            int(S.OSQP_PRIMAL_INFEASIBLE_INACCURATE): StepStatus.INFEASIBLE,
+        }
 
     def setup(self, layout: Layout) -> None:
         """Build the OSQP workspace for ``layout``'s pattern."""
@@ -74,13 +72,12 @@ class OsqpRoute:
         t0 = time.perf_counter()
         res = self.solver.solve(raise_error=False)
         t1 = time.perf_counter()
-        ok = res.info.status_val in (1, 2)  # solved, solved inaccurate
         x = np.asarray(res.x)
-        ok = ok and bool(np.all(np.isfinite(x)))
-        xs, us = self.layout.unstack(x) if ok else guess
+        status = checked(self.status_map.get(int(res.info.status_val), StepStatus.FAILED), x)
+        xs, us = self.layout.unstack(x) if status.success else guess
         mult = 0.0
-        if ok:
+        if status.success:
             self._y = np.asarray(res.y).copy()
             mult = float(np.max(np.abs(self._y[: self.pattern.n_eq + self.pattern.n_obs_rows]), initial=0.0))
-        return QpSolution(ok, xs, us, mult, int(res.info.iter), t1 - t0, str(res.info.status))
+        return QpSolution(status, str(res.info.status), xs, us, mult, int(res.info.iter), t1 - t0)
 

@@ -1,7 +1,7 @@
 """The QP through qpsolvers, for any solver it finds: sparse form or condensed form.
 
-Solvers that are good at dense problems get the condensed (controls-only) QP; the others get
-the sparse multiple-shooting QP with its equality-constrained dynamics.
+Which form each solver gets, its settings and its quirks (``finite_bounds``, ``sparse_only``,
+``no_warm_start``) are data in its row of ``registry.QP_ROUTES``.
 """
 
 from __future__ import annotations
@@ -12,26 +12,14 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from solvers.qp import form_of, forms
-from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData
+from solvers.base import StepStatus
+from solvers.qp import forms
+from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, checked, failed
 
-PACKAGES = {"proxqp": "proxsuite", "highs": "highspy", "clarabel": "clarabel", "daqp": "daqp",
-            "quadprog": "quadprog", "piqp": "piqp", "osqp": "osqp", "scs": "scs"}
-# Options that keep each solver quiet and as accurate as the OSQP route.
-OPTIONS: dict[str, dict[str, Any]] = {
-    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-    # HiGHS's QP solver was seen to cycle without end on one fig6 QP: bound it, so that a
-    # hang becomes a failed step rather than a stuck run.
-    "highs": {"output_flag": False, "time_limit": 1.0, "qp_iteration_limit": 20000},
-    "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True},
-    "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
-    "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7},
-}
-# HiGHS (through qpsolvers) reports no solution when a bound is infinite (1e30 is its
-# infinity), takes only sparse matrices and has no warm start.
-FINITE_BOUNDS = frozenset({"highs"})
-SPARSE_ONLY = frozenset({"highs"})
-NO_WARM_START = frozenset({"highs"})
+# qpsolvers reports only whether a solution was found (``Solution.found``).
+STATUS_MAP = {True: StepStatus.SOLVED, False: StepStatus.FAILED}
+# Infinity as HiGHS takes it (quirk "finite_bounds").
+HIGHS_INF = 1e30
 
 
 def _iterations(solution: Any) -> int:
@@ -52,13 +40,13 @@ class QpsolversRoute:
     Each call is a fresh solve, warm-started by ``initvals`` with the shifted previous solution.
     """
 
-    def __init__(self, solver: str, options: dict[str, Any] | None = None) -> None:
+    def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset(), *, solver: str,
+                 form: str = "sparse") -> None:
         import qpsolvers  # imported here, outside the timed setup
 
         self._qp = qpsolvers
-        self.solver = solver
-        self.form = form_of(solver)
-        self.options = OPTIONS.get(solver, {}) | (options or {})
+        self.solver, self.form, self.quirks = solver, form, quirks
+        self.settings = dict(settings)
 
     def setup(self, layout: Layout) -> None:
         """Fix the QP's pattern and the parts that do not change within an episode."""
@@ -66,14 +54,14 @@ class QpsolversRoute:
         self.pattern = SparsePattern(layout, with_bounds=False)
         self._P = sp.diags(forms.weights(layout), format="csc")
         self._lb, self._ub = forms.variable_bounds(layout)
-        if self.solver in FINITE_BOUNDS:
-            self._lb, self._ub = np.maximum(self._lb, -1e30), np.minimum(self._ub, 1e30)
+        if "finite_bounds" in self.quirks:
+            self._lb, self._ub = np.maximum(self._lb, -HIGHS_INF), np.minimum(self._ub, HIGHS_INF)
 
     def problem(self, stage: StageData) -> tuple[Any, Any]:
         """The qpsolvers Problem for this linearization (and the condensed data, if used)."""
         if self.form == "condensed":
             cq = forms.condense(self.layout, stage)
-            H, G = (sp.csc_matrix(cq.H), sp.csc_matrix(cq.G)) if self.solver in SPARSE_ONLY else (cq.H, cq.G)
+            H, G = (sp.csc_matrix(cq.H), sp.csc_matrix(cq.G)) if "sparse_only" in self.quirks else (cq.H, cq.G)
             if not len(cq.h):
                 G = None
             return self._qp.Problem(H, cq.f, G, cq.h if len(cq.h) else None, None, None, cq.lb, cq.ub), cq
@@ -89,14 +77,15 @@ class QpsolversRoute:
         """Build the problem for this linearization and solve it with qpsolvers."""
         problem, cq = self.problem(stage)
         init: np.ndarray | None = guess[1].ravel() if cq is not None else self.layout.stack(*guess)
-        if self.solver in NO_WARM_START:
+        if "no_warm_start" in self.quirks:
             init = None
         t0 = time.perf_counter()
-        sol = self._qp.solve_problem(problem, solver=self.solver, initvals=init, **self.options)
+        sol = self._qp.solve_problem(problem, solver=self.solver, initvals=init, **self.settings)
         t1 = time.perf_counter()
-        ok = bool(sol.found) and sol.x is not None and bool(np.all(np.isfinite(sol.x)))
-        if not ok:
-            return QpSolution(False, *guess, 0.0, _iterations(sol), t1 - t0, "not found")
+        found = bool(sol.found) and sol.x is not None
+        status = checked(STATUS_MAP[found], np.asarray(sol.x) if found else np.zeros(0))
+        if not status.success:
+            return failed("found" if found else "not found", guess, _iterations(sol), t1 - t0, status)
         own = float(getattr(sol, "build_time", 0.0) or 0.0) + float(getattr(sol, "solve_time", 0.0) or 0.0)
         z = np.asarray(sol.z) if sol.z is not None else np.zeros(0)
         if cq is not None:
@@ -107,5 +96,5 @@ class QpsolversRoute:
             xs, us = self.layout.unstack(np.asarray(sol.x))
             y = np.asarray(sol.y) if sol.y is not None else np.zeros(0)
             mult = max(float(np.max(np.abs(y), initial=0.0)), float(np.max(np.abs(z), initial=0.0)))
-        return QpSolution(True, xs, us, mult, _iterations(sol), t1 - t0, "found", own or float("nan"))
+        return QpSolution(status, "found", xs, us, mult, _iterations(sol), t1 - t0, own or float("nan"))
 

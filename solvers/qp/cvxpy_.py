@@ -13,11 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from solvers.qp.forms import Layout, QpSolution, StageData
-
-SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
-    "OSQP": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True},
-}
+from solvers.base import StepStatus
+from solvers.qp.forms import Layout, QpSolution, StageData, checked, failed
 
 
 class CvxpyRoute:
@@ -25,11 +22,20 @@ class CvxpyRoute:
 
     form = "sparse"
 
-    def __init__(self, solver: str) -> None:
+    def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset(), *, solver: str) -> None:
         import cvxpy  # imported here, outside the timed setup
 
         self._cp = cvxpy
         self.solver = solver.upper()
+        self.settings = dict(settings)
+        # cvxpy's own status constants -> the step-status vocabulary; anything else is FAILED.
+        self.status_map = {
+            cvxpy.OPTIMAL: StepStatus.SOLVED,
+            cvxpy.OPTIMAL_INACCURATE: StepStatus.ACCEPTABLE,
+            cvxpy.USER_LIMIT: StepStatus.MAX_ITER,
+            cvxpy.INFEASIBLE: StepStatus.INFEASIBLE,
+            cvxpy.INFEASIBLE_INACCURATE: StepStatus.INFEASIBLE,
+        }
 
     def setup(self, layout: Layout) -> None:
         """Build and compile (DPP) the parametric problem."""
@@ -81,17 +87,21 @@ class CvxpyRoute:
         self._X.value, self._U.value = guess
         t0 = time.perf_counter()
         try:
-            self.problem.solve(solver=self.solver, warm_start=True, **SOLVER_OPTIONS.get(self.solver, {}))
+            self.problem.solve(solver=self.solver, warm_start=True, **self.settings)
         except Exception as exc:  # cvxpy raises SolverError for a solver failure: a status, not a crash
-            return QpSolution(False, *guess, 0.0, -1, time.perf_counter() - t0, f"error: {exc}")
+            return failed(f"error: {exc}", guess, -1, time.perf_counter() - t0)
         wall = time.perf_counter() - t0
         stats = self.problem.solver_stats
-        ok = self.problem.status in ("optimal", "optimal_inaccurate") and self._U.value is not None
-        if not ok:
-            return QpSolution(False, *guess, 0.0, -1, wall, str(self.problem.status))
+        status = self.status_map.get(str(self.problem.status), StepStatus.FAILED)
+        if self._U.value is None or self._X.value is None:
+            status = StepStatus.FAILED
+        else:
+            status = checked(status, np.asarray(self._U.value))
+        if not status.success:
+            return failed(str(self.problem.status), guess, -1, wall, status)
         duals = [c.dual_value for c in self._dyn + self._obs]
         mult = max((float(np.max(np.abs(d))) for d in duals if d is not None), default=0.0)
         iters = int(stats.num_iters) if stats.num_iters is not None else -1
-        return QpSolution(True, np.array(self._X.value), np.array(self._U.value), mult, iters, wall,
-                          str(self.problem.status))
+        return QpSolution(status, str(self.problem.status), np.array(self._X.value), np.array(self._U.value),
+                          mult, iters, wall)
 

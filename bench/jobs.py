@@ -1,0 +1,83 @@
+"""One episode as a unit of work: what to run, how it runs, and the row it becomes.
+
+The one place where a backend's exception becomes a result row (``run_one``). The pool and
+the runner both build on this module; it imports neither.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+from bench.episode import run_episode
+from bench.meta import version
+from bench.scenarios import Scenario, episode_id
+from bench.status import Status
+from solvers import registry
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One (scenario, backend) pair to run."""
+
+    scenario: Scenario
+    solver: str
+
+    @property
+    def id(self) -> str:
+        """Stable episode id (hash of the configuration and mpcbench version)."""
+        return episode_id(self.scenario, self.solver, version())
+
+
+def expand(scenarios: list[Scenario], solvers: list[str] | None) -> list[EpisodeSpec]:
+    """Cartesian product of scenarios and backends (each scenario's own list when ``None``)."""
+    specs: list[EpisodeSpec] = []
+    for sc in scenarios:
+        for solver in solvers if solvers is not None else list(sc.solvers):
+            specs.append(EpisodeSpec(sc, solver))
+    return specs
+
+
+def _identity(spec: EpisodeSpec) -> dict[str, Any]:
+    sc, p = spec.scenario, spec.scenario.problem
+    return {
+        "episode_id": spec.id,
+        "config_key": episode_id(sc, spec.solver, None),
+        "scenario": sc.name,
+        "variant": sc.variant,
+        "solver": spec.solver,
+        "figure": sc.figure,
+        "horizon": p.horizon,
+        "integrator": p.integrator,
+        "dt": p.dt,
+        "plant": sc.plant,
+        "seed": sc.seed,
+    }
+
+
+Result = tuple[dict[str, Any], list[dict[str, Any]]]  # summary row, step rows
+
+
+def failed_row(spec: EpisodeSpec, status: Status, message: str) -> Result:
+    """The result of an episode that produced none: ``crashed`` or ``timeout``, with why."""
+    return _identity(spec) | {"status": str(status), "failed": status.failed, "termination": str(status),
+                              "message": message}, []
+
+
+def run_one(spec: EpisodeSpec) -> Result:
+    """Run one episode; any exception becomes a ``crashed`` row with its message."""
+    ident = _identity(spec)
+    t0 = time.perf_counter()
+    try:
+        backend = registry.create(spec.solver)
+        episode = run_episode(spec.scenario, spec.solver, backend)
+    except Exception as exc:  # a crashing backend is a result, not the end of the run
+        last = traceback.extract_tb(exc.__traceback__)[-1:]
+        where = f" at {last[0].filename}:{last[0].lineno}" if last else ""
+        return failed_row(spec, Status.CRASHED, f"{type(exc).__name__}: {exc}{where}")
+    steps = [ident_step | row for row in episode.steps
+             for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
+    wall = {"wall_time_s": time.perf_counter() - t0}
+    return ident | episode.summary | wall | {"message": ""}, steps

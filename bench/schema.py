@@ -1,0 +1,275 @@
+"""The result schema, declared once: every column of results.parquet and steps.parquet.
+
+Each ``Column`` says its name, dtype, level (``episode``: one row per episode in
+results.parquet; ``step``: one row per closed-loop step in steps.parquet), unit, the rule by
+which ``mpcbench compare`` calls a change a regression (in the style of pytest-benchmark's
+RegressionCheck), whether the history database keeps it, and its label in the report. The
+store's frames and dtypes, the history table and its migration, compare's quality checks and
+the report's episode table are all derived from ``COLUMNS``.
+
+Adding a metric: return it from a function in ``bench/metrics.py`` and declare it here.
+Columns that depend on the model (``final_<state>``, ``<state>``, ``<control>``,
+``pred_<state>``) are not declared one by one: they are float64 (lists for ``pred_``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import pandas as pd
+
+from bench.status import FAILURES, Status
+from solvers.base import SUCCESS
+
+EPISODE, STEP = "episode", "step"
+SQL_TYPES = {"string": "TEXT", "int64": "INTEGER", "bool": "INTEGER", "float64": "REAL"}
+DEFAULTS: dict[str, Any] = {"string": "", "int64": -1, "bool": False, "float64": math.nan}
+
+
+# -- regression rules -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Threshold:
+    """A numeric change beyond a tolerance: ``direction`` +1 when larger is worse, -1 when smaller is.
+
+    The tolerance is ``max(abs, rel * |base|)`` (``combine="max"``) or ``abs + rel * |base|``
+    (``"sum"``); ``rel`` rounds to whole units for integer columns. ``converged_only``: judged
+    only when both episodes converged. Non-finite values are never judged.
+    """
+
+    direction: int
+    abs: float = 0.0
+    rel: float = 0.0
+    combine: str = "max"
+    converged_only: bool = False
+    worse: str = "worse"
+    better: str | None = None
+
+    def tolerance(self, base: float, integer: bool) -> float:
+        """How far ``new`` may move from ``base`` in the bad direction."""
+        rel = round(self.rel * abs(base)) if integer else self.rel * abs(base)
+        return max(self.abs, rel) if self.combine == "max" else self.abs + rel
+
+    def judge(self, base: Any, new: Any, integer: bool = False) -> tuple[int, float]:
+        """(+1 worse, -1 better, 0 neither) and the tolerance used."""
+        b, n = float(base), float(new)
+        if not (math.isfinite(b) and math.isfinite(n)):
+            return 0, math.nan
+        tol = self.tolerance(b, integer)
+        move = self.direction * (n - b)
+        return (1 if move > tol else -1 if move < -tol and self.better else 0), tol
+
+
+@dataclass(frozen=True)
+class Flip:
+    """A flag whose change to ``bad`` is a regression (and away from it an improvement)."""
+
+    bad: bool
+    worse: str = "worse"
+    better: str | None = None
+
+    def judge(self, base: Any, new: Any, integer: bool = False) -> tuple[int, float]:
+        """(+1 worse, -1 better, 0 neither) and no tolerance."""
+        b, n = bool(base), bool(new)
+        if b == n:
+            return 0, math.nan
+        return (1 if n == self.bad else -1 if self.better else 0), math.nan
+
+
+@dataclass(frozen=True)
+class Ranked:
+    """A category whose rank (``rank(value)``, higher is worse) may not grow."""
+
+    rank: Callable[[str], int]
+    worse: str = "worse"
+    better: str | None = None
+
+    def judge(self, base: Any, new: Any, integer: bool = False) -> tuple[int, float]:
+        """(+1 worse, -1 better, 0 neither) and no tolerance."""
+        rb, rn = self.rank(str(base)), self.rank(str(new))
+        return (1 if rn > rb else -1 if rn < rb and self.better else 0), math.nan
+
+
+Rule = Threshold | Flip | Ranked
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of the results.
+
+    Attributes
+    ----------
+    name : column name
+    dtype : ``string``, ``int64``, ``bool``, ``float64`` or ``list`` (steps only)
+    level : ``episode`` or ``step``
+    unit : physical unit, ``""`` if none
+    description : one line
+    rule : how compare judges a change (``None``: it does not)
+    history : whether the history database keeps it
+    report : its label in the report's episode table (``None``: not shown)
+    fmt : how compare prints its values
+    shown_by : the column whose values compare prints for a change of this one (``""``: its own)
+
+    """
+
+    name: str
+    dtype: str
+    level: str
+    unit: str = ""
+    description: str = ""
+    rule: Rule | None = None
+    history: bool = False
+    report: str | None = None
+    fmt: str = ""
+    shown_by: str = ""
+
+
+def _e(name: str, dtype: str, unit: str = "", description: str = "", **kw: Any) -> Column:
+    return Column(name, dtype, EPISODE, unit, description, **kw)
+
+
+def _s(name: str, dtype: str, unit: str = "", description: str = "", **kw: Any) -> Column:
+    return Column(name, dtype, STEP, unit, description, **kw)
+
+
+COLUMNS: tuple[Column, ...] = (
+    # identity
+    _e("episode_id", "string", description="hash of configuration, backend and mpcbench version"),
+    _e("config_key", "string", description="the same hash without the version (compare pairs by it)"),
+    _e("scenario", "string", report="scenario", history=True),
+    _e("variant", "string", report="variant", history=True),
+    _e("solver", "string", report="solver", history=True),
+    _e("figure", "string"),
+    _e("horizon", "int64", report="N"),
+    _e("integrator", "string", report="integrator"),
+    _e("dt", "float64", "s"),
+    _e("plant", "string"),
+    _e("seed", "int64"),
+    # outcome
+    _e("status", "string", description="the episode-status vocabulary (bench/status.py)",
+       rule=Ranked(Status.rank, "status worse", "status better"), history=True, report="status"),
+    _e("failed", "bool", description="the backend, not the task, ended the episode"),
+    _e("termination", "string", description="why the loop ended (differs from status on a collision)"),
+    _e("converged", "bool", rule=Flip(False, "no longer converges", "now converges"), history=True,
+       report="converged", shown_by="status"),
+    _e("collided", "bool", rule=Flip(True, "new collision"), shown_by="min_clearance"),
+    _e("steps", "int64", description="closed-loop MPC steps",
+       rule=Threshold(+1, abs=2, rel=0.1, converged_only=True, worse="more steps (> +{tol:g})",
+                      better="fewer steps"),
+       history=True, report="steps", fmt="d"),
+    _e("final_error", "float64", "m", "||x - goal||_2 at the end",
+       rule=Threshold(+1, abs=0.01, rel=0.1, combine="sum", worse="larger final error"),
+       history=True, report="final_error", fmt=".4f"),
+    _e("min_clearance", "float64", "m", "smallest robot-obstacle boundary distance (negative: collision)",
+       rule=Threshold(-1, abs=1e-3, worse="smaller clearance"), history=True, report="min_clearance",
+       fmt=".4f"),
+    _e("path_length", "float64", "m", report="path_length"),
+    _e("control_effort", "float64", "", "sum_k ||u_k||^2 dt"),
+    _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
+    # time
+    _e("build_time_s", "float64", "s", "Backend.setup", report="build_time_s"),
+    _e("first_solve_time_s", "float64", "s", history=True, report="first_solve_time_s"),
+    _e("solve_time_median_s", "float64", "s", "over steady steps", history=True, report="solve_time_median_s"),
+    _e("solve_time_p95_s", "float64", "s", "over steady steps", history=True, report="solve_time_p95_s"),
+    _e("solve_time_max_s", "float64", "s", "over steady steps"),
+    _e("solve_time_total_s", "float64", "s"),
+    _e("solver_iterations_mean", "float64", "", "where the solver reports iterations", history=True,
+       report="iterations_mean"),
+    _e("solver_iterations_max", "int64"),
+    _e("solver_failures", "int64", description="steps whose solver reported no success", report="solver_failures"),
+    _e("first_failed_step", "int64"),
+    _e("deadline_misses", "int64", description="steps whose solve took longer than dt", history=True,
+       report="deadline_misses"),
+    _e("loop_time_s", "float64", "s"),
+    _e("overhead_per_step_s", "float64", "s", "loop wall time minus solve times, per step"),
+    _e("wall_time_s", "float64", "s", "the whole episode in its worker"),
+    _e("message", "string", description="why a crashed or timed-out episode ended"),
+    # steps
+    _s("episode_id", "string"),
+    _s("scenario", "string"),
+    _s("variant", "string"),
+    _s("solver", "string"),
+    _s("step", "int64"),
+    _s("steady", "bool", description="not the episode's first solve (which is reported apart)"),
+    _s("t", "float64", "s"),
+    _s("error", "float64", "m", "||x - goal||_2 before the step"),
+    _s("clearance", "float64", "m", "smallest clearance over the step's plant path"),
+    _s("solve_time_s", "float64", "s", "wall time of the Backend.solve call"),
+    _s("prepare_time_s", "float64", "s", "inside the call, building the solver's inputs"),
+    _s("inner_time_s", "float64", "s", "inside the call, inside the solver library"),
+    _s("reported_time_s", "float64", "s", "the solver's own time as its wrapper reports it"),
+    _s("sqp_iterations", "float64", "", "SQP iterations of the step"),
+    _s("solver_iterations", "int64", description="-1 where the solver does not report them"),
+    _s("solver_status", "string", description="the step-status vocabulary (solvers/base.py)"),
+    _s("solver_ok", "bool", description="the solver reported success"),
+    _s("native_status", "string", description="the solver's own status"),
+    _s("plan_cost", "float64", "", "objective value of the returned plan"),
+)
+
+# Step columns renamed since version 0.1.0 (runs made before are read under the new names).
+RENAMED = {"time_solve_s": "inner_time_s", "time_prepare_s": "prepare_time_s", "qp_own_time_s": "reported_time_s"}
+RESULT_KEY = ["scenario", "variant", "solver", "episode_id"]
+STEP_KEY = ["scenario", "variant", "solver", "episode_id", "step"]
+
+
+def columns(level: str) -> list[Column]:
+    """The declared columns of one level, in order."""
+    return [c for c in COLUMNS if c.level == level]
+
+
+def dtypes(level: str) -> dict[str, str]:
+    """Column name -> dtype for one level."""
+    return {c.name: c.dtype for c in columns(level)}
+
+
+def by_name(level: str) -> dict[str, Column]:
+    """Column name -> Column for one level."""
+    return {c.name: c for c in columns(level)}
+
+
+def history_columns() -> list[Column]:
+    """Episode columns the history database keeps, after the identity columns."""
+    return [c for c in columns(EPISODE) if c.history and c.name not in ("scenario", "variant", "solver")]
+
+
+def report_columns() -> dict[str, str]:
+    """Episode column -> report label, in order (plain data for the report layer)."""
+    return {c.name: c.report for c in columns(EPISODE) if c.report}
+
+
+def units() -> dict[str, str]:
+    """Column name -> unit, for every declared column with one."""
+    return {c.name: c.unit for c in COLUMNS if c.unit}
+
+
+def rules() -> list[Column]:
+    """Episode columns with a regression rule, in order."""
+    return [c for c in columns(EPISODE) if c.rule is not None]
+
+
+def conform(df: pd.DataFrame, level: str) -> pd.DataFrame:
+    """Give ``df`` every declared column of ``level`` with its dtype; keep other columns after them.
+
+    Missing columns get the dtype's default; ``failed`` and ``steady`` are derived where a run
+    made by an older version lacks them.
+    """
+    df = df.rename(columns={k: v for k, v in RENAMED.items() if k in df and v not in df})
+    if level == EPISODE and "failed" not in df and "status" in df:
+        df["failed"] = df.status.isin([str(s) for s in FAILURES])
+    if level == STEP and "steady" not in df and "step" in df:
+        df["steady"] = df.step > 0
+    if level == STEP and "solver_ok" not in df and "solver_status" in df:
+        df["solver_ok"] = df.solver_status.isin([str(s) for s in SUCCESS])
+    declared = dtypes(level)
+    for col, dtype in declared.items():
+        if dtype == "list":
+            continue
+        if col not in df:
+            if level == STEP and col not in STEP_KEY:
+                continue  # optional step columns (route-specific figures) stay absent
+            df[col] = DEFAULTS[dtype]
+        df[col] = df[col].fillna(DEFAULTS[dtype]).astype(dtype) if dtype != "float64" else df[col].astype(dtype)
+    first = [c for c in declared if c in df]
+    return df[[*first, *[c for c in df.columns if c not in declared]]]
