@@ -47,15 +47,19 @@ def timing_summary(solve_times: np.ndarray, steady: np.ndarray, dt: float) -> di
 def path_summary(
     positions: np.ndarray, controls: np.ndarray, dt: float, clearances: np.ndarray
 ) -> dict[str, float]:
-    """Path length of the densely sampled plant path, control effort, smallest clearance.
+    """Path length of the densely sampled plant path, control effort and variation, smallest clearance.
 
-    ``control_effort`` is ``sum_k ||u_k||^2 dt``; ``min_clearance`` is ``inf`` without obstacles.
+    ``control_effort`` is ``sum_k ||u_k||^2 dt``; ``control_variation`` is
+    ``sum_k ||u_k - u_(k-1)||_2``, how much the applied controls jump (chattering shows here
+    before it shows in the path); ``min_clearance`` is ``inf`` without obstacles.
     """
     length = float(np.sum(np.linalg.norm(np.diff(positions, axis=0), axis=1))) if len(positions) > 1 else 0.0
     effort = float(np.sum(controls**2) * dt) if controls.size else 0.0
+    variation = float(np.sum(np.linalg.norm(np.diff(controls, axis=0), axis=1))) if len(controls) > 1 else 0.0
     return {
         "path_length": length,
         "control_effort": effort,
+        "control_variation": variation,
         "min_clearance": float(np.min(clearances)) if clearances.size else float("inf"),
     }
 

@@ -167,6 +167,9 @@ COLUMNS: tuple[Column, ...] = (
        fmt=".4f"),
     _e("path_length", "float64", "m", report="path_length"),
     _e("control_effort", "float64", "", "sum_k ||u_k||^2 dt"),
+    _e("control_variation", "float64", "", "sum_k ||u_k - u_(k-1)||_2: how much the applied controls jump",
+       rule=Threshold(+1, abs=0.05, rel=0.25, combine="sum", worse="jumpier controls"), history=True,
+       report="control_variation", fmt=".3f"),
     _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
     # time
     _e("build_time_s", "float64", "s", "Backend.setup", report="build_time_s"),

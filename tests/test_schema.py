@@ -108,6 +108,8 @@ def test_history_made_by_an_older_version_is_migrated(tmp_path):
     (schema.by_name(schema.EPISODE)["min_clearance"].rule, np.inf, -0.5, 0),
     (schema.by_name(schema.EPISODE)["status"].rule, "converged", "stuck", 1),
     (schema.by_name(schema.EPISODE)["converged"].rule, False, True, -1),
+    (schema.by_name(schema.EPISODE)["control_variation"].rule, 3.3, 4.2, 1),  # > 3.3 * 1.25 + 0.05
+    (schema.by_name(schema.EPISODE)["control_variation"].rule, 3.3, 4.1, 0),
 ])
 def test_regression_rules(rule, base, new, verdict):
     assert rule.judge(base, new, integer=isinstance(base, int) and not isinstance(base, bool))[0] == verdict
