@@ -40,9 +40,11 @@ class SegfaultBackend(CrashingBackend):
 
     def solve(self, state, goal):
         if self._calls == 1:
+            import faulthandler
             import os
             import signal
 
+            faulthandler.disable()  # pytest's handler would print every thread's stack
             os.kill(os.getpid(), signal.SIGSEGV)
         self._calls += 1
         return self._inner.solve(state, goal)
