@@ -22,9 +22,9 @@ from typing import Any
 
 import pandas as pd
 
+from bench import folder, paper, runner, schema, store, studies
 from bench import history as historylib
 from bench import meta as metalib
-from bench import paper, runner, schema, store, studies
 from bench.jobs import EpisodeSpec, expand
 from bench.scenarios import BUILTIN_SETS
 from solvers import registry
@@ -56,10 +56,22 @@ def run(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str 
     opts = opts or runner.RunOptions()
     wanted = [name for s in specs for name in s.scenario.studies] + list(extra_studies)
     studies.check(wanted)
-    todo = runner.prepare(out, specs, opts)  # raises before anything is written
-    if opts.resume and not todo and (out / store.RESULTS).is_file():
-        print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}", file=sys.stderr)
-        return None
+    runner.prepare(out, specs, opts)  # raises before anything is written
+    grid = runner.grid_id(specs)
+    with folder.lock(out):
+        todo = runner.prepare(out, specs, opts)  # again: another run may have used the folder meanwhile
+        if opts.resume and not todo:
+            if folder.sealed(out, grid, {s.id for s in specs}):
+                print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}",
+                      file=sys.stderr)
+                return None
+            print(f"all {len(specs)} episodes are in {out}/parts; writing its tables and report again",
+                  file=sys.stderr)
+        return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet)
+
+
+def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, kind: str, command: str,
+                wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
     try:
@@ -82,7 +94,9 @@ def run(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str 
         "jobs": opts.jobs,
         "wall_time_s": time.perf_counter() - t0,
     }
+    folder.unseal(out)
     result = store.consolidate(out, [s.id for s in specs], meta, tables, keep=_keep_step_column(len(specs)))
+    folder.record(out, [store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables)])
     if interrupted:
         print(f"interrupted: {len(result.results)} of {len(specs)} episodes are stored in {out}; "
               "finish with --resume", file=sys.stderr)
@@ -95,6 +109,8 @@ def run(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str 
         except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
             print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
     render(out, result, history)
+    if len(result.results) == len(specs):
+        folder.seal(out, runner.grid_id(specs))
     return result
 
 
@@ -157,8 +173,7 @@ def render(out: Path, result: store.Run, history: Path | None = None) -> None:
     tables: dict[str, pd.DataFrame | None] = dict(result.tables) | {
         "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result)}
     doc = build_report(tables, result.meta, schema.report_columns(), title=TITLES[kind_of(result.meta)])
-    markdown.write(doc, out / "report.md")
-    html.write(doc, out / "report.html")
+    folder.record(out, [*markdown.write(doc, out / "report.md"), *html.write(doc, out / "report.html")])
 
 
 def summary_table(results: pd.DataFrame) -> str:

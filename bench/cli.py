@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import signal
 import sys
 from pathlib import Path
 
-from bench import api, runner, store
+from bench import api, folder, runner, store
 from bench import compare as comparelib
 from bench import grid as gridlib
 from bench import history as historylib
@@ -24,25 +25,33 @@ from solvers.base import SolverNotFound
 from solvers.problem import ProblemError
 
 USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
-               historylib.HistoryError, runner.RunFolderError)
+               historylib.HistoryError, runner.RunFolderError, folder.FolderError)
+MAX_TIMEOUT_S = 7 * 24 * 3600.0
 
 
 class UsageError(ValueError):
     """A command-line value that cannot be used."""
 
 
-def _csv(text: str | None) -> list[str] | None:
-    return None if text is None else [t.strip() for t in text.split(",") if t.strip()]
+def _csv(flag: str, text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise UsageError(f"{flag} = {text!r}: expected one or more names, comma separated")
+    return names
 
 
 def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]:
     scenarios: list[Scenario] = []
-    solvers = _csv(args.solvers)
+    solvers = _csv("solvers", args.solvers)
+    if args.max_episodes < 1:
+        raise UsageError(f"max-episodes = {args.max_episodes}: must be at least 1")
     if args.grid:
-        g = gridlib.load(Path(args.grid))
+        g = gridlib.load(Path(args.grid), args.max_episodes)
         scenarios += g.scenarios
         solvers = solvers if solvers is not None else g.solvers
-    for name in _csv(args.scenarios) or []:
+    for name in _csv("scenarios", args.scenarios) or []:
         scenarios += builtin(name)
     if not scenarios:
         raise UsageError("scenarios: none given (pass a GRID.toml or --scenarios NAME[,NAME])")
@@ -62,13 +71,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenarios, solvers = _select(args)
     if solvers is not None:
         solvers = registry.resolve(solvers)
+    if len(scenarios) * (len(solvers) if solvers is not None else 1) > args.max_episodes:
+        raise UsageError(f"grid: {len(scenarios)} scenarios x {len(solvers or [1])} backends, more than "
+                         f"--max-episodes {args.max_episodes}")
     specs = expand(scenarios, solvers)
+    if len(specs) > args.max_episodes:
+        raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
     for s in specs:
         registry.check_name(s.solver)
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"jobs = {args.jobs}: must be at least 1")
-    if args.episode_timeout <= 0:
-        raise UsageError(f"episode-timeout = {args.episode_timeout}: must be positive")
+    if not 0 < args.episode_timeout <= MAX_TIMEOUT_S:  # also refuses nan
+        raise UsageError(f"episode-timeout = {args.episode_timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
     opts = runner.RunOptions(jobs=args.jobs or os.cpu_count() or 1, executor=args.executor,
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
                              resume=args.resume, overwrite=args.overwrite)
@@ -123,6 +137,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from reports import html, markdown
 
     tol = comparelib.Tolerances(time=_fraction(args.time_tolerance))
+    if args.out is not None:
+        if not args.out.strip():
+            raise UsageError("out = '': expected a folder")
+        folder.check_writable(Path(args.out))
     base, new = store.load_run(Path(args.base)), store.load_run(Path(args.new))
     result = comparelib.compare(base, new, tol, fail_on_speed=not args.no_fail_on_speed)
     lines = comparelib.verdict_lines(result)
@@ -130,8 +148,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         doc = report_compare.build_compare(result, base.meta, new.meta, tol.time, lines)
-        markdown.write(doc, out / "compare.md")
-        html.write(doc, out / "compare.html")
+        folder.record(out, [*markdown.write(doc, out / "compare.md"), *html.write(doc, out / "compare.html")])
     print("\n".join(lines))
     return 1 if result.failed else 0
 
@@ -199,6 +216,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--episode-timeout", type=float, default=300.0,
                      help=f"wall-clock limit of one episode [s]; beyond it the episode is '{Status.TIMEOUT}'")
     run.add_argument("--resume", action="store_true", help="run only the episodes --out does not hold yet")
+    run.add_argument("--max-episodes", type=int, default=gridlib.MAX_EPISODES,
+                     help=f"refuse a grid of more episodes (default {gridlib.MAX_EPISODES})")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")
     _history_flags(run)
@@ -232,18 +251,29 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _terminate(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run like Ctrl-C: finished episodes kept, resumable
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mpcbench`` console script."""
     args = parser().parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         code: int = args.func(args)
         return code
     except (*USER_ERRORS, UsageError) as exc:
         print(f"mpcbench: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a folder or file the system refuses: full disk, permissions, loops
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"mpcbench: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("mpcbench: interrupted", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from bench.scenarios import Scenario, builtin
+from bench.scenarios import Scenario, builtin, check_name
 from solvers.problem import Obstacle, ProblemError
 
 
@@ -155,8 +155,18 @@ BUILDERS: dict[str, Callable[[np.random.Generator, dict[str, Any], Scenario], di
 }
 
 
-def generate(kind: str, name: str, **given: Any) -> list[Scenario]:
-    """``count`` scenarios named ``name`` (variant ``0000``, ``0001``, ...) from generator ``kind``."""
+def _number(key: str, value: Any, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or (
+            positive and value <= 0):
+        raise GeneratorError(f"{key} = {value!r}: expected a {'positive ' if positive else ''}finite number")
+    return float(value)
+
+
+def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -> list[Scenario]:
+    """``count`` scenarios named ``name`` (variant ``0000``, ``0001``, ...) from generator ``kind``.
+
+    ``max_count`` refuses a larger ``count`` before anything is generated.
+    """
     if kind not in BUILDERS:
         raise GeneratorError(f"kind = {kind!r}: unknown generator; known: {', '.join(BUILDERS)}")
     known = parameters(kind)
@@ -169,19 +179,30 @@ def generate(kind: str, name: str, **given: Any) -> list[Scenario]:
         if isinstance(p[key], bool) or not isinstance(p[key], int) or p[key] < (0 if key == "seed" else 1):
             kind_of = "non-negative" if key == "seed" else "positive"
             raise GeneratorError(f"{key} = {p[key]!r}: expected a {kind_of} integer")
+    if max_count is not None and p["count"] > max_count:
+        raise GeneratorError(f"count = {p['count']}: more than the {max_count} episodes allowed "
+                             "(raise --max-episodes to run it)")
+    try:
+        check_name(name)
+    except ProblemError as exc:
+        raise GeneratorError(str(exc)) from None
+    _number("min_distance", p["min_distance"], positive=True)
     for key in SPECIFIC[kind]:
         value, default = p[key], known[key].default
         if isinstance(default, list):
-            ok = (isinstance(value, list) and len(value) == 2 and all(isinstance(v, int | float) for v in value)
-                  and 0 < value[0] <= value[1])
+            ok = (isinstance(value, list) and len(value) == 2
+                  and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                          for v in value) and 0 < value[0] <= value[1])
             if not ok:
                 raise GeneratorError(f"{key} = {value!r}: expected [low, high] with 0 < low <= high")
-        elif isinstance(value, bool) or not isinstance(value, int | float) or value <= 0 or (
+        elif isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf or (
                 isinstance(default, int) and not isinstance(value, int)):
             raise GeneratorError(f"{key} = {value!r}: expected a positive {type(default).__name__}")
     region = p["region"]
-    if not (isinstance(region, list) and len(region) == 4 and region[0] < region[1] and region[2] < region[3]):
-        raise GeneratorError(f"region = {region!r}: expected [xmin, xmax, ymin, ymax] with min < max")
+    numbers = isinstance(region, list) and len(region) == 4 and all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in region)
+    if not (numbers and region[0] < region[1] and region[2] < region[3]):
+        raise GeneratorError(f"region = {region!r}: expected [xmin, xmax, ymin, ymax], finite numbers, min < max")
     try:
         base = builtin(str(p["base"]))[0]
     except ProblemError as exc:

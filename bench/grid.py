@@ -48,6 +48,9 @@ ENTRY_KEYS = PROBLEM_KEYS | SCENARIO_KEYS | {"name", "base", "grid", "assumption
 TOP_KEYS = {"solvers", "scenarios", "scenario", "generator", "grid"}
 
 
+MAX_EPISODES = 100_000  # the default limit on a grid's size (--max-episodes)
+
+
 class GridError(ValueError):
     """A grid file that cannot be used; the message names the file, field and value."""
 
@@ -72,14 +75,22 @@ def _unknown(where: str, keys: set[str], known: set[str]) -> None:
         raise GridError(f"{where}: unknown key {extra[0]!r}; known: {', '.join(sorted(known))}")
 
 
-def _axes(where: str, axes: Any, known: set[str]) -> list[dict[str, Any]]:
-    """Every combination of the axes' values, as dicts (one empty dict without axes)."""
+def _size(where: str, axes: Any, known: set[str]) -> int:
+    """How many combinations the axes make, checked but not expanded."""
     if not isinstance(axes, dict):
-        raise GridError(f"{where}: grid = {axes!r}: expected a table of lists")
+        raise GridError(f"{where}: grid = {_short(axes)}: expected a table of lists")
     _unknown(f"{where} grid", set(axes), known)
+    size = 1
     for key, values in axes.items():
         if not isinstance(values, list) or not values:
-            raise GridError(f"{where}: grid.{key} = {values!r}: expected a non-empty list")
+            raise GridError(f"{where}: grid.{key} = {_short(values)}: expected a non-empty list")
+        size *= len(values)
+    return size
+
+
+def _axes(where: str, axes: Any, known: set[str]) -> list[dict[str, Any]]:
+    """Every combination of the axes' values, as dicts (one empty dict without axes)."""
+    _size(where, axes, known)
     keys = list(axes)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(axes[k] for k in keys))]
 
@@ -99,7 +110,12 @@ def _vary(where: str, scenario: Scenario, combos: list[dict[str, Any]]) -> list[
     return out
 
 
-def _generator(where: str, entry: Any) -> list[Scenario]:
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Scenario]:
     if not isinstance(entry, dict):
         raise GridError(f"{where}: expected a [[generator]] table")
     kind, name = entry.get("kind"), entry.get("name", entry.get("kind"))
@@ -107,7 +123,7 @@ def _generator(where: str, entry: Any) -> list[Scenario]:
         raise GridError(f"{where}: kind = {kind!r}: every generator needs a kind (and a name)")
     params = {k: v for k, v in entry.items() if k not in ("kind", "name")}
     try:
-        return generate(kind, name, **params)
+        return generate(kind, name, max_count=max_count, **params)
     except GeneratorError as exc:
         raise GridError(f"{where} {name!r}: {exc}") from None
 
@@ -150,15 +166,52 @@ def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
         raise GridError(f"{where}: {exc}") from None
 
 
-def load(path: Path) -> Grid:
-    """Read and validate a grid file."""
+def _read(path: Path) -> dict[str, Any]:
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
     except OSError as exc:
         raise GridError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise GridError(f"{path}: not UTF-8 text (byte {exc.start}); a grid file is TOML") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise GridError(f"{path}: malformed TOML ({exc})") from None
+    except RecursionError:
+        raise GridError(f"{path}: malformed TOML (nested too deeply)") from None
+
+
+def _count(path: Path, data: dict[str, Any], max_episodes: int) -> None:
+    """Refuse a grid of more than ``max_episodes`` scenarios before expanding it."""
+    where = str(path)
+    total = 0
+    for name in data.get("scenarios", []) if isinstance(data.get("scenarios", []), list) else []:
+        try:
+            total += len(builtin(str(name)))
+        except ProblemError:
+            total += 1  # reported when the list is read
+    for entry in data.get("scenario", []) if isinstance(data.get("scenario", []), list) else []:
+        if isinstance(entry, dict):
+            total += _size(f"{where}: scenario {entry.get('name')!r}", entry.get("grid", {}),
+                           PROBLEM_KEYS | SCENARIO_KEYS)
+    for entry in data.get("generator", []) if isinstance(data.get("generator", []), list) else []:
+        count = entry.get("count", 10) if isinstance(entry, dict) else 1
+        total += count if isinstance(count, int) and not isinstance(count, bool) and count > 0 else 1
+    axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
+    repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise GridError(f"{path}: grid.repeats = {repeats!r}: expected a positive integer")
+    total *= _size(where, axes, PROBLEM_KEYS | SCENARIO_KEYS) * repeats
+    if total > max_episodes:
+        raise GridError(f"{path}: {total} scenarios, more than the {max_episodes} allowed "
+                        "(raise --max-episodes to run it)")
+
+
+def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
+    """Read and validate a grid file of at most ``max_episodes`` scenarios."""
+    data = _read(path)
     _unknown(str(path), set(data), TOP_KEYS)
+    _count(path, data, max_episodes)
     solvers = _names(str(path), "solvers", data["solvers"]) if "solvers" in data else None
     scenarios: list[Scenario] = []
     for name in _names(str(path), "scenarios", data.get("scenarios", [])):
@@ -175,7 +228,7 @@ def load(path: Path) -> Grid:
     if not isinstance(gens, list):
         raise GridError(f"{path}: generator = {gens!r}: expected [[generator]] tables")
     for i, entry in enumerate(gens):
-        scenarios += _generator(f"{path}: generator[{i}]", entry)
+        scenarios += _generator(f"{path}: generator[{i}]", entry, max_episodes)
     axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:

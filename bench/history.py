@@ -63,17 +63,47 @@ class HistoryError(ValueError):
     """A history database that cannot be used."""
 
 
+def _tables(conn: sqlite3.Connection) -> set[str]:
+    return {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+
+
+def _check_ours(path: Path, tables: set[str]) -> None:
+    """Refuse another program's SQLite database: it must hold mpcbench's tables or none."""
+    if tables and not {"runs", "summaries"} <= tables:
+        raise HistoryError(f"history = '{path}': a SQLite database, but not mpcbench's (it holds "
+                           f"{', '.join(sorted(tables)[:3])}); give another --history path")
+
+
 def connect(path: Path) -> sqlite3.Connection:
-    """Open (creating if needed) the history database at ``path``."""
+    """Open for writing (creating if needed) the history database at ``path``, migrated to today's schema."""
+    if path.exists() and not path.is_file():
+        raise HistoryError(f"history = '{path}': not a file")
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         conn = sqlite3.connect(path, timeout=30.0, isolation_level=None)
+        _check_ours(path, _tables(conn))
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA busy_timeout=30000")
         conn.executescript(RUNS + _summaries_sql())
         migrate(conn)
     except sqlite3.DatabaseError as exc:
         raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
+    return conn
+
+
+def open_read_only(path: Path) -> sqlite3.Connection:
+    """Open an existing history database without changing it (no tables made, no migration)."""
+    if not path.is_file():
+        raise HistoryError(f"history = '{path}': no such database (run with history recording first)")
+    try:
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0)
+        tables = _tables(conn)
+    except sqlite3.DatabaseError as exc:
+        raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
+    _check_ours(path, tables)
+    if not tables:
+        conn.close()
+        raise HistoryError(f"history = '{path}': holds no recorded run")
     return conn
 
 
@@ -118,14 +148,14 @@ def _plain(value: Any) -> Any:
 
 def trend(path: Path, scenario: str | None = None, solver: str | None = None) -> pd.DataFrame:
     """Every recorded summary joined with its run, oldest first (optionally filtered)."""
-    if not path.is_file():
-        raise HistoryError(f"history = '{path}': no such database (run with history recording first)")
-    conn = connect(path)
+    conn = open_read_only(path)
     try:
         query = ("SELECT r.date, r.run_id, substr(r.git_commit, 1, 10) AS commit_, r.git_dirty, s.* "
                  "FROM summaries s JOIN runs r USING (run_id) WHERE (? IS NULL OR s.scenario = ?) "
                  "AND (? IS NULL OR s.solver = ?) ORDER BY r.date, r.rowid, s.scenario, s.variant, s.solver")
         df = pd.read_sql_query(query, conn, params=(scenario, scenario, solver, solver))
+    except (sqlite3.DatabaseError, pd.errors.DatabaseError) as exc:
+        raise HistoryError(f"history = '{path}': unreadable ({exc})") from None
     finally:
         conn.close()
     return df.loc[:, ~df.columns.duplicated()].rename(columns={"commit_": "commit"})

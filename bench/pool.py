@@ -38,10 +38,35 @@ def _signal_name(code: int | None) -> str:
     return f"exit status {code}"
 
 
-def _worker(conn: Connection) -> None:
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent: int) -> None:
+    """Ask the kernel to SIGKILL this process when its parent dies (Linux), however the parent ends.
+
+    Without it a worker outlives a ``kill -9`` of mpcbench forever: its siblings hold copies of
+    the pipes, so it never sees end-of-file.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the pipe-close watch below still ends idle workers
+        pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _worker(conn: Connection, parent: int) -> None:
+    _die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler, inherited by fork
     while True:
-        spec = conn.recv()
+        try:
+            spec = conn.recv()
+        except (EOFError, OSError):
+            return
         if spec is None:
             return
         conn.send(run_one(spec))
@@ -64,7 +89,7 @@ class LocalPool:
 
     def _spawn(self) -> _Slot:
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_worker, args=(child,), daemon=True)
+        proc = self._ctx.Process(target=_worker, args=(child, os.getpid()), daemon=True)
         proc.start()
         child.close()
         return _Slot(proc, parent)
@@ -75,16 +100,27 @@ class LocalPool:
         slot.process.join(timeout=5)
         slot.conn.close()
 
+    def _hand(self, slot: _Slot, spec: EpisodeSpec) -> _Slot:
+        """Give ``spec`` to ``slot``'s worker; a worker that died while idle is replaced first."""
+        for _ in range(3):
+            try:
+                slot.conn.send(spec)
+                slot.spec, slot.started = spec, time.monotonic()
+                return slot
+            except OSError:  # BrokenPipeError: it died between episodes
+                self._retire(slot, kill=True)
+                slot = self._spawn()
+        raise RuntimeError("worker processes die as soon as they start")
+
     def run(self, specs: list[EpisodeSpec], on_result: OnResult) -> None:
         """Run every spec; ``on_result`` gets each result as it finishes (in the parent)."""
         queue = deque(specs)
         slots = [self._spawn() for _ in range(min(self.jobs, len(specs)))]
         try:
             while queue or any(s.spec for s in slots):
-                for slot in slots:
+                for i, slot in enumerate(slots):
                     if slot.spec is None and queue:
-                        slot.spec, slot.started = queue.popleft(), time.monotonic()
-                        slot.conn.send(slot.spec)
+                        slots[i] = self._hand(slot, queue.popleft())
                 busy = [s for s in slots if s.spec is not None]
                 deadline = min(s.started + self.timeout for s in busy)
                 ready = wait([s.conn for s in busy] + [s.process.sentinel for s in busy],
@@ -126,8 +162,10 @@ class LocalPool:
 def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
     """Run one episode in a forked child with a wall-clock limit (for executors without one)."""
     read_fd, write_fd = os.pipe()
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:  # child
+        _die_with_parent(parent)
         os.close(read_fd)
         try:
             data = pickle.dumps(run_one(spec))
@@ -157,17 +195,16 @@ def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
     return result
 
 
-def run_dask(specs: list[EpisodeSpec], scheduler: str, timeout: float, on_result: OnResult) -> None:
-    """Run every spec on an existing Dask distributed cluster at ``scheduler``."""
-    from distributed import Client, as_completed
+def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult) -> None:
+    """Run every spec on the Dask distributed cluster ``client`` is connected to."""
+    from distributed import as_completed
 
-    with Client(scheduler) as client:
-        futures = {client.submit(run_forked, spec, timeout, key=f"episode-{spec.id}", retries=1, pure=False): spec
-                   for spec in specs}
-        for fut in as_completed(futures):
-            spec = futures[fut]
-            try:
-                result = fut.result()
-            except Exception as exc:  # a worker lost twice: the episode is a result, not the end
-                result = failed_row(spec, Status.CRASHED, f"lost worker ({type(exc).__name__}: {exc})")
-            on_result(result)
+    futures = {client.submit(run_forked, spec, timeout, key=f"episode-{spec.id}", retries=1, pure=False): spec
+               for spec in specs}
+    for fut in as_completed(futures):
+        spec = futures[fut]
+        try:
+            result = fut.result()
+        except Exception as exc:  # a worker lost twice: the episode is a result, not the end
+            result = failed_row(spec, Status.CRASHED, f"lost worker ({type(exc).__name__}: {exc})")
+        on_result(result)

@@ -8,13 +8,16 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from bench import store
+from bench import folder, store
 from bench.jobs import EpisodeSpec, Result
 from bench.pool import LocalPool, run_dask
 
-
 # -- running a grid into a folder: isolation, incremental results, resume -------------------
+CONNECT_TIMEOUT_S = 10.0  # how long a Dask scheduler may take to answer
+
+
 class RunFolderError(ValueError):
     """An output folder that cannot take this run."""
 
@@ -36,8 +39,23 @@ def grid_id(specs: list[EpisodeSpec]) -> str:
     return hashlib.sha256("\n".join(sorted(s.id for s in specs)).encode()).hexdigest()[:16]
 
 
+def _held_grid(out: Path) -> dict[str, Any] | None:
+    """The folder's grid.json, or ``None`` when it is unreadable."""
+    try:
+        held = json.loads((out / store.GRID).read_text())
+    except (OSError, ValueError):
+        return None
+    return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
+
+
 def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[EpisodeSpec]:
-    """Check ``out`` can take this grid and return the episodes still to run. Writes nothing."""
+    """Check ``out`` can take this grid and return the episodes still to run. Writes nothing.
+
+    Completeness is judged from the parts on disk (a part is done only when it reads whole),
+    never from the consolidated tables.
+    """
+    if str(out).strip() == "":
+        raise RunFolderError("out = '': expected a folder")
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"out = '{out}': exists and is not a folder")
     if opts.executor == "dask" and not opts.scheduler:
@@ -45,55 +63,99 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[Episo
     ids = {s.id for s in specs}
     if len(ids) != len(specs):
         raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
-    marker = out / store.GRID
     if opts.overwrite:
+        try:
+            folder.check_writable(out)
+        except folder.FolderError as exc:
+            raise RunFolderError(f"{exc}; --overwrite removes only mpcbench's own files") from None
         return specs
-    if marker.is_file():
-        held = json.loads(marker.read_text())
-        if held.get("grid") != grid_id(specs):
+    if (out / store.GRID).is_file():
+        held = _held_grid(out)
+        rows, _ = store.scan_parts(out, ids)
+        if held is None:
+            strays = {p.name.split(".")[0] for p in (out / store.PARTS).glob("*.json")} - ids \
+                if (out / store.PARTS).is_dir() else set()
+            if not opts.resume or strays:
+                raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
+                                     "again" + ("" if opts.resume else ", or --resume if it is this grid"))
+        elif held.get("grid") != grid_id(specs):
             raise RunFolderError(f"out = '{out}': holds the results of a different grid "
                                  f"({held.get('episodes', '?')} episodes); choose another folder or pass "
                                  "--overwrite")
-        done = store.done_ids(out) & ids
         if not opts.resume:
-            raise RunFolderError(f"out = '{out}': already holds this grid ({len(done)} of {len(specs)} episodes "
+            raise RunFolderError(f"out = '{out}': already holds this grid ({len(rows)} of {len(specs)} episodes "
                                  "done); pass --resume to finish it or --overwrite to start again")
-        return [s for s in specs if s.id not in done]
+        return [s for s in specs if s.id not in rows]
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
+    try:
+        folder.check_writable(out)
+    except folder.FolderError as exc:
+        raise RunFolderError(str(exc)) from None
     return specs
+
+
+def _connect(opts: RunOptions) -> Any:
+    """The Dask client, connected before anything is written (an unreachable scheduler writes nothing)."""
+    if opts.executor != "dask":
+        return None
+    try:
+        from distributed import Client
+    except ImportError:
+        raise RunFolderError("executor = 'dask': not installed; pip install 'mpcbench[dask]'") from None
+    try:
+        return Client(opts.scheduler, timeout=CONNECT_TIMEOUT_S)
+    except Exception as exc:  # distributed raises OSError, TimeoutError, ValueError, TypeError...
+        raise RunFolderError(f"scheduler = {opts.scheduler!r}: cannot connect ({type(exc).__name__}: "
+                             f"{str(exc)[:120]})") from None
 
 
 def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts: RunOptions,
              quiet: bool = False) -> None:
-    """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes."""
+    """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
+
+    The caller holds the folder's lock. Broken parts of ``todo``'s episodes are named and
+    removed before they run again.
+    """
     from tqdm import tqdm
 
-    if opts.overwrite:
-        store.clear_run(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in (out / store.PARTS).glob(".*.tmp"):  # a write cut short by a kill; never a result
-        stale.unlink(missing_ok=True)
-    if not (out / store.GRID).is_file():
-        store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
-                                            "ids": sorted(s.id for s in specs)})
-    failures = 0
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=quiet, unit="ep",
-               dynamic_ncols=True, file=sys.stderr)
-
-    def on_result(result: Result) -> None:
-        nonlocal failures
-        row, steps = result
-        store.write_part(out, row, steps)
-        failures += bool(row.get("failed"))
-        bar.set_postfix_str(f"failures {failures}", refresh=False)
-        bar.update(1)
-
+    client = _connect(opts)
     try:
-        if opts.executor == "dask":
-            assert opts.scheduler is not None  # checked by prepare()
-            run_dask(todo, opts.scheduler, opts.episode_timeout, on_result)
-        else:
-            LocalPool(opts.jobs, opts.episode_timeout).run(todo, on_result)
+        if opts.overwrite:
+            folder.clear(out)
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in (out / store.PARTS).glob(".*.tmp"):  # a write cut short by a kill; never a result
+            stale.unlink(missing_ok=True)
+        _, broken = store.scan_parts(out, {s.id for s in todo})
+        for why in broken[:5]:
+            print(f"mpcbench: warning: {why}: its episode runs again", file=sys.stderr)
+        if len(broken) > 5:
+            print(f"mpcbench: warning: {len(broken) - 5} more broken parts run again", file=sys.stderr)
+        for spec in todo:
+            store.drop_part(out, spec.id)
+        if _held_grid(out) is None:
+            store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
+                                                "ids": sorted(s.id for s in specs)})
+            folder.record(out, [store.GRID])
+        failures = 0
+        bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=quiet, unit="ep",
+                   dynamic_ncols=True, file=sys.stderr)
+
+        def on_result(result: Result) -> None:
+            nonlocal failures
+            row, steps = result
+            store.write_part(out, row, steps)
+            failures += bool(row.get("failed"))
+            bar.set_postfix_str(f"failures {failures}", refresh=False)
+            bar.update(1)
+
+        try:
+            if client is not None:
+                run_dask(todo, client, opts.episode_timeout, on_result)
+            else:
+                LocalPool(opts.jobs, opts.episode_timeout).run(todo, on_result)
+        finally:
+            bar.close()
     finally:
-        bar.close()
+        if client is not None:
+            client.close()

@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -15,6 +16,11 @@ from solvers.integrators import PLANT_METHODS
 from solvers.problem import Obstacle, OcpProblem, ProblemError
 
 PI = math.pi
+# A scenario name becomes part of file names (figures): letters, digits and ._+=- only,
+# starting with a letter or digit, at most NAME_MAX characters.
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+=-]*")
+NAME_MAX = 64
+TEXT_MAX = 2000  # descriptions, variants, figure labels
 # The paper's reference [1] (DESIGN.md): weights, |omega| <= pi/4, map limits |x|, |y| <= 2.
 REFERENCE: dict[str, Any] = {
     "Q": (1.0, 5.0, 0.1),
@@ -71,8 +77,24 @@ class Scenario:
     studies: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        check_name(self.name)
+        for key in ("variant", "figure", "description"):
+            value = getattr(self, key)
+            if not isinstance(value, str) or len(value) > TEXT_MAX:
+                raise ProblemError(key, _short(value), f"expected a string of at most {TEXT_MAX} characters")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < -1:
+            raise ProblemError("seed", self.seed, "expected a non-negative integer")
+        for key in ("solvers", "assumptions", "studies"):
+            value = getattr(self, key)
+            if isinstance(value, str) or not all(isinstance(v, str) for v in value):
+                raise ProblemError(key, _short(value), "expected a list of strings")
+        if not isinstance(self.problem, OcpProblem):
+            raise ProblemError("problem", type(self.problem).__name__, "expected an OcpProblem")
         nx = self.problem.dynamics.nx
-        start = tuple(float(v) for v in self.start)
+        try:
+            start = tuple(float(v) for v in self.start)
+        except (TypeError, ValueError):
+            raise ProblemError("start", _short(self.start), f"expected {nx} finite numbers") from None
         if len(start) != nx or not all(math.isfinite(v) for v in start):
             raise ProblemError("start", list(self.start), f"expected {nx} finite numbers")
         object.__setattr__(self, "start", start)
@@ -86,8 +108,8 @@ class Scenario:
                                    else "must be a non-negative integer")
         for name in ("tol", "stuck_tol"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                raise ProblemError(name, value, "must be a positive number")
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+                raise ProblemError(name, value, "must be a positive finite number")
         object.__setattr__(self, "solvers", tuple(self.solvers))
         object.__setattr__(self, "assumptions", tuple(self.assumptions))
         object.__setattr__(self, "studies", tuple(self.studies))
@@ -119,6 +141,23 @@ class Scenario:
         rest = {k: v for k, v in changes.items() if k not in problem_keys}
         problem = replace(self.problem, **prob) if prob else self.problem
         return replace(self, problem=problem, **rest)
+
+
+def _short(value: Any) -> Any:
+    """A value as an error message shows it: long texts cut to 60 characters."""
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def check_name(name: Any) -> None:
+    """Raise ``ProblemError`` unless ``name`` can name a scenario (and its files)."""
+    if not isinstance(name, str) or not name:
+        raise ProblemError("name", _short(name), "every scenario needs a name")
+    if len(name) > NAME_MAX:
+        raise ProblemError("name", _short(name), f"at most {NAME_MAX} characters")
+    if not NAME_RE.fullmatch(name):
+        raise ProblemError("name", name, "use letters, digits and . _ + = - only (it names files), "
+                           "starting with a letter or digit")
 
 
 def episode_id(scenario: Scenario, solver: str, version: str | None) -> str:

@@ -98,15 +98,28 @@ def load_run(path: Path, step_columns: list[str] | None = None) -> Run:
         raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
     try:
         meta = json.loads((path / META).read_text())
-        results = results_frame(pd.read_parquet(path / RESULTS))
+    except (OSError, ValueError) as exc:
+        raise RunError(f"run = '{path}': {META} unreadable ({type(exc).__name__})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("tables", []), list):
+        raise RunError(f"run = '{path}': {META} is not an mpcbench run's metadata")
+    # pyarrow and pandas raise many types for a garbage or wrong-shaped file: each is one line here
+    try:
+        raw = pd.read_parquet(path / RESULTS)
+    except Exception as exc:
+        raise RunError(f"run = '{path}': {RESULTS} unreadable ({type(exc).__name__})") from None
+    missing = [c for c in ("episode_id", "scenario", "solver", "status") if c not in raw]
+    if missing:
+        raise RunError(f"run = '{path}': {RESULTS} has no column {missing[0]!r}")
+    try:
+        results = results_frame(raw)
         has_steps = (path / STEPS).is_file()
         if has_steps and step_columns is not None:
             names = pq_names(path / STEPS)
             step_columns = [c for c in step_columns if c in names]
         steps = steps_frame(pd.read_parquet(path / STEPS, columns=step_columns)) if has_steps else steps_frame([])
-        tables = {n: pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
-    except (OSError, ValueError) as exc:
-        raise RunError(f"run = '{path}': unreadable ({exc})") from None
+        tables = {str(n): pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
+    except Exception as exc:
+        raise RunError(f"run = '{path}': unreadable ({type(exc).__name__}: {str(exc)[:100]})") from None
     return Run(results=results, steps=steps, meta=meta, tables=tables)
 
 
@@ -133,17 +146,56 @@ def write_part(out: Path, row: dict[str, Any], steps: list[dict[str, Any]]) -> N
     write_json(parts / f"{eid}.json", row)
 
 
-def done_ids(out: Path) -> set[str]:
-    """Ids of the episodes whose part is complete."""
-    parts = out / PARTS
-    if not parts.is_dir():
-        return set()
-    return {p.name[: -len(".json")] for p in parts.glob("*.json") if not p.name.startswith(".")}
-
-
 def _read_row(path: Path) -> dict[str, Any]:
     row: dict[str, Any] = json.loads(path.read_text())
     return {k: (float(v) if v in ("inf", "-inf") else v) for k, v in row.items()}
+
+
+def read_part(out: Path, eid: str) -> dict[str, Any]:
+    """The summary row of episode ``eid``'s part, checked whole; raises ``ValueError`` saying why not."""
+    import pyarrow.parquet as pq
+
+    path = out / PARTS / f"{eid}.json"
+    try:
+        row = _read_row(path)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{PARTS}/{path.name}: unreadable ({type(exc).__name__})") from None
+    if not isinstance(row, dict) or row.get("episode_id") != eid or not isinstance(row.get("status"), str):
+        raise ValueError(f"{PARTS}/{path.name}: not the summary of episode {eid}")
+    steps = row.get("steps", 0)
+    if isinstance(steps, int) and steps > 0:
+        spath = out / PARTS / f"{eid}.steps.parquet"
+        try:
+            rows = pq.read_metadata(spath).num_rows
+        except Exception as exc:  # pyarrow raises several types for a garbage file
+            raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
+        if rows != steps:
+            raise ValueError(f"{PARTS}/{spath.name}: {rows} steps where the summary says {steps}")
+    return row
+
+
+def scan_parts(out: Path, ids: set[str]) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """The whole parts of the episodes ``ids`` (id -> row), and why each broken one is not."""
+    parts = out / PARTS
+    rows: dict[str, dict[str, Any]] = {}
+    broken: list[str] = []
+    if not parts.is_dir():
+        return rows, broken
+    for path in sorted(parts.glob("*.json")):
+        eid = path.name[: -len(".json")]
+        if path.name.startswith(".") or eid not in ids:
+            continue
+        try:
+            rows[eid] = read_part(out, eid)
+        except ValueError as exc:
+            broken.append(str(exc))
+    return rows, broken
+
+
+def drop_part(out: Path, eid: str) -> None:
+    """Remove episode ``eid``'s part (a broken one, before it is run again)."""
+    for name in (f"{eid}.json", f"{eid}.steps.parquet"):
+        (out / PARTS / name).unlink(missing_ok=True)
 
 
 def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
@@ -158,7 +210,8 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     import pyarrow.parquet as pq
 
     parts = out / PARTS
-    results = results_frame([_read_row(parts / f"{i}.json") for i in ids if (parts / f"{i}.json").is_file()])
+    held, _ = scan_parts(out, set(ids))
+    results = results_frame([held[i] for i in ids if i in held])
     files = [parts / f"{i}.steps.parquet" for i in results.episode_id]
     files = [f for f in files if f.is_file()]
     arrow = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None

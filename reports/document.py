@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import re
 from dataclasses import dataclass, field
 
 import pandas as pd
@@ -40,12 +42,20 @@ class Table:
 
 @dataclass
 class Figure:
-    """A PNG figure; ``name`` is its file name in the markdown rendering."""
+    """A PNG figure; ``name`` is its file name in the markdown rendering (see ``file_name``)."""
 
     title: str
     name: str
     png: bytes
     caption: str = ""
+
+    @property
+    def file_name(self) -> str:
+        """``name`` made safe as one file name: no folders, no leading dot, at most 120 characters."""
+        safe = re.sub(r"[^A-Za-z0-9._+=-]", "_", self.name).lstrip(".") or "figure.png"
+        if len(safe) <= 120:
+            return safe
+        return safe[:100] + "-" + hashlib.sha256(safe.encode()).hexdigest()[:8] + ".png"
 
 
 Block = Heading | Text | Bullets | Table | Figure

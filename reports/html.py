@@ -46,6 +46,7 @@ def render(doc: Document) -> str:
     return template.render(title=doc.title, blocks=[_block(b) for b in doc.blocks])
 
 
-def write(doc: Document, path: Path) -> None:
-    """Write the HTML file."""
+def write(doc: Document, path: Path) -> list[Path]:
+    """Write the HTML file; returns the path written."""
     path.write_text(render(doc))
+    return [path]

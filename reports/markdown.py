@@ -35,16 +35,20 @@ def render(doc: Document) -> str:
         elif isinstance(block, Table):
             out += [f"**{block.title}**", "", table_markdown(block.frame, block.floatfmt), ""]
         elif isinstance(block, Figure):
-            out += [f"![{block.title}]({FIGURE_DIR}/{block.name})", ""]
+            out += [f"![{block.title}]({FIGURE_DIR}/{block.file_name})", ""]
             if block.caption:
                 out += [f"_{block.caption}_", ""]
     return "\n".join(out)
 
 
-def write(doc: Document, path: Path) -> None:
-    """Write the markdown file and its figures (``path.parent / figures``)."""
+def write(doc: Document, path: Path) -> list[Path]:
+    """Write the markdown file and its figures (``path.parent / figures``); returns every path written."""
     fig_dir = path.parent / FIGURE_DIR
     fig_dir.mkdir(parents=True, exist_ok=True)
+    written = []
     for fig in doc.figures():
-        (fig_dir / fig.name).write_bytes(fig.png)
+        target = fig_dir / fig.file_name
+        target.write_bytes(fig.png)
+        written.append(target)
     path.write_text(render(doc))
+    return [*written, path]
