@@ -133,9 +133,10 @@ def load(out: Path) -> store.Run:
         import json
 
         try:
-            episodes = int(json.loads((out / store.META).read_text()).get("episodes", 0))
-        except (OSError, ValueError):
-            episodes = 0
+            meta = json.loads((out / store.META).read_text())
+            episodes = int(meta.get("episodes", 0)) if isinstance(meta, dict) else 0
+        except (OSError, ValueError, TypeError):
+            episodes = 0  # load_run below says what is wrong with it
         keep = _keep_step_column(episodes)
         if keep is not None:
             columns = [c for c in store.pq_names(out / store.STEPS) if keep(c)]

@@ -42,7 +42,14 @@ def _csv(flag: str, text: str | None) -> list[str] | None:
     return names
 
 
+def _out(text: str) -> Path:
+    if not text.strip():
+        raise UsageError(f"out = {text!r}: expected a folder (name the current one as '.')")
+    return Path(text)
+
+
 def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]:
+    _out(args.out)
     scenarios: list[Scenario] = []
     solvers = _csv("solvers", args.solvers)
     if args.max_episodes < 1:
@@ -102,7 +109,7 @@ def _command() -> str:
 
 def cmd_paper(args: argparse.Namespace) -> int:
     """Run the paper and reference scenarios and write the reproduction report."""
-    out = Path(args.out)
+    out = _out(args.out)
     result = api.reproduce(out, overwrite=args.overwrite, command=_command(), history=history_path(args),
                            quiet=args.quiet)
     if result is not None:

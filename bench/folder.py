@@ -29,10 +29,13 @@ MANIFEST = ".mpcbench-manifest.json"
 LOCK = ".mpcbench.lock"
 SEALED = ("results.parquet", "steps.parquet", "run.json", "report.html", "report.md")
 # Names a folder written before the manifest existed holds (mpcbench 0.1.0).
-LEGACY = {store.RESULTS, store.STEPS, store.META, store.GRID, "report.md", "report.html"}
+LEGACY = {store.RESULTS, store.STEPS, store.META, store.GRID, "report.md", "report.html",
+          # where `make guard` put its comparison
+          "compare/compare.md", "compare/compare.html", "compare/figures/compare-speed.png"}
 LEGACY_FIGURE = re.compile(r".+-(trajectory|controls)\.png|solve-times\.png|speed-[a-z]+\.png|"
                            r"history-trend\.png|prediction-error\.png|compare-speed\.png")
-PART = re.compile(r"[0-9a-f]{16}(\.json|\.steps\.parquet)|\..+\.tmp")
+PART = re.compile(r"[0-9a-f]{16}(\.json|\.steps\.parquet)")
+TMP = re.compile(r"\..+\.tmp")  # a write mpcbench cut short (every write goes through one)
 
 
 class FolderError(ValueError):
@@ -71,9 +74,9 @@ def record(out: Path, paths: Iterable[Path | str]) -> None:
 
 
 def _ours(out: Path, rel: str, files: set[str], legacy: bool) -> bool:
-    if rel in files or rel in (MANIFEST, LOCK):
-        return True
     parts = rel.split("/")
+    if rel in files or rel in (MANIFEST, LOCK) or TMP.fullmatch(parts[-1]):
+        return True
     if parts[0] == store.PARTS and len(parts) == 2 and PART.fullmatch(parts[1]):
         return True
     if legacy:
@@ -147,7 +150,7 @@ def clear(out: Path) -> None:
         if rel == LOCK:
             continue  # held by this run
         (out / rel).unlink(missing_ok=True)
-    for root, dirs, _ in sorted(os.walk(out, topdown=False)):
+    for root, dirs, _ in os.walk(out, topdown=False):  # children before their parents
         for d in dirs:
             path = Path(root) / d
             if path.is_dir() and not any(path.iterdir()):

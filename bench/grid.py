@@ -125,7 +125,7 @@ def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Sce
     try:
         return generate(kind, name, max_count=max_count, **params)
     except GeneratorError as exc:
-        raise GridError(f"{where} {name!r}: {exc}") from None
+        raise GridError(f"{where} {_short(name)}: {exc}") from None
 
 
 def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
@@ -133,7 +133,7 @@ def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
     name = entry.get("name")
     if not isinstance(name, str) or not name:
         raise GridError(f"{where}: name = {name!r}: every scenario needs a name")
-    where = f"{where} {name!r}"
+    where = f"{where} {_short(name)}"
     settings = {k: v for k, v in entry.items() if k not in ("name", "base", "grid")}
     if "obstacles" in settings:
         obstacles = settings["obstacles"]

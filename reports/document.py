@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pandas as pd
 
@@ -75,3 +77,14 @@ class Document:
     def figures(self) -> list[Figure]:
         """Every figure, in order."""
         return [b for b in self.blocks if isinstance(b, Figure)]
+
+
+def write_atomically(path: Path, data: str | bytes) -> Path:
+    """Write ``data`` to a temporary file beside ``path`` and move it into place: no reader sees half."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    if isinstance(data, bytes):
+        tmp.write_bytes(data)
+    else:
+        tmp.write_text(data)
+    os.replace(tmp, path)
+    return path

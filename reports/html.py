@@ -9,7 +9,7 @@ from pathlib import Path
 
 import jinja2
 
-from reports.document import Bullets, Document, Figure, Heading, Table, Text
+from reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
 
 _ENV = jinja2.Environment(
     loader=jinja2.PackageLoader("reports", "templates"),
@@ -48,5 +48,4 @@ def render(doc: Document) -> str:
 
 def write(doc: Document, path: Path) -> list[Path]:
     """Write the HTML file; returns the path written."""
-    path.write_text(render(doc))
-    return [path]
+    return [write_atomically(path, render(doc))]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from reports.document import Bullets, Document, Figure, Heading, Table, Text
+from reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
 
 FIGURE_DIR = "figures"
 
@@ -47,8 +47,5 @@ def write(doc: Document, path: Path) -> list[Path]:
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for fig in doc.figures():
-        target = fig_dir / fig.file_name
-        target.write_bytes(fig.png)
-        written.append(target)
-    path.write_text(render(doc))
-    return [*written, path]
+        written.append(write_atomically(fig_dir / fig.file_name, fig.png))
+    return [*written, write_atomically(path, render(doc))]

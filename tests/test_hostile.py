@@ -1,0 +1,503 @@
+"""A careless or hostile user: bad names, folders, files and flags; kills, locks, corrupt parts.
+
+Every refusal is one line on stderr, exit status 2, nothing written; a run cut short loses
+nothing and resumes.
+"""
+
+import hashlib
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench import folder, store
+from bench.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = textwrap.dedent("""\
+    solvers = ["rti-osqp"]
+    [[scenario]]
+    name = "short"
+    base = "fig7"
+    max_steps = 4
+    [scenario.grid]
+    horizon = [10, 12]
+""")  # 2 episodes of 4 steps: a run of about a second
+
+
+def _cli(capsys, *args: str) -> tuple[int, str, str]:
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _refused(capsys, *args: str, match: str = "") -> str:
+    code, _, err = _cli(capsys, *args)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2, (code, err)
+    assert len(lines) == 1 and lines[0].startswith("mpcbench: error: "), err
+    assert "Traceback" not in err
+    assert match in lines[0], lines[0]
+    return lines[0]
+
+
+def _grid(tmp_path: Path, text: str, name: str = "g.toml") -> str:
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def _snapshot(path: Path) -> dict[str, str]:
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory) -> Path:
+    base = tmp_path_factory.mktemp("small")
+    grid = _grid(base, SMALL)
+    assert main(["run", grid, "--out", str(base / "run"), "--quiet", "--no-history", "--jobs", "1"]) == 0
+    return base
+
+
+# -- 1. names become paths ------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["../../x", "/tmp/abs-name", "a/b", "x" * 5000, ".hidden", "a b", "é"])
+def test_scenario_names_that_would_be_paths_are_refused(tmp_path, capsys, name):
+    grid = _grid(tmp_path, f'[[scenario]]\nname = {json.dumps(name)}\nbase = "fig7"\n')
+    line = _refused(capsys, "run", grid, "--out", str(tmp_path / "out"), "--no-history", match="name = ")
+    assert len(line) < 300
+    assert not (tmp_path / "out").exists() and not Path("/tmp/abs-name-trajectory.png").exists()
+
+
+@pytest.mark.parametrize("name", ["../g", "g/h", "y" * 300])
+def test_generator_names_that_would_be_paths_are_refused(tmp_path, capsys, name):
+    grid = _grid(tmp_path, f'[[generator]]\nkind = "random-poses"\nname = {json.dumps(name)}\ncount = 2\n')
+    _refused(capsys, "run", grid, "--out", str(tmp_path / "out"), "--no-history", match="name = ")
+    assert not (tmp_path / "out").exists()
+
+
+# -- 2. overwrite deletes only what mpcbench wrote -------------------------------------------------
+def test_overwrite_refuses_a_folder_with_the_users_files(small_run, tmp_path, capsys):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
+    (out / "measurements.parquet").write_bytes(b"mine")
+    (out / "figures" / "my-plot.png").write_bytes(b"mine too")
+    before = _snapshot(out)
+    grid = _grid(tmp_path, SMALL)
+    _refused(capsys, "run", grid, "--out", str(out), "--overwrite", "--no-history",
+             match="figures/my-plot.png")
+    assert _snapshot(out) == before
+    (out / "figures" / "my-plot.png").unlink()
+    _refused(capsys, "run", grid, "--out", str(out), "--overwrite", "--no-history", match="measurements.parquet")
+    (out / "measurements.parquet").unlink()
+    assert _cli(capsys, "run", grid, "--out", str(out), "--overwrite", "--no-history", "--quiet")[0] == 0
+
+
+def test_a_fresh_run_refuses_a_folder_that_is_not_mpcbenchs(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    _refused(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--no-history", match="notes.txt")
+    _refused(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--overwrite", "--no-history",
+             match="notes.txt")
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+def test_an_empty_out_is_bad_input(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep.parquet").write_bytes(b"x")
+    _refused(capsys, "run", "--scenarios", "fig7", "--out", "", "--overwrite", "--no-history", match="out = ''")
+    _refused(capsys, "run", "--scenarios", "fig7", "--out", "   ", "--no-history", match="out = ")
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.parquet"]
+
+
+def test_overwrite_clears_its_own_run_and_the_compare_inside(small_run, tmp_path, capsys):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
+    assert _cli(capsys, "compare", str(out), str(out), "--out", str(out / "compare"))[0] == 0
+    assert not folder.foreign(out)
+    assert _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--overwrite", "--no-history",
+                "--quiet")[0] == 0
+    assert not (out / "compare").exists() and (out / "report.html").is_file()
+
+
+def test_legacy_run_folders_are_recognised(tmp_path, capsys):
+    out = tmp_path / "ci"
+    subprocess.run(["cp", "-r", str(ROOT / "baselines" / "ci"), str(out)], check=True)
+    assert not (out / folder.MANIFEST).exists() and not folder.foreign(out)
+    (out / "extra.csv").write_text("1")
+    assert folder.foreign(out) == ["extra.csv"]
+
+
+# -- 3. resume judges completeness from the parts ----------------------------------------------------
+def _before_consolidation(small_run: Path, dst: Path) -> Path:
+    """A folder as it is when the last episode's part is written, before consolidation."""
+    src = small_run / "run"
+    dst.mkdir()
+    subprocess.run(["cp", "-r", str(src / "parts"), str(src / "grid.json"), str(dst)], check=True)
+    return dst
+
+
+def _count_replaces(out: Path, grid: str) -> int:
+    """How many atomic file moves a --resume that only consolidates makes (the kill points)."""
+    script = textwrap.dedent(f"""
+        import os, sys
+        calls = 0
+        real = os.replace
+        def counting(a, b):
+            global calls
+            calls += 1
+            return real(a, b)
+        os.replace = counting
+        from bench.cli import main
+        code = main(["run", {grid!r}, "--out", {str(out)!r}, "--resume", "--quiet", "--no-history"])
+        print(calls)
+        sys.exit(code)
+    """)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return int(res.stdout.strip().splitlines()[-1])
+
+
+KILL = textwrap.dedent("""
+    import os, signal, sys
+    calls, at = 0, int(sys.argv[1])
+    real = os.replace
+    def dying(a, b):
+        global calls
+        calls += 1
+        if calls == at:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(a, b)
+    os.replace = dying
+    from bench.cli import main
+    sys.exit(main(sys.argv[2:]))
+""")
+
+
+@pytest.mark.slow
+def test_a_kill_at_every_point_of_consolidation_is_recovered_by_resume(small_run, tmp_path, capsys):
+    grid = _grid(tmp_path, SMALL)
+    points = _count_replaces(_before_consolidation(small_run, tmp_path / "count"), grid)
+    assert points >= 6  # results, steps, run.json, manifest updates ...
+    want = pd.read_parquet(small_run / "run" / "results.parquet")
+    for at in range(1, points + 1):
+        out = _before_consolidation(small_run, tmp_path / f"k{at}")
+        res = subprocess.run([sys.executable, "-c", KILL, str(at), "run", grid, "--out", str(out), "--resume",
+                              "--quiet", "--no-history"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert res.returncode == -signal.SIGKILL, (at, res.returncode, res.stderr)
+        code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--resume", "--quiet", "--no-history")
+        assert code == 0, (at, err)
+        assert "nothing to do" not in err, at  # the tables were not complete: they are written again
+        got = pd.read_parquet(out / "results.parquet")
+        assert sorted(got.episode_id) == sorted(want.episode_id), at
+        assert len(pd.read_parquet(out / "steps.parquet")) == want.steps.sum(), at
+        assert (out / "report.html").is_file() and json.loads((out / "run.json").read_text())["episodes"] == 2
+        code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--resume", "--quiet", "--no-history")
+        assert code == 0 and "nothing to do" in err, at  # now sealed
+
+
+@pytest.mark.parametrize("damage", ["truncate-results", "drop-steps", "drop-meta", "short-results"])
+def test_resume_rewrites_tables_that_do_not_match_the_parts(small_run, tmp_path, capsys, damage):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
+    grid = _grid(tmp_path, SMALL)
+    if damage == "truncate-results":
+        data = (out / "results.parquet").read_bytes()
+        (out / "results.parquet").write_bytes(data[: len(data) // 2])
+    elif damage == "drop-steps":
+        (out / "steps.parquet").unlink()
+    elif damage == "drop-meta":
+        (out / "run.json").unlink()
+    else:
+        df = pd.read_parquet(out / "results.parquet")
+        df.head(1).to_parquet(out / "results.parquet")
+    code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--resume", "--quiet", "--no-history")
+    assert code == 0 and "nothing to do" not in err
+    assert len(store.load_run(out).results) == 2
+
+
+# -- 4. one run per folder ------------------------------------------------------------------------
+def test_a_second_run_on_a_locked_folder_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    with folder.lock(out):
+        _refused(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--no-history",
+                 match="another mpcbench run")
+    assert sorted(p.name for p in out.iterdir()) == [folder.MANIFEST, folder.LOCK]
+
+
+def test_a_lock_left_by_a_killed_run_does_not_block(tmp_path, capsys):
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import time
+        from pathlib import Path
+        from bench import folder
+        with folder.lock(Path({str(out)!r})):
+            print("held", flush=True)
+            time.sleep(600)
+    """)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        _refused(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--no-history",
+                 match=f"pid {holder.pid}")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--no-history", "--quiet")[0] == 0
+
+
+def test_two_grids_on_one_folder_one_after_the_other(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--no-history", "--quiet")[0] == 0
+    other = _grid(tmp_path, SMALL.replace("[10, 12]", "[11]"), "other.toml")
+    _refused(capsys, "run", other, "--out", str(out), "--resume", "--no-history", match="different grid")
+
+
+# -- 5. the worker pool ---------------------------------------------------------------------------------
+def test_a_worker_that_died_idle_is_replaced():
+    from bench.jobs import expand
+    from bench.pool import LocalPool
+    from bench.scenarios import builtin
+
+    spec = expand([builtin("fig7")[0].with_(max_steps=2)], ["rti-osqp"])[0]
+    pool = LocalPool(1, 60.0)
+    slot = pool._spawn()
+    os.kill(slot.process.pid, signal.SIGKILL)
+    slot.process.join(5)
+    slot = pool._hand(slot, spec)
+    assert slot.process.is_alive()
+    row, steps = slot.conn.recv()
+    assert row["status"] == "max_steps" and len(steps) == 2
+    pool._retire(slot, kill=True)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+HANG = textwrap.dedent("""
+    import sys
+    from solvers import registry
+    registry.register("test-hang", registry.BackendSpec("tests.helpers:HangingBackend"))
+    from bench.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])
+def test_workers_die_with_mpcbench(tmp_path, how):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-c", HANG, "run", "--scenarios", "fig7,fig6", "--solvers",
+                             "test-hang", "--out", str(out), "--jobs", "2", "--no-history", "--quiet"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    workers = _children(proc.pid)
+    assert len(workers) >= 2
+    time.sleep(1.0)  # let the workers take their (hanging) episodes
+    proc.send_signal(how)
+    proc.wait(60)
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "workers outlived mpcbench"
+    if how == signal.SIGTERM:
+        assert proc.returncode == 130 and "interrupted" in proc.stderr.read()
+        assert (out / "grid.json").is_file()  # resumable
+
+
+# -- 6. corrupt folders recover --------------------------------------------------------------------
+def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, tmp_path, capsys):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
+    parts = sorted((out / "parts").glob("*.json"))
+    parts[0].write_text(parts[0].read_text()[:20])
+    steps_file = parts[1].with_name(parts[1].name.replace(".json", ".steps.parquet"))
+    steps_file.write_bytes(b"garbage, not parquet")
+    (out / "grid.json").write_text("{not json")
+    code, _, err = _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--resume", "--no-history",
+                        "--quiet")
+    assert code == 0, err
+    assert parts[0].name in err and steps_file.name in err and "runs again" in err
+    assert len(store.load_run(out).results) == 2
+    assert json.loads((out / "grid.json").read_text())["episodes"] == 2
+
+
+# -- 7. bad input: one line, exit 2, nothing written ------------------------------------------------
+BAD_GRIDS = {
+    "binary": b"\x00\xff\xfe\x00garbage",
+    "latin-1": "solvers = ['ipopt-ms']\n# caf\xe9\n".encode("latin-1"),
+    "nested": ("a = " + "[" * 5000 + "]" * 5000 + "\n").encode(),
+    "region-strings": b'[[generator]]\nkind = "random-poses"\nregion = ["a", "b", "c", "d"]\n',
+    "min-distance-string": b'[[generator]]\nkind = "random-poses"\nmin_distance = "far"\n',
+    "seed-string": b'[[scenario]]\nname = "s"\nbase = "fig7"\nseed = "abc"\n',
+    "seed-float": b'[[scenario]]\nname = "s"\nbase = "fig7"\nseed = 1.5\n',
+    "generator-seed-float": b'[[generator]]\nkind = "random-poses"\nseed = 1.5\n',
+    "start-strings": b'[[scenario]]\nname = "s"\nbase = "fig7"\nstart = ["a", "b", "c"]\n',
+    "description-number": b'[[scenario]]\nname = "s"\nbase = "fig7"\ndescription = 3\n',
+    "tol-inf": b'[[scenario]]\nname = "s"\nbase = "fig7"\ntol = inf\n',
+    "count-bomb": b'[[generator]]\nkind = "random-poses"\ncount = 10000000\n',
+    "axes-bomb": ("[grid]\n" + "".join(f"{k} = [{', '.join(str(v) for v in range(1, 21))}]\n"
+                                       for k in ("horizon", "max_steps", "stuck_window", "seed", "dt", "tol"))
+                  + 'scenarios = ["fig7"]\n').encode(),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_GRIDS))
+def test_bad_grid_files(tmp_path, capsys, case):
+    path = tmp_path / "g.toml"
+    path.write_bytes(BAD_GRIDS[case])
+    t0 = time.monotonic()
+    _refused(capsys, "run", str(path), "--out", str(tmp_path / "out"), "--no-history")
+    assert time.monotonic() - t0 < 30  # refused before expanding, not after
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("flags", "match"), [
+    (["--scenarios", "fig7", "--solvers", ""], "solvers = ''"),
+    (["--scenarios", "fig7", "--solvers", " , "], "solvers = "),
+    (["--scenarios", "", "--solvers", "rti-osqp"], "scenarios = ''"),
+    (["--scenarios", "fig7", "--episode-timeout", "nan"], "episode-timeout = nan"),
+    (["--scenarios", "fig7", "--episode-timeout", "inf"], "episode-timeout = inf"),
+    (["--scenarios", "fig7", "--episode-timeout", "-1"], "episode-timeout = -1"),
+    (["--scenarios", "fig7", "--jobs", "0"], "jobs = 0"),
+    (["--scenarios", "fig7", "--max-episodes", "0"], "max-episodes = 0"),
+    (["--scenarios", "fig7,fig6", "--solvers", "rti-osqp", "--max-episodes", "1"], "more than --max-episodes 1"),
+])
+def test_bad_flags(tmp_path, capsys, flags, match):
+    _refused(capsys, "run", "--out", str(tmp_path / "out"), "--no-history", *flags, match=match)
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_out_folders(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    _refused(capsys, "run", "--scenarios", "fig7", "--out", str(tmp_path / "file"), "--no-history",
+             match="not a folder")
+    _refused(capsys, "run", "--scenarios", "fig7", "--out", str(tmp_path / "file" / "below"), "--no-history",
+             match="is not a folder")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    _refused(capsys, "run", "--scenarios", "fig7", "--out", str(tmp_path / "loop" / "x"), "--no-history")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "loop"]
+
+
+@pytest.mark.parametrize("scheduler", ["not an address", "tcp://127.0.0.1:1"])
+def test_a_bad_scheduler_writes_nothing(tmp_path, capsys, scheduler):
+    pytest.importorskip("distributed")
+    out = tmp_path / "out"
+    _refused(capsys, "run", "--scenarios", "fig7", "--out", str(out), "--executor", "dask", "--scheduler",
+             scheduler, "--no-history", match="scheduler = ")
+    leftovers = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    assert set(leftovers) <= {folder.MANIFEST, folder.LOCK}  # no grid.json: a plain rerun is not refused
+    assert not (out / "grid.json").exists()
+
+
+@pytest.mark.parametrize("damage", ["garbage-meta", "list-meta", "garbage-results", "wrong-results"])
+def test_garbage_runs_given_to_report_and_compare(small_run, tmp_path, capsys, damage):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
+    if damage == "garbage-meta":
+        (out / "run.json").write_text("{nope")
+    elif damage == "list-meta":
+        (out / "run.json").write_text("[1, 2]")
+    elif damage == "garbage-results":
+        (out / "results.parquet").write_bytes(b"PAR1 not really")
+    else:
+        pd.DataFrame({"a": [1]}).to_parquet(out / "results.parquet")
+    before = _snapshot(out)
+    _refused(capsys, "report", str(out), match=f"run = '{out}'")
+    _refused(capsys, "compare", str(small_run / "run"), str(out), match=f"run = '{out}'")
+    assert _snapshot(out) == before
+
+
+def test_compare_out_naming_a_file(small_run, tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    _refused(capsys, "compare", str(small_run / "run"), str(small_run / "run"), "--out", str(tmp_path / "f"),
+             match="not a folder")
+    assert (tmp_path / "f").read_text() == "x"
+
+
+def test_history_on_another_programs_database_is_refused_unchanged(tmp_path, capsys):
+    db = tmp_path / "other.sqlite"
+    conn = sqlite3.connect(db)
+    conn.execute("CREATE TABLE songs (title TEXT)")
+    conn.commit()
+    conn.close()
+    before = db.read_bytes()
+    _refused(capsys, "history", "--db", str(db), match="not mpcbench's")
+    assert db.read_bytes() == before
+    grid = _grid(tmp_path, SMALL)
+    code, _, err = _cli(capsys, "run", grid, "--out", str(tmp_path / "r"), "--history", str(db), "--quiet")
+    assert code == 0 and "history not recorded" in err and "not mpcbench's" in err
+    assert db.read_bytes() == before
+    empty = tmp_path / "empty.sqlite"
+    empty.write_bytes(b"")
+    _refused(capsys, "history", "--db", str(empty), match="no recorded run")
+    assert empty.read_bytes() == b""
+
+
+def _tmpfs(path: Path, size: str) -> bool:
+    path.mkdir()
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+@pytest.mark.slow
+def test_a_full_disk_mid_run_is_one_line_and_resumable(tmp_path, capsys):
+    disk = tmp_path / "disk"
+    if not _tmpfs(disk, "300k"):
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        grid = _grid(tmp_path, SMALL.replace("[10, 12]", "[10, 11, 12, 13, 14, 15, 16, 17]")
+                     .replace("max_steps = 4", "max_steps = 40"))
+        out = disk / "run"
+        code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--no-history", "--quiet", "--jobs", "1")
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2 and "Traceback" not in err, err
+        assert lines[-1].startswith("mpcbench: error: ") and "No space left" in lines[-1]
+        done = len(list((out / "parts").glob("*.json")))
+        subprocess.run(["mount", "-o", "remount,size=20m", str(disk)], check=True)
+        code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--no-history", "--quiet", "--resume")
+        assert code == 0, err
+        assert len(store.load_run(out).results) == 8 and done < 8
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_a_read_only_out_is_one_line(tmp_path, capsys):
+    disk = tmp_path / "ro"
+    if not _tmpfs(disk, "1m"):
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+        _refused(capsys, "run", "--scenarios", "fig7", "--out", str(disk / "run"), "--no-history",
+                 match="not writable")
+        _refused(capsys, "compare", str(ROOT / "baselines" / "ci"), str(ROOT / "baselines" / "ci"), "--out",
+                 str(disk / "c"), match="not writable")
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
