@@ -96,7 +96,8 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
     }
     folder.unseal(out)
     result = store.consolidate(out, [s.id for s in specs], meta, tables, keep=_keep_step_column(len(specs)))
-    folder.record(out, [store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables)])
+    written = (store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables))
+    folder.record(out, [out / name for name in written])
     if interrupted:
         print(f"interrupted: {len(result.results)} of {len(specs)} episodes are stored in {out}; "
               "finish with --resume", file=sys.stderr)

@@ -60,15 +60,15 @@ def _write(out: Path, data: dict[str, Any]) -> None:
     store.write_json(out / MANIFEST, data)
 
 
-def record(out: Path, paths: Iterable[Path | str]) -> None:
-    """Add ``paths`` (absolute, or relative to ``out``) to the manifest of files mpcbench wrote."""
+def record(out: Path, paths: Iterable[Path]) -> None:
+    """Add ``paths`` (each inside ``out``, as written: ``out / name``) to the manifest of files mpcbench wrote."""
     data = _read(out)
     files = set(data.get("files", []))
     if not files and out.is_dir():  # a folder written before the manifest existed: adopt what is ours
         files = {rel for rel in _walk(out) if _ours(out, rel, set(), legacy=True)}
+    root = out.resolve()
     for p in paths:
-        rel = Path(p).resolve().relative_to(out.resolve()) if Path(p).is_absolute() else Path(p)
-        files.add(rel.as_posix())
+        files.add(Path(p).resolve().relative_to(root).as_posix())
     data["files"] = sorted(files)
     _write(out, data)
 
@@ -171,7 +171,7 @@ def lock(out: Path) -> Iterator[None]:
             raise FolderError(f"out = '{out}': another mpcbench run (pid {holder}) is using this folder") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
-        record(out, [LOCK])
+        record(out, [path])
         yield
     finally:
         os.close(fd)  # closing drops the lock

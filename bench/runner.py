@@ -136,7 +136,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
         if _held_grid(out) is None:
             store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
                                                 "ids": sorted(s.id for s in specs)})
-            folder.record(out, [store.GRID])
+            folder.record(out, [out / store.GRID])
         failures = 0
         bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=quiet, unit="ep",
                    dynamic_ncols=True, file=sys.stderr)

@@ -129,6 +129,16 @@ def test_overwrite_clears_its_own_run_and_the_compare_inside(small_run, tmp_path
     assert not (out / "compare").exists() and (out / "report.html").is_file()
 
 
+def test_relative_folders_twice_over_like_make_guard(small_run, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    grid = _grid(tmp_path, SMALL)
+    for _ in range(2):
+        assert _cli(capsys, "run", grid, "--out", "runs/ci", "--overwrite", "--no-history", "--quiet")[0] == 0
+        assert _cli(capsys, "compare", str(small_run / "run"), "runs/ci", "--out", "runs/ci/compare")[0] == 0
+        assert not folder.foreign(Path("runs/ci")), folder.foreign(Path("runs/ci"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.toml", "runs"]
+
+
 def test_legacy_run_folders_are_recognised(tmp_path, capsys):
     out = tmp_path / "ci"
     subprocess.run(["cp", "-r", str(ROOT / "baselines" / "ci"), str(out)], check=True)
