@@ -3,9 +3,9 @@
 The command line (``bench/cli.py``) is a thin layer over these functions; a script calls
 them the same way::
 
-    from bench import api
-    from bench.jobs import expand
-    from bench.scenarios import builtin
+    from mpcbench.bench import api
+    from mpcbench.bench.jobs import expand
+    from mpcbench.bench.scenarios import builtin
 
     specs = expand(builtin("fig7"), ["ipopt-ms", "rti-osqp"])
     run = api.run(specs, Path("runs/fig7"))
@@ -13,21 +13,24 @@ them the same way::
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from bench import folder, paper, runner, schema, store, studies
-from bench import history as historylib
-from bench import meta as metalib
-from bench.jobs import EpisodeSpec, expand
-from bench.scenarios import BUILTIN_SETS
-from solvers import registry
+from mpcbench.bench import folder, paper, runner, schema, store, studies
+from mpcbench.bench import history as historylib
+from mpcbench.bench import meta as metalib
+from mpcbench.bench import progress as progresslib
+from mpcbench.bench.jobs import EpisodeSpec, expand, run_one
+from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
+from mpcbench.bench.status import Status
+from mpcbench.solvers import registry
 
 RUN_KINDS = ("run", "paper")
 TITLES = {"run": "mpcbench report", "paper": "mpcbench: paper reproduction"}
@@ -43,9 +46,43 @@ def _keep_step_column(episodes: int) -> Callable[[str], bool] | None:
     return None if episodes <= FULL_STEPS_UP_TO else (lambda name: not name.startswith("pred_"))
 
 
-def run(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str = "",
+def run(scenarios: Scenario | Sequence[Scenario], solvers: Sequence[str] | None = None,
+        out: Path | str | None = None, *, jobs: int | None = None, overwrite: bool = False,
+        resume: bool = False, history: Path | None = None, quiet: bool = True) -> store.Run:
+    """Run ``scenarios`` x ``solvers`` in closed loop; the results and steps as DataFrames.
+
+    With ``out`` the grid runs as ``mpcbench run`` does (worker processes, a run folder with
+    its tables and report, resumable); without, every episode runs here, one after the other,
+    and nothing is written. A backend that fails is a result row either way. ``solvers=None``
+    runs each scenario's own backends.
+    """
+    group = [scenarios] if isinstance(scenarios, Scenario) else list(scenarios)
+    names = registry.resolve(list(solvers)) if solvers is not None else None
+    specs = expand(group, names)
+    if out is None:
+        done = [run_one(s) for s in specs]
+        return store.Run(store.results_frame([row for row, _ in done]),
+                         store.steps_frame([step for _, steps in done for step in steps]), {"kind": "run"})
+    opts = runner.RunOptions(jobs=jobs or os.cpu_count() or 1, overwrite=overwrite, resume=resume)
+    result = execute(specs, Path(out), history=history, opts=opts, quiet=quiet)
+    return result if result is not None else load(Path(out))
+
+
+def report(results: pd.DataFrame, steps: pd.DataFrame, out: Path | str, meta: dict[str, Any] | None = None,
+           title: str = TITLES["run"]) -> Path:
+    """Render report.md and report.html of any results and steps DataFrames into ``out``; returns the HTML."""
+    target = Path(out)
+    folder.check_writable(target)
+    target.mkdir(parents=True, exist_ok=True)
+    run_ = store.Run(store.results_frame(results), store.steps_frame(steps), meta or {"kind": "run"})
+    render(target, run_, title=title)
+    return target / "report.html"
+
+
+def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str = "",
         extra_studies: tuple[str, ...] = (), history: Path | None = None,
-        opts: runner.RunOptions | None = None, quiet: bool = False) -> store.Run | None:
+        opts: runner.RunOptions | None = None, quiet: bool = False, progress: str | None = None
+        ) -> store.Run | None:
     """Run ``specs`` into ``out`` (isolated, incremental, resumable), then write the run and its report.
 
     The studies the scenarios declare, and ``extra_studies``, run after the episodes. Returns
@@ -67,15 +104,17 @@ def run(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str 
                 return None
             print(f"all {len(specs)} episodes are in {out}/parts; writing its tables and report again",
                   file=sys.stderr)
-        return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet)
+        mode = progress or progresslib.choose(quiet, verbose=False)
+        return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet, mode)
 
 
 def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, kind: str, command: str,
-                wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool) -> store.Run:
+                wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool,
+                progress: str) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
     try:
-        runner.run_grid(specs, todo, out, opts, quiet)
+        runner.run_grid(specs, todo, out, opts, progress)
     except KeyboardInterrupt:
         interrupted = True
     solvers = list(dict.fromkeys(s.solver for s in specs))
@@ -105,7 +144,7 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
     if history is not None:
         try:
             run_id = historylib.record(history, result.results, result.meta)
-            if not quiet:
+            if progress != "none":
                 print(f"recorded run {run_id} in {history}", file=sys.stderr)
         except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
             print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
@@ -121,10 +160,11 @@ def paper_specs() -> list[EpisodeSpec]:
 
 
 def reproduce(out: Path, *, overwrite: bool = False, command: str = "", history: Path | None = None,
-              quiet: bool = False) -> store.Run | None:
+              quiet: bool = False, progress: str | None = None) -> store.Run | None:
     """The paper reproduction: one episode at a time, so its timings see an otherwise idle machine."""
     opts = runner.RunOptions(jobs=1, overwrite=overwrite)
-    return run(paper_specs(), out, kind="paper", command=command, history=history, opts=opts, quiet=quiet)
+    return execute(paper_specs(), out, kind="paper", command=command, history=history, opts=opts, quiet=quiet,
+                   progress=progress)
 
 
 def load(out: Path) -> store.Run:
@@ -164,23 +204,33 @@ def kind_of(meta: dict[str, Any]) -> str:
     return "paper" if str(meta.get("command", "")).startswith("mpcbench paper") else "run"
 
 
-def render(out: Path, result: store.Run, history: Path | None = None) -> None:
+def render(out: Path, result: store.Run, history: Path | None = None, title: str | None = None) -> None:
     """Write report.md and report.html for a run."""
-    from reports import html, markdown
-    from reports.report import build_report
+    from mpcbench.reports import html, markdown
+    from mpcbench.reports.report import build_report
 
     prediction = result.tables.get(paper.PREDICTION_TABLE)
     claims = paper.claims_table(result.results, result.steps, prediction)
     claims = claims[claims.verdict != paper.NOT_RUN].reset_index(drop=True)
     tables: dict[str, pd.DataFrame | None] = dict(result.tables) | {
         "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result)}
-    doc = build_report(tables, result.meta, schema.report_columns(), title=TITLES[kind_of(result.meta)])
+    doc = build_report(tables, result.meta, schema.report_columns(), title=title or TITLES[kind_of(result.meta)])
     folder.record(out, [*markdown.write(doc, out / "report.md"), *html.write(doc, out / "report.html")])
 
 
 def summary_table(results: pd.DataFrame) -> str:
-    """Per backend: episodes, converged, failed, median step time."""
-    table = results.assign(median_ms=results.solve_time_median_s * 1e3).groupby("solver").agg(
-        episodes=("episode_id", "size"), converged=("converged", "sum"), failed=("failed", "sum"),
-        median_step_ms=("median_ms", "median"))
-    return table.to_string(float_format=lambda v: f"{v:.3g}")
+    """Per backend, a small plain table: episodes, each status that occurred, failed, median step time.
+
+    Every episode is counted under exactly one status, so the columns add up to ``episodes``.
+    """
+    present = [str(s) for s in Status if (results.status == str(s)).any()]
+    header = ["backend", "episodes", *present, "failed", "median step [ms]"]
+    rows = []
+    for solver, eps in results.groupby("solver", sort=True):
+        median = eps.solve_time_median_s.median()
+        rows.append([str(solver), str(len(eps)), *(str(int((eps.status == s).sum())) for s in present),
+                     str(int(eps.failed.sum())), f"{median * 1e3:.3g}" if pd.notna(median) else "-"])
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                       for i, (c, w) in enumerate(zip(r, widths, strict=True))) for r in [header, *rows]]
+    return "\n".join(lines)

@@ -12,21 +12,26 @@ import shlex
 import signal
 import sys
 from pathlib import Path
+from typing import Any
 
-from bench import api, folder, runner, store
-from bench import compare as comparelib
-from bench import grid as gridlib
-from bench import history as historylib
-from bench.jobs import expand
-from bench.scenarios import BUILTIN_SETS, Scenario, builtin
-from bench.status import Status
-from solvers import registry
-from solvers.base import SolverNotFound
-from solvers.problem import ProblemError
+from mpcbench.bench import api, folder, runner, store
+from mpcbench.bench import compare as comparelib
+from mpcbench.bench import grid as gridlib
+from mpcbench.bench import history as historylib
+from mpcbench.bench import meta as metalib
+from mpcbench.bench import progress as progresslib
+from mpcbench.bench.jobs import expand
+from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario, builtin
+from mpcbench.bench.status import Status
+from mpcbench.solvers import registry
+from mpcbench.solvers.base import SolverNotFound
+from mpcbench.solvers.problem import ProblemError
 
 USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
                historylib.HistoryError, runner.RunFolderError, folder.FolderError)
 MAX_TIMEOUT_S = 7 * 24 * 3600.0
+DESCRIPTION = ("Reproducible solver comparisons for nonlinear MPC of non-holonomic robots. "
+               "Bad input ends with one line and exit status 2.")
 
 
 class UsageError(ValueError):
@@ -65,12 +70,14 @@ def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]
     return scenarios, solvers
 
 
-def history_path(args: argparse.Namespace) -> Path | None:
-    """Where this command records its run: --history, $MPCBENCH_HISTORY, or the default."""
+def history_path(args: argparse.Namespace, out: Path | None = None) -> Path | None:
+    """Where this command records its run: --history, $MPCBENCH_HISTORY, or beside the output folder."""
     if getattr(args, "no_history", False):
         return None
     given = getattr(args, "history", None) or os.environ.get("MPCBENCH_HISTORY")
-    return Path(given) if given else historylib.DEFAULT_PATH
+    if given:
+        return Path(given)
+    return historylib.beside(out) if out is not None else historylib.DEFAULT_PATH
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -94,13 +101,23 @@ def cmd_run(args: argparse.Namespace) -> int:
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
                              resume=args.resume, overwrite=args.overwrite)
     out = Path(args.out)
-    result = api.run(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
-                     history=history_path(args), opts=opts, quiet=args.quiet)
+    history = history_path(args, out)
+    result = api.execute(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
+                     history=history, opts=opts, quiet=args.quiet, progress=_progress(args))
     if result is not None:
-        if not args.quiet:
-            print(api.summary_table(result.results), file=sys.stderr)
-        print(f"wrote {out / 'report.html'}")
+        _finish(args, result, out, history)
     return 0
+
+
+def _progress(args: argparse.Namespace) -> str:
+    return progresslib.choose(args.quiet, args.verbose, sys.stderr)
+
+
+def _finish(args: argparse.Namespace, result: store.Run, out: Path, history: Path | None) -> None:
+    if not args.quiet:
+        print(api.summary_table(result.results), file=sys.stderr)
+    where = f"; history {history}" if history is not None else ""
+    print(f"wrote {out / 'report.html'} ({result.meta['wall_time_s']:.1f} s{where})")
 
 
 def _command() -> str:
@@ -110,19 +127,18 @@ def _command() -> str:
 def cmd_paper(args: argparse.Namespace) -> int:
     """Run the paper and reference scenarios and write the reproduction report."""
     out = _out(args.out)
-    result = api.reproduce(out, overwrite=args.overwrite, command=_command(), history=history_path(args),
-                           quiet=args.quiet)
+    history = history_path(args, out)
+    result = api.reproduce(out, overwrite=args.overwrite, command=_command(), history=history,
+                           quiet=args.quiet, progress=_progress(args))
     if result is not None:
-        if not args.quiet:
-            print(api.summary_table(result.results), file=sys.stderr)
-        print(f"wrote {out / 'report.html'} ({result.meta['wall_time_s']:.1f} s)")
+        _finish(args, result, out, history)
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
-    api.render(out, api.load(out), history_path(args))
+    api.render(out, api.load(out), history_path(args, out))
     print(f"wrote {out / 'report.html'}")
     return 0
 
@@ -140,8 +156,8 @@ def _fraction(text: str) -> float:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """Compare two runs; exit 1 when something regressed."""
-    from reports import compare as report_compare
-    from reports import html, markdown
+    from mpcbench.reports import compare as report_compare
+    from mpcbench.reports import html, markdown
 
     tol = comparelib.Tolerances(time=_fraction(args.time_tolerance))
     if args.out is not None:
@@ -190,7 +206,7 @@ def cmd_scenarios(_args: argparse.Namespace) -> int:
             p = s.problem
             print(f"  {s.label:26s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
                   f"obstacles={len(p.obstacles)} solvers={','.join(s.solvers)}  {s.description}")
-    from bench import generators
+    from mpcbench.bench import generators
 
     print("generators ([[generator]] tables in a grid file, kind = NAME):")
     for kind in generators.BUILDERS:
@@ -201,60 +217,81 @@ def cmd_scenarios(_args: argparse.Namespace) -> int:
 
 
 def _history_flags(p: argparse.ArgumentParser) -> None:
-    default = f"$MPCBENCH_HISTORY or {historylib.DEFAULT_PATH}"
-    p.add_argument("--history", help=f"record the run here (default {default})")
+    p.add_argument("--history", help="record the run in this SQLite file (default: $MPCBENCH_HISTORY, else "
+                                     f"{historylib.FILE_NAME} beside the output folder)")
     p.add_argument("--no-history", action="store_true", help="do not record the run")
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that shows every default."""
+
+
+def _sub(sub: Any, name: str, text: str) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = sub.add_parser(name, help=text, description=text, formatter_class=_Help)
+    return p
+
+
+def _progress_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress output at all (errors, warnings and the final line still print)")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="one progress line per finished episode (default on a terminal: a bar; in a log: "
+                        "a line every 10%% or 30 s)")
 
 
 def parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpcbench``."""
-    ap = argparse.ArgumentParser(prog="mpcbench", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run scenarios x backends in closed loop")
-    run.add_argument("grid", nargs="?", help="a TOML grid file")
-    run.add_argument("--scenarios", help="built-in scenarios or sets, comma separated")
-    run.add_argument("--solvers", help="backends, comma separated, or 'all'")
-    run.add_argument("--out", required=True, help="output folder")
-    run.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
-    run.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
+    ap = argparse.ArgumentParser(prog="mpcbench", formatter_class=_Help, description=DESCRIPTION)
+    ap.add_argument("--version", action="version", version=f"mpcbench {metalib.version()}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    run = _sub(sub, "run", "run scenarios x backends in closed loop into a folder, with its report")
+    run.add_argument("grid", nargs="?", help="a TOML grid file (see examples/custom.toml)")
+    run.add_argument("--scenarios", help="built-in scenarios or sets, comma separated (mpcbench scenarios)")
+    run.add_argument("--solvers", help="backends, comma separated, or 'all' (default: each scenario's own)")
+    run.add_argument("--out", required=True, help="output folder: new, empty or mpcbench's own")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace a run already in --out (removes only what mpcbench wrote)")
+    run.add_argument("--resume", action="store_true", help="run only the episodes --out does not hold yet")
     run.add_argument("--jobs", type=int, help="episodes in parallel on this machine (default: all cores)")
-    run.add_argument("--executor", choices=["local", "dask"], default="local")
-    run.add_argument("--scheduler", help="Dask scheduler address, with --executor dask")
+    run.add_argument("--executor", choices=["local", "dask"], default="local",
+                     help="where episodes run: worker processes here, or a Dask cluster")
+    run.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:PORT), with --executor dask")
     run.add_argument("--episode-timeout", type=float, default=300.0,
                      help=f"wall-clock limit of one episode [s]; beyond it the episode is '{Status.TIMEOUT}'")
-    run.add_argument("--resume", action="store_true", help="run only the episodes --out does not hold yet")
-    run.add_argument("--max-episodes", type=int, default=gridlib.MAX_EPISODES,
-                     help=f"refuse a grid of more episodes (default {gridlib.MAX_EPISODES})")
+    run.add_argument("--max-episodes", type=int, default=gridlib.MAX_EPISODES, help="refuse a larger grid")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")
+    _progress_flags(run)
     _history_flags(run)
     run.set_defaults(func=cmd_run)
-    pap = sub.add_parser("paper", help="reproduce the paper: its scenarios and the reference's")
-    pap.add_argument("--out", default="runs/paper")
-    pap.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
-    pap.add_argument("--quiet", action="store_true")
+    pap = _sub(sub, "paper", "reproduce the paper: its scenarios and its reference's, and the report")
+    pap.add_argument("--out", default="runs/paper", help="output folder: new, empty or mpcbench's own")
+    pap.add_argument("--overwrite", action="store_true",
+                     help="replace a run already in --out (removes only what mpcbench wrote)")
+    _progress_flags(pap)
     _history_flags(pap)
     pap.set_defaults(func=cmd_paper)
-    rep = sub.add_parser("report", help="re-render report.md and report.html of a stored run")
+    rep = _sub(sub, "report", "re-render report.md and report.html of a stored run")
     rep.add_argument("run", help="a run folder")
-    rep.add_argument("--history", help="history database for the trend plots")
+    rep.add_argument("--history", help="history database for the trend plots (default: the run's, beside it)")
     rep.set_defaults(func=cmd_report)
-    cmp = sub.add_parser("compare", help="compare two runs: regressions, speed, verdict")
+    cmp = _sub(sub, "compare", "compare two runs: quality regressions, speed ratios, a verdict (exit 1 if worse)")
     cmp.add_argument("base", help="the baseline run folder")
     cmp.add_argument("new", help="the run folder to check")
-    cmp.add_argument("--time-tolerance", default="10%", help="slowdown allowed beyond noise (default 10%%)")
+    cmp.add_argument("--time-tolerance", default="10%", help="slowdown allowed beyond noise")
     cmp.add_argument("--no-fail-on-speed", action="store_true",
                      help="report slowdowns but fail only on quality (for CI machines that differ)")
-    cmp.add_argument("--out", help="write compare.md and compare.html here")
+    cmp.add_argument("--out", help="write compare.md and compare.html into this folder")
     cmp.set_defaults(func=cmd_compare)
-    his = sub.add_parser("history", help="print the trend of recorded runs")
-    his.add_argument("--scenario")
-    his.add_argument("--solver")
-    his.add_argument("--db", help=f"history database (default $MPCBENCH_HISTORY or {historylib.DEFAULT_PATH})")
+    his = _sub(sub, "history", "print the trend of recorded runs (read-only)")
+    his.add_argument("--scenario", help="only this scenario")
+    his.add_argument("--solver", help="only this backend")
+    his.add_argument("--db", help=f"history database (default: $MPCBENCH_HISTORY, else {historylib.DEFAULT_PATH})")
     his.set_defaults(func=cmd_history)
-    sub.add_parser("solvers", help="list backends and whether they are installed").set_defaults(
+    _sub(sub, "solvers", "list every backend, whether it is installed, and how to install it").set_defaults(
         func=cmd_solvers)
-    sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(func=cmd_scenarios)
+    _sub(sub, "scenarios", "list the built-in scenario sets and the generators with their parameters"
+         ).set_defaults(func=cmd_scenarios)
     return ap
 
 

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from bench import schema, store
-from bench.store import Run
+from mpcbench.bench import schema, store
+from mpcbench.bench.store import Run
 
 LABEL = ["scenario", "variant", "solver"]
 BOOTSTRAP = 2000

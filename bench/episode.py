@@ -8,14 +8,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
-from bench import metrics
-from bench.scenarios import Scenario
-from bench.status import Status
-from solvers import registry
-from solvers.base import Backend, StepResult
-from solvers.integrators import Plant
-from solvers.problem import OcpProblem
+from mpcbench.bench import metrics
+from mpcbench.bench.scenarios import Scenario
+from mpcbench.bench.status import Status
+from mpcbench.solvers import registry
+from mpcbench.solvers.base import Backend, StepResult
+from mpcbench.solvers.integrators import Plant
+from mpcbench.solvers.problem import OcpProblem
 
 CLEARANCE_SAMPLES = 16  # plant states checked per sample period, between the samples too
 COLLISION_TOL = 1e-6  # [m] clearance below -COLLISION_TOL is a collision (solver tolerances)
@@ -27,6 +28,12 @@ class Episode:
 
     summary: dict[str, Any]
     steps: list[dict[str, Any]]
+
+    def steps_frame(self) -> pd.DataFrame:
+        """The per-step trace as a DataFrame, with the result schema's dtypes."""
+        from mpcbench.bench.store import steps_frame
+
+        return steps_frame(self.steps)
 
 
 def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None) -> Episode:

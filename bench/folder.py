@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from bench import store
+from mpcbench.bench import store
 
 MANIFEST = ".mpcbench-manifest.json"
 LOCK = ".mpcbench.lock"

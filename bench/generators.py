@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from bench.scenarios import Scenario, builtin, check_name
-from solvers.problem import Obstacle, ProblemError
+from mpcbench.bench.scenarios import Scenario, builtin, check_name
+from mpcbench.solvers.problem import Obstacle, ProblemError
 
 
 class GeneratorError(ValueError):

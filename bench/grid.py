@@ -7,7 +7,8 @@ Schema::
 
     [[scenario]]                    # any number of own scenarios
     name = "my-case"
-    base = "fig7"                   # optional: start from a built-in scenario
+    base = "fig7"                   # optional: start from a built-in or an earlier scenario
+    replace = false                 # true: a built-in of the same name is replaced by this one
     goal = [1.0, 1.0, 0.0]          # any OcpProblem field (horizon, dt, integrator, Q, R,
     horizon = 20                    # terminal_weight, u_min, u_max, state_min, state_max,
     obstacles = [{x = 0.5, y = 0.5, radius = 0.1}]   # robot_radius, goal, u_ref, model)
@@ -36,15 +37,15 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from bench import studies
-from bench.generators import GeneratorError, generate
-from bench.scenarios import Scenario, builtin
-from solvers.problem import OcpProblem, ProblemError
+from mpcbench.bench import studies
+from mpcbench.bench.generators import GeneratorError, generate
+from mpcbench.bench.scenarios import Scenario, builtin, builtin_names
+from mpcbench.solvers.problem import OcpProblem, ProblemError
 
 PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
 SCENARIO_KEYS = {f.name for f in fields(Scenario)} - {"problem", "name", "variant", "assumptions",
                                                       "figure"}
-ENTRY_KEYS = PROBLEM_KEYS | SCENARIO_KEYS | {"name", "base", "grid", "assumptions"}
+ENTRY_KEYS = PROBLEM_KEYS | SCENARIO_KEYS | {"name", "base", "grid", "assumptions", "replace"}
 TOP_KEYS = {"solvers", "scenarios", "scenario", "generator", "grid"}
 
 
@@ -128,13 +129,35 @@ def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Sce
         raise GridError(f"{where} {_short(name)}: {exc}") from None
 
 
-def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
+def _base(where: str, base: Any, earlier: dict[str, Scenario]) -> Scenario:
+    """The scenario ``base`` names: one defined earlier in the file, else a built-in."""
+    if not isinstance(base, str):
+        raise GridError(f"{where}: base = {_short(base)}: expected a scenario name")
+    if base in earlier:
+        return earlier[base]
+    try:
+        return builtin(base)[0]
+    except ProblemError:
+        known = [*earlier, *builtin_names()]
+        raise GridError(f"{where}: base = {base!r}: no scenario of that name earlier in the file or built in; "
+                        f"known: {', '.join(known)}") from None
+
+
+def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -> list[Scenario]:
     _unknown(where, set(entry), ENTRY_KEYS)
     name = entry.get("name")
     if not isinstance(name, str) or not name:
         raise GridError(f"{where}: name = {name!r}: every scenario needs a name")
     where = f"{where} {_short(name)}"
-    settings = {k: v for k, v in entry.items() if k not in ("name", "base", "grid")}
+    replace = entry.get("replace", False)
+    if not isinstance(replace, bool):
+        raise GridError(f"{where}: replace = {_short(replace)}: expected true or false")
+    if name in builtin_names() and not replace:
+        raise GridError(f"{where}: name = {name!r}: a built-in scenario has this name; choose another, or set "
+                        "replace = true to run this one in its place")
+    if name in earlier:
+        raise GridError(f"{where}: name = {name!r}: defined twice in this file")
+    settings = {k: v for k, v in entry.items() if k not in ("name", "base", "grid", "replace")}
     if "obstacles" in settings:
         obstacles = settings["obstacles"]
         if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
@@ -153,14 +176,15 @@ def _scenario(where: str, entry: dict[str, Any]) -> list[Scenario]:
     for key in ("description", "plant", "integrator", "model"):
         if key in settings and not isinstance(settings[key], str):
             raise GridError(f"{where}: {key} = {settings[key]!r}: expected a string")
+    base = _base(where, entry["base"], earlier) if "base" in entry else None
     try:
-        if "base" in entry:
-            bases = builtin(str(entry["base"]))
-            scenario = bases[0].with_(name=name, variant="", figure="", **settings)
+        if base is not None:
+            scenario = base.with_(name=name, variant="", figure="", **settings)
         else:
             problem = OcpProblem(**{k: v for k, v in settings.items() if k in PROBLEM_KEYS})
             scenario = Scenario(name=name, problem=problem,
                                 **{k: v for k, v in settings.items() if k not in PROBLEM_KEYS})
+        earlier[name] = scenario
         return _vary(where, scenario, _axes(where, entry.get("grid", {}), PROBLEM_KEYS | SCENARIO_KEYS))
     except (ProblemError, TypeError) as exc:
         raise GridError(f"{where}: {exc}") from None
@@ -222,8 +246,11 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     entries = data.get("scenario", [])
     if not isinstance(entries, list):
         raise GridError(f"{path}: scenario = {entries!r}: expected [[scenario]] tables")
+    earlier: dict[str, Scenario] = {}
     for i, entry in enumerate(entries):
-        scenarios += _scenario(f"{path}: scenario[{i}]", entry)
+        if not isinstance(entry, dict):
+            raise GridError(f"{path}: scenario[{i}]: expected a [[scenario]] table")
+        scenarios += _scenario(f"{path}: scenario[{i}]", entry, earlier)
     gens = data.get("generator", [])
     if not isinstance(gens, list):
         raise GridError(f"{path}: generator = {gens!r}: expected [[generator]] tables")

@@ -19,9 +19,15 @@ from typing import Any
 
 import pandas as pd
 
-from bench import schema
+from mpcbench.bench import schema
 
-DEFAULT_PATH = Path("runs/history.sqlite")
+FILE_NAME = "history.sqlite"
+DEFAULT_PATH = Path("runs") / FILE_NAME  # what `mpcbench history` reads without --db
+
+
+def beside(out: Path) -> Path:
+    """The default history of a run into ``out``: in the folder that holds it, beside the other runs."""
+    return out.parent / FILE_NAME
 RUNS = """
 CREATE TABLE IF NOT EXISTS runs (
     run_id TEXT PRIMARY KEY, date TEXT, git_commit TEXT, git_dirty INTEGER, machine TEXT,

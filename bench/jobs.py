@@ -11,11 +11,11 @@ import traceback
 from dataclasses import dataclass
 from typing import Any
 
-from bench.episode import run_episode
-from bench.meta import version
-from bench.scenarios import Scenario, episode_id
-from bench.status import Status
-from solvers import registry
+from mpcbench.bench.episode import run_episode
+from mpcbench.bench.meta import version
+from mpcbench.bench.scenarios import Scenario, episode_id
+from mpcbench.bench.status import Status
+from mpcbench.solvers import registry
 
 
 @dataclass(frozen=True)

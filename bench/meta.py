@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import platform
 import subprocess
 import sys
+import tomllib
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from solvers import registry
+from mpcbench.solvers import registry
 
 PACKAGES = ("mpcbench", "casadi", "numpy", "scipy", "pandas", "pyarrow", "matplotlib")
 EXECUTOR_PACKAGES = ("distributed",)
@@ -35,9 +37,45 @@ def package_versions(names: tuple[str, ...] | list[str] = PACKAGES) -> dict[str,
     return out
 
 
+def _own_checkout() -> Path | None:
+    """The source checkout mpcbench runs from, if it is one of mpcbench's own (its pyproject names it)."""
+    root = Path(__file__).resolve().parent.parent  # bench/ -> the repository (symlinks resolved)
+    try:
+        project = tomllib.loads((root / "pyproject.toml").read_text()).get("project", {})
+    except (OSError, ValueError):
+        return None
+    return root if isinstance(project, dict) and project.get("name") == "mpcbench" else None
+
+
+def install_info() -> str:
+    """How mpcbench was installed: ``editable <url>``, ``wheel <url>``, ``index`` or ``not installed``."""
+    dists = list(metadata.distributions(name="mpcbench"))  # a checkout's egg-info may come first
+    if not dists:
+        return "not installed"
+    direct = None
+    for dist in dists:
+        try:
+            direct = json.loads(dist.read_text("direct_url.json") or "null")  # PEP 610
+        except ValueError:
+            continue
+        if direct is not None:
+            break
+    if not isinstance(direct, dict):
+        return "index"
+    kind = "editable" if direct.get("dir_info", {}).get("editable") else (
+        "archive" if "archive_info" in direct else "directory")
+    return f"{kind} {direct.get('url', '')}".strip()
+
+
 def git_state() -> dict[str, Any]:
-    """Commit and dirtiness of the source tree mpcbench runs from, if it is a git checkout."""
-    src = Path(__file__).resolve().parent.parent
+    """Commit and dirtiness of the checkout mpcbench runs from, only if it is mpcbench's own repository.
+
+    An installed copy (a wheel in a venv that sits in someone else's repository, say) records
+    its version and how it was installed instead of a commit that is not its own.
+    """
+    src = _own_checkout()
+    if src is None:
+        return {"commit": None, "dirty": None, "install": install_info()}
 
     def git(*args: str) -> str | None:
         try:
@@ -47,10 +85,12 @@ def git_state() -> dict[str, Any]:
             return None
         return res.stdout.strip() if res.returncode == 0 else None
 
-    commit = git("rev-parse", "HEAD")
+    top = git("rev-parse", "--show-toplevel")
+    commit = git("rev-parse", "HEAD") if top and Path(top).resolve() == src else None
     if commit is None:
-        return {"commit": None, "dirty": None}
-    return {"commit": commit, "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+        return {"commit": None, "dirty": None, "install": install_info()}
+    return {"commit": commit, "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+            "install": install_info()}
 
 
 def cpu_model() -> str:

@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from bench.scenarios import builtin
-from bench.status import Status
-from solvers import registry
-from solvers.integrators import discretize
+from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.status import Status
+from mpcbench.solvers import registry
+from mpcbench.solvers.integrators import discretize
 
 REPRODUCED, DIFFERS, NOT_REPRODUCED, NOT_RUN = "reproduced", "differs", "not reproduced", "not run"
 PREDICTION_HORIZONS = (5, 10, 20, 30, 50, 75, 100)

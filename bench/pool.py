@@ -21,10 +21,11 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from bench.jobs import EpisodeSpec, Result, failed_row, run_one
-from bench.status import Status
+from mpcbench.bench.jobs import EpisodeSpec, Result, failed_row, run_one
+from mpcbench.bench.status import Status
 
 OnResult = Callable[[Result], None]
+OnStart = Callable[[EpisodeSpec], None]
 
 
 def _signal_name(code: int | None) -> str:
@@ -112,15 +113,18 @@ class LocalPool:
                 slot = self._spawn()
         raise RuntimeError("worker processes die as soon as they start")
 
-    def run(self, specs: list[EpisodeSpec], on_result: OnResult) -> None:
-        """Run every spec; ``on_result`` gets each result as it finishes (in the parent)."""
+    def run(self, specs: list[EpisodeSpec], on_result: OnResult, on_start: OnStart | None = None) -> None:
+        """Run every spec; ``on_result`` gets each result as it finishes, ``on_start`` each spec as it starts."""
         queue = deque(specs)
         slots = [self._spawn() for _ in range(min(self.jobs, len(specs)))]
         try:
             while queue or any(s.spec for s in slots):
                 for i, slot in enumerate(slots):
                     if slot.spec is None and queue:
-                        slots[i] = self._hand(slot, queue.popleft())
+                        spec = queue.popleft()
+                        slots[i] = self._hand(slot, spec)
+                        if on_start is not None:
+                            on_start(spec)
                 busy = [s for s in slots if s.spec is not None]
                 deadline = min(s.started + self.timeout for s in busy)
                 ready = wait([s.conn for s in busy] + [s.process.sentinel for s in busy],

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bench import folder, store
-from bench.jobs import EpisodeSpec, Result
-from bench.pool import LocalPool, run_dask
+from mpcbench.bench import folder, store
+from mpcbench.bench.jobs import EpisodeSpec, Result
+from mpcbench.bench.pool import LocalPool, run_dask
+from mpcbench.bench.progress import Progress
 
 # -- running a grid into a folder: isolation, incremental results, resume -------------------
 CONNECT_TIMEOUT_S = 10.0  # how long a Dask scheduler may take to answer
@@ -111,14 +112,12 @@ def _connect(opts: RunOptions) -> Any:
 
 
 def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts: RunOptions,
-             quiet: bool = False) -> None:
+             progress: str = "lines") -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
 
     The caller holds the folder's lock. Broken parts of ``todo``'s episodes are named and
     removed before they run again.
     """
-    from tqdm import tqdm
-
     client = _connect(opts)
     try:
         if opts.overwrite:
@@ -137,23 +136,19 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
             store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
                                                 "ids": sorted(s.id for s in specs)})
             folder.record(out, [out / store.GRID])
-        failures = 0
-        bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=quiet, unit="ep",
-                   dynamic_ncols=True, file=sys.stderr)
+        bar = Progress(len(specs), len(specs) - len(todo), progress)
 
         def on_result(result: Result) -> None:
-            nonlocal failures
             row, steps = result
             store.write_part(out, row, steps)
-            failures += bool(row.get("failed"))
-            bar.set_postfix_str(f"failures {failures}", refresh=False)
-            bar.update(1)
+            bar.finished(row)
 
         try:
             if client is not None:
                 run_dask(todo, client, opts.episode_timeout, on_result)
             else:
-                LocalPool(opts.jobs, opts.episode_timeout).run(todo, on_result)
+                LocalPool(opts.jobs, opts.episode_timeout).run(
+                    todo, on_result, lambda spec: bar.started(f"{spec.scenario.label} {spec.solver}"))
         finally:
             bar.close()
     finally:

@@ -12,8 +12,8 @@ import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
-from solvers.integrators import PLANT_METHODS
-from solvers.problem import Obstacle, OcpProblem, ProblemError
+from mpcbench.solvers.integrators import PLANT_METHODS
+from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
 
 PI = math.pi
 # A scenario name becomes part of file names (figures): letters, digits and ._+=- only,

@@ -21,8 +21,8 @@ from typing import Any
 
 import pandas as pd
 
-from bench.status import FAILURES, Status
-from solvers.base import SUCCESS
+from mpcbench.bench.status import FAILURES, Status
+from mpcbench.solvers.base import SUCCESS
 
 EPISODE, STEP = "episode", "step"
 SQL_TYPES = {"string": "TEXT", "int64": "INTEGER", "bool": "INTEGER", "float64": "REAL"}

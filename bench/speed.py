@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from bench.episode import run_episode
-from bench.scenarios import builtin
+from mpcbench.bench.episode import run_episode
+from mpcbench.bench.scenarios import builtin
 
 SCALING_TABLE = "scaling"
 HORIZONS = (10, 20, 50, 100, 200)

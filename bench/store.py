@@ -17,7 +17,7 @@ from typing import Any
 
 import pandas as pd
 
-from bench import schema
+from mpcbench.bench import schema
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)

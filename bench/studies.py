@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from bench import paper, speed
+from mpcbench.bench import paper, speed
 
 Say = Callable[[str], None] | None
 

@@ -36,7 +36,7 @@ def run(count: int, jobs: int, folder: Path, sample: bool = False) -> tuple[floa
     grid = folder / f"grid-{count}.toml"
     grid.write_text(GRID.format(count=count))
     out = folder / f"run-{count}-{jobs}"
-    cmd = [sys.executable, "-m", "bench.cli", "run", str(grid), "--out", str(out), "--jobs", str(jobs),
+    cmd = [sys.executable, "-m", "mpcbench.bench.cli", "run", str(grid), "--out", str(out), "--jobs", str(jobs),
            "--quiet", "--no-history"]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd)

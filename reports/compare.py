@@ -11,8 +11,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from reports.document import Bullets, Document, Figure, Heading, Table, Text
-from reports.plots import png
+from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text
+from mpcbench.reports.plots import png
 
 
 def _run_row(name: str, meta: dict[str, Any]) -> dict[str, Any]:

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import jinja2
 
-from reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
+from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
 
 _ENV = jinja2.Environment(
-    loader=jinja2.PackageLoader("reports", "templates"),
+    loader=jinja2.PackageLoader("mpcbench.reports", "templates"),
     autoescape=jinja2.select_autoescape(["html", "j2"]),
 )
 

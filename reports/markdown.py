@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
+from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
 
 FIGURE_DIR = "figures"
 

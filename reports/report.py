@@ -8,20 +8,21 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from reports import plots, speed
-from reports.document import Bullets, Document, Figure, Heading, Table, Text
+from mpcbench.reports import plots, speed
+from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text
 
 
 def header_table(meta: dict[str, Any]) -> pd.DataFrame:
     """Run metadata as a two-column table: version, commit, date, machine, package versions."""
     git = meta.get("git", {})
-    commit = git.get("commit") or "not a git checkout"
+    commit = git.get("commit") or "none: not run from mpcbench's own checkout"
     if git.get("dirty"):
         commit += " (dirty tree)"
     machine = meta.get("machine", {})
     rows = [
         ("mpcbench", meta.get("mpcbench_version", "?")),
         ("git commit", commit),
+        ("installed as", git.get("install", "?")),
         ("date (UTC)", meta.get("date", "?")),
         ("CPU", f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"),
         ("platform", machine.get("platform", "?")),

@@ -11,8 +11,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from reports.document import Block, Figure, Heading, Table, Text
-from reports.plots import png
+from mpcbench.reports.document import Block, Figure, Heading, Table, Text
+from mpcbench.reports.plots import png
 
 SHIFT_S = 1e-4  # shift of the shifted geometric mean [s]
 

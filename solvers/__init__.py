@@ -3,7 +3,7 @@
 This layer knows nothing of scenarios, files or reports.
 """
 
-from solvers.base import Backend, SolverNotFound, StepResult, StepStatus
-from solvers.problem import Obstacle, OcpProblem, ProblemError
+from mpcbench.solvers.base import Backend, SolverNotFound, StepResult, StepStatus
+from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
 
 __all__ = ["Backend", "Obstacle", "OcpProblem", "ProblemError", "SolverNotFound", "StepResult", "StepStatus"]

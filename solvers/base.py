@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
-    from solvers.problem import OcpProblem
+    from mpcbench.solvers.problem import OcpProblem
 
 
 class StepStatus(StrEnum):

@@ -12,7 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from solvers.models import Model
+from mpcbench.solvers.models import Model
 
 Rhs = Callable[[Any, Any], Any]
 

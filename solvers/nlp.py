@@ -15,9 +15,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from solvers.base import StepResult, StepStatus
-from solvers.integrators import discretize
-from solvers.problem import OcpProblem
+from mpcbench.solvers.base import StepResult, StepStatus
+from mpcbench.solvers.integrators import discretize
+from mpcbench.solvers.problem import OcpProblem
 
 # Native IPOPT return statuses -> the step-status vocabulary; anything else is FAILED.
 IPOPT_STATUS_MAP = {

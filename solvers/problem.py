@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from solvers.integrators import INTEGRATORS
-from solvers.models import MODELS, Model
+from mpcbench.solvers.integrators import INTEGRATORS
+from mpcbench.solvers.models import MODELS, Model
 
 INF = math.inf
 
@@ -21,7 +21,10 @@ class ProblemError(ValueError):
         self.field = field
         self.value = value
         self.reason = reason
-        super().__init__(f"{field} = {value!r}: {reason}")
+        shown = repr(value)
+        if len(shown) > 80:  # a message is one line, whatever was given
+            shown = shown[:77] + "..."
+        super().__init__(f"{field} = {shown}: {reason}")
 
 
 def _floats(name: str, value: Any, length: int | None, *, allow_inf: bool = False) -> tuple[float, ...]:

@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from solvers.base import Backend, SolverNotFound
+from mpcbench.solvers.base import Backend, SolverNotFound
 
 PROFILES = ("default",)  # tolerance profiles; every record has settings for each
 Settings = Mapping[str, Mapping[str, Any]]  # profile -> solver settings
@@ -137,17 +137,18 @@ _IPOPT_WARM = _IPOPT | {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1
                         "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6}
 _FATROP = {"print_time": False, "error_on_fail": False, "fatrop.print_level": 0}
 
+_NLP = "mpcbench.solvers.nlp:NlpBackend"
 REGISTRY: dict[str, BackendSpec] = {
     "ipopt-ss": BackendSpec(
-        "solvers.nlp:NlpBackend", {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
+        _NLP, {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
         {"default": _IPOPT_WARM}, reference="ipopt-ms",
         description="IPOPT on the single-shooting NLP (controls only), primal-dual warm start"),
     "ipopt-ms": BackendSpec(
-        "solvers.nlp:NlpBackend", {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
+        _NLP, {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
         {"default": _IPOPT_WARM},
         description="IPOPT on the multiple-shooting NLP (states and controls), primal-dual warm start"),
     "fatrop-ms": BackendSpec(
-        "solvers.nlp:NlpBackend", {"transcription": "multiple", "solver": "fatrop"}, {"default": _FATROP},
+        _NLP, {"transcription": "multiple", "solver": "fatrop"}, {"default": _FATROP},
         reference="ipopt-ms",
         description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP"),
 }
@@ -167,7 +168,7 @@ DIRECT = "<direct>"  # a wrapper's reference: the solver's own direct route wher
 def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping[str, Any] | None = None,
                quirks: frozenset[str] = frozenset(), why: str = "") -> QpRoute:
     """A row for one solver behind qpsolvers; its speed is reported against its direct route if any."""
-    return QpRoute(f"qpsolvers-{solver}", "solvers.qp.qpsolvers_:QpsolversRoute", form,
+    return QpRoute(f"qpsolvers-{solver}", "mpcbench.solvers.qp.qpsolvers_:QpsolversRoute", form,
                    (Package("qpsolvers"), Package(module)), "qpsolvers", settings or {},
                    args={"solver": solver, "form": form}, quirks=quirks, reference=DIRECT,
                    what=f"{form} QP through qpsolvers -> {solver}{why}")
@@ -181,11 +182,11 @@ def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping
 # sparse matrices and has no warm start. It was seen to cycle without end on one fig6 QP:
 # bounded, so that a hang becomes a failed step rather than a stuck run.
 QP_ROUTES: tuple[QpRoute, ...] = (
-    QpRoute("osqp", "solvers.qp.osqp_:OsqpRoute", "sparse", (Package("osqp"),), "osqp", _OSQP, _OSQP_RTI,
+    QpRoute("osqp", "mpcbench.solvers.qp.osqp_:OsqpRoute", "sparse", (Package("osqp"),), "osqp", _OSQP, _OSQP_RTI,
             reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)"),
-    QpRoute("hpipm", "solvers.qp.hpipm_:HpipmRoute", "sparse", (), "", {"mode": "speed", "iter_max": 100},
+    QpRoute("hpipm", "mpcbench.solvers.qp.hpipm_:HpipmRoute", "sparse", (), "", {"mode": "speed", "iter_max": 100},
             what="stage-structured QP through CasADi's conic interface to HPIPM"),
-    QpRoute("piqp", "solvers.qp.piqp_:PiqpRoute", "sparse", (Package("piqp"),), "qpsolvers",
+    QpRoute("piqp", "mpcbench.solvers.qp.piqp_:PiqpRoute", "sparse", (Package("piqp"),), "qpsolvers",
             {"eps_abs": 1e-6, "eps_rel": 1e-6, "verbose": False, "compute_timings": False},
             what="sparse QP through the PIQP API (pattern fixed at setup, values updated in place)"),
     _qpsolvers("clarabel", "clarabel", settings={"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}),
@@ -198,8 +199,8 @@ QP_ROUTES: tuple[QpRoute, ...] = (
     _qpsolvers("proxqp", "proxsuite", "condensed", {"eps_abs": 1e-9, "eps_rel": 0.0}),
     _qpsolvers("quadprog", "quadprog", "condensed"),
     _qpsolvers("scs", "scs", settings={"eps_abs": 1e-7, "eps_rel": 1e-7}),
-    *(QpRoute(f"cvxpy-{solver}", "solvers.qp.cvxpy_:CvxpyRoute", "sparse", (Package("cvxpy"), Package(solver)),
-              "cvxpy", settings, args={"solver": solver}, modes=("rti",),
+    *(QpRoute(f"cvxpy-{solver}", "mpcbench.solvers.qp.cvxpy_:CvxpyRoute", "sparse",
+              (Package("cvxpy"), Package(solver)), "cvxpy", settings, args={"solver": solver}, modes=("rti",),
               what=f"the QP built once in cvxpy with Parameters (DPP) -> {solver}")
       for solver, settings in (("osqp", {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}), ("clarabel", {}))),
 )
@@ -222,7 +223,7 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
         name = route.name if route.modes == ("rti",) else f"{mode}-{route.name}"
         reference = _reference(route, mode)
         settings = dict(route.settings) | (dict(route.rti_settings) if mode == "rti" else {})
-        out[name] = BackendSpec("solvers.sqp:SqpBackend", {"mode": mode}, {"default": settings},
+        out[name] = BackendSpec("mpcbench.solvers.sqp:SqpBackend", {"mode": mode}, {"default": settings},
                                 (CASADI, *route.requires), route.extra, route, reference=reference,
                                 description=f"{_MODES[mode]}, {route.what}")
     return out

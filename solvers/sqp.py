@@ -25,11 +25,11 @@ from typing import Any, Protocol
 import casadi as ca
 import numpy as np
 
-from solvers.base import StepResult, StepStatus
-from solvers.integrators import discretize
-from solvers.nlp import shift
-from solvers.problem import OcpProblem
-from solvers.qp.forms import Layout, QpSolution, StageData
+from mpcbench.solvers.base import StepResult, StepStatus
+from mpcbench.solvers.integrators import discretize
+from mpcbench.solvers.nlp import shift
+from mpcbench.solvers.problem import OcpProblem
+from mpcbench.solvers.qp.forms import Layout, QpSolution, StageData
 
 ARMIJO = 1e-4
 MIN_STEP = 2.0**-12

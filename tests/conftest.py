@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from bench.scenarios import builtin
+from mpcbench.bench.scenarios import builtin
 
 
 @pytest.fixture

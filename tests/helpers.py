@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from solvers import registry
+from mpcbench.solvers import registry
 
 
 class CrashingBackend:

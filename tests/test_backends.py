@@ -5,10 +5,10 @@ import warnings
 import numpy as np
 import pytest
 
-from bench.episode import run_episode
-from bench.scenarios import builtin
-from solvers import registry
-from solvers.base import SolverNotFound
+from mpcbench.bench.episode import run_episode
+from mpcbench.bench.scenarios import builtin
+from mpcbench.solvers import registry
+from mpcbench.solvers.base import SolverNotFound
 
 warnings.filterwarnings("ignore", message=".*warm-start values.*")
 
@@ -71,11 +71,11 @@ def test_linearized_obstacle_keeps_the_robot_out(name):
 
 
 def test_missing_package_names_the_extra(capsys):
-    route = registry.QpRoute("qpsolvers-nothere", "solvers.qp.qpsolvers_:QpsolversRoute", "sparse",
+    route = registry.QpRoute("qpsolvers-nothere", "mpcbench.solvers.qp.qpsolvers_:QpsolversRoute", "sparse",
                              (registry.Package("qpsolvers"), registry.Package("nothere_solver_pkg")), "qpsolvers",
                              args={"solver": "nothere"})
     registry.register("rti-qpsolvers-nothere", registry.BackendSpec(
-        "solvers.sqp:SqpBackend", {"mode": "rti"}, requires=(registry.CASADI, *route.requires),
+        "mpcbench.solvers.sqp:SqpBackend", {"mode": "rti"}, requires=(registry.CASADI, *route.requires),
         extra="qpsolvers", qp=route))
     try:
         with pytest.raises(SolverNotFound) as err:
@@ -84,7 +84,7 @@ def test_missing_package_names_the_extra(capsys):
         assert "pip install 'mpcbench[qpsolvers]'" in str(err.value)
         assert "rti-qpsolvers-nothere" not in registry.available()
         assert "rti-qpsolvers-nothere" not in registry.resolve(["all"])
-        from bench.cli import main
+        from mpcbench.bench.cli import main
 
         assert main(["solvers"]) == 0
         line = next(x for x in capsys.readouterr().out.splitlines() if "nothere" in x)

@@ -4,10 +4,10 @@ import re
 import pandas as pd
 import pytest
 
-from bench import schema
-from bench.cli import main
-from solvers import registry
-from solvers.registry import BackendSpec
+from mpcbench.bench import schema
+from mpcbench.bench.cli import main
+from mpcbench.solvers import registry
+from mpcbench.solvers.registry import BackendSpec
 
 REQUIRED = [
     "scenario", "solver", "horizon", "integrator", "status", "converged", "steps", "final_error",

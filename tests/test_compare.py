@@ -9,10 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import compare as cmp
-from bench import history
-from bench.cli import main
-from bench.store import META, RESULTS, STEPS, Run, load_run, write_json, write_table
+from mpcbench.bench import compare as cmp
+from mpcbench.bench import history
+from mpcbench.bench.cli import main
+from mpcbench.bench.store import META, RESULTS, STEPS, Run, load_run, write_json, write_table
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,8 @@ def test_bad_compare_inputs_exit_2(base_run, tmp_path, capsys):
 
 def test_label_pairing_lists_configuration_changes(base_run, tmp_path):
     grid = tmp_path / "g.toml"
-    grid.write_text('solvers = ["rti-osqp"]\n[[scenario]]\nname = "fig7"\nbase = "fig7"\nhorizon = 20\n')
+    grid.write_text('solvers = ["rti-osqp"]\n[[scenario]]\nname = "fig7"\nreplace = true\nbase = "fig7"\n'
+                    'horizon = 20\n')
     new = tmp_path / "n20"
     assert main(["run", str(grid), "--out", str(new), "--quiet", "--no-history"]) == 0
     c = cmp.compare(load_run(base_run), load_run(new))
@@ -146,7 +147,7 @@ def _writer_script(db, mode):
     return textwrap.dedent(f"""
         import os, signal
         import pandas as pd
-        from bench import history
+        from mpcbench.bench import history
         results = pd.DataFrame([{{"scenario": "s", "variant": "", "solver": "b", "status": "converged",
                                   "converged": True, "steps": 3, "final_error": 0.01}}])
         meta = {{"date": "2026-01-01", "git": {{}}, "machine": {{}}, "packages": {{}}}}

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.grid import GridError, load
+from mpcbench.bench.grid import GridError, load
 
 
 def _write(tmp_path: Path, text: str) -> Path:

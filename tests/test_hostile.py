@@ -18,8 +18,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench import folder, store
-from bench.cli import main
+from mpcbench.bench import folder, store
+from mpcbench.bench.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = textwrap.dedent("""\
@@ -167,7 +167,7 @@ def _count_replaces(out: Path, grid: str) -> int:
             calls += 1
             return real(a, b)
         os.replace = counting
-        from bench.cli import main
+        from mpcbench.bench.cli import main
         code = main(["run", {grid!r}, "--out", {str(out)!r}, "--resume", "--quiet", "--no-history"])
         print(calls)
         sys.exit(code)
@@ -188,7 +188,7 @@ KILL = textwrap.dedent("""
             os.kill(os.getpid(), signal.SIGKILL)
         return real(a, b)
     os.replace = dying
-    from bench.cli import main
+    from mpcbench.bench.cli import main
     sys.exit(main(sys.argv[2:]))
 """)
 
@@ -249,7 +249,7 @@ def test_a_lock_left_by_a_killed_run_does_not_block(tmp_path, capsys):
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import time
         from pathlib import Path
-        from bench import folder
+        from mpcbench.bench import folder
         with folder.lock(Path({str(out)!r})):
             print("held", flush=True)
             time.sleep(600)
@@ -273,9 +273,9 @@ def test_two_grids_on_one_folder_one_after_the_other(tmp_path, capsys):
 
 # -- 5. the worker pool ---------------------------------------------------------------------------------
 def test_a_worker_that_died_idle_is_replaced():
-    from bench.jobs import expand
-    from bench.pool import LocalPool
-    from bench.scenarios import builtin
+    from mpcbench.bench.jobs import expand
+    from mpcbench.bench.pool import LocalPool
+    from mpcbench.bench.scenarios import builtin
 
     spec = expand([builtin("fig7")[0].with_(max_steps=2)], ["rti-osqp"])[0]
     pool = LocalPool(1, 60.0)
@@ -311,9 +311,9 @@ def _alive(pid: int) -> bool:
 
 HANG = textwrap.dedent("""
     import sys
-    from solvers import registry
+    from mpcbench.solvers import registry
     registry.register("test-hang", registry.BackendSpec("tests.helpers:HangingBackend"))
-    from bench.cli import main
+    from mpcbench.bench.cli import main
     sys.exit(main(sys.argv[1:]))
 """)
 

@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from solvers.integrators import Plant, discretize
-from solvers.models import UNICYCLE
+from mpcbench.solvers.integrators import Plant, discretize
+from mpcbench.solvers.models import UNICYCLE
 
 X0 = np.array([0.1, -0.2, 0.3])
 U = np.array([1.2, 0.7])

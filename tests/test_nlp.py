@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from bench.scenarios import builtin
-from solvers import registry
-from solvers.base import SUCCESS as SUCCESS_STATUSES
+from mpcbench.bench.scenarios import builtin
+from mpcbench.solvers import registry
+from mpcbench.solvers.base import SUCCESS as SUCCESS_STATUSES
 
 
 def _first_step(name, scenario):

@@ -1,7 +1,7 @@
 import pytest
 
-from bench import paper
-from bench.store import results_frame
+from mpcbench.bench import paper
+from mpcbench.bench.store import results_frame
 
 
 def _row(scenario, solver, steps, error, converged=True, variant="", **kw):

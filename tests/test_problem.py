@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from solvers.problem import Obstacle, OcpProblem, ProblemError
+from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
 
 
 def test_defaults_are_valid_and_normalized():

@@ -6,11 +6,11 @@ import osqp
 import pytest
 import qpsolvers
 
-from bench.scenarios import builtin
-from solvers import registry
-from solvers.integrators import discretize
-from solvers.qp import forms
-from solvers.sqp import Linearizer, SqpBackend
+from mpcbench.bench.scenarios import builtin
+from mpcbench.solvers import registry
+from mpcbench.solvers.integrators import discretize
+from mpcbench.solvers.qp import forms
+from mpcbench.solvers.sqp import Linearizer, SqpBackend
 
 
 @pytest.fixture

@@ -11,11 +11,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench.cli import main
-from bench.generators import GeneratorError, generate, reachable
-from bench.grid import GridError, load
-from solvers import registry
-from solvers.registry import BackendSpec
+from mpcbench.bench.cli import main
+from mpcbench.bench.generators import GeneratorError, generate, reachable
+from mpcbench.bench.grid import GridError, load
+from mpcbench.solvers import registry
+from mpcbench.solvers.registry import BackendSpec
 
 TIMING = {"build_time_s", "first_solve_time_s", "solve_time_median_s", "solve_time_p95_s", "solve_time_max_s",
           "solve_time_total_s", "wall_time_s", "loop_time_s", "overhead_per_step_s", "deadline_misses",
@@ -50,8 +50,8 @@ def test_hanging_and_segfaulting_backends_end_as_timeout_and_crashed(tmp_path):
 def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
     grid = _grid(tmp_path, 30)
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "bench.cli", "run", str(grid), "--out", str(out), "--jobs", "2", "--quiet",
-           "--no-history"]
+    cmd = [sys.executable, "-m", "mpcbench.bench.cli", "run", str(grid), "--out", str(out), "--jobs", "2",
+           "--quiet", "--no-history"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     parts = out / "parts"
     deadline = time.monotonic() + 120
@@ -118,7 +118,7 @@ def test_obstacle_fields_have_free_reachable_starts_and_goals():
 
 
 def test_reachability_sees_a_closed_ring():
-    from solvers.problem import Obstacle
+    from mpcbench.solvers.problem import Obstacle
 
     ring = tuple(Obstacle(0.6 * __import__("math").cos(a), 0.6 * __import__("math").sin(a), 0.12)
                  for a in [i * 2 * 3.14159 / 24 for i in range(24)])

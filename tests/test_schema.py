@@ -9,13 +9,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import history, schema, store, studies
-from bench.episode import run_episode
-from bench.grid import GridError, load
-from bench.scenarios import builtin
-from bench.status import FAILURES, Status
-from solvers import registry
-from solvers.base import StepStatus
+from mpcbench.bench import history, schema, store, studies
+from mpcbench.bench.episode import run_episode
+from mpcbench.bench.grid import GridError, load
+from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.status import FAILURES, Status
+from mpcbench.solvers import registry
+from mpcbench.solvers.base import StepStatus
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("solvers", "bench", "reports")
@@ -146,9 +146,14 @@ def _imports(path: Path, module: str) -> set[str]:
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names = [f"{node.module}.{a.name}" for a in node.names] + [node.module]
-            out |= {n for n in names if n.split(".")[0] in PACKAGES}
         elif isinstance(node, ast.Import):
-            out |= {a.name for a in node.names if a.name.split(".")[0] in PACKAGES}
+            names = [a.name for a in node.names]
+        else:
+            continue
+        for n in names:
+            assert n.split(".")[0] not in PACKAGES, f"{path}: imports {n}; the import name is mpcbench.{n}"
+            if n.startswith("mpcbench."):
+                out.add(n.removeprefix("mpcbench."))
     return out
 
 

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from solvers.base import StepStatus
-from solvers.qp.forms import Layout, QpSolution, StageData, checked, failed
+from mpcbench.solvers.base import StepStatus
+from mpcbench.solvers.qp.forms import Layout, QpSolution, StageData, checked, failed
 
 
 class CvxpyRoute:

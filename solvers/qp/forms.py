@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from solvers.base import StepStatus
-from solvers.problem import OcpProblem
+from mpcbench.solvers.base import StepStatus
+from mpcbench.solvers.problem import OcpProblem
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from solvers.base import StepStatus
-from solvers.qp.forms import (
+from mpcbench.solvers.base import StepStatus
+from mpcbench.solvers.qp.forms import (
     Layout,
     QpSolution,
     SparsePattern,

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from solvers.base import StepStatus
-from solvers.qp import forms
-from solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, checked, failed
+from mpcbench.solvers.base import StepStatus
+from mpcbench.solvers.qp import forms
+from mpcbench.solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, checked, failed
 
 # qpsolvers reports only whether a solution was found (``Solution.found``).
 STATUS_MAP = {True: StepStatus.SOLVED, False: StepStatus.FAILED}

@@ -9,9 +9,9 @@ import warnings
 import numpy as np
 import pytest
 
-from bench.scenarios import builtin
-from solvers import registry
-from solvers.integrators import Plant
+from mpcbench.bench.scenarios import builtin
+from mpcbench.solvers import registry
+from mpcbench.solvers.integrators import Plant
 
 warnings.filterwarnings("ignore", message=".*warm-start values.*")
 
