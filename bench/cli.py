@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench import api, folder, runner, store
+from mpcbench.bench import api, folder, quality, runner, store
 from mpcbench.bench import compare as comparelib
 from mpcbench.bench import grid as gridlib
 from mpcbench.bench import history as historylib
@@ -26,6 +26,7 @@ from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import SolverNotFound
 from mpcbench.solvers.problem import ProblemError
+from mpcbench.solvers.registry import PROFILES, WARM_STARTS
 
 USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
                historylib.HistoryError, runner.RunFolderError, folder.FolderError)
@@ -65,6 +66,10 @@ def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]
         solvers = solvers if solvers is not None else g.solvers
     for name in _csv("scenarios", args.scenarios) or []:
         scenarios += builtin(name)
+    axes = {key: names for key, names in (("profile", _csv("profile", args.profile)),
+                                          ("warm_start", _csv("warm-start", args.warm_start))) if names}
+    if axes and scenarios:
+        scenarios = gridlib.vary(scenarios, axes)
     if not scenarios:
         raise UsageError("scenarios: none given (pass a GRID.toml or --scenarios NAME[,NAME])")
     return scenarios, solvers
@@ -88,7 +93,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if len(scenarios) * (len(solvers) if solvers is not None else 1) > args.max_episodes:
         raise UsageError(f"grid: {len(scenarios)} scenarios x {len(solvers or [1])} backends, more than "
                          f"--max-episodes {args.max_episodes}")
-    specs = expand(scenarios, solvers)
+    specs = expand(scenarios, solvers, args.quality)
     if len(specs) > args.max_episodes:
         raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
     for s in specs:
@@ -259,6 +264,13 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--episode-timeout", type=float, default=300.0,
                      help=f"wall-clock limit of one episode [s]; beyond it the episode is '{Status.TIMEOUT}'")
     run.add_argument("--max-episodes", type=int, default=gridlib.MAX_EPISODES, help="refuse a larger grid")
+    run.add_argument("--profile", help="tolerance profiles as a grid axis, comma separated: "
+                                       f"{', '.join(PROFILES)} (default: each scenario's, 'default')")
+    run.add_argument("--warm-start", help="warm-start policies as a grid axis, comma separated: "
+                                          f"{', '.join(WARM_STARTS)} (default: each scenario's, 'shifted')")
+    run.add_argument("--quality", choices=quality.MODES, default="sample",
+                     help="measure each plan on the exact NLP against a reference solve: every step, a sample "
+                          "costing at most the episode's own time, or not at all (off the clock either way)")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")
     _progress_flags(run)

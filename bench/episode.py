@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench import metrics
+from mpcbench.bench import quality as quality_
 from mpcbench.bench.scenarios import Scenario
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
@@ -36,7 +37,8 @@ class Episode:
         return steps_frame(self.steps)
 
 
-def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None) -> Episode:
+def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
+                quality: str = "sample") -> Episode:
     """Drive the plant from ``scenario.start`` to the goal with ``solver`` in closed loop.
 
     The loop stops when the error is within ``tol`` (``converged``), after ``max_steps``,
@@ -47,18 +49,23 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
     sets ``status`` to ``collision`` while ``termination`` keeps why the loop ended and
     ``converged`` whether the goal was met.
 
-    Only the solve, the plant step and the stop tests run inside the loop; the dense path,
-    clearances and per-step rows are computed afterwards, so that the harness adds as little
-    as possible to each step (``overhead_per_step_s`` reports what it adds).
+    The plant receives the returned control clipped to the control bounds (actuators
+    saturate); ``u0_violation`` keeps by how much it was out of bounds.
+
+    Only the solve, the clipping, the plant step and the stop tests run inside the loop; the
+    dense path, clearances, per-step rows and the plan-quality checks (``bench/quality.py``,
+    ``quality`` = ``off`` | ``sample`` | ``all``) are computed afterwards, so that the harness
+    adds as little as possible to each step (``overhead_per_step_s`` reports what it adds).
     """
     problem = scenario.problem
     model = problem.dynamics
-    backend = backend or registry.create(solver)
+    backend = backend or registry.create(solver, scenario.profile, scenario.warm_start)
     t_build = time.perf_counter_ns()
     backend.setup(problem)
     build_time = (time.perf_counter_ns() - t_build) * 1e-9
     plant = Plant(model, scenario.plant, problem.dt)
     goal = np.array(problem.goal)
+    u_lo, u_hi = np.array(problem.u_min), np.array(problem.u_max)
     x = np.array(scenario.start)
     states, results, times = [x], [], []
     errors = [float(np.linalg.norm(x - goal))]
@@ -77,7 +84,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
         if not all(map(math.isfinite, u)):
             status = Status.SOLVER_FAILED
             break
-        x = plant.step(x, u)
+        x = plant.step(x, np.minimum(np.maximum(u, u_lo), u_hi))
         states.append(x)
         errors.append(math.dist(x, goal))
         if metrics.is_stuck(errors, scenario.stuck_window, scenario.stuck_tol):
@@ -88,8 +95,12 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None)
             status = Status.CONVERGED
     loop_time = (perf() - t_loop) * 1e-9
     solve_times = np.array(times, dtype=float) * 1e-9
-    return Episode(*_summarize(scenario, plant, states, results, solve_times, errors, status,
-                               build_time, loop_time))
+    summary, rows = _summarize(scenario, plant, states, results, solve_times, errors, status, build_time,
+                               loop_time)
+    q_rows, q_summary = quality_.assess(problem, scenario.profile, states, results, quality, loop_time)
+    for row, extra in zip(rows, q_rows, strict=True):
+        row |= extra
+    return Episode(summary | q_summary, rows)
 
 
 def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], results: list[StepResult],
@@ -99,7 +110,8 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
     model = problem.dynamics
     applied = len(states) - 1  # steps whose control reached the plant
     xs = np.array(states)
-    us = np.array([r.u for r in results[:applied]], dtype=float).reshape(applied, model.nu)
+    us = np.clip(np.array([r.u for r in results[:applied]], dtype=float).reshape(applied, model.nu),
+                 problem.u_min, problem.u_max)
     clear = np.zeros(0)
     positions = xs[:, list(model.position)]
     if applied:
@@ -145,7 +157,10 @@ def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: flo
     model = problem.dynamics
     row: dict[str, Any] = {"step": k, "steady": steady, "t": k * problem.dt}
     row |= {s: float(v) for s, v in zip(model.states, x, strict=True)}
-    row |= {c: float(v) for c, v in zip(model.controls, np.asarray(res.u, dtype=float), strict=True)}
+    u = np.asarray(res.u, dtype=float)
+    u_clip = np.clip(u, problem.u_min, problem.u_max)
+    row |= {c: float(v) for c, v in zip(model.controls, u_clip, strict=True)}
+    row["u0_violation"] = float(np.max(np.abs(u - u_clip))) if np.all(np.isfinite(u)) else float("inf")
     row |= {
         "error": error,
         "clearance": clearance,

@@ -116,6 +116,12 @@ def _short(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+def vary(scenarios: list[Scenario], axes: dict[str, list[Any]], where: str = "command line") -> list[Scenario]:
+    """Every scenario at every combination of ``axes`` (scenario or problem fields), as variants."""
+    combos = _axes(where, axes, PROBLEM_KEYS | SCENARIO_KEYS)
+    return [v for sc in scenarios for v in _vary(where, sc, combos)]
+
+
 def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Scenario]:
     if not isinstance(entry, dict):
         raise GridError(f"{where}: expected a [[generator]] table")

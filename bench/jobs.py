@@ -20,10 +20,14 @@ from mpcbench.solvers import registry
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """One (scenario, backend) pair to run."""
+    """One (scenario, backend) pair to run, and how much of its plans' quality to measure.
+
+    ``quality`` (``off`` | ``sample`` | ``all``) changes no outcome, so it is not part of the id.
+    """
 
     scenario: Scenario
     solver: str
+    quality: str = "sample"
 
     @property
     def id(self) -> str:
@@ -31,12 +35,12 @@ class EpisodeSpec:
         return episode_id(self.scenario, self.solver, version())
 
 
-def expand(scenarios: list[Scenario], solvers: list[str] | None) -> list[EpisodeSpec]:
+def expand(scenarios: list[Scenario], solvers: list[str] | None, quality: str = "sample") -> list[EpisodeSpec]:
     """Cartesian product of scenarios and backends (each scenario's own list when ``None``)."""
     specs: list[EpisodeSpec] = []
     for sc in scenarios:
         for solver in solvers if solvers is not None else list(sc.solvers):
-            specs.append(EpisodeSpec(sc, solver))
+            specs.append(EpisodeSpec(sc, solver, quality))
     return specs
 
 
@@ -54,6 +58,8 @@ def _identity(spec: EpisodeSpec) -> dict[str, Any]:
         "dt": p.dt,
         "plant": sc.plant,
         "seed": sc.seed,
+        "profile": sc.profile,
+        "warm_start": sc.warm_start,
     }
 
 
@@ -71,8 +77,8 @@ def run_one(spec: EpisodeSpec) -> Result:
     ident = _identity(spec)
     t0 = time.perf_counter()
     try:
-        backend = registry.create(spec.solver)
-        episode = run_episode(spec.scenario, spec.solver, backend)
+        backend = registry.create(spec.solver, spec.scenario.profile, spec.scenario.warm_start)
+        episode = run_episode(spec.scenario, spec.solver, backend, spec.quality)
     except Exception as exc:  # a crashing backend is a result, not the end of the run
         last = traceback.extract_tb(exc.__traceback__)[-1:]
         where = f" at {last[0].filename}:{last[0].lineno}" if last else ""

@@ -14,6 +14,7 @@ from typing import Any
 
 from mpcbench.solvers.integrators import PLANT_METHODS
 from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
+from mpcbench.solvers.registry import PROFILES, WARM_STARTS
 
 PI = math.pi
 # A scenario name becomes part of file names (figures): letters, digits and ._+=- only,
@@ -57,6 +58,10 @@ class Scenario:
     assumptions : what the paper leaves open and we chose
     studies : side studies a run of this scenario carries (``bench/studies.py``); they do not
         change the episode, so they are not part of its configuration
+    profile : the tolerance profile every backend runs under (``default``, ``high-accuracy``,
+        ``low-accuracy``: each backend's record maps it to its solver's own options)
+    warm_start : ``shifted`` (the previous solution shifted by one stage), ``previous`` (as
+        it was) or ``cold`` (nothing), primal and, where the solver takes them, dual
 
     """
 
@@ -75,6 +80,8 @@ class Scenario:
     description: str = ""
     assumptions: tuple[str, ...] = field(default_factory=tuple)
     studies: tuple[str, ...] = ()
+    profile: str = "default"
+    warm_start: str = "shifted"
 
     def __post_init__(self) -> None:
         check_name(self.name)
@@ -113,6 +120,10 @@ class Scenario:
         object.__setattr__(self, "solvers", tuple(self.solvers))
         object.__setattr__(self, "assumptions", tuple(self.assumptions))
         object.__setattr__(self, "studies", tuple(self.studies))
+        if self.profile not in PROFILES:
+            raise ProblemError("profile", self.profile, f"expected one of {', '.join(PROFILES)}")
+        if self.warm_start not in WARM_STARTS:
+            raise ProblemError("warm_start", self.warm_start, f"expected one of {', '.join(WARM_STARTS)}")
 
     @property
     def label(self) -> str:
@@ -132,6 +143,9 @@ class Scenario:
             "stuck_window": self.stuck_window,
             "stuck_tol": self.stuck_tol,
             "problem": self.problem.to_dict(),
+            # only when they differ from the defaults, so that ids made before they existed hold
+            **({"profile": self.profile} if self.profile != "default" else {}),
+            **({"warm_start": self.warm_start} if self.warm_start != "shifted" else {}),
         }
 
     def with_(self, **changes: Any) -> Scenario:

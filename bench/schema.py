@@ -147,6 +147,8 @@ COLUMNS: tuple[Column, ...] = (
     _e("dt", "float64", "s"),
     _e("plant", "string"),
     _e("seed", "int64"),
+    _e("profile", "string", description="tolerance profile", report="profile", history=True),
+    _e("warm_start", "string", description="warm-start policy", report="warm_start", history=True),
     # outcome
     _e("status", "string", description="the episode-status vocabulary (bench/status.py)",
        rule=Ranked(Status.rank, "status worse", "status better"), history=True, report="status"),
@@ -171,6 +173,20 @@ COLUMNS: tuple[Column, ...] = (
        rule=Threshold(+1, abs=0.05, rel=0.25, combine="sum", worse="jumpier controls"), history=True,
        report="control_variation", fmt=".3f"),
     _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
+    # the plans' quality on the exact NLP (bench/quality.py), measured off the clock
+    *(c for name, unit, what in (("dyn_gap", "", "largest dynamics gap under the problem's integrator"),
+                                 ("u_violation", "", "largest control-bound violation of a plan"),
+                                 ("x_violation", "", "largest state-bound violation of a plan"),
+                                 ("obs_violation", "m", "largest obstacle violation at the nodes"),
+                                 ("suboptimality", "", "relative objective gap to the reference solve"))
+      for c in (_e(f"{name}_max", "float64", unit, f"{what}, over the episode", history=name == "suboptimality"),
+                _e(f"{name}_p95", "float64", unit, f"{what}, 95th percentile over the steps"))),
+    _e("u0_deviation", "float64", "", "largest |u0 - u0_ref| over the episode (sampled steps)"),
+    # no regression rule: under --quality sample, which steps a reference judges depends on the clock
+    _e("success_rate", "float64", "", "steps solved, within the profile's violation and suboptimality",
+       history=True, report="success_rate", fmt=".2f"),
+    _e("quality_steps", "int64", description="steps with a reference solve"),
+    _e("quality_time_s", "float64", "s", "the quality checks' own time (off the clock)"),
     # time
     _e("build_time_s", "float64", "s", "Backend.setup", report="build_time_s"),
     _e("first_solve_time_s", "float64", "s", history=True, report="first_solve_time_s"),
@@ -208,7 +224,17 @@ COLUMNS: tuple[Column, ...] = (
     _s("solver_status", "string", description="the step-status vocabulary (solvers/base.py)"),
     _s("solver_ok", "bool", description="the solver reported success"),
     _s("native_status", "string", description="the solver's own status"),
-    _s("plan_cost", "float64", "", "objective value of the returned plan"),
+    _s("plan_cost", "float64", "", "objective value of the returned plan, as the backend reports it"),
+    _s("u0_violation", "float64", "", "how far the returned control was out of bounds before clipping"),
+    _s("dyn_gap", "float64", "", "largest dynamics gap of the plan (exact NLP)"),
+    _s("u_violation", "float64"), _s("x_violation", "float64"), _s("obs_violation", "float64", "m"),
+    _s("violation", "float64", "", "the largest of the four"),
+    _s("objective", "float64", "", "the plan's objective on the exact NLP"),
+    _s("ref_objective", "float64", "", "the reference solve's objective (sampled steps)"),
+    _s("suboptimality", "float64", "", "(objective - ref) / max(|ref|, 0.01)"),
+    _s("u0_deviation", "float64", "", "|u0 - u0_ref|_inf"),
+    _s("success", "bool", description="solved, within the profile's tolerances"),
+    _s("quality_sampled", "bool", description="a reference solve judged this step"),
 )
 
 # Step columns renamed since version 0.1.0 (runs made before are read under the new names).

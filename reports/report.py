@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.reports import plots, speed
+from mpcbench.reports import accuracy, plots, speed
 from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text
 
 
@@ -43,14 +43,17 @@ def episodes_table(results: pd.DataFrame, columns: dict[str, str]) -> pd.DataFra
     return results[cols].head(MAX_EPISODE_ROWS).rename(columns=columns)
 
 
-def settings_table(meta: dict[str, Any]) -> pd.DataFrame:
-    """Every backend's route and effective solver settings, as run.json records them."""
+def settings_table(meta: dict[str, Any], profiles: list[str] | None = None) -> pd.DataFrame:
+    """Every backend's route and effective solver settings per profile run, as run.json records them."""
     rows = []
     for name, b in sorted(meta.get("backends", {}).items()):
-        settings = ", ".join(f"{k}={v}" for k, v in sorted(b.get("settings", {}).items()))
         options = ", ".join(f"{k}={v}" for k, v in sorted(b.get("options", {}).items()))
-        rows.append({"backend": name, "route": b.get("route", ""), "qp_form": b.get("qp_form", ""),
-                     "options": options, "settings": settings, "quirks": ", ".join(b.get("quirks", []))})
+        by_profile = b.get("profiles", {"default": b.get("settings", {})})
+        for profile in profiles or ["default"]:
+            settings = ", ".join(f"{k}={v}" for k, v in sorted(by_profile.get(profile, {}).items()))
+            rows.append({"backend": name, "profile": profile, "route": b.get("route", ""),
+                         "qp_form": b.get("qp_form", ""), "options": options, "settings": settings,
+                         "quirks": ", ".join(b.get("quirks", []))})
     return pd.DataFrame(rows)
 
 
@@ -122,7 +125,8 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
     doc.add(Heading("Run"), Table("Run metadata", header_table(meta)))
-    settings = settings_table(meta)
+    profiles = sorted(set(results.profile)) if "profile" in results and len(results) else None
+    settings = settings_table(meta, profiles)
     if not settings.empty:
         doc.add(Table("Backend settings (effective, as passed to each solver)", settings))
     if claims is not None and not claims.empty:
@@ -156,6 +160,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     machine = meta.get("machine", {})
     where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
     doc.add(*speed.section(results, steps, scaling, where, meta.get("backends", {})))
+    doc.add(*accuracy.section(results))
     if trend is not None and not trend.empty:
         doc.add(Heading("History"),
                 Text(f"{trend.run_id.nunique()} recorded runs of these scenarios and backends, oldest first."),

@@ -82,6 +82,9 @@ class NlpBackend:
         registry's IPOPT settings switch IPOPT's warm-start options on with it)
     settings : nlpsol options, as the registry record gives them; fatrop's structure
         detection (``structure_detection``, ``equality``, ``expand``) is added at setup
+    warm_start : ``"shifted"`` (the previous solution shifted by one stage, its multipliers as
+        they were), ``"previous"`` (the previous solution and multipliers as they were) or
+        ``"cold"`` (the current state repeated, zero controls, no multipliers)
 
     """
 
@@ -92,6 +95,7 @@ class NlpBackend:
         solver: str = "ipopt",
         warm_start_multipliers: bool = False,
         settings: dict[str, Any] | None = None,
+        warm_start: str = "shifted",
     ) -> None:
         if transcription not in ("single", "multiple"):
             raise ValueError(f"transcription = {transcription!r}: expected 'single' or 'multiple'")
@@ -100,7 +104,8 @@ class NlpBackend:
         self.name = name
         self.transcription = transcription
         self.solver_name = solver
-        self.warm_start_multipliers = warm_start_multipliers
+        self.warm_start = warm_start
+        self.warm_start_multipliers = warm_start_multipliers and warm_start != "cold"
         self.options = dict(settings or {})
         self.status_key = "return_status" if solver == "ipopt" else "unified_return_status"
         self.status_map = IPOPT_STATUS_MAP if solver == "ipopt" else UNIFIED_STATUS_MAP
@@ -191,30 +196,39 @@ class NlpBackend:
         return lo, hi
 
     # -- solve -------------------------------------------------------------------------------
-    def _guess(self, state: np.ndarray) -> np.ndarray:
+    def _guess(self, state: np.ndarray, plan: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         n, nu = self.problem.horizon, self._nu
-        if self._prev is None:
+        if plan is not None:
+            xs, us = np.array(plan[0], dtype=float), np.array(plan[1], dtype=float)
+        elif self._prev is None or self.warm_start == "cold":
             xs, us = np.tile(state, (n + 1, 1)), np.zeros((n, nu))
+        elif self.warm_start == "previous":
+            xs, us = self._prev[0].copy(), self._prev[1].copy()
         else:
             xs, us = shift(self._prev[0]), shift(self._prev[1])
-            xs[0] = state
+        xs[0] = state
         if self.transcription == "single":
             return us.ravel()
         stages = np.hstack([xs[:n], us]).ravel()
         return np.concatenate([stages, xs[n]])
 
-    def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
-        """Solve the NLP from ``state``, warm-started from the shifted previous solution."""
+    def solve(self, state: np.ndarray, goal: np.ndarray,
+              plan: tuple[np.ndarray, np.ndarray] | None = None) -> StepResult:
+        """Solve the NLP from ``state``, started as the warm-start policy says (or from ``plan``).
+
+        ``plan`` (states, controls) replaces the policy's guess, without multipliers: the
+        quality check's reference solve starts from the plan it judges.
+        """
         t0 = time.perf_counter()
         args: dict[str, Any] = {
-            "x0": self._guess(state),
+            "x0": self._guess(state, plan),
             "p": np.concatenate([state, goal]),
             "lbx": self._lbx,
             "ubx": self._ubx,
             "lbg": self._lbg,
             "ubg": self._ubg,
         }
-        if self.warm_start_multipliers and self._lam is not None:
+        if self.warm_start_multipliers and self._lam is not None and plan is None:
             args["lam_x0"], args["lam_g0"] = self._lam
         t1 = time.perf_counter()
         sol = self._solver(**args)
@@ -240,5 +254,6 @@ class NlpBackend:
             cost=float(sol["f"]),
             prepare_time=(t1 - t0) + (t3 - t2),
             inner_time=t2 - t1,
+            extra={"reported_time_s": float(stats.get("t_wall_total", float("nan")))},
         )
 

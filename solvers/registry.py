@@ -22,7 +22,11 @@ from typing import Any
 
 from mpcbench.solvers.base import Backend, SolverNotFound
 
-PROFILES = ("default",)  # tolerance profiles; every record has settings for each
+# Tolerance profiles (qpbenchmark's idea): every record maps each to its solver's own options.
+PROFILES = ("default", "high-accuracy", "low-accuracy")
+# Warm-start policies: the previous solution shifted by one stage, the previous solution as it
+# was, or nothing (primal and, where the solver takes them, dual).
+WARM_STARTS = ("shifted", "previous", "cold")
 Settings = Mapping[str, Mapping[str, Any]]  # profile -> solver settings
 
 
@@ -53,8 +57,10 @@ class QpRoute:
     form : ``"sparse"`` (states and controls) or ``"condensed"`` (controls only)
     requires : packages beyond CasADi
     extra : the ``pip install 'mpcbench[extra]'`` that brings them
-    settings : the solver's settings
-    rti_settings : overrides in real-time iteration (one QP per step)
+    settings : the solver's settings under the default profile
+    rti_settings : overrides of the default profile in real-time iteration (one QP per step)
+    profiles : overrides per other profile (``high-accuracy``, ``low-accuracy``); a route whose
+        solver has no tolerance to set says so with the quirk ``exact``
     args : further constructor arguments (which solver a wrapper calls, ...)
     quirks : what the route must work around, as flags its module reads
     reference : the route this one's speed is reported against (``None``: IPOPT's multiple
@@ -71,6 +77,7 @@ class QpRoute:
     extra: str = ""
     settings: Mapping[str, Any] = field(default_factory=dict)
     rti_settings: Mapping[str, Any] = field(default_factory=dict)
+    profiles: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     args: Mapping[str, Any] = field(default_factory=dict)
     quirks: frozenset[str] = frozenset()
     reference: str | None = "osqp"
@@ -93,6 +100,7 @@ class BackendSpec:
     quirks : flags the backend's module reads
     reference : the backend whose speed this one is reported against in the same run
     description : one line for ``mpcbench solvers``
+    cold_drops : settings that make no sense without a warm start, left out under ``cold``
 
     """
 
@@ -105,25 +113,40 @@ class BackendSpec:
     quirks: frozenset[str] = frozenset()
     reference: str | None = None
     description: str = ""
+    cold_drops: tuple[str, ...] = ()
 
     @property
     def qp_form(self) -> str:
         """The QP form (``sparse``/``condensed``), or ``nlp`` for the NLP backends."""
         return self.qp.form if self.qp else "nlp"
 
-    def settings_for(self, profile: str = "default") -> dict[str, Any]:
-        """The effective solver settings under ``profile``."""
+    def settings_for(self, profile: str = "default", warm_start: str = "shifted") -> dict[str, Any]:
+        """The effective solver settings under ``profile`` and warm-start policy ``warm_start``."""
+        check_policy(profile, warm_start)
         if profile not in self.settings:
-            raise SolverNotFound(f"profile = {profile!r}: expected one of {', '.join(self.settings)}")
-        return dict(self.settings[profile])
+            raise SolverNotFound(f"profile = {profile!r}: not declared for this backend; it has "
+                                 f"{', '.join(self.settings)}")
+        out = dict(self.settings[profile])
+        if warm_start == "cold":
+            out = {k: v for k, v in out.items() if k not in self.cold_drops}
+        return out
 
     def describe(self) -> dict[str, Any]:
-        """Plain data for run.json and the report's settings table."""
+        """Plain data for run.json and the report's settings tables (every profile)."""
         return {"route": self.qp.factory if self.qp else self.route, "qp_form": self.qp_form,
                 "packages": [p.name for p in self.requires], "extra": self.extra,
                 "options": dict(self.options), "settings": self.settings_for(),
+                "profiles": {p: self.settings_for(p) for p in self.settings},
                 "quirks": sorted(self.quirks | (self.qp.quirks if self.qp else frozenset())),
                 "reference": self.reference}
+
+
+def check_policy(profile: str, warm_start: str) -> None:
+    """Raise ``SolverNotFound`` naming an unknown profile or warm-start policy."""
+    if profile not in PROFILES:
+        raise SolverNotFound(f"profile = {profile!r}: expected one of {', '.join(PROFILES)}")
+    if warm_start not in WARM_STARTS:
+        raise SolverNotFound(f"warm_start = {warm_start!r}: expected one of {', '.join(WARM_STARTS)}")
 
 
 # -- the NLP backends ---------------------------------------------------------------------------
@@ -135,20 +158,32 @@ _IPOPT = {"print_time": False, "error_on_fail": False, "ipopt.max_iter": 100, "i
 # code generation saved nothing (IPOPT's own overhead dominates) and cost seconds of build.
 _IPOPT_WARM = _IPOPT | {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
                         "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6}
-_FATROP = {"print_time": False, "error_on_fail": False, "fatrop.print_level": 0}
+_FATROP: dict[str, Any] = {"print_time": False, "error_on_fail": False, "fatrop.print_level": 0}
+# bound_relax_factor: IPOPT relaxes bounds by 1e-8 by default, so its controls overshoot them by
+# as much (measured: 1.5e-8 on fig7), beyond the high-accuracy profile's tolerance.
+_IPOPT_HIGH = {"ipopt.tol": 1e-10, "ipopt.acceptable_tol": 1e-10, "ipopt.max_iter": 500,
+               "ipopt.bound_relax_factor": 1e-12}
+_IPOPT_LOW = {"ipopt.tol": 1e-4, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_obj_change_tol": 1e-4}
+_IPOPT_PROFILES = {"default": _IPOPT_WARM, "high-accuracy": _IPOPT_WARM | _IPOPT_HIGH,
+                   "low-accuracy": _IPOPT_WARM | _IPOPT_LOW}
+_FATROP_PROFILES: dict[str, dict[str, Any]] = {
+    "default": _FATROP, "high-accuracy": _FATROP | {"fatrop.tol": 1e-10, "fatrop.max_iter": 500},
+    "low-accuracy": _FATROP | {"fatrop.tol": 1e-4}}
+_IPOPT_COLD = ("ipopt.warm_start_init_point", "ipopt.mu_init", "ipopt.warm_start_bound_push",
+               "ipopt.warm_start_mult_bound_push")
 
 _NLP = "mpcbench.solvers.nlp:NlpBackend"
 REGISTRY: dict[str, BackendSpec] = {
     "ipopt-ss": BackendSpec(
         _NLP, {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
-        {"default": _IPOPT_WARM}, reference="ipopt-ms",
+        _IPOPT_PROFILES, reference="ipopt-ms", cold_drops=_IPOPT_COLD,
         description="IPOPT on the single-shooting NLP (controls only), primal-dual warm start"),
     "ipopt-ms": BackendSpec(
         _NLP, {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
-        {"default": _IPOPT_WARM},
+        _IPOPT_PROFILES, cold_drops=_IPOPT_COLD,
         description="IPOPT on the multiple-shooting NLP (states and controls), primal-dual warm start"),
     "fatrop-ms": BackendSpec(
-        _NLP, {"transcription": "multiple", "solver": "fatrop"}, {"default": _FATROP},
+        _NLP, {"transcription": "multiple", "solver": "fatrop"}, _FATROP_PROFILES,
         reference="ipopt-ms",
         description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP"),
 }
@@ -160,17 +195,26 @@ _OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
 # RTI applies one QP per step: polishing and the last digits cost time and change nothing
 # measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4).
 _OSQP_RTI = {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "check_termination": 5}
+_OSQP_PROFILES = {"high-accuracy": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 50000},
+                  "low-accuracy": {"eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": False}}
+
+
+def _eps(high: float, low: float, *names: str) -> dict[str, dict[str, float]]:
+    """Profile overrides that set every tolerance ``names`` to ``high`` / ``low``."""
+    return {"high-accuracy": dict.fromkeys(names, high), "low-accuracy": dict.fromkeys(names, low)}
 
 
 DIRECT = "<direct>"  # a wrapper's reference: the solver's own direct route where there is one, else OSQP's
 
 
 def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping[str, Any] | None = None,
-               quirks: frozenset[str] = frozenset(), why: str = "") -> QpRoute:
+               quirks: frozenset[str] = frozenset(), why: str = "",
+               profiles: Mapping[str, Mapping[str, Any]] | None = None) -> QpRoute:
     """A row for one solver behind qpsolvers; its speed is reported against its direct route if any."""
     return QpRoute(f"qpsolvers-{solver}", "mpcbench.solvers.qp.qpsolvers_:QpsolversRoute", form,
                    (Package("qpsolvers"), Package(module)), "qpsolvers", settings or {},
-                   args={"solver": solver, "form": form}, quirks=quirks, reference=DIRECT,
+                   profiles=profiles or {}, args={"solver": solver, "form": form}, quirks=quirks,
+                   reference=DIRECT,
                    what=f"{form} QP through qpsolvers -> {solver}{why}")
 
 
@@ -183,26 +227,40 @@ def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping
 # bounded, so that a hang becomes a failed step rather than a stuck run.
 QP_ROUTES: tuple[QpRoute, ...] = (
     QpRoute("osqp", "mpcbench.solvers.qp.osqp_:OsqpRoute", "sparse", (Package("osqp"),), "osqp", _OSQP, _OSQP_RTI,
-            reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)"),
+            _OSQP_PROFILES, reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)"),
+    # HPIPM's stopping tests: stationarity, equalities, inequalities, complementarity.
     QpRoute("hpipm", "mpcbench.solvers.qp.hpipm_:HpipmRoute", "sparse", (), "", {"mode": "speed", "iter_max": 100},
+            profiles={"high-accuracy": {"mode": "robust", "iter_max": 200, "res_g_max": 1e-10,
+                                        "res_b_max": 1e-10, "res_d_max": 1e-10, "res_m_max": 1e-10},
+                      "low-accuracy": _eps(1e-10, 1e-4, "res_g_max", "res_b_max", "res_d_max",
+                                           "res_m_max")["low-accuracy"]},
             what="stage-structured QP through CasADi's conic interface to HPIPM"),
     QpRoute("piqp", "mpcbench.solvers.qp.piqp_:PiqpRoute", "sparse", (Package("piqp"),), "qpsolvers",
-            {"eps_abs": 1e-6, "eps_rel": 1e-6, "verbose": False, "compute_timings": False},
+            {"eps_abs": 1e-6, "eps_rel": 1e-6, "verbose": False, "compute_timings": True},
+            profiles=_eps(1e-9, 1e-3, "eps_abs", "eps_rel"), quirks=frozenset({"no_warm_start"}),
             what="sparse QP through the PIQP API (pattern fixed at setup, values updated in place)"),
-    _qpsolvers("clarabel", "clarabel", settings={"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}),
-    _qpsolvers("daqp", "daqp", "condensed"),
+    _qpsolvers("clarabel", "clarabel", settings={"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+               profiles=_eps(1e-12, 1e-4, "tol_gap_abs", "tol_gap_rel", "tol_feas")),
+    _qpsolvers("daqp", "daqp", "condensed", profiles=_eps(1e-10, 1e-4, "primal_tol", "dual_tol")),
     _qpsolvers("highs", "highspy", "condensed",
                {"output_flag": False, "time_limit": 1.0, "qp_iteration_limit": 20000},
-               frozenset({"finite_bounds", "sparse_only", "no_warm_start"})),
-    _qpsolvers("osqp", "osqp", settings={"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}),
-    _qpsolvers("piqp", "piqp"),
-    _qpsolvers("proxqp", "proxsuite", "condensed", {"eps_abs": 1e-9, "eps_rel": 0.0}),
-    _qpsolvers("quadprog", "quadprog", "condensed"),
-    _qpsolvers("scs", "scs", settings={"eps_abs": 1e-7, "eps_rel": 1e-7}),
+               frozenset({"finite_bounds", "sparse_only", "no_warm_start"}),
+               profiles=_eps(1e-10, 1e-4, "primal_feasibility_tolerance", "dual_feasibility_tolerance")),
+    _qpsolvers("osqp", "osqp", settings={"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True},
+               profiles=_OSQP_PROFILES),
+    _qpsolvers("piqp", "piqp", profiles=_eps(1e-9, 1e-3, "eps_abs", "eps_rel")),
+    _qpsolvers("proxqp", "proxsuite", "condensed", {"eps_abs": 1e-9, "eps_rel": 0.0},
+               profiles=_eps(1e-12, 1e-4, "eps_abs")),
+    # quadprog (Goldfarb-Idnani, dense active set) has no tolerance: every profile is the same.
+    _qpsolvers("quadprog", "quadprog", "condensed", quirks=frozenset({"exact"})),
+    _qpsolvers("scs", "scs", settings={"eps_abs": 1e-7, "eps_rel": 1e-7},
+               profiles=_eps(1e-9, 1e-4, "eps_abs", "eps_rel")),
     *(QpRoute(f"cvxpy-{solver}", "mpcbench.solvers.qp.cvxpy_:CvxpyRoute", "sparse",
-              (Package("cvxpy"), Package(solver)), "cvxpy", settings, args={"solver": solver}, modes=("rti",),
-              what=f"the QP built once in cvxpy with Parameters (DPP) -> {solver}")
-      for solver, settings in (("osqp", {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}), ("clarabel", {}))),
+              (Package("cvxpy"), Package(solver)), "cvxpy", settings, profiles=profiles, args={"solver": solver},
+              modes=("rti",), what=f"the QP built once in cvxpy with Parameters (DPP) -> {solver}")
+      for solver, settings, profiles in (
+          ("osqp", {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}, _OSQP_PROFILES),
+          ("clarabel", {}, _eps(1e-10, 1e-4, "tol_gap_abs", "tol_gap_rel", "tol_feas")))),
 )
 _MODES = {"sqp": "SQP to convergence", "rti": "real-time iteration"}
 
@@ -222,8 +280,10 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
     for mode in route.modes:
         name = route.name if route.modes == ("rti",) else f"{mode}-{route.name}"
         reference = _reference(route, mode)
-        settings = dict(route.settings) | (dict(route.rti_settings) if mode == "rti" else {})
-        out[name] = BackendSpec("mpcbench.solvers.sqp:SqpBackend", {"mode": mode}, {"default": settings},
+        default = dict(route.settings) | (dict(route.rti_settings) if mode == "rti" else {})
+        settings = {p: dict(route.settings) | dict(route.profiles.get(p, {})) if p != "default" else default
+                    for p in PROFILES}
+        out[name] = BackendSpec("mpcbench.solvers.sqp:SqpBackend", {"mode": mode}, settings,
                                 (CASADI, *route.requires), route.extra, route, reference=reference,
                                 description=f"{_MODES[mode]}, {route.what}")
     return out
@@ -299,17 +359,18 @@ def _load(factory: str) -> Any:
     return getattr(importlib.import_module(module_name), cls_name)
 
 
-def create(name: str, profile: str = "default") -> Backend:
-    """Instantiate the backend registered under ``name`` with its settings for ``profile``."""
+def create(name: str, profile: str = "default", warm_start: str = "shifted") -> Backend:
+    """Instantiate the backend ``name`` with its settings for ``profile`` and the policy ``warm_start``."""
     check_name(name)
     spec = REGISTRY[name]
-    settings = spec.settings_for(profile)
+    settings = spec.settings_for(profile, warm_start)
     cls = _load(spec.route)
     if spec.qp is not None:
         route = _load(spec.qp.factory)(settings, spec.qp.quirks, **spec.qp.args)
-        backend: Backend = cls(name=name, route=route, **spec.options)
+        route.warm_start = warm_start
+        backend: Backend = cls(name=name, route=route, warm_start=warm_start, **spec.options)
     else:
-        backend = cls(name=name, settings=settings, **spec.options)
+        backend = cls(name=name, settings=settings, warm_start=warm_start, **spec.options)
     return backend
 
 

@@ -44,6 +44,7 @@ class QpRoute(Protocol):
 
     form: str
     settings: dict[str, Any]
+    warm_start: str  # "shifted", "previous" or "cold": how the route warms its own solver
 
     def setup(self, layout: Layout) -> None:
         """Build what stays fixed over an episode."""
@@ -119,14 +120,17 @@ class SqpBackend:
     mode : ``"sqp"`` or ``"rti"``
     max_iter : SQP iterations per control step (and for RTI's first step)
     tol : step size (infinity norm) at which SQP stops
+    warm_start : where the SQP starts (RTI: where it linearizes): the previous solution
+        ``"shifted"`` by one stage, as it was (``"previous"``), or the current state repeated
+        with zero controls (``"cold"``); the route warms its QP solver the same way
 
     """
 
     def __init__(self, name: str, route: QpRoute, mode: str = "sqp", max_iter: int = 50,
-                 tol: float = 1e-6) -> None:
+                 tol: float = 1e-6, warm_start: str = "shifted") -> None:
         if mode not in ("sqp", "rti"):
             raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
-        self.name, self.route, self.mode = name, route, mode
+        self.name, self.route, self.mode, self.warm_start = name, route, mode, warm_start
         self.max_iter, self.tol = max_iter, tol
 
     def setup(self, problem: OcpProblem) -> None:
@@ -191,11 +195,13 @@ class SqpBackend:
         """One control step: RTI's single QP, or SQP iterations to convergence."""
         t0 = time.perf_counter()
         L = self.layout
-        if self._prev is None:
+        if self._prev is None or self.warm_start == "cold":
             xs, us = np.tile(state, (L.N + 1, 1)), np.clip(np.zeros((L.N, L.nu)), L.u_lo, L.u_hi)
+        elif self.warm_start == "previous":
+            xs, us = self._prev[0].copy(), self._prev[1].copy()
         else:
             xs, us = shift(self._prev[0]), shift(self._prev[1])
-            xs[0] = state
+        xs[0] = state
         one_qp = self.mode == "rti" and self._prev is not None
         qp_iters, t_solve, t_own, mu, it = 0, 0.0, 0.0, 0.0, 0
         status, native = StepStatus.MAX_ITER, ""

@@ -8,7 +8,7 @@ from mpcbench.solvers import registry
 class CrashingBackend:
     """Delegates to ipopt-ms and raises at the third step."""
 
-    def __init__(self, name: str, settings: dict | None = None) -> None:
+    def __init__(self, name: str, settings: dict | None = None, warm_start: str = "shifted") -> None:
         self.name = name
         self._inner = registry.create("ipopt-ms")
         self._calls = 0

@@ -88,10 +88,12 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     grid = _grid(tmp_path, 3, '"rti-osqp", "fatrop-ms"')
     local, remote = tmp_path / "local", tmp_path / "dask"
-    assert main(["run", str(grid), "--out", str(local), "--jobs", "2", "--quiet", "--no-history"]) == 0
+    # --quality off: sampled quality depends on timing (the sample is priced by the clock)
+    assert main(["run", str(grid), "--out", str(local), "--jobs", "2", "--quiet", "--no-history",
+                 "--quality", "off"]) == 0
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
         assert main(["run", str(grid), "--out", str(remote), "--executor", "dask", "--scheduler",
-                     c.scheduler_address, "--quiet", "--no-history"]) == 0
+                     c.scheduler_address, "--quiet", "--no-history", "--quality", "off"]) == 0
     a, b = (pd.read_parquet(d / "results.parquet") for d in (local, remote))
     cols = [c for c in a.columns if c not in TIMING]
     pd.testing.assert_frame_equal(a[cols], b[cols])

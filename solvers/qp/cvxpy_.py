@@ -28,6 +28,7 @@ class CvxpyRoute:
         self._cp = cvxpy
         self.solver = solver.upper()
         self.settings = dict(settings)
+        self.warm_start = "shifted"
         # cvxpy's own status constants -> the step-status vocabulary; anything else is FAILED.
         self.status_map = {
             cvxpy.OPTIMAL: StepStatus.SOLVED,
@@ -87,7 +88,7 @@ class CvxpyRoute:
         self._X.value, self._U.value = guess
         t0 = time.perf_counter()
         try:
-            self.problem.solve(solver=self.solver, warm_start=True, **self.settings)
+            self.problem.solve(solver=self.solver, warm_start=self.warm_start != "cold", **self.settings)
         except Exception as exc:  # cvxpy raises SolverError for a solver failure: a status, not a crash
             return failed(f"error: {exc}", guess, -1, time.perf_counter() - t0)
         wall = time.perf_counter() - t0
@@ -102,6 +103,7 @@ class CvxpyRoute:
         duals = [c.dual_value for c in self._dyn + self._obs]
         mult = max((float(np.max(np.abs(d))) for d in duals if d is not None), default=0.0)
         iters = int(stats.num_iters) if stats.num_iters is not None else -1
+        own = float(stats.solve_time) if stats.solve_time is not None else float("nan")
         return QpSolution(status, str(self.problem.status), np.array(self._X.value), np.array(self._U.value),
-                          mult, iters, wall)
+                          mult, iters, wall, own)
 

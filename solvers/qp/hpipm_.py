@@ -64,6 +64,7 @@ class HpipmRoute:
 
         self._ca = casadi
         self.settings = dict(settings)
+        self.warm_start = "shifted"
 
     def setup(self, layout: Layout) -> None:
         """Order rows as HPIPM expects and build the conic solver for this pattern."""
@@ -104,7 +105,7 @@ class HpipmRoute:
         lo, hi = self.pattern.bounds(stage)
         t0 = time.perf_counter()
         res = self.solver(h=self._H, g=self._g, a=A, lba=lo[self.order], uba=hi[self.order],
-                          lbx=self._lbx, ubx=self._ubx, x0=self.layout.stack(*guess))
+                          lbx=self._lbx, ubx=self._ubx, x0=self.layout.stack(*guess))  # the SQP's start
         t1 = time.perf_counter()
         stats = self.solver.stats()
         z = np.asarray(res["x"]).ravel()
@@ -115,5 +116,5 @@ class HpipmRoute:
             return failed(native, guess, iters, t1 - t0, status)
         xs, us = self.layout.unstack(z)
         mult = float(np.max(np.abs(np.asarray(res["lam_a"])), initial=0.0))
-        return QpSolution(status, native, xs, us, mult, iters, t1 - t0)
+        return QpSolution(status, native, xs, us, mult, iters, t1 - t0, float(stats.get("t_wall_solver", "nan")))
 

@@ -27,6 +27,7 @@ class OsqpRoute:
 
         self._osqp = osqp
         self.settings = dict(settings)
+        self.warm_start = "shifted"
         S = osqp.SolverStatus
         # OSQP's own status constants -> the step-status vocabulary; anything else is FAILED.
         self.status_map = {
@@ -63,12 +64,14 @@ class OsqpRoute:
             update["q"] = linear_cost(self.layout, stage.goal)
             self._goal = stage.goal.copy()
         self.solver.update(**update)
-        if new_step:
+        if new_step:  # the primal guess is the SQP's start (its warm-start policy); the duals follow it
             z = self.layout.stack(*guess)
-            if self._y is not None:
-                self.solver.warm_start(x=z, y=self.pattern.shift_duals(self._y))
+            if self._y is None or self.warm_start == "cold":
+                self.solver.warm_start(x=z, y=np.zeros(self.pattern.n_rows))
+            elif self.warm_start == "previous":
+                self.solver.warm_start(x=z, y=self._y)
             else:
-                self.solver.warm_start(x=z)
+                self.solver.warm_start(x=z, y=self.pattern.shift_duals(self._y))
         t0 = time.perf_counter()
         res = self.solver.solve(raise_error=False)
         t1 = time.perf_counter()
@@ -79,5 +82,6 @@ class OsqpRoute:
         if status.success:
             self._y = np.asarray(res.y).copy()
             mult = float(np.max(np.abs(self._y[: self.pattern.n_eq + self.pattern.n_obs_rows]), initial=0.0))
-        return QpSolution(status, str(res.info.status), xs, us, mult, int(res.info.iter), t1 - t0)
+        own = float(res.info.solve_time) + float(getattr(res.info, "polish_time", 0.0) or 0.0)
+        return QpSolution(status, str(res.info.status), xs, us, mult, int(res.info.iter), t1 - t0, own)
 

@@ -48,6 +48,7 @@ class PiqpRoute:
 
         self._piqp = piqp
         self.settings = dict(settings)
+        self.warm_start = "shifted"  # an interior-point method: no guess is passed, whatever the policy
         # PIQP's own status constants -> the step-status vocabulary; anything else is FAILED.
         self.status_map = {
             piqp.PIQP_SOLVED: StepStatus.SOLVED,
@@ -106,4 +107,4 @@ class PiqpRoute:
             return failed(str(code), guess, iters, t1 - t0, status)
         xs, us = self.layout.unstack(x)
         mult = max(float(np.max(np.abs(res.y), initial=0.0)), float(np.max(np.abs(res.z_l), initial=0.0)))
-        return QpSolution(status, str(code), xs, us, mult, iters, t1 - t0)
+        return QpSolution(status, str(code), xs, us, mult, iters, t1 - t0, float(res.info.run_time))

@@ -47,6 +47,7 @@ class QpsolversRoute:
         self._qp = qpsolvers
         self.solver, self.form, self.quirks = solver, form, quirks
         self.settings = dict(settings)
+        self.warm_start = "shifted"
 
     def setup(self, layout: Layout) -> None:
         """Fix the QP's pattern and the parts that do not change within an episode."""
@@ -77,7 +78,7 @@ class QpsolversRoute:
         """Build the problem for this linearization and solve it with qpsolvers."""
         problem, cq = self.problem(stage)
         init: np.ndarray | None = guess[1].ravel() if cq is not None else self.layout.stack(*guess)
-        if "no_warm_start" in self.quirks:
+        if "no_warm_start" in self.quirks or self.warm_start == "cold":
             init = None
         t0 = time.perf_counter()
         sol = self._qp.solve_problem(problem, solver=self.solver, initvals=init, **self.settings)

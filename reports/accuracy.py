@@ -1,0 +1,78 @@
+"""The accuracy section: what each solve was worth beside what it cost, per backend and profile."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from mpcbench.reports.document import Block, Figure, Heading, Table, Text
+from mpcbench.reports.plots import png
+
+FLOOR = 1e-16  # where zeros sit on a log axis
+
+
+def accuracy_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Per backend, profile and warm-start policy: step time, success rate, suboptimality, violation."""
+    keys = [k for k in ("solver", "profile", "warm_start") if k in results]
+    rows = []
+    for key, eps in results.groupby(keys, sort=True):
+        label = dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True))
+        violation = eps[["dyn_gap_max", "u_violation_max", "x_violation_max", "obs_violation_max"]].max(axis=1)
+        rows.append(label | {
+            "episodes": len(eps),
+            "median_step_ms": float(eps.solve_time_median_s.median()) * 1e3,
+            "success_pct": 100.0 * float(eps.success_rate.mean()),
+            "suboptimality_p95": float(eps.suboptimality_p95.max()),
+            "violation_max": float(violation.max()),
+            "u0_deviation_max": float(eps.u0_deviation.max()),
+            "iterations_mean": float(eps.solver_iterations_mean.mean()),
+        })
+    return pd.DataFrame(rows)
+
+
+def accuracy_figure(table: pd.DataFrame) -> bytes:
+    """Median step time against p95 suboptimality and against the largest violation, one point per row."""
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.6), sharex=True)
+    markers = {"default": "o", "high-accuracy": "^", "low-accuracy": "v"}
+    colors = {s: plt.get_cmap("tab10")(i % 10) for i, s in enumerate(dict.fromkeys(table.solver))}
+    for ax, col, label in ((axes[0], "suboptimality_p95", "p95 suboptimality (relative)"),
+                           (axes[1], "violation_max", "largest violation")):
+        for r in table.itertuples():
+            y = max(abs(float(getattr(r, col))), FLOOR) if np.isfinite(getattr(r, col)) else np.nan
+            ax.scatter(r.median_step_ms, y, color=colors[r.solver],
+                       marker=markers.get(str(getattr(r, "profile", "default")), "o"), s=36, zorder=3)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("median solve time per step [ms]")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=s) for s, c in colors.items()]
+    handles += [plt.Line2D([], [], color="0.3", marker=m, ls="", label=p) for p, m in markers.items()
+                if "profile" in table and p in set(table.profile)]
+    axes[1].legend(handles=handles, fontsize=7, loc="best")
+    fig.tight_layout()
+    return png(fig)
+
+
+def section(results: pd.DataFrame) -> list[Block]:
+    """The accuracy section (empty when the run measured no plan quality)."""
+    if "success_rate" not in results or results.success_rate.isna().all():
+        return []
+    table = accuracy_table(results[results.success_rate.notna()])
+    return [
+        Heading("Accuracy"),
+        Text("Every plan measured on the exact NLP of its problem (its integrator, bounds and the exact obstacle "
+             "distance, not the backend's approximation), off the clock. `success_pct`: steps whose solver "
+             "reported success with the largest violation and, where a reference solve measured it, the "
+             "suboptimality within the profile's tolerances; `suboptimality_p95`: the worst episode's 95th "
+             "percentile of (J - J_ref) / max(|J_ref|, 0.01) against IPOPT at tol 1e-10 from the same state; "
+             "`violation_max`: the largest dynamics gap or bound or obstacle violation of any plan."),
+        Table("Accuracy per backend, profile and warm start", table, floatfmt=".3g"),
+        Figure("Time against accuracy", "accuracy-time.png", accuracy_figure(table),
+               "one point per backend and profile (circle: default, triangles: high / low accuracy); lower left "
+               "is better; zeros are drawn at 1e-16"),
+    ]

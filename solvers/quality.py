@@ -1,0 +1,120 @@
+"""What a returned plan is worth on the true problem: the exact NLP of an ``OcpProblem``.
+
+A plan is measured against the problem itself, not against the approximation a backend
+solved (its linearization, its half-planes): the largest dynamics gap under the problem's own
+integrator, the largest control-bound, state-bound and obstacle violations (the exact
+distance, at nodes 1..N), and the objective. Its **suboptimality** is the relative gap to a
+reference solve of the same NLP from the same state: IPOPT on the multiple-shooting NLP at
+``tol = 1e-10``, started from the plan itself and from any further guesses given (the
+previous reference solution, shifted), of which the lowest feasible objective counts.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mpcbench.solvers.integrators import discretize
+from mpcbench.solvers.nlp import NlpBackend
+from mpcbench.solvers.problem import OcpProblem
+
+REFERENCE_SETTINGS: dict[str, Any] = {
+    "print_time": False, "error_on_fail": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+    "ipopt.tol": 1e-10, "ipopt.acceptable_tol": 1e-10, "ipopt.constr_viol_tol": 1e-10, "ipopt.max_iter": 1000,
+    "ipopt.bound_relax_factor": 1e-12,
+}
+FEASIBLE = 1e-7  # a reference solution counts only with violations below this
+SCALE_FLOOR = 1e-2  # suboptimality = (J - J_ref) / max(|J_ref|, SCALE_FLOOR)
+
+
+@dataclass
+class Measure:
+    """A plan's quality on the exact NLP."""
+
+    dyn_gap: float
+    u_violation: float
+    x_violation: float
+    obs_violation: float
+    objective: float
+
+    @property
+    def violation(self) -> float:
+        """The largest of the four violations."""
+        return max(self.dyn_gap, self.u_violation, self.x_violation, self.obs_violation)
+
+
+class Judge:
+    """Measures plans on ``problem``'s exact NLP and solves its reference (built on first use)."""
+
+    def __init__(self, problem: OcpProblem) -> None:
+        self.problem = problem
+        self._F = discretize(problem.dynamics, problem.integrator, problem.dt).map(problem.horizon)
+        self._q, self._r = np.array(problem.Q), np.array(problem.R)
+        self._p = np.array(problem.terminal_weight) if problem.terminal_weight else np.zeros(len(problem.Q))
+        self._u_ref = np.array(problem.u_ref)
+        self._ulo, self._uhi = np.array(problem.u_min), np.array(problem.u_max)
+        nx = problem.dynamics.nx
+        self._xlo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
+        self._xhi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
+        self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
+        self._radii = np.array([o.radius + problem.robot_radius for o in problem.obstacles])
+        self._reference: NlpBackend | None = None
+        self.ref_seconds: list[float] = []  # what each reference solve cost (it prices the sampling)
+
+    def objective(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
+        """The problem's objective of a plan."""
+        dx, du = xs - goal, us - self._u_ref
+        return float(np.sum(dx[:-1] ** 2 * self._q) + np.sum(du**2 * self._r) + np.sum(dx[-1] ** 2 * self._p))
+
+    def measure(self, x0: np.ndarray, goal: np.ndarray, xs: np.ndarray, us: np.ndarray) -> Measure:
+        """The plan's gaps, violations and objective."""
+        xs, us = np.asarray(xs, dtype=float), np.asarray(us, dtype=float)
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+            return Measure(np.inf, np.inf, np.inf, np.inf, np.nan)
+        nxt = np.asarray(self._F(xs[:-1].T, us.T)).T
+        gap = max(float(np.max(np.abs(xs[1:] - nxt), initial=0.0)), float(np.max(np.abs(xs[0] - x0))))
+        u_viol = float(np.max(np.maximum(us - self._uhi, self._ulo - us), initial=0.0))
+        x_viol = float(np.max(np.maximum(xs[1:] - self._xhi, self._xlo - xs[1:]), initial=0.0))
+        obs = 0.0
+        if len(self._radii):
+            ix, iy = self.problem.dynamics.position
+            dist = np.linalg.norm(xs[1:, [ix, iy]][:, None, :] - self._centers[None], axis=2)
+            obs = float(np.max(self._radii[None] - dist, initial=0.0))
+        return Measure(gap, max(u_viol, 0.0), max(x_viol, 0.0), max(obs, 0.0), self.objective(xs, us, goal))
+
+    def reference(self, x0: np.ndarray, goal: np.ndarray,
+                  starts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """The lowest feasible objective over reference solves from ``starts``, with its plan."""
+        ref = self.build_reference()
+        best: tuple[float, np.ndarray, np.ndarray] | None = None
+        t0 = time.perf_counter()
+        for xs, us in starts:
+            if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+                continue
+            res = ref.solve(x0, goal, plan=(np.clip(xs, -1e3, 1e3), np.clip(us, self._ulo, self._uhi)))
+            m = self.measure(x0, goal, res.x_plan, res.u_plan)
+            if m.violation <= FEASIBLE and (best is None or m.objective < best[0]):
+                best = (m.objective, res.x_plan, res.u_plan)
+        self.ref_seconds = [*self.ref_seconds[-49:], time.perf_counter() - t0]
+        return best
+
+    @property
+    def ref_cost(self) -> float | None:
+        """The mean cost of a reference solve so far (``None`` before the first)."""
+        return float(np.mean(self.ref_seconds)) if self.ref_seconds else None
+
+    def build_reference(self) -> NlpBackend:
+        """The reference solver (built once per judge)."""
+        if self._reference is None:
+            self._reference = NlpBackend("reference", "multiple", "ipopt", settings=REFERENCE_SETTINGS,
+                                         warm_start="cold")
+            self._reference.setup(self.problem)
+        return self._reference
+
+    @staticmethod
+    def suboptimality(objective: float, reference: float) -> float:
+        """(J - J_ref) / max(|J_ref|, SCALE_FLOOR)."""
+        return (objective - reference) / max(abs(reference), SCALE_FLOOR)
