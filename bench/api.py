@@ -234,3 +234,24 @@ def summary_table(results: pd.DataFrame) -> str:
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
                        for i, (c, w) in enumerate(zip(r, widths, strict=True))) for r in [header, *rows]]
     return "\n".join(lines)
+
+
+def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario: int = 4) -> pd.DataFrame:
+    """The agreement study into ``out``: agreement.parquet, agreement.md and agreement.html."""
+    from mpcbench.bench import agree as agreelib
+    from mpcbench.reports import accuracy, html, markdown
+    from mpcbench.reports.document import Document, Table
+    from mpcbench.reports.report import header_table
+
+    folder.check_writable(out)
+    names = registry.resolve(solvers)
+    table = agreelib.agreement(scenarios, names, per_scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    store.write_table(out / f"{agreelib.TABLE}.parquet", table)
+    doc = Document("mpcbench: agreement with the reference")
+    meta = metalib.collect() | {"command": "mpcbench agree", "backends": registry.describe(names)}
+    doc.add(Table("Run metadata", header_table(meta)), *accuracy.agreement_section(agreelib.summary(table), table))
+    written = [out / f"{agreelib.TABLE}.parquet", *markdown.write(doc, out / "agreement.md"),
+               *html.write(doc, out / "agreement.html")]
+    folder.record(out, written)
+    return table

@@ -140,6 +140,18 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_agree(args: argparse.Namespace) -> int:
+    """The agreement study: every backend against the reference on sampled states."""
+    out = _out(args.out)
+    args.max_episodes, args.profile, args.warm_start = gridlib.MAX_EPISODES, None, None
+    scenarios, solvers = _select(args)
+    if args.states < 1:
+        raise UsageError(f"states = {args.states}: must be at least 1")
+    table = api.agree(scenarios, solvers or ["all"], out, args.states)
+    print(f"wrote {out / 'agreement.html'} ({len(table)} answers, {int(table.flagged.sum())} flagged)")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
@@ -283,6 +295,14 @@ def parser() -> argparse.ArgumentParser:
     _progress_flags(pap)
     _history_flags(pap)
     pap.set_defaults(func=cmd_paper)
+    agr = _sub(sub, "agree", "every backend against the reference on sampled states, cold and warm")
+    agr.add_argument("grid", nargs="?", help="a TOML grid file")
+    agr.add_argument("--scenarios", help="built-in scenarios or sets, comma separated")
+    agr.add_argument("--solvers", help="backends, comma separated, or 'all' (default: all installed)")
+    agr.add_argument("--states", type=int, default=4,
+                     help="states per scenario: its start, then states of a recorded closed loop")
+    agr.add_argument("--out", required=True, help="output folder: new, empty or mpcbench's own")
+    agr.set_defaults(func=cmd_agree)
     rep = _sub(sub, "report", "re-render report.md and report.html of a stored run")
     rep.add_argument("run", help="a run folder")
     rep.add_argument("--history", help="history database for the trend plots (default: the run's, beside it)")

@@ -76,3 +76,43 @@ def section(results: pd.DataFrame) -> list[Block]:
                "one point per backend and profile (circle: default, triangles: high / low accuracy); lower left "
                "is better; zeros are drawn at 1e-16"),
     ]
+
+
+def agreement_figure(table: pd.DataFrame) -> bytes:
+    """|suboptimality| and violation per backend, cold and warm, as strip plots on log axes."""
+    solvers = sorted(set(table.solver))
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 0.32 * len(solvers) + 1.8), sharey=True)
+    for ax, col, label in ((axes[0], "suboptimality", "|suboptimality|"), (axes[1], "violation", "violation")):
+        for offset, start, color in ((-0.15, "cold", "tab:blue"), (0.15, "warm", "tab:orange")):
+            sub = table[table.start == start]
+            for i, s in enumerate(solvers):
+                v = np.maximum(np.abs(sub[sub.solver == s][col].to_numpy(dtype=float)), FLOOR)
+                ax.scatter(v, np.full(v.shape, i + offset), s=10, color=color, label=start if i == 0 else None)
+        ax.set_xscale("log")
+        ax.set_xlabel(label)
+        ax.grid(alpha=0.3, which="both", axis="x")
+    axes[0].set_yticks(range(len(solvers)), solvers, fontsize=8)
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    return png(fig)
+
+
+def agreement_section(summary: pd.DataFrame, table: pd.DataFrame) -> list[Block]:
+    """The agreement study's section."""
+    flagged = table[table.flagged]
+    blocks: list[Block] = [
+        Heading("Agreement with the reference"),
+        Text("Each backend solved the same sampled states once cold (a fresh backend) and once warm (after the "
+             "state before it on a recorded closed loop); every answer is measured on the exact NLP against IPOPT "
+             "at tol 1e-10 from the same state. `agree_pct`: answers reported solved, within the profile's "
+             "violation and suboptimality tolerances; `flagged`: answers reported solved with a violation above "
+             "the tolerance."),
+        Table("Agreement per backend and start", summary, floatfmt=".3g"),
+        Figure("Suboptimality and violation of every answer", "agreement.png", agreement_figure(table),
+               "one dot per state; blue: cold, orange: warm; zeros drawn at 1e-16"),
+    ]
+    if not flagged.empty:
+        blocks.append(Table("Reported solved, violation above tolerance",
+                            flagged[["scenario", "state", "solver", "start", "status", "violation"]],
+                            floatfmt=".3g"))
+    return blocks

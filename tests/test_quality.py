@@ -131,3 +131,22 @@ def test_quality_sampling_follows_the_price_of_a_reference_solve():
     assert cheap["quality_steps"] == 32 and cheap["success_rate"] == full["success_rate"]
     off = run_episode(sc, "rti-osqp", quality="off").summary
     assert "success_rate" not in off
+
+
+def test_the_agreement_study_flags_solved_but_violating(tmp_path, capsys):
+    from mpcbench.bench.cli import main
+
+    out = tmp_path / "agree"
+    assert main(["agree", "--scenarios", "fig7", "--solvers", "ipopt-ms,rti-osqp", "--states", "3",
+                 "--out", str(out)]) == 0
+    import pandas as pd
+
+    table = pd.read_parquet(out / "agreement.parquet")
+    assert set(table.start) == {"cold", "warm"} and len(table) == 2 * (1 + 2 * 2)
+    ipopt = table[table.solver == "ipopt-ms"]
+    assert ipopt.agrees.all() and (ipopt.suboptimality.abs() < 1e-6).all()
+    rti = table[table.solver == "rti-osqp"]
+    assert (rti.flagged == (rti.status.isin(["solved", "acceptable"]) & (rti.violation > 1e-6))).all()
+    assert rti.violation.max() > 1e-6  # OSQP at eps 1e-5 overshoots the bounds: the study says so
+    html = (out / "agreement.html").read_text()
+    assert "Agreement per backend and start" in html and "data:image/png;base64," in html
