@@ -228,9 +228,10 @@ def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping
 QP_ROUTES: tuple[QpRoute, ...] = (
     QpRoute("osqp", "mpcbench.solvers.qp.osqp_:OsqpRoute", "sparse", (Package("osqp"),), "osqp", _OSQP, _OSQP_RTI,
             _OSQP_PROFILES, reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)"),
-    # HPIPM's stopping tests: stationarity, equalities, inequalities, complementarity.
+    # HPIPM's stopping tests: stationarity, equalities, inequalities, complementarity. Its "robust" mode
+    # at 1e-10 hit iter_max on every fig8-9 QP (the episode ended stuck); "balance" converges.
     QpRoute("hpipm", "mpcbench.solvers.qp.hpipm_:HpipmRoute", "sparse", (), "", {"mode": "speed", "iter_max": 100},
-            profiles={"high-accuracy": {"mode": "robust", "iter_max": 200, "res_g_max": 1e-10,
+            profiles={"high-accuracy": {"mode": "balance", "iter_max": 200, "res_g_max": 1e-10,
                                         "res_b_max": 1e-10, "res_d_max": 1e-10, "res_m_max": 1e-10},
                       "low-accuracy": _eps(1e-10, 1e-4, "res_g_max", "res_b_max", "res_d_max",
                                            "res_m_max")["low-accuracy"]},
