@@ -5,7 +5,13 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: paper test lint pytest install bench bench-save bench-compare guard baseline clean
+.PHONY: paper test lint pytest install acados bench bench-save bench-compare guard baseline clean
+
+# acados from source (a tarball or a checkout with its submodules), into .acados/, with
+# acados_template installed into the venv and a t_renderer that needs no download.
+ACADOS_SRC   ?= ../shared/vendor/acados/acados-21376cb.tar.gz
+ACADOS_DIR   := .acados/acados
+ACADOS_STAMP := .acados/.built-stamp
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -14,6 +20,17 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 install: $(STAMP)
+
+acados: $(ACADOS_STAMP)
+
+$(ACADOS_STAMP): $(STAMP)
+	rm -rf .acados && mkdir -p .acados
+	if [ -d "$(ACADOS_SRC)" ]; then cp -r "$(ACADOS_SRC)" $(ACADOS_DIR); else tar xzf "$(ACADOS_SRC)" -C .acados; fi
+	cmake -S $(ACADOS_DIR) -B $(ACADOS_DIR)/build -DCMAKE_BUILD_TYPE=Release > .acados/cmake.log
+	cmake --build $(ACADOS_DIR)/build --target install -j2 > .acados/build.log
+	$(BIN)/python -m pip install -q --prefer-binary -e $(ACADOS_DIR)/interfaces/acados_template pytera
+	$(BIN)/python tools/t_renderer.py --install $(ACADOS_DIR)/bin/t_renderer
+	touch $@
 
 paper: $(STAMP)
 	$(BIN)/mpcbench paper --out runs/paper --overwrite
@@ -31,6 +48,8 @@ pytest: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pytest tests/benchmarks --benchmark-only -q --benchmark-sort=mean \
 		--benchmark-columns=median,min,max,rounds
+	MPCBENCH_BENCH_OWN_PROCESS=1 $(BIN)/python -m pytest tests/benchmarks --benchmark-only -q \
+		--benchmark-columns=median,min,max,rounds -W ignore::DeprecationWarning
 
 bench-save: $(STAMP)
 	$(BIN)/python -m pytest tests/benchmarks --benchmark-only -q --benchmark-autosave
@@ -50,4 +69,4 @@ baseline: $(STAMP)
 	$(BIN)/mpcbench run examples/ci-grid.toml --out baselines/ci --overwrite --no-history --quiet
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) runs .acados .pytest_cache .mypy_cache .ruff_cache

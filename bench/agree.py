@@ -20,6 +20,7 @@ import pandas as pd
 
 from mpcbench.bench import quality
 from mpcbench.bench.episode import run_episode
+from mpcbench.bench.pool import in_child, own_process
 from mpcbench.bench.scenarios import Scenario
 from mpcbench.solvers import registry
 
@@ -44,6 +45,19 @@ def _answer(backend: Any, state: np.ndarray, goal: np.ndarray) -> tuple[Any, flo
     return res, time.perf_counter() - t0
 
 
+def _answers(sc: Scenario, solver: str, x: np.ndarray, before: np.ndarray | None,
+             goal: np.ndarray) -> list[tuple[str, str, Any, float]]:
+    out = []
+    for mode in ("cold", "warm") if before is not None else ("cold",):
+        backend = registry.create(solver, sc.profile, sc.warm_start)
+        backend.setup(sc.problem)
+        if mode == "warm" and before is not None:
+            backend.solve(before, goal)
+        res, seconds = _answer(backend, x, goal)
+        out.append((solver, mode, res, seconds))
+    return out
+
+
 def agreement(scenarios: list[Scenario], solvers: list[str], per_scenario: int = 4) -> pd.DataFrame:
     """One row per (scenario, state, backend, cold|warm): status, suboptimality, violation, u0 deviation."""
     rows: list[dict[str, Any]] = []
@@ -54,13 +68,10 @@ def agreement(scenarios: list[Scenario], solvers: list[str], per_scenario: int =
         for i, (x, before) in enumerate(states(sc, per_scenario)):
             answers: list[tuple[str, str, Any, float]] = []
             for solver in solvers:
-                for mode in ("cold", "warm") if before is not None else ("cold",):
-                    backend = registry.create(solver, sc.profile, sc.warm_start)
-                    backend.setup(sc.problem)
-                    if mode == "warm" and before is not None:
-                        backend.solve(before, goal)
-                    res, seconds = _answer(backend, x, goal)
-                    answers.append((solver, mode, res, seconds))
+                if own_process(solver):  # a native library that must not meet the others' (registry)
+                    answers += in_child(_answers, sc, solver, x, before, goal)
+                else:
+                    answers += _answers(sc, solver, x, before, goal)
             starts = [(np.asarray(r.x_plan), np.asarray(r.u_plan)) for *_, r, _ in answers]
             ref = judge.reference(x, goal, starts)
             for solver, mode, res, seconds in answers:

@@ -60,7 +60,9 @@ def run(scenarios: Scenario | Sequence[Scenario], solvers: Sequence[str] | None 
     names = registry.resolve(list(solvers)) if solvers is not None else None
     specs = expand(group, names)
     if out is None:
-        done = [run_one(s) for s in specs]
+        from mpcbench.bench.pool import own_process, run_forked
+
+        done = [run_forked(s, 3600.0) if own_process(s.solver) else run_one(s) for s in specs]
         return store.Run(store.results_frame([row for row, _ in done]),
                          store.steps_frame([step for _, steps in done for step in steps]), {"kind": "run"})
     opts = runner.RunOptions(jobs=jobs or os.cpu_count() or 1, overwrite=overwrite, resume=resume)
@@ -113,6 +115,8 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
                 progress: str) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
+    # generated code (acados) stays inside the run folder; the workers inherit the variable
+    os.environ["MPCBENCH_BUILD_DIR"] = str((out / folder.BUILD).resolve())
     try:
         runner.run_grid(specs, todo, out, opts, progress)
     except KeyboardInterrupt:

@@ -26,6 +26,7 @@ from typing import Any
 from mpcbench.bench import store
 
 MANIFEST = ".mpcbench-manifest.json"
+BUILD = ".build"  # code backends generate (acados), reused across episodes of a problem
 LOCK = ".mpcbench.lock"
 SEALED = ("results.parquet", "steps.parquet", "run.json", "report.html", "report.md")
 # Names a folder written before the manifest existed holds (mpcbench 0.1.0).
@@ -75,7 +76,7 @@ def record(out: Path, paths: Iterable[Path]) -> None:
 
 def _ours(out: Path, rel: str, files: set[str], legacy: bool) -> bool:
     parts = rel.split("/")
-    if rel in files or rel in (MANIFEST, LOCK) or TMP.fullmatch(parts[-1]):
+    if rel in files or rel in (MANIFEST, LOCK) or TMP.fullmatch(parts[-1]) or parts[0] == BUILD:
         return True
     if parts[0] == store.PARTS and len(parts) == 2 and PART.fullmatch(parts[1]):
         return True

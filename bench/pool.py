@@ -23,6 +23,7 @@ from typing import Any
 
 from mpcbench.bench.jobs import EpisodeSpec, Result, failed_row, run_one
 from mpcbench.bench.status import Status
+from mpcbench.solvers import registry
 
 OnResult = Callable[[Result], None]
 OnStart = Callable[[EpisodeSpec], None]
@@ -79,6 +80,8 @@ class _Slot:
     conn: Connection
     spec: EpisodeSpec | None = None
     started: float = 0.0
+    used: bool = False  # has run an episode
+    exclusive: bool = False  # ran a backend that needs its own process: retire after it
 
 
 class LocalPool:
@@ -102,11 +105,18 @@ class LocalPool:
         slot.conn.close()
 
     def _hand(self, slot: _Slot, spec: EpisodeSpec) -> _Slot:
-        """Give ``spec`` to ``slot``'s worker; a worker that died while idle is replaced first."""
+        """Give ``spec`` to ``slot``'s worker; a worker that died while idle is replaced first.
+
+        A backend that needs a process of its own gets a fresh worker, retired after it.
+        """
+        if own_process(spec.solver) and slot.used:
+            self._retire(slot, kill=True)
+            slot = self._spawn()
         for _ in range(3):
             try:
                 slot.conn.send(spec)
-                slot.spec, slot.started = spec, time.monotonic()
+                slot.spec, slot.started, slot.used = spec, time.monotonic(), True
+                slot.exclusive = own_process(spec.solver)
                 return slot
             except OSError:  # BrokenPipeError: it died between episodes
                 self._retire(slot, kill=True)
@@ -141,6 +151,9 @@ class LocalPool:
                         if result is not None:
                             slot.spec = None
                             on_result(result)
+                            if slot.exclusive:
+                                self._retire(slot, kill=True)
+                                slots[i] = self._spawn()
                             continue
                     if slot.process.sentinel in ready or not slot.process.is_alive():
                         slot.process.join(timeout=1)
@@ -163,8 +176,20 @@ class LocalPool:
                 self._retire(slot, kill=slot.spec is not None)
 
 
-def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
-    """Run one episode in a forked child with a wall-clock limit (for executors without one)."""
+class ChildFailed(RuntimeError):
+    """A forked child that gave no result: killed at its deadline, or dead."""
+
+    def __init__(self, status: Status, why: str) -> None:
+        super().__init__(why)
+        self.status = status
+
+
+def in_child(fn: Callable[..., Any], *args: Any, timeout: float = 3600.0) -> Any:
+    """``fn(*args)`` in a forked child with a wall-clock limit; its result comes back pickled.
+
+    For work that must not share a process with other backends (``own_process`` quirk: two
+    copies of one native library) and for executors without a timeout of their own.
+    """
     read_fd, write_fd = os.pipe()
     parent = os.getpid()
     pid = os.fork()
@@ -172,7 +197,7 @@ def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
         _die_with_parent(parent)
         os.close(read_fd)
         try:
-            data = pickle.dumps(run_one(spec))
+            data = pickle.dumps(fn(*args))
             with os.fdopen(write_fd, "wb") as f:
                 f.write(data)
         finally:
@@ -186,7 +211,7 @@ def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
             if left <= 0 or not select.select([f], [], [], left)[0]:
                 os.kill(pid, signal.SIGKILL)
                 os.waitpid(pid, 0)
-                return failed_row(spec, Status.TIMEOUT, f"no result within {timeout:g} s; child killed")
+                raise ChildFailed(Status.TIMEOUT, f"no result within {timeout:g} s; child killed")
             chunk = f.read(1 << 16)
             if not chunk:
                 break
@@ -194,9 +219,23 @@ def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
     _, status = os.waitpid(pid, 0)
     if not chunks:
         code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-        return failed_row(spec, Status.CRASHED, f"child {_signal_name(code)}")
-    result: Result = pickle.loads(b"".join(chunks))
+        raise ChildFailed(Status.CRASHED, f"child {_signal_name(code)}")
+    return pickle.loads(b"".join(chunks))
+
+
+def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
+    """Run one episode in a forked child with a wall-clock limit (for executors without one)."""
+    try:
+        result: Result = in_child(run_one, spec, timeout=timeout)
+    except ChildFailed as exc:
+        return failed_row(spec, exc.status, str(exc))
     return result
+
+
+def own_process(solver: str) -> bool:
+    """Whether ``solver`` must run in a process that has run no other backend."""
+    spec = registry.REGISTRY.get(solver)
+    return spec is not None and "own_process" in spec.quirks
 
 
 def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult) -> None:

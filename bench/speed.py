@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench.episode import run_episode
+from mpcbench.bench.pool import in_child, own_process
 from mpcbench.bench.scenarios import builtin
 
 SCALING_TABLE = "scaling"
@@ -36,7 +37,11 @@ def scaling_study(solvers: list[str], horizons: tuple[int, ...] = HORIZONS, step
                 rows.append(row | {"status": "skipped", "solve_time_median_s": np.nan})
                 continue
             try:
-                s = run_episode(base.with_(horizon=n, max_steps=steps), solver).summary
+                sc = base.with_(horizon=n, max_steps=steps)
+                if own_process(solver):  # a native library that must not meet the others' (registry)
+                    s = in_child(lambda sc=sc, solver=solver: run_episode(sc, solver, quality="off").summary)
+                else:
+                    s = run_episode(sc, solver, quality="off").summary
             except Exception as exc:  # a backend that breaks at large N is a result
                 rows.append(row | {"status": f"crashed: {type(exc).__name__}", "solve_time_median_s": np.nan})
                 too_slow = True

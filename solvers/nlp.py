@@ -106,7 +106,7 @@ class NlpBackend:
         self.solver_name = solver
         self.warm_start = warm_start
         self.warm_start_multipliers = warm_start_multipliers and warm_start != "cold"
-        self.options = dict(settings or {})
+        self.options = self.settings = dict(settings or {})  # passed to nlpsol as they are
         self.status_key = "return_status" if solver == "ipopt" else "unified_return_status"
         self.status_map = IPOPT_STATUS_MAP if solver == "ipopt" else UNIFIED_STATUS_MAP
 

@@ -101,6 +101,7 @@ class BackendSpec:
     reference : the backend whose speed this one is reported against in the same run
     description : one line for ``mpcbench solvers``
     cold_drops : settings that make no sense without a warm start, left out under ``cold``
+    hint : how to install it, where that is not a pip extra
 
     """
 
@@ -114,6 +115,7 @@ class BackendSpec:
     reference: str | None = None
     description: str = ""
     cold_drops: tuple[str, ...] = ()
+    hint: str = ""
 
     @property
     def qp_form(self) -> str:
@@ -187,6 +189,24 @@ REGISTRY: dict[str, BackendSpec] = {
         reference="ipopt-ms",
         description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP"),
 }
+
+# acados is built from source (`make acados`); its records carry acados' own option names.
+_ACADOS_TOLS = ("nlp_solver_tol_stat", "nlp_solver_tol_eq", "nlp_solver_tol_ineq", "nlp_solver_tol_comp",
+                "qp_solver_tol_stat", "qp_solver_tol_eq", "qp_solver_tol_ineq", "qp_solver_tol_comp")
+_ACADOS_PROFILES: dict[str, dict[str, Any]] = {
+    "default": {}, "high-accuracy": dict.fromkeys(_ACADOS_TOLS, 1e-10) | {"nlp_solver_max_iter": 200},
+    "low-accuracy": dict.fromkeys(_ACADOS_TOLS, 1e-4)}
+for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
+                     ("sqp", "SQP with merit backtracking")):
+    REGISTRY[f"acados-{_mode}"] = BackendSpec(
+        "mpcbench.solvers.acados_:AcadosBackend", {"mode": _mode}, _ACADOS_PROFILES,
+        (CASADI, Package("acados_template"), Package("pytera")), "",
+        reference="rti-osqp" if _mode == "rti" else "ipopt-ms",
+        hint="make acados (builds acados from source and installs acados_template)",
+        # acados' libhpipm.so and CasADi's share a soname: whichever loads first serves both, so
+        # an acados episode runs in a worker of its own (measured: sqp-hpipm failed after one)
+        quirks=frozenset({"own_process"}),
+        description=f"acados {_what}, PARTIAL_CONDENSING_HPIPM, ERK, Gauss-Newton; C code generated per problem")
 
 # -- the QP routes ----------------------------------------------------------------------------------
 _OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
@@ -327,6 +347,8 @@ def available() -> list[str]:
 def install_hint(name: str) -> str:
     """How to install what ``name`` is missing."""
     spec, missing = REGISTRY[name], missing_modules(name)
+    if spec.hint:
+        return spec.hint
     return f"pip install 'mpcbench[{spec.extra}]'" if spec.extra else f"pip install {' '.join(missing)}"
 
 

@@ -12,7 +12,9 @@ from mpcbench.solvers.base import SolverNotFound
 
 warnings.filterwarnings("ignore", message=".*warm-start values.*")
 
-ALL = list(registry.REGISTRY)
+# Backends that need a process of their own (acados: a second libhpipm.so) are tested apart,
+# in their own processes (tests/test_acados.py).
+ALL = [n for n in registry.REGISTRY if "own_process" not in registry.REGISTRY[n].quirks]
 LINEARIZED = [n for n in ALL if n.startswith(("sqp-", "rti-", "cvxpy-"))]
 SQP = [n for n in ALL if n.startswith("sqp-")]
 _reference: dict[str, dict] = {}

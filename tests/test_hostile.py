@@ -134,7 +134,8 @@ def test_relative_folders_twice_over_like_make_guard(small_run, tmp_path, capsys
     grid = _grid(tmp_path, SMALL)
     for _ in range(2):
         assert _cli(capsys, "run", grid, "--out", "runs/ci", "--overwrite", "--no-history", "--quiet")[0] == 0
-        assert _cli(capsys, "compare", str(small_run / "run"), "runs/ci", "--out", "runs/ci/compare")[0] == 0
+        assert _cli(capsys, "compare", str(small_run / "run"), "runs/ci", "--out", "runs/ci/compare",
+                    "--no-fail-on-speed")[0] == 0  # a loaded machine may be slower: not the point here
         assert not folder.foreign(Path("runs/ci")), folder.foreign(Path("runs/ci"))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.toml", "runs"]
 

@@ -85,8 +85,7 @@ def test_the_plant_gets_the_control_clipped_to_its_bounds():
     assert max(r["u0_violation"] for r in ep.steps) == pytest.approx(0.6, rel=1e-6)  # 2 * 0.6 - 0.6
 
 
-@pytest.mark.parametrize("name", [n for n in registry.REGISTRY if registry.is_available(n)])
-def test_every_backend_takes_every_profile_and_warm_start(name):
+def _every_profile_and_warm_start(name):
     sc = builtin("fig7")[0].with_(horizon=10)
     x0, goal = np.array(sc.start), np.array(sc.problem.goal)
     for profile in registry.PROFILES:
@@ -97,6 +96,17 @@ def test_every_backend_takes_every_profile_and_warm_start(name):
             second = backend.solve(first.x_plan[1], goal)
             assert np.all(np.isfinite(second.u)), (name, profile, policy)
             assert registry.REGISTRY[name].settings_for(profile, policy) is not None
+    return True
+
+
+@pytest.mark.parametrize("name", [n for n in registry.REGISTRY if registry.is_available(n)])
+def test_every_backend_takes_every_profile_and_warm_start(name):
+    from mpcbench.bench.pool import in_child, own_process
+
+    if own_process(name):  # in a process of its own, as the harness runs it
+        assert in_child(_every_profile_and_warm_start, name, timeout=600)
+    else:
+        _every_profile_and_warm_start(name)
 
 
 def test_unknown_profiles_and_policies_are_one_line():

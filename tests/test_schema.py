@@ -126,7 +126,7 @@ def test_every_record_builds_the_backend_it_describes():
             assert route.form == spec.qp_form, name
             assert route.settings == spec.settings_for(), name  # passed on verbatim
         else:
-            assert backend.options == spec.settings_for(), name  # type: ignore[attr-defined]
+            assert backend.settings == spec.settings_for(), name  # type: ignore[attr-defined]
         assert spec.reference is None or spec.reference in registry.REGISTRY, name
     assert {p.name for s in registry.REGISTRY.values() for p in s.requires} <= set(registry.packages())
 

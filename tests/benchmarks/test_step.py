@@ -4,6 +4,7 @@ Run with ``make bench`` (skipped in the default test run). Each round is the nex
 real closed loop, so every backend's warm start is the one it gets in an episode.
 """
 
+import os
 import warnings
 
 import numpy as np
@@ -39,7 +40,13 @@ class ClosedLoop:
         return res
 
 
-@pytest.mark.parametrize("name", list(registry.REGISTRY))
+# acados shares a soname with CasADi's HPIPM: its micro-benchmarks run in a pytest process of
+# their own (`make bench` runs both), selected by MPCBENCH_BENCH_OWN_PROCESS=1.
+_OWN = os.environ.get("MPCBENCH_BENCH_OWN_PROCESS") == "1"
+NAMES = [n for n in registry.REGISTRY if ("own_process" in registry.REGISTRY[n].quirks) == _OWN]
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_warm_step(benchmark, name):
     missing = registry.missing_modules(name)
     if missing:

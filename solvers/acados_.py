@@ -1,0 +1,215 @@
+"""acados (SQP and SQP-RTI, HPIPM with partial condensing) on the same ``OcpProblem``.
+
+The problem is handed to acados_template as it stands: the cost as LINEAR_LS (``W = 2 diag(Q,
+R)``, terminal ``2 diag(P)``, the goal as ``yref``; cost scaling 1 on every stage, so the
+objective is ours), the integrator as ERK (Euler: 1 stage, RK4: 4 stages, one step per
+interval: the same discrete dynamics as every other backend), the control and state bounds,
+and the obstacles as nonlinear constraints ``h(x) = ||p - c|| - (r + r_robot) >= 0`` at nodes
+1..N (the terminal node included; node 0 is the measured state). Gauss-Newton Hessian.
+
+acados generates and compiles C code for each problem. The code goes into one folder per
+problem under the build directory (``$MPCBENCH_BUILD_DIR``, set by the harness inside the run
+folder; a temporary folder otherwise) and is reused by later episodes of the same problem, so
+the build time is paid once per problem and worker.
+
+SQP globalizes with acados' merit backtracking (full steps ran into an infeasible QP on
+fig8-9, as a full-step SQP would). Warm start: acados keeps its last iterate (``previous``);
+``shifted`` moves it one stage before the solve; ``cold`` resets the solver. RTI's very first
+step, where no previous solution exists, is solved by acados' SQP to convergence (a second
+solver built beside it), as the other RTI backends solve theirs by SQP, and its solution
+becomes the RTI solver's iterate.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpcbench.solvers.base import StepResult, StepStatus
+from mpcbench.solvers.problem import OcpProblem
+
+# acados' own return codes -> the step-status vocabulary.
+STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.FAILED, 2: StepStatus.MAX_ITER, 3: StepStatus.FAILED,
+              4: StepStatus.FAILED, 5: StepStatus.SOLVED}
+NATIVE = {0: "ACADOS_SUCCESS", 1: "ACADOS_NAN_DETECTED", 2: "ACADOS_MAXITER", 3: "ACADOS_MINSTEP",
+          4: "ACADOS_QP_FAILURE", 5: "ACADOS_READY"}
+OBSTACLE_UPPER = 1e10  # acados' ACADOS_INFTY: bounds at it are masked out (a finite 1e9 made HPIPM stall)
+
+
+def _load_libraries(acados: Path) -> None:
+    """Load acados' shared libraries globally, so the generated solver finds them without LD_LIBRARY_PATH."""
+    for name in ("libblasfeo.so", "libhpipm.so", "libacados.so"):
+        path = acados / "lib" / name
+        if path.is_file():
+            ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+
+
+class AcadosBackend:
+    """acados' OCP solver on ``problem``; ``mode`` is ``"sqp"`` or ``"rti"``."""
+
+    def __init__(self, name: str, settings: dict[str, Any] | None = None, warm_start: str = "shifted",
+                 mode: str = "rti") -> None:
+        if mode not in ("sqp", "rti"):
+            raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
+        import acados_template  # imported here, outside the timed setup
+
+        # acados_template guesses its source folder (three levels up) and prints that it did:
+        # say it, so that it stays quiet; the t_renderer it needs is found there (bin/).
+        guess = Path(acados_template.__file__).resolve().parent.parent.parent.parent
+        os.environ.setdefault("ACADOS_SOURCE_DIR", str(guess))
+        self._at = acados_template
+        self.name, self.mode, self.warm_start = name, mode, warm_start
+        self.settings = dict(settings or {})
+        self.acados = Path(acados_template.utils.get_acados_path())
+
+    # -- build ------------------------------------------------------------------------------
+    def _ocp(self, problem: OcpProblem, mode: str) -> Any:
+        import casadi as ca
+
+        at = self._at
+        m = problem.dynamics
+        N, nx, nu = problem.horizon, m.nx, m.nu
+        model = at.AcadosModel()
+        model.name = f"mpcbench_{mode}_" + self._key(problem, mode)[:10]
+        model.x, model.u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        model.f_expl_expr = m.rhs(model.x, model.u)
+        ocp = at.AcadosOcp()
+        ocp.model = model
+        opts = ocp.solver_options
+        opts.N_horizon = N
+        opts.tf = N * problem.dt
+        opts.integrator_type = "ERK"
+        opts.sim_method_num_stages = {"euler": 1, "rk4": 4}[problem.integrator]
+        opts.sim_method_num_steps = 1
+        opts.nlp_solver_type = "SQP_RTI" if mode == "rti" else "SQP"
+        if mode == "sqp":
+            opts.globalization = "MERIT_BACKTRACKING"
+        opts.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+        opts.hessian_approx = "GAUSS_NEWTON"
+        opts.cost_scaling = np.ones(N + 1)
+        opts.print_level = 0
+        for key, value in self.settings.items():
+            if not hasattr(opts, key):
+                raise ValueError(f"settings.{key} = {value!r}: not an acados solver option")
+            setattr(opts, key, value)
+        q, r = np.array(problem.Q), np.array(problem.R)
+        p = np.array(problem.terminal_weight) if problem.terminal_weight else np.zeros(nx)
+        cost = ocp.cost
+        cost.cost_type = cost.cost_type_0 = "LINEAR_LS"
+        cost.cost_type_e = "LINEAR_LS"
+        cost.Vx = cost.Vx_0 = np.vstack([np.eye(nx), np.zeros((nu, nx))])
+        cost.Vu = cost.Vu_0 = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
+        cost.W = cost.W_0 = np.diag(2.0 * np.concatenate([q, r]))
+        cost.yref = cost.yref_0 = np.concatenate([problem.goal, problem.u_ref])
+        cost.Vx_e, cost.W_e, cost.yref_e = np.eye(nx), np.diag(2.0 * p), np.array(problem.goal)
+        con = ocp.constraints
+        con.x0 = np.zeros(nx)
+        con.lbu, con.ubu, con.idxbu = np.array(problem.u_min), np.array(problem.u_max), np.arange(nu)
+        if problem.state_min is not None and problem.state_max is not None:
+            lo, hi = np.array(problem.state_min), np.array(problem.state_max)
+            idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
+            if idx.size:
+                con.idxbx = con.idxbx_e = idx
+                con.lbx = con.lbx_e = np.maximum(lo[idx], -1e9)
+                con.ubx = con.ubx_e = np.minimum(hi[idx], 1e9)
+        if problem.obstacles:
+            ix, iy = m.position
+            h = ca.vertcat(*[ca.sqrt((model.x[ix] - o.x) ** 2 + (model.x[iy] - o.y) ** 2)
+                             - (o.radius + problem.robot_radius) for o in problem.obstacles])
+            model.con_h_expr = model.con_h_expr_e = h
+            k = len(problem.obstacles)
+            con.lh = con.lh_e = np.zeros(k)
+            con.uh = con.uh_e = np.full(k, OBSTACLE_UPPER)
+        return ocp
+
+    def _key(self, problem: OcpProblem, mode: str) -> str:
+        blob = json.dumps({"problem": problem.to_dict(), "mode": mode, "settings": self.settings},
+                          sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def _build(self, problem: OcpProblem, mode: str) -> Any:
+        root = Path(os.environ.get("MPCBENCH_BUILD_DIR") or tempfile.gettempdir()) / "acados"
+        where = root / f"{mode}-{self._key(problem, mode)}"
+        ocp = self._ocp(problem, mode)
+        code = where / "c_generated_code"
+        ocp.code_export_directory = str(code)
+        json_file = "ocp.json"  # acados writes it into code_export_directory
+        built = (code / json_file).is_file() and any(code.glob("*.so"))
+        where.mkdir(parents=True, exist_ok=True)
+        cwd = os.getcwd()
+        os.chdir(where)  # acados writes beside the cwd too; keep all of it in the build folder
+        try:
+            return self._at.AcadosOcpSolver(ocp, json_file=json_file, build=not built, generate=not built,
+                                            verbose=False)
+        finally:
+            os.chdir(cwd)
+
+    def setup(self, problem: OcpProblem) -> None:
+        """Generate and compile (or reuse) the solver for ``problem`` (RTI: and its first-step SQP)."""
+        _load_libraries(self.acados)
+        self.solver = self._build(problem, self.mode)
+        self.first = self._build(problem, "sqp") if self.mode == "rti" else self.solver
+        self.problem = problem
+        self.N, self.nx, self.nu = problem.horizon, problem.dynamics.nx, problem.dynamics.nu
+        self._u_ref = np.array(problem.u_ref)
+        self._goal: np.ndarray | None = None
+        self._started = False
+
+    # -- solve ------------------------------------------------------------------------------
+    def _set_goal(self, goal: np.ndarray) -> None:
+        if self._goal is not None and np.array_equal(goal, self._goal):
+            return
+        yref = np.concatenate([goal, self._u_ref])
+        for solver in {id(self.solver): self.solver, id(self.first): self.first}.values():
+            for k in range(self.N):
+                solver.set(k, "yref", yref)
+            solver.set(self.N, "yref", goal)
+        self._goal = goal.copy()
+
+    def _shift(self) -> None:
+        xs = self.solver.get_flat("x").reshape(self.N + 1, self.nx)
+        us = self.solver.get_flat("u").reshape(self.N, self.nu)
+        self.solver.set_flat("x", np.vstack([xs[1:], xs[-1:]]).ravel())
+        self.solver.set_flat("u", np.vstack([us[1:], us[-1:]]).ravel())
+
+    def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
+        """One control step from ``state``."""
+        t0 = time.perf_counter()
+        first = not self._started
+        s = self.first if first else self.solver
+        self._set_goal(goal)
+        if self.warm_start == "cold" or first:
+            s.reset()
+            s.set_flat("x", np.tile(state, self.N + 1))
+            s.set_flat("u", np.zeros(self.N * self.nu))
+        elif self.warm_start == "shifted":
+            self._shift()
+        s.set(0, "lbx", state)
+        s.set(0, "ubx", state)
+        t1 = time.perf_counter()
+        status = s.solve()
+        inner = time.perf_counter() - t1
+        own = float(s.get_stats("time_tot"))
+        iters = int(np.sum(s.get_stats("qp_iter")))
+        xs = s.get_flat("x").reshape(self.N + 1, self.nx)
+        us = s.get_flat("u").reshape(self.N, self.nu)
+        if first and s is not self.solver:  # RTI continues from the first step's converged plan
+            self.solver.set_flat("x", xs.ravel())
+            self.solver.set_flat("u", us.ravel())
+        self._started = True
+        step_status = STATUS_MAP.get(status, StepStatus.FAILED)
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+            step_status = StepStatus.FAILED
+        cost = float(s.get_cost())
+        total = time.perf_counter() - t0
+        return StepResult(u=us[0].copy(), u_plan=us, x_plan=xs, status=step_status,
+                          native_status=NATIVE.get(status, str(status)), iterations=iters, cost=cost,
+                          prepare_time=total - inner, inner_time=inner, extra={"reported_time_s": own})

@@ -1,0 +1,77 @@
+"""acados on the same OcpProblem: same first plan as IPOPT, its code inside the run folder."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mpcbench.bench.cli import main
+from mpcbench.bench.pool import in_child
+from mpcbench.bench.scenarios import builtin
+from mpcbench.solvers import registry
+
+ROOT = Path(__file__).resolve().parent.parent
+needs_acados = pytest.mark.skipif(not registry.is_available("acados-rti"),
+                                  reason="acados not built here (make acados)")
+
+
+@needs_acados
+@pytest.mark.parametrize("scenario", ["fig7", "fig8-9"])
+@pytest.mark.parametrize("name", ["acados-rti", "acados-sqp"])
+def test_the_first_plan_is_ipopts(name, scenario, tmp_path, monkeypatch):
+    monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
+    assert in_child(_first_plan, name, scenario, tmp_path, timeout=600)  # acados in a process of its own
+
+
+def _first_plan(name, scenario, tmp_path):
+    sc = builtin(scenario)[0]
+    x0, goal = np.array(sc.start), np.array(sc.problem.goal)
+    ref = registry.create("ipopt-ms", "high-accuracy")
+    ref.setup(sc.problem)
+    want = ref.solve(x0, goal)
+    backend = registry.create(name, "high-accuracy")
+    backend.setup(sc.problem)
+    got = backend.solve(x0, goal)
+    assert got.success, got.native_status
+    np.testing.assert_allclose(got.u_plan, want.u_plan, atol=1e-5)
+    assert got.cost == pytest.approx(want.cost, rel=1e-8)  # LINEAR_LS with cost scaling 1: our objective
+    assert any(tmp_path.glob("acados/*/c_generated_code/*.so"))
+    return True
+
+
+@needs_acados
+def test_a_run_keeps_the_generated_code_in_its_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MPCBENCH_BUILD_DIR", raising=False)
+    assert main(["run", "--scenarios", "fig6,fig7", "--solvers", "acados-rti,acados-sqp,rti-osqp,rti-hpipm",
+                 "--out", "run", "--quiet", "--no-history", "--jobs", "1"]) == 0
+    r = pd.read_parquet(tmp_path / "run" / "results.parquet").set_index(["scenario", "solver"])
+    for scenario in ("fig6", "fig7"):
+        for name in ("acados-rti", "acados-sqp", "rti-hpipm"):  # rti-hpipm in a worker acados ran in before
+            assert r.loc[(scenario, name), "status"] == "converged", (scenario, name)
+            assert abs(int(r.loc[(scenario, name), "steps"]) - int(r.loc[(scenario, "rti-osqp"), "steps"])) <= 1
+    assert any((tmp_path / "run" / ".build" / "acados").iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # nothing where the user stands
+    assert main(["run", "--scenarios", "fig6", "--solvers", "acados-rti", "--out", "run", "--overwrite",
+                 "--quiet", "--no-history"]) == 0  # its build folder is mpcbench's own
+
+
+def test_the_t_renderer_stand_in_renders_like_tera(tmp_path):
+    pytest.importorskip("pytera")
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "x.in.c").write_text("int n = {{ dims.N }};\n{% for v in xs %}{{ v }},{% endfor %}\n")
+    (tmp_path / "ctx.json").write_text('{"dims": {"N": 30}, "xs": [1, 2]}')
+    tool = ROOT / "tools" / "t_renderer.py"
+    exe = tmp_path / "bin" / "t_renderer"
+    subprocess.run([sys.executable, str(tool), "--install", str(exe)], check=True)
+    assert subprocess.run([str(exe), "--version"], capture_output=True, text=True).stdout.split()[-1] == "0.2.1"
+    res = subprocess.run([str(exe), str(tmp_path / "t" / "**" / "*"), "x.in.c", str(tmp_path / "ctx.json"),
+                          str(tmp_path / "x.c")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "x.c").read_text() == "int n = 30;\n1,2,\n"
+    bad = subprocess.run([str(exe), str(tmp_path / "t" / "*"), "missing.c", str(tmp_path / "ctx.json"),
+                          str(tmp_path / "y.c")], capture_output=True, text=True)
+    assert bad.returncode == 1 and "t_renderer:" in bad.stderr
