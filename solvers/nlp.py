@@ -9,7 +9,10 @@ first node of the guess is set to the measured state.
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -127,10 +130,19 @@ class NlpBackend:
         cost += terminal_cost(problem, xs[n], goal)
         nlp = {"x": w, "f": cost, "g": ca.vertcat(*g), "p": p}
         options = dict(self.options)
+        where = Path.cwd()
+        if options.get("jit"):  # CasADi writes its C source into the cwd: make that the build folder
+            where = Path(os.environ.get("MPCBENCH_BUILD_DIR") or tempfile.gettempdir()) / "jit"
+            where.mkdir(parents=True, exist_ok=True)
         if self.solver_name == "fatrop":  # exploit the stage structure (see _multiple)
             options |= {"structure_detection": "auto", "expand": True,
                         "equality": [bool(a == b) for a, b in zip(lbg, ubg, strict=True)]}
-        self._solver = ca.nlpsol("mpc", self.solver_name, nlp, options)
+        cwd = Path.cwd()
+        os.chdir(where)
+        try:
+            self._solver = ca.nlpsol("mpc", self.solver_name, nlp, options)
+        finally:
+            os.chdir(cwd)
         self._trajectory = ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
         self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         self._lbx, self._ubx = self._variable_bounds(problem)

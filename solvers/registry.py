@@ -190,6 +190,16 @@ REGISTRY: dict[str, BackendSpec] = {
         description="fatrop (structure-exploiting interior point) on the multiple-shooting NLP"),
 }
 
+# The same NLPs with CasADi's JIT: every function compiled by gcc at setup (about 1.5 s per
+# episode for fig7 here), so that its cost and its gain are both measured.
+_JIT = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
+for _name in ("ipopt-ms", "ipopt-ss"):
+    _twin = REGISTRY[_name]
+    REGISTRY[f"{_name}-jit"] = BackendSpec(
+        _twin.route, _twin.options, {p: dict(v) | _JIT for p, v in _twin.settings.items()}, _twin.requires,
+        reference=_name, cold_drops=_twin.cold_drops,
+        description=_twin.description + "; CasADi JIT-compiled with gcc")
+
 # acados is built from source (`make acados`); its records carry acados' own option names.
 _ACADOS_TOLS = ("nlp_solver_tol_stat", "nlp_solver_tol_eq", "nlp_solver_tol_ineq", "nlp_solver_tol_comp",
                 "qp_solver_tol_stat", "qp_solver_tol_eq", "qp_solver_tol_ineq", "qp_solver_tol_comp")
