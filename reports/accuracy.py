@@ -8,6 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.ticker import FuncFormatter
 
 from mpcbench.reports.document import Block, Figure, Heading, Table, Text
 from mpcbench.reports.plots import png
@@ -47,6 +48,9 @@ def accuracy_figure(table: pd.DataFrame) -> bytes:
                        marker=markers.get(str(getattr(r, "profile", "default")), "o"), s=36, zorder=3)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        # plain numbers at 1, 2 and 5 of each decade (matplotlib's default labels overlap here)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" else ""))
         ax.set_xlabel("median solve time per step [ms]")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, which="both")
