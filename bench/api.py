@@ -95,7 +95,7 @@ def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: 
     opts = opts or runner.RunOptions()
     wanted = [name for s in specs for name in s.scenario.studies] + list(extra_studies)
     studies.check(wanted)
-    runner.prepare(out, specs, opts)  # raises before anything is written
+    runner.prepare(out, specs, opts, scan=False)  # raises before anything is written
     grid = runner.grid_id(specs)
     with folder.lock(out):
         todo = runner.prepare(out, specs, opts)  # again: another run may have used the folder meanwhile

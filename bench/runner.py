@@ -49,11 +49,12 @@ def _held_grid(out: Path) -> dict[str, Any] | None:
     return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
 
 
-def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[EpisodeSpec]:
+def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = True) -> list[EpisodeSpec]:
     """Check ``out`` can take this grid and return the episodes still to run. Writes nothing.
 
     Completeness is judged from the parts on disk (a part is done only when it reads whole),
-    never from the consolidated tables.
+    never from the consolidated tables. ``scan=False`` checks everything but reads no part
+    (the caller will ask again, under the folder's lock) and returns every episode.
     """
     if str(out).strip() == "":
         raise RunFolderError("out = '': expected a folder")
@@ -72,7 +73,6 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[Episo
         return specs
     if (out / store.GRID).is_file():
         held = _held_grid(out)
-        rows, _ = store.scan_parts(out, ids)
         if held is None:
             strays = {p.name.split(".")[0] for p in (out / store.PARTS).glob("*.json")} - ids \
                 if (out / store.PARTS).is_dir() else set()
@@ -84,8 +84,12 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions) -> list[Episo
                                  f"({held.get('episodes', '?')} episodes); choose another folder or pass "
                                  "--overwrite")
         if not opts.resume:
-            raise RunFolderError(f"out = '{out}': already holds this grid ({len(rows)} of {len(specs)} episodes "
+            done = len(list((out / store.PARTS).glob("*.json"))) if (out / store.PARTS).is_dir() else 0
+            raise RunFolderError(f"out = '{out}': already holds this grid ({done} of {len(specs)} episodes "
                                  "done); pass --resume to finish it or --overwrite to start again")
+        if not scan:
+            return specs
+        rows, _ = store.scan_parts(out, ids)
         return [s for s in specs if s.id not in rows]
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
