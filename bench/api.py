@@ -13,11 +13,13 @@ them the same way::
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sqlite3
 import sys
+import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +35,28 @@ from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 
 RUN_KINDS = ("run", "paper")
+BUILD_VARIABLE = "MPCBENCH_BUILD_DIR"
 TITLES = {"run": "mpcbench report", "paper": "mpcbench: paper reproduction"}
 FULL_STEPS_UP_TO = 200  # larger grids keep the predicted horizons out of the report's memory
+
+
+@contextlib.contextmanager
+def build_dir(path: Path | None) -> Iterator[None]:
+    """Put generated code (acados, CasADi's JIT) under ``path``, or a temporary folder removed after.
+
+    Worker processes inherit the variable that says so; the previous value comes back after.
+    """
+    previous = os.environ.get(BUILD_VARIABLE)
+    with contextlib.ExitStack() as stack:
+        where = path if path is not None else Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        os.environ[BUILD_VARIABLE] = str(where.resolve())
+        try:
+            yield
+        finally:
+            if previous is None:
+                os.environ.pop(BUILD_VARIABLE, None)
+            else:
+                os.environ[BUILD_VARIABLE] = previous
 
 
 def _say(quiet: bool) -> Callable[[str], None] | None:
@@ -62,7 +84,8 @@ def run(scenarios: Scenario | Sequence[Scenario], solvers: Sequence[str] | None 
     if out is None:
         from mpcbench.bench.pool import own_process, run_forked
 
-        done = [run_forked(s, 3600.0) if own_process(s.solver) else run_one(s) for s in specs]
+        with build_dir(None):  # nothing written that outlives the call
+            done = [run_forked(s, 3600.0) if own_process(s.solver) else run_one(s) for s in specs]
         return store.Run(store.results_frame([row for row, _ in done]),
                          store.steps_frame([step for _, steps in done for step in steps]), {"kind": "run"})
     opts = runner.RunOptions(jobs=jobs or os.cpu_count() or 1, overwrite=overwrite, resume=resume)
@@ -115,14 +138,15 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
                 progress: str) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
-    # generated code (acados) stays inside the run folder; the workers inherit the variable
-    os.environ["MPCBENCH_BUILD_DIR"] = str((out / folder.BUILD).resolve())
-    try:
-        runner.run_grid(specs, todo, out, opts, progress)
-    except KeyboardInterrupt:
-        interrupted = True
     solvers = list(dict.fromkeys(s.solver for s in specs))
-    tables = {} if interrupted else studies.run(wanted, solvers, _say(quiet))
+    tables: dict[str, pd.DataFrame] = {}
+    with build_dir(out / folder.BUILD):  # generated code stays inside the run folder
+        try:
+            runner.run_grid(specs, todo, out, opts, progress)
+        except KeyboardInterrupt:
+            interrupted = True
+        if not interrupted:
+            tables = studies.run(wanted, solvers, _say(quiet))
     meta = metalib.collect() | {
         "kind": kind,
         "command": command,
@@ -249,7 +273,8 @@ def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario
 
     folder.check_writable(out)
     names = registry.resolve(solvers)
-    table = agreelib.agreement(scenarios, names, per_scenario)
+    with build_dir(out / folder.BUILD):
+        table = agreelib.agreement(scenarios, names, per_scenario)
     out.mkdir(parents=True, exist_ok=True)
     store.write_table(out / f"{agreelib.TABLE}.parquet", table)
     doc = Document("mpcbench: agreement with the reference")

@@ -75,3 +75,18 @@ def test_the_t_renderer_stand_in_renders_like_tera(tmp_path):
     bad = subprocess.run([str(exe), str(tmp_path / "t" / "*"), "missing.c", str(tmp_path / "ctx.json"),
                           str(tmp_path / "y.c")], capture_output=True, text=True)
     assert bad.returncode == 1 and "t_renderer:" in bad.stderr
+
+
+@needs_acados
+def test_generated_code_never_outlives_a_call_or_leaves_its_folder(tmp_path, monkeypatch):
+    import os
+
+    import mpcbench
+
+    monkeypatch.delenv("MPCBENCH_BUILD_DIR", raising=False)
+    monkeypatch.chdir(tmp_path)
+    res = mpcbench.run(builtin("fig6")[0].with_(max_steps=5), ["acados-rti"])  # no folder: a temporary one
+    assert list(res.results.status) == ["max_steps"] and "MPCBENCH_BUILD_DIR" not in os.environ
+    assert main(["agree", "--scenarios", "fig7", "--solvers", "acados-rti", "--states", "1", "--out", "agree"]) == 0
+    assert any((tmp_path / "agree" / ".build" / "acados").iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agree"]
