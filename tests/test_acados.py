@@ -87,6 +87,7 @@ def test_generated_code_never_outlives_a_call_or_leaves_its_folder(tmp_path, mon
     monkeypatch.chdir(tmp_path)
     res = mpcbench.run(builtin("fig6")[0].with_(max_steps=5), ["acados-rti"])  # no folder: a temporary one
     assert list(res.results.status) == ["max_steps"] and "MPCBENCH_BUILD_DIR" not in os.environ
-    assert main(["agree", "--scenarios", "fig7", "--solvers", "acados-rti", "--states", "1", "--out", "agree"]) == 0
+    assert main(["agree", "--scenarios", "fig7", "--solvers", "acados-rti", "--states", "1",
+                 "--out", "agree"]) == 0
     assert any((tmp_path / "agree" / ".build" / "acados").iterdir())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agree"]
