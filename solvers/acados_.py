@@ -22,15 +22,12 @@ becomes the RTI solver's iterate.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import hashlib
 import json
 import os
-import sys
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +35,7 @@ import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.problem import OcpProblem
+from mpcbench.solvers.quiet import quiet
 
 # acados' own return codes -> the step-status vocabulary.
 STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.FAILED, 2: StepStatus.MAX_ITER, 3: StepStatus.FAILED,
@@ -45,23 +43,6 @@ STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.FAILED, 2: StepStatus.MAX_ITER
 NATIVE = {0: "ACADOS_SUCCESS", 1: "ACADOS_NAN_DETECTED", 2: "ACADOS_MAXITER", 3: "ACADOS_MINSTEP",
           4: "ACADOS_QP_FAILURE", 5: "ACADOS_READY"}
 OBSTACLE_UPPER = 1e10  # acados' ACADOS_INFTY: bounds at it are masked out (a finite 1e9 made HPIPM stall)
-
-
-@contextlib.contextmanager
-def _quiet() -> Iterator[None]:
-    """Silence file descriptors 1 and 2 (Python's prints and the compiler's output alike)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(1), os.dup(2)]
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-            os.dup2(null.fileno(), 2)
-            yield
-    finally:
-        for fd, copy in ((1, saved[0]), (2, saved[1])):
-            os.dup2(copy, fd)
-            os.close(copy)
 
 
 def _load_libraries(acados: Path) -> None:
@@ -167,7 +148,7 @@ class AcadosBackend:
         cwd = os.getcwd()
         os.chdir(where)  # acados writes beside the cwd too; keep all of it in the build folder
         try:
-            with _quiet():  # acados_template prints what it reuses or compiles; a run's log is ours
+            with quiet(1, 2):  # acados_template prints what it reuses or compiles; a run's log is ours
                 return self._at.AcadosOcpSolver(ocp, json_file=json_file, build=not built, generate=not built,
                                                 verbose=False)
         finally:

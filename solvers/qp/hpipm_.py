@@ -9,11 +9,7 @@ are capped at ``BOUND_CAP`` (HPIPM's relative stopping tests never pass with 1e8
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -31,6 +27,7 @@ from mpcbench.solvers.qp.forms import (
     variable_bounds,
     weights,
 )
+from mpcbench.solvers.quiet import quiet
 
 BOUND_CAP = 1e3  # what HPIPM is told infinity is
 # HPIPM's own return codes (hpipm_common.h: SUCCESS, MAX_ITER, MIN_STEP, NAN_SOL, INCONS_EQ)
@@ -38,20 +35,6 @@ BOUND_CAP = 1e3  # what HPIPM is told infinity is
 STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.MAX_ITER, 2: StepStatus.FAILED, 3: StepStatus.FAILED,
               4: StepStatus.INFEASIBLE}
 NATIVE = {0: "SUCCESS", 1: "MAX_ITER", 2: "MIN_STEP", 3: "NAN_SOL", 4: "INCONS_EQ"}
-
-
-@contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """Silence file descriptor 1: CasADi's HPIPM interface prints its dimensions from C++."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-            yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 class HpipmRoute:
@@ -89,7 +72,7 @@ class HpipmRoute:
         self._lbx, self._ubx = variable_bounds(layout)
         opts = {"N": N, "nx": [nx] * (N + 1), "nu": [layout.nu] * N + [0], "ng": [nx] + [M] * N,
                 "inf": BOUND_CAP, "error_on_fail": False, "print_problem": False, "hpipm": dict(self.settings)}
-        with _quiet_stdout():  # construction and the first call (memory set-up) print
+        with quiet(1):  # CasADi's HPIPM interface prints its dimensions at construction and first call
             self.solver = ca.conic("hpipm", "hpipm", {"h": self._H.sparsity(), "a": self._A_sp}, opts)
             self.solver(h=self._H, a=ca.DM(self._A_sp, 0.0))
         self._goal: np.ndarray | None = None
