@@ -40,7 +40,7 @@ from typing import Any
 from mpcbench.bench import studies
 from mpcbench.bench.generators import GeneratorError, generate
 from mpcbench.bench.scenarios import Scenario, builtin, builtin_names
-from mpcbench.solvers.problem import OcpProblem, ProblemError
+from mpcbench.solvers.problem import OcpProblem, ProblemError, shown
 
 PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
 SCENARIO_KEYS = {f.name for f in fields(Scenario)} - {"problem", "name", "variant", "assumptions",
@@ -79,12 +79,12 @@ def _unknown(where: str, keys: set[str], known: set[str]) -> None:
 def _size(where: str, axes: Any, known: set[str]) -> int:
     """How many combinations the axes make, checked but not expanded."""
     if not isinstance(axes, dict):
-        raise GridError(f"{where}: grid = {_short(axes)}: expected a table of lists")
+        raise GridError(f"{where}: grid = {shown(axes)}: expected a table of lists")
     _unknown(f"{where} grid", set(axes), known)
     size = 1
     for key, values in axes.items():
         if not isinstance(values, list) or not values:
-            raise GridError(f"{where}: grid.{key} = {_short(values)}: expected a non-empty list")
+            raise GridError(f"{where}: grid.{key} = {shown(values)}: expected a non-empty list")
         size *= len(values)
     return size
 
@@ -111,11 +111,6 @@ def _vary(where: str, scenario: Scenario, combos: list[dict[str, Any]]) -> list[
     return out
 
 
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
 def vary(scenarios: list[Scenario], axes: dict[str, list[Any]], where: str = "command line") -> list[Scenario]:
     """Every scenario at every combination of ``axes`` (scenario or problem fields), as variants."""
     combos = _axes(where, axes, PROBLEM_KEYS | SCENARIO_KEYS)
@@ -132,13 +127,13 @@ def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Sce
     try:
         return generate(kind, name, max_count=max_count, **params)
     except GeneratorError as exc:
-        raise GridError(f"{where} {_short(name)}: {exc}") from None
+        raise GridError(f"{where} {shown(name)}: {exc}") from None
 
 
 def _base(where: str, base: Any, earlier: dict[str, Scenario]) -> Scenario:
     """The scenario ``base`` names: one defined earlier in the file, else a built-in."""
     if not isinstance(base, str):
-        raise GridError(f"{where}: base = {_short(base)}: expected a scenario name")
+        raise GridError(f"{where}: base = {shown(base)}: expected a scenario name")
     if base in earlier:
         return earlier[base]
     try:
@@ -154,10 +149,10 @@ def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -
     name = entry.get("name")
     if not isinstance(name, str) or not name:
         raise GridError(f"{where}: name = {name!r}: every scenario needs a name")
-    where = f"{where} {_short(name)}"
+    where = f"{where} {shown(name)}"
     replace = entry.get("replace", False)
     if not isinstance(replace, bool):
-        raise GridError(f"{where}: replace = {_short(replace)}: expected true or false")
+        raise GridError(f"{where}: replace = {shown(replace)}: expected true or false")
     if name in builtin_names() and not replace:
         raise GridError(f"{where}: name = {name!r}: a built-in scenario has this name; choose another, or set "
                         "replace = true to run this one in its place")

@@ -88,20 +88,20 @@ class Scenario:
         for key in ("variant", "figure", "description"):
             value = getattr(self, key)
             if not isinstance(value, str) or len(value) > TEXT_MAX:
-                raise ProblemError(key, _short(value), f"expected a string of at most {TEXT_MAX} characters")
+                raise ProblemError(key, value, f"expected a string of at most {TEXT_MAX} characters")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < -1:
             raise ProblemError("seed", self.seed, "expected a non-negative integer")
         for key in ("solvers", "assumptions", "studies"):
             value = getattr(self, key)
             if isinstance(value, str) or not all(isinstance(v, str) for v in value):
-                raise ProblemError(key, _short(value), "expected a list of strings")
+                raise ProblemError(key, value, "expected a list of strings")
         if not isinstance(self.problem, OcpProblem):
             raise ProblemError("problem", type(self.problem).__name__, "expected an OcpProblem")
         nx = self.problem.dynamics.nx
         try:
             start = tuple(float(v) for v in self.start)
         except (TypeError, ValueError):
-            raise ProblemError("start", _short(self.start), f"expected {nx} finite numbers") from None
+            raise ProblemError("start", self.start, f"expected {nx} finite numbers") from None
         if len(start) != nx or not all(math.isfinite(v) for v in start):
             raise ProblemError("start", list(self.start), f"expected {nx} finite numbers")
         object.__setattr__(self, "start", start)
@@ -157,18 +157,12 @@ class Scenario:
         return replace(self, problem=problem, **rest)
 
 
-def _short(value: Any) -> Any:
-    """A value as an error message shows it: long texts cut to 60 characters."""
-    text = value if isinstance(value, str) else repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
 def check_name(name: Any) -> None:
     """Raise ``ProblemError`` unless ``name`` can name a scenario (and its files)."""
     if not isinstance(name, str) or not name:
-        raise ProblemError("name", _short(name), "every scenario needs a name")
+        raise ProblemError("name", name, "every scenario needs a name")
     if len(name) > NAME_MAX:
-        raise ProblemError("name", _short(name), f"at most {NAME_MAX} characters")
+        raise ProblemError("name", name, f"at most {NAME_MAX} characters")
     if not NAME_RE.fullmatch(name):
         raise ProblemError("name", name, "use letters, digits and . _ + = - only (it names files), "
                            "starting with a letter or digit")

@@ -14,6 +14,12 @@ from mpcbench.solvers.models import MODELS, Model
 INF = math.inf
 
 
+def shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: an error message stays one line, whatever was given."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class ProblemError(ValueError):
     """Invalid problem or scenario input; the message names the field and the value."""
 
@@ -21,10 +27,7 @@ class ProblemError(ValueError):
         self.field = field
         self.value = value
         self.reason = reason
-        shown = repr(value)
-        if len(shown) > 80:  # a message is one line, whatever was given
-            shown = shown[:77] + "..."
-        super().__init__(f"{field} = {shown}: {reason}")
+        super().__init__(f"{field} = {shown(value)}: {reason}")
 
 
 def _floats(name: str, value: Any, length: int | None, *, allow_inf: bool = False) -> tuple[float, ...]:
