@@ -157,7 +157,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = Path(args.run)
     api.render(out, api.load(out), history_path(args, out))
     print(f"wrote {out / 'report.html'}")
-    return 0
+    if not args.check:
+        return 0
+    from mpcbench.reports import browser
+
+    try:
+        outcomes = browser.run([out / "report.html"], args.chromium)
+    except browser.BrowserMissing as exc:
+        raise UsageError(f"--check: {exc}") from None
+    folder.record(out, [o.screenshot for o in outcomes if o.screenshot])
+    print(browser.summary(outcomes))
+    return 1 if any(o.failures for o in outcomes) else 0
 
 
 def _fraction(text: str) -> float:
@@ -182,7 +192,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise UsageError("out = '': expected a folder")
         folder.check_writable(Path(args.out))
     base, new = store.load_run(Path(args.base)), store.load_run(Path(args.new))
-    result = comparelib.compare(base, new, tol, fail_on_speed=not args.no_fail_on_speed)
+    result = comparelib.compare(base, new, tol, fail_on_speed=not args.no_fail_on_speed, match=args.match)
     lines = comparelib.verdict_lines(result)
     if args.out:
         out = Path(args.out)
@@ -306,6 +316,11 @@ def parser() -> argparse.ArgumentParser:
     rep = _sub(sub, "report", "re-render report.md and report.html of a stored run")
     rep.add_argument("run", help="a run folder")
     rep.add_argument("--history", help="history database for the trend plots (default: the run's, beside it)")
+    rep.add_argument("--check", action="store_true",
+                     help="then open report.html in headless Chromium at 1400x900 and check it (no sideways "
+                          "scroll, images at >= half size, text >= 9 px, no network); screenshots go to "
+                          "RUN/screenshots/; exit 1 if a check fails")
+    rep.add_argument("--chromium", help="the Chromium executable for --check (default: $CHROMIUM, else on PATH)")
     rep.set_defaults(func=cmd_report)
     cmp = _sub(sub, "compare", "compare two runs: quality regressions, speed ratios, a verdict (exit 1 if worse)")
     cmp.add_argument("base", help="the baseline run folder")
@@ -314,6 +329,10 @@ def parser() -> argparse.ArgumentParser:
     cmp.add_argument("--no-fail-on-speed", action="store_true",
                      help="report slowdowns but fail only on quality (for CI machines that differ)")
     cmp.add_argument("--out", help="write compare.md and compare.html into this folder")
+    cmp.add_argument("--match", choices=comparelib.MATCHES, default="auto",
+                     help="how episodes are paired: label (scenario, variant, backend), config (the "
+                          "configuration alone, so renamed scenarios pair), or auto (by configuration and "
+                          "version-free hash, then label, then configuration without names)")
     cmp.set_defaults(func=cmd_compare)
     his = _sub(sub, "history", "print the trend of recorded runs (read-only)")
     his.add_argument("--scenario", help="only this scenario")

@@ -2,14 +2,18 @@
 
 Episodes are paired by ``config_key`` (configuration and backend, not the mpcbench version);
 what is left is paired by (scenario, variant, solver), and the configuration fields that
-differ are listed. Quality regressions always fail; which change of which column is one is
-the column's rule in ``bench/schema.py``. A slowdown fails only when the whole
-bootstrap confidence interval of the ratio of median per-step solve times lies beyond the
-tolerance, so machine noise does not fail a build.
+differ are listed; what is left then is paired by configuration alone, names left out,
+so a renamed scenario still meets itself. ``match`` keeps to one of the two ways: ``label``
+(names only) or ``config`` (configuration only). Quality regressions always fail; which
+change of which column is one is the column's rule in ``bench/schema.py``. A slowdown
+fails only when the whole bootstrap confidence interval of the ratio of median per-step
+solve times lies beyond the tolerance, so machine noise does not fail a build.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +25,8 @@ from mpcbench.bench.store import Run
 
 LABEL = ["scenario", "variant", "solver"]
 BOOTSTRAP = 2000
+MATCHES = ("auto", "label", "config")
+NAMES = ("name", "variant", "description", "figure", "assumptions")  # not part of what a scenario is
 
 
 class CompareError(ValueError):
@@ -60,27 +66,63 @@ class Comparison:
 
 
 def _label(row: pd.Series) -> str:
-    return f"{row.scenario}[{row.variant}] {row.solver}" if row.variant else f"{row.scenario} {row.solver}"
+    name = f"{row.scenario}[{row.variant}]" if row.variant else str(row.scenario)
+    if str(row.get("matched_by", "")) == "config, renamed":
+        new = f"{row.scenario_new}[{row.variant_new}]" if row.variant_new else str(row.scenario_new)
+        name = f"{name} (now {new})" if new != name else name
+    return f"{name} {row.solver}"
 
 
-def pair(base: pd.DataFrame, new: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
-    """Matched episodes (columns suffixed _base/_new) and the episodes only in one run."""
+def _content_key(results: pd.DataFrame, meta: dict[str, Any]) -> pd.Series:
+    """Per episode, a hash of its configuration without names (run.json's record) and its backend."""
+    configs = meta.get("scenarios", {})
+    keys = []
+    for r in results.itertuples():
+        label = f"{r.scenario}[{r.variant}]" if r.variant else str(r.scenario)
+        cfg = configs.get(label)
+        if cfg is None:
+            keys.append(f"unknown:{r.config_key}")
+            continue
+        blob = json.dumps({"config": {k: v for k, v in cfg.items() if k not in NAMES}, "solver": r.solver},
+                          sort_keys=True, default=str)
+        keys.append(hashlib.sha256(blob.encode()).hexdigest()[:16])
+    return pd.Series(keys, index=results.index, dtype="string")
+
+
+def pair(base: pd.DataFrame, new: pd.DataFrame, match: str = "auto", base_meta: dict[str, Any] | None = None,
+         new_meta: dict[str, Any] | None = None) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Matched episodes (columns suffixed _base/_new, ``matched_by``) and the episodes only in one run."""
+    if match not in MATCHES:
+        raise CompareError(f"match = {match!r}: expected one of {', '.join(MATCHES)}")
     b, n = base.copy(), new.copy()
     for df in (b, n):
         if "config_key" not in df or (df.config_key == "").all():
             df["config_key"] = df.episode_id
-    by_key = b.merge(n, on="config_key", suffixes=("_base", "_new"))
-    for col in LABEL:
-        by_key[col] = by_key[f"{col}_base"]
-    rest_b = b[~b.config_key.isin(by_key.config_key)]
-    rest_n = n[~n.config_key.isin(by_key.config_key)]
-    by_label = rest_b.merge(rest_n, on=LABEL, suffixes=("_base", "_new"))
-    by_label["matched_by"] = "label"
-    by_key["matched_by"] = "config"
-    pairs = pd.concat([by_key, by_label], ignore_index=True)
-    only_b = rest_b[~rest_b.set_index(LABEL).index.isin(by_label.set_index(LABEL).index)]
-    only_n = rest_n[~rest_n.set_index(LABEL).index.isin(by_label.set_index(LABEL).index)]
-    return pairs, only_b.reset_index(drop=True), only_n.reset_index(drop=True)
+    b["content_key"] = _content_key(b, base_meta or {})
+    n["content_key"] = _content_key(n, new_meta or {})
+    found = []
+    ways: dict[str, list[tuple[list[str], str]]] = {
+        "auto": [(["config_key"], "config"), (LABEL, "label"), (["content_key"], "config, renamed")],
+        "label": [(LABEL, "label")],
+        "config": [(["config_key"], "config"), (["content_key"], "config, renamed")]}
+    for cols, how in ways[match]:
+        if b.empty or n.empty:
+            break
+        # one episode may pair once: a key shared by several episodes in a run is left unpaired
+        b1 = b[~b.duplicated(cols, keep=False)]
+        n1 = n[~n.duplicated(cols, keep=False)]
+        got = b1.merge(n1, on=cols, suffixes=("_base", "_new"))
+        if got.empty:
+            continue
+        for col in LABEL:
+            if col not in cols:
+                got[col] = got[f"{col}_base"]
+        got["matched_by"] = how
+        found.append(got)
+        b = b[~b.episode_id.isin(got.episode_id_base)]
+        n = n[~n.episode_id.isin(got.episode_id_new)]
+    pairs = pd.concat(found, ignore_index=True) if found else pd.DataFrame()
+    return pairs, b.reset_index(drop=True), n.reset_index(drop=True)
 
 
 def _quality(pairs: pd.DataFrame) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -107,7 +149,22 @@ def _quality(pairs: pd.DataFrame) -> tuple[list[dict[str, Any]], list[dict[str, 
             label = (rule.worse if verdict > 0 else rule.better or "").format(tol=tol)
             (worse if verdict > 0 else better).append(
                 {"episode": _label(r), "kind": label, "base": shown[0], "new": shown[1]})
-    return worse, better
+    return _one_line_each(worse), _one_line_each(better)
+
+
+def _one_line_each(found: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Findings that show the same change of one episode as one line, their kinds joined.
+
+    A status that got worse is also an episode that no longer converges: one regression.
+    """
+    merged: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for f in found:
+        key = (f["episode"], str(f["base"]), str(f["new"]))
+        if key in merged:
+            merged[key]["kind"] += f", {f['kind']}"
+        else:
+            merged[key] = dict(f)
+    return list(merged.values())
 
 
 def _samples(steps: pd.DataFrame, episode: str) -> np.ndarray:
@@ -177,15 +234,18 @@ def _environment_warnings(base: Run, new: Run) -> list[str]:
     return out
 
 
-def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: bool = True) -> Comparison:
-    """Compare ``new`` against ``base``."""
+def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: bool = True,
+            match: str = "auto") -> Comparison:
+    """Compare ``new`` against ``base``; ``match`` says how episodes are paired (see the module)."""
     tol = tol or Tolerances()
     # in today's schema whatever made them (older versions, hand-built tables)
     base = Run(store.results_frame(base.results), store.steps_frame(base.steps), base.meta, base.tables)
     new = Run(store.results_frame(new.results), store.steps_frame(new.steps), new.meta, new.tables)
-    pairs, only_b, only_n = pair(base.results, new.results)
+    pairs, only_b, only_n = pair(base.results, new.results, match, base.meta, new.meta)
     if pairs.empty:
-        raise CompareError("runs = base, new: no episode in common (different grids?)")
+        hint = "" if match == "auto" else " (try --match auto)"
+        raise CompareError(f"runs = base, new: no episode in common, by {match} matching{hint}: "
+                           "different grids?")
     worse, better = _quality(pairs)
     cols = ["episode", "kind", "base", "new"]
     return Comparison(
@@ -196,10 +256,17 @@ def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: b
     )
 
 
+def plural(n: int, word: str) -> str:
+    """``1 episode``, ``2 episodes``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
 def verdict_lines(c: Comparison) -> list[str]:
     """The short verdict printed by the CLI."""
-    lines = [f"compared {len(c.pairs)} episodes ({len(c.only_base)} only in base, "
-             f"{len(c.only_new)} only in new)"]
+    renamed = int((c.pairs.matched_by == "config, renamed").sum()) if "matched_by" in c.pairs else 0
+    lines = [f"compared {plural(len(c.pairs), 'episode')} ({len(c.only_base)} only in base, "
+             f"{len(c.only_new)} only in new" + (f", {renamed} paired by configuration across a rename"
+                                                 if renamed else "") + ")"]
     lines += [f"warning: {w}" for w in c.warnings]
     for _, r in c.regressions.iterrows():
         lines.append(f"REGRESSION {r.episode}: {r.kind} ({r.base} -> {r.new})")

@@ -120,6 +120,9 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         ix, iy = model.position
         clear = problem.clearance(path[..., ix], path[..., iy]).min(axis=1)
     collided = bool(clear.size and np.min(clear) < -COLLISION_TOL)
+    # a sampled state inside the grown obstacle, or only the path between two samples
+    at_node = collided and float(np.min(problem.clearance(xs[:, model.position[0]], xs[:, model.position[1]]))) \
+        < -COLLISION_TOL
     steady = metrics.steady_mask(len(results))
     rows = [_row(k, problem, states[k], res, errors[k], float(solve_times[k]),
                  float(clear[k]) if k < applied else float("nan"), bool(steady[k]))
@@ -132,6 +135,8 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         "converged": termination is Status.CONVERGED,
         "termination": str(termination),
         "collided": collided,
+        "collision_depth": float(max(0.0, -np.min(clear))) if collided else 0.0,
+        "collision_at": ("node" if at_node else "between samples") if collided else "",
         "steps": steps,
         "final_error": errors[-1],
         **{f"final_{n}": float(v) for n, v in zip(model.states, xs[-1], strict=True)},

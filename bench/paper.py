@@ -30,6 +30,15 @@ def step_tolerance(paper: int) -> int:
 
 
 ERROR_TOLERANCE = 0.25  # relative, for final errors (all of them sit just under tol = 1e-2)
+TOLERANCE_RULE = (f"The rule, for every row: a step count is reproduced when it is within max(2, 10 %) of the "
+                  f"paper's steps, a final error within {ERROR_TOLERANCE:.0%} of the paper's, a comparison when "
+                  "it holds in the paper's direction; `differs` otherwise, and `not reproduced` when the episode "
+                  "did not converge or the comparison is reversed.")
+
+
+def times(ratio: float) -> str:
+    """A ratio as words: "1.9 times", "400,000 times"."""
+    return f"{ratio:,.0f} times" if ratio >= 100 else f"{ratio:.2g} times" if ratio < 10 else f"{ratio:.0f} times"
 
 
 @dataclass(frozen=True)
@@ -49,7 +58,7 @@ def _ep(results: pd.DataFrame, scenario: str, solver: str, variant: str = "") ->
 
 
 def _describe(ep: pd.Series) -> str:
-    return f"{ep.status}, {ep.steps} steps, error {ep.final_error:.4f}"
+    return f"{ep.status}, {ep.steps} steps, final error {ep.final_error:.4f} m"
 
 
 Judge = Callable[[pd.Series, pd.DataFrame], tuple[str, str, str]]
@@ -70,20 +79,19 @@ def _steps(scenario: str, solver: str, paper: int) -> Callable[..., tuple[str, s
         if not ep.converged:
             return _describe(ep), NOT_REPRODUCED, f"did not converge ({ep.termination})"
         tol = step_tolerance(paper)
-        if abs(int(ep.steps) - paper) <= tol:
-            return f"{ep.steps} steps", REPRODUCED, f"within {tol} steps of the paper's {paper}"
-        return f"{ep.steps} steps", DIFFERS, f"{int(ep.steps) - paper:+d} steps (tolerance {tol})"
+        off = f"{int(ep.steps) - paper:+d} steps from the paper's {paper} (allowed: {tol})"
+        return f"{ep.steps} steps", REPRODUCED if abs(int(ep.steps) - paper) <= tol else DIFFERS, off
     return _on_episode(scenario, solver, judge)
 
 
 def _error(scenario: str, solver: str, paper: float) -> Callable[..., tuple[str, str, str]]:
     def judge(ep: pd.Series, _results: pd.DataFrame) -> tuple[str, str, str]:
-        ours = f"{ep.final_error:.4f}"
+        ours = f"{ep.final_error:.4f} m"
         if not ep.converged:
             return ours, NOT_REPRODUCED, f"did not converge ({ep.termination})"
-        if abs(ep.final_error - paper) <= ERROR_TOLERANCE * paper:
-            return ours, REPRODUCED, f"within {ERROR_TOLERANCE:.0%} of {paper}"
-        return ours, DIFFERS, f"{ep.final_error / paper:.2f} x the paper's {paper}"
+        off = f"{ep.final_error / paper:.2f} times the paper's {paper} m (allowed: {1 - ERROR_TOLERANCE:.2f}-" \
+              f"{1 + ERROR_TOLERANCE:.2f})"
+        return ours, REPRODUCED if abs(ep.final_error - paper) <= ERROR_TOLERANCE * paper else DIFFERS, off
     return _on_episode(scenario, solver, judge)
 
 
@@ -95,7 +103,7 @@ def _compare(first: tuple[str, str], second: tuple[str, str], column: str
         if a is None or b is None:
             return "-", NOT_RUN, "an episode of this comparison is not in this run"
         va, vb = float(a[column]), float(b[column])
-        fmt = (lambda v: f"{v:.0f}") if column == "steps" else (lambda v: f"{v:.4f}")
+        fmt = (lambda v: f"{v:.0f} steps") if column == "steps" else (lambda v: f"{v:.4f} m")
         ours = f"{first[0]}/{first[1]} {fmt(va)} vs {second[0]}/{second[1]} {fmt(vb)}"
         if not (a.converged and b.converged):
             return ours, NOT_REPRODUCED, "not both converged"
@@ -138,7 +146,7 @@ def _stuck(scenario: str, solver: str, expect_converged: bool) -> Callable[..., 
                 f"did not reach the goal ({ep.termination})")
         if expect_converged:
             why = ("collided between samples" if ep.converged
-                   else f"did not converge ({ep.termination} at error {ep.final_error:.4f})")
+                   else f"did not converge ({ep.termination} at error {ep.final_error:.4f} m)")
         else:
             why = "it converged"
         return ours, NOT_REPRODUCED, why
@@ -157,28 +165,28 @@ def _euler_rk4(_results: pd.DataFrame, _steps: pd.DataFrame | None, pred: pd.Dat
             f"RK4 {r_hi:.1e} m at N={n_hi}")
     growth, ratio = e_hi / e_lo, e_hi / r_hi
     if growth >= 5 and ratio >= 100:
-        return ours, REPRODUCED, f"Euler's error grows {growth:.1f}x with N and is {ratio:.0e}x RK4's"
+        return ours, REPRODUCED, f"Euler's error grows {times(growth)} with N and is {times(ratio)} RK4's"
     if ratio >= 100:
-        return ours, DIFFERS, (f"Euler is {ratio:.0e}x worse than RK4, but its error grows only "
-                               f"{growth:.1f}x from N={n_lo} to N={n_hi}: it levels off once the "
+        return ours, DIFFERS, (f"Euler's error is {times(ratio)} RK4's, but it grows only "
+                               f"{times(growth)} from N={n_lo} to N={n_hi}: it levels off once the "
                                "plan stops turning (straight segments are exact for Euler)")
     return ours, NOT_REPRODUCED, "Euler's prediction is not much worse than RK4's"
 
 
 CLAIMS: tuple[Claim, ...] = (
-    Claim("Figs. 3-5", "single shooting steps to the goal", "37", _steps("fig3", "ipopt-ss", 37)),
-    Claim("Figs. 3-5", "multiple shooting steps to the goal", "32", _steps("fig3", "ipopt-ms", 32)),
-    Claim("Figs. 3-5", "multiple shooting converges faster than single shooting", "32 < 37",
+    Claim("Figs. 3-5", "single shooting steps to the goal", "37 steps", _steps("fig3", "ipopt-ss", 37)),
+    Claim("Figs. 3-5", "multiple shooting steps to the goal", "32 steps", _steps("fig3", "ipopt-ms", 32)),
+    Claim("Figs. 3-5", "multiple shooting converges faster than single shooting", "32 < 37 steps",
           _compare(("fig3", "ipopt-ms"), ("fig3", "ipopt-ss"), "steps")),
     Claim("Fig. 3", "single and multiple shooting take the same trajectory", "same path",
           lambda _r, s, _p: _same_path(s, "fig3", ("ipopt-ss", "ipopt-ms"))),
-    Claim("Fig. 6", "|v| <= 0.6: steps to the goal", "30", _steps("fig6", "ipopt-ms", 30)),
-    Claim("Fig. 6", "|v| <= 0.6: final error", "0.008", _error("fig6", "ipopt-ms", 0.008)),
-    Claim("Fig. 7", "|v| <= 1.6: steps to the goal", "32", _steps("fig7", "ipopt-ms", 32)),
-    Claim("Fig. 7", "|v| <= 1.6: final error", "0.01", _error("fig7", "ipopt-ms", 0.01)),
-    Claim("Figs. 6-7", "the wider velocity range takes more steps", "30 < 32",
+    Claim("Fig. 6", "|v| <= 0.6: steps to the goal", "30 steps", _steps("fig6", "ipopt-ms", 30)),
+    Claim("Fig. 6", "|v| <= 0.6: final error", "0.008 m", _error("fig6", "ipopt-ms", 0.008)),
+    Claim("Fig. 7", "|v| <= 1.6: steps to the goal", "32 steps", _steps("fig7", "ipopt-ms", 32)),
+    Claim("Fig. 7", "|v| <= 1.6: final error", "0.01 m", _error("fig7", "ipopt-ms", 0.01)),
+    Claim("Figs. 6-7", "the wider velocity range takes more steps", "30 < 32 steps",
           _compare(("fig6", "ipopt-ms"), ("fig7", "ipopt-ms"), "steps")),
-    Claim("Figs. 6-7", "the wider velocity range ends with a larger error", "0.008 < 0.01",
+    Claim("Figs. 6-7", "the wider velocity range ends with a larger error", "0.008 < 0.01 m",
           _compare(("fig6", "ipopt-ms"), ("fig7", "ipopt-ms"), "final_error")),
     Claim("Fig. 8", "single shooting with the obstacle is stuck in a local minimum", str(Status.STUCK),
           _stuck("fig8-9", "ipopt-ss", expect_converged=False)),
@@ -186,7 +194,7 @@ CLAIMS: tuple[Claim, ...] = (
           _stuck("fig8-9", "ipopt-ms", expect_converged=True)),
     Claim("Sec. II-B", "Euler prediction deteriorates as N grows, RK4 does not", "qualitative",
           _euler_rk4),
-    Claim("eq. (8)", "the cost as printed (identity weights) gives Fig. 7's 32 steps", "32",
+    Claim("eq. (8)", "the cost as printed (identity weights) gives Fig. 7's 32 steps", "32 steps",
           _steps("eq8-unweighted", "ipopt-ms", 32)),
 )
 

@@ -140,7 +140,7 @@ COLUMNS: tuple[Column, ...] = (
     _e("config_key", "string", description="the same hash without the version (compare pairs by it)"),
     _e("scenario", "string", report="scenario", history=True),
     _e("variant", "string", report="variant", history=True),
-    _e("solver", "string", report="solver", history=True),
+    _e("solver", "string", report="backend", history=True),
     _e("figure", "string"),
     _e("horizon", "int64", report="N"),
     _e("integrator", "string", report="integrator"),
@@ -148,30 +148,33 @@ COLUMNS: tuple[Column, ...] = (
     _e("plant", "string"),
     _e("seed", "int64"),
     _e("profile", "string", description="tolerance profile", report="profile", history=True),
-    _e("warm_start", "string", description="warm-start policy", report="warm_start", history=True),
+    _e("warm_start", "string", description="warm-start policy", report="warm start", history=True),
     # outcome
     _e("status", "string", description="the episode-status vocabulary (bench/status.py)",
        rule=Ranked(Status.rank, "status worse", "status better"), history=True, report="status"),
     _e("failed", "bool", description="the backend, not the task, ended the episode"),
-    _e("termination", "string", description="why the loop ended (differs from status on a collision)"),
+    _e("termination", "string", description="why the loop ended (differs from status on a collision)",
+       report="termination"),
     _e("converged", "bool", rule=Flip(False, "no longer converges", "now converges"), history=True,
-       report="converged", shown_by="status"),
+       shown_by="status"),
     _e("collided", "bool", rule=Flip(True, "new collision"), shown_by="min_clearance"),
+    _e("collision_depth", "float64", "m", "how far the robot cut into the grown obstacle (0: no collision)"),
+    _e("collision_at", "string", description="`node` (a sampled state is inside) or `between samples`"),
     _e("steps", "int64", description="closed-loop MPC steps",
        rule=Threshold(+1, abs=2, rel=0.1, converged_only=True, worse="more steps (> +{tol:g})",
                       better="fewer steps"),
        history=True, report="steps", fmt="d"),
     _e("final_error", "float64", "m", "||x - goal||_2 at the end",
        rule=Threshold(+1, abs=0.01, rel=0.1, combine="sum", worse="larger final error"),
-       history=True, report="final_error", fmt=".4f"),
+       history=True, report="final error", fmt=".4f"),
     _e("min_clearance", "float64", "m", "smallest robot-obstacle boundary distance (negative: collision)",
-       rule=Threshold(-1, abs=1e-3, worse="smaller clearance"), history=True, report="min_clearance",
+       rule=Threshold(-1, abs=1e-3, worse="smaller clearance"), history=True, report="min clearance",
        fmt=".4f"),
-    _e("path_length", "float64", "m", report="path_length"),
+    _e("path_length", "float64", "m", report="path length"),
     _e("control_effort", "float64", "", "sum_k ||u_k||^2 dt"),
     _e("control_variation", "float64", "", "sum_k ||u_k - u_(k-1)||_2: how much the applied controls jump",
        rule=Threshold(+1, abs=0.05, rel=0.25, combine="sum", worse="jumpier controls"), history=True,
-       report="control_variation", fmt=".3f"),
+       report="control variation", fmt=".3f"),
     _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
     # the plans' quality on the exact NLP (bench/quality.py), measured off the clock
     *(c for name, unit, what in (("dyn_gap", "", "largest dynamics gap under the problem's integrator"),
@@ -184,23 +187,23 @@ COLUMNS: tuple[Column, ...] = (
     _e("u0_deviation", "float64", "", "largest |u0 - u0_ref| over the episode (sampled steps)"),
     # no regression rule: under --quality sample, which steps a reference judges depends on the clock
     _e("success_rate", "float64", "", "steps solved, within the profile's violation and suboptimality",
-       history=True, report="success_rate", fmt=".2f"),
+       history=True, report="accurate steps", fmt=".2f"),
     _e("quality_steps", "int64", description="steps with a reference solve"),
     _e("quality_time_s", "float64", "s", "the quality checks' own time (off the clock)"),
     # time
-    _e("build_time_s", "float64", "s", "Backend.setup", report="build_time_s"),
-    _e("first_solve_time_s", "float64", "s", history=True, report="first_solve_time_s"),
-    _e("solve_time_median_s", "float64", "s", "over steady steps", history=True, report="solve_time_median_s"),
-    _e("solve_time_p95_s", "float64", "s", "over steady steps", history=True, report="solve_time_p95_s"),
+    _e("build_time_s", "float64", "s", "Backend.setup", report="build"),
+    _e("first_solve_time_s", "float64", "s", history=True, report="first solve"),
+    _e("solve_time_median_s", "float64", "s", "over steady steps", history=True, report="median step"),
+    _e("solve_time_p95_s", "float64", "s", "over steady steps", history=True, report="p95 step"),
     _e("solve_time_max_s", "float64", "s", "over steady steps"),
     _e("solve_time_total_s", "float64", "s"),
     _e("solver_iterations_mean", "float64", "", "where the solver reports iterations", history=True,
-       report="iterations_mean"),
+       report="iterations (mean)"),
     _e("solver_iterations_max", "int64"),
-    _e("solver_failures", "int64", description="steps whose solver reported no success", report="solver_failures"),
+    _e("solver_failures", "int64", description="steps whose solver reported no success", report="solver failures"),
     _e("first_failed_step", "int64"),
     _e("deadline_misses", "int64", description="steps whose solve took longer than dt", history=True,
-       report="deadline_misses"),
+       report="deadline misses"),
     _e("loop_time_s", "float64", "s"),
     _e("overhead_per_step_s", "float64", "s", "loop wall time minus solve times, per step"),
     _e("wall_time_s", "float64", "s", "the whole episode in its worker"),
@@ -263,9 +266,9 @@ def history_columns() -> list[Column]:
     return [c for c in columns(EPISODE) if c.history and c.name not in ("scenario", "variant", "solver")]
 
 
-def report_columns() -> dict[str, str]:
-    """Episode column -> report label, in order (plain data for the report layer)."""
-    return {c.name: c.report for c in columns(EPISODE) if c.report}
+def report_columns() -> dict[str, tuple[str, str, str]]:
+    """Episode column -> (report label, unit, format), in order (plain data for the report layer)."""
+    return {c.name: (c.report, c.unit, c.fmt) for c in columns(EPISODE) if c.report}
 
 
 def units() -> dict[str, str]:

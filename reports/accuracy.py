@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.ticker import FuncFormatter
 
-from mpcbench.reports.document import Block, Figure, Heading, Table, Text
-from mpcbench.reports.plots import png
+from mpcbench.reports.document import Block, Figure, Heading, Image, Table, Text
+from mpcbench.reports.plots import plain_log_ticks, png
 
 FLOOR = 1e-16  # where zeros sit on a log axis
 
@@ -25,27 +25,27 @@ def accuracy_table(results: pd.DataFrame) -> pd.DataFrame:
         violation = eps[["dyn_gap_max", "u_violation_max", "x_violation_max", "obs_violation_max"]].max(axis=1)
         rows.append(label | {
             "episodes": len(eps),
-            "median_step_ms": float(eps.solve_time_median_s.median()) * 1e3,
-            "success_pct": 100.0 * float(eps.success_rate.mean()),
-            "suboptimality_p95": float(eps.suboptimality_p95.max()),
-            "violation_max": float(violation.max()),
-            "u0_deviation_max": float(eps.u0_deviation.max()),
-            "iterations_mean": float(eps.solver_iterations_mean.mean()),
+            "median step [ms]": float(eps.solve_time_median_s.median()) * 1e3,
+            "accurate [%]": 100.0 * float(eps.success_rate.mean()),
+            "suboptimality p95": float(eps.suboptimality_p95.max()),
+            "violation max": float(violation.max()),
+            "u0 deviation max": float(eps.u0_deviation.max()),
+            "iterations (mean)": float(eps.solver_iterations_mean.mean()),
         })
     return pd.DataFrame(rows)
 
 
-def accuracy_figure(table: pd.DataFrame) -> bytes:
+def accuracy_figure(table: pd.DataFrame) -> Image:
     """Median step time against p95 suboptimality and against the largest violation, one point per row."""
     fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.6), sharex=True)
     markers = {"default": "o", "high-accuracy": "^", "low-accuracy": "v"}
     colors = {s: plt.get_cmap("tab10")(i % 10) for i, s in enumerate(dict.fromkeys(table.solver))}
-    for ax, col, label in ((axes[0], "suboptimality_p95", "p95 suboptimality (relative)"),
-                           (axes[1], "violation_max", "largest violation")):
-        for r in table.itertuples():
-            y = max(abs(float(getattr(r, col))), FLOOR) if np.isfinite(getattr(r, col)) else np.nan
-            ax.scatter(r.median_step_ms, y, color=colors[r.solver],
-                       marker=markers.get(str(getattr(r, "profile", "default")), "o"), s=36, zorder=3)
+    for ax, col, label in ((axes[0], "suboptimality p95", "p95 suboptimality (relative)"),
+                           (axes[1], "violation max", "largest violation")):
+        for _, r in table.iterrows():
+            y = max(abs(float(r[col])), FLOOR) if np.isfinite(r[col]) else np.nan
+            ax.scatter(r["median step [ms]"], y, color=colors[r.solver],
+                       marker=markers.get(str(r.get("profile", "default")), "o"), s=36, zorder=3)
         ax.set_xscale("log")
         ax.set_yscale("log")
         # plain numbers at 1, 2 and 5 of each decade (matplotlib's default labels overlap here)
@@ -54,6 +54,7 @@ def accuracy_figure(table: pd.DataFrame) -> bytes:
         ax.set_xlabel("median solve time per step [ms]")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, which="both")
+        plain_log_ticks(ax.yaxis)
     handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=s) for s, c in colors.items()]
     handles += [plt.Line2D([], [], color="0.3", marker=m, ls="", label=p) for p, m in markers.items()
                 if "profile" in table and p in set(table.profile)]
@@ -70,19 +71,20 @@ def section(results: pd.DataFrame) -> list[Block]:
     return [
         Heading("Accuracy"),
         Text("Every plan measured on the exact NLP of its problem (its integrator, bounds and the exact obstacle "
-             "distance, not the backend's approximation), off the clock. `success_pct`: steps whose solver "
+             "distance, not the backend's approximation), off the clock. `accurate`: steps whose solver "
              "reported success with the largest violation and, where a reference solve measured it, the "
-             "suboptimality within the profile's tolerances; `suboptimality_p95`: the worst episode's 95th "
+             "suboptimality within the profile's tolerances; `suboptimality p95`: the worst episode's 95th "
              "percentile of (J - J_ref) / max(|J_ref|, 0.01) against IPOPT at tol 1e-10 from the same state; "
-             "`violation_max`: the largest dynamics gap or bound or obstacle violation of any plan."),
-        Table("Accuracy per backend, profile and warm start", table, floatfmt=".3g"),
+             "`violation max`: the largest dynamics gap or bound or obstacle violation of any plan."),
+        Table("Accuracy per backend, profile and warm start", table.rename(columns={"solver": "backend"}),
+              floatfmt=".3g", formats={"median step [ms]": "sig3", "accurate [%]": ".1f"}),
         Figure("Time against accuracy", "accuracy-time.png", accuracy_figure(table),
                "one point per backend and profile (circle: default, triangles: high / low accuracy); lower left "
                "is better; zeros are drawn at 1e-16"),
     ]
 
 
-def agreement_figure(table: pd.DataFrame) -> bytes:
+def agreement_figure(table: pd.DataFrame) -> Image:
     """|suboptimality| and violation per backend, cold and warm, as strip plots on log axes."""
     solvers = sorted(set(table.solver))
     fig, axes = plt.subplots(1, 2, figsize=(11.0, 0.32 * len(solvers) + 1.8), sharey=True)
@@ -93,6 +95,7 @@ def agreement_figure(table: pd.DataFrame) -> bytes:
                 v = np.maximum(np.abs(sub[sub.solver == s][col].to_numpy(dtype=float)), FLOOR)
                 ax.scatter(v, np.full(v.shape, i + offset), s=10, color=color, label=start if i == 0 else None)
         ax.set_xscale("log")
+        plain_log_ticks(ax.xaxis)
         ax.set_xlabel(label)
         ax.grid(alpha=0.3, which="both", axis="x")
     axes[0].set_yticks(range(len(solvers)), solvers, fontsize=8)

@@ -9,7 +9,19 @@ from pathlib import Path
 
 import jinja2
 
-from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
+from mpcbench.reports.document import (
+    Block,
+    Bullets,
+    Contents,
+    Details,
+    Document,
+    Figure,
+    Heading,
+    Table,
+    Text,
+    table_cells,
+    write_atomically,
+)
 
 _ENV = jinja2.Environment(
     loader=jinja2.PackageLoader("mpcbench.reports", "templates"),
@@ -17,33 +29,77 @@ _ENV = jinja2.Environment(
 )
 
 
+_HYPHENATED = re.compile(r"(?<![\w.-])(\w[\w.]*(?:[-/]\w[\w.]*)+)")
+
+
 def inline(text: str) -> str:
-    """Escape text and turn ``code`` spans into <code> elements."""
-    return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(text))
+    """Escape text, turn ``code`` spans into <code> elements, and keep hyphenated names whole.
+
+    Chromium breaks a line after a hyphen, so "ipopt-ms" could read "ipopt-" / "ms": every
+    word with a hyphen or a slash inside goes into a span that does not wrap.
+    """
+    escaped = _HYPHENATED.sub(r'<span class="nw">\1</span>', html.escape(text, quote=False))
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", escaped)
 
 
-def _block(block: object) -> dict[str, object]:
+def table_html(table: Table) -> str:
+    """A table in a box of its own that scrolls sideways when it is wider than the page.
+
+    Numbers are right-aligned; a cell without spaces (a backend name, a number) never breaks.
+    """
+    headers, rows, numeric = table_cells(table)
+    head = "".join(f'<th class="{"num" if num else ""}">{html.escape(h)}</th>'
+                   for h, num in zip(headers, numeric, strict=True))
+    body = []
+    for row in rows:
+        tds = []
+        for text, num in zip(row, numeric, strict=True):
+            cls = "num nw" if num else ("nw" if " " not in text else "")
+            tds.append(f'<td class="{cls}">{inline(text)}</td>' if cls else f"<td>{inline(text)}</td>")
+        body.append("<tr>" + "".join(tds) + "</tr>")
+    return (f'<div class="tbl-title">{inline(table.title)}</div>\n<div class="scroll"><table class="tbl">'
+            f"<thead><tr>{head}</tr></thead><tbody>\n" + "\n".join(body) + "\n</tbody></table></div>")
+
+
+def figure_html(fig: Figure) -> str:
+    """An embedded PNG shown at half its pixel width (it is rendered at 2x), never wider than the page.
+
+    ``data-font-pt`` and ``data-dpi`` let a browser check compute the displayed size of its smallest text.
+    """
+    img = fig.image
+    data = base64.b64encode(img.data).decode("ascii")
+    caption = inline(fig.title) + (": " + inline(fig.caption) if fig.caption else "")
+    return (f'<figure><img alt="{html.escape(fig.title)}" width="{(img.width + 1) // 2}" '
+            f'data-font-pt="{img.font_pt:g}" data-dpi="{img.dpi:g}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{caption}</figcaption></figure>")
+
+
+def block_html(block: Block, doc: Document) -> str:
+    """One block as HTML."""
     if isinstance(block, Heading):
-        return {"kind": "heading", "level": block.level, "text": block.text}
+        return f'<h{block.level} id="{block.anchor}">{inline(block.text)}</h{block.level}>'
     if isinstance(block, Text):
-        return {"kind": "text", "html": inline(block.text)}
+        return f"<p>{inline(block.text)}</p>"
     if isinstance(block, Bullets):
-        return {"kind": "bullets", "entries": [inline(i) for i in block.items]}
+        items = "".join(f"<li>{inline(i)}</li>" for i in block.items)
+        return f'<ul class="verdict">{items}</ul>' if block.box else f"<ul>{items}</ul>"
+    if isinstance(block, Contents):
+        links = "".join(f'<li><a href="#{h.anchor}">{inline(h.text)}</a></li>' for h in doc.sections())
+        return f'<nav><div class="tbl-title">Contents</div><ol>{links}</ol></nav>'
+    if isinstance(block, Details):
+        inner = "\n".join(block_html(b, doc) for b in block.blocks)
+        return f"<details><summary>{inline(block.summary)}</summary>\n{inner}\n</details>"
     if isinstance(block, Table):
-        table = block.frame.to_html(index=False, border=0, classes="tbl", na_rep="",
-                                    float_format=lambda v: format(v, block.floatfmt))
-        return {"kind": "table", "title": block.title, "html": table}
+        return table_html(block)
     if isinstance(block, Figure):
-        data = base64.b64encode(block.png).decode("ascii")
-        return {"kind": "figure", "title": block.title, "src": f"data:image/png;base64,{data}",
-                "caption": block.caption}
+        return figure_html(block)
     raise TypeError(f"unknown block {type(block).__name__}")
 
 
 def render(doc: Document) -> str:
     """The document as one HTML page."""
     template = _ENV.get_template("report.html.j2")
-    return template.render(title=doc.title, blocks=[_block(b) for b in doc.blocks])
+    return template.render(title=doc.title, blocks=[block_html(b, doc) for b in doc.blocks])
 
 
 def write(doc: Document, path: Path) -> list[Path]:

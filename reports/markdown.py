@@ -1,43 +1,67 @@
-"""Render a Document to markdown, figures as PNG files beside it."""
+"""Render a Document to markdown, figures as PNG files beside it.
+
+Plain and diff-friendly, like qpbenchmark's results files: one table per block, numbers
+right-aligned by the table's alignment row, no HTML.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import pandas as pd
+from tabulate import tabulate
 
-from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text, write_atomically
+from mpcbench.reports.document import (
+    Block,
+    Bullets,
+    Contents,
+    Details,
+    Document,
+    Figure,
+    Heading,
+    Table,
+    Text,
+    table_cells,
+    write_atomically,
+)
 
 FIGURE_DIR = "figures"
 
 
-def table_markdown(frame: pd.DataFrame, floatfmt: str = ".4g") -> str:
-    """A DataFrame as a GitHub-flavoured markdown table."""
-    if frame.empty:
-        return "_(empty)_"
+def table_markdown(table: Table) -> str:
+    """A table as a GitHub-flavoured markdown table."""
+    headers, rows, numeric = table_cells(table)
+    if not rows:
+        return "_(none)_"
     # A "|" inside a cell would end the cell: escape it.
-    escaped = frame.apply(
-        lambda col: col.map(lambda v: v.replace("|", "\\|") if isinstance(v, str) else v)
-    )
-    return escaped.to_markdown(index=False, floatfmt=floatfmt)
+    rows = [[c.replace("|", "\\|") for c in row] for row in rows]
+    return tabulate(rows, headers, tablefmt="github", disable_numparse=True,
+                    colalign=["right" if n else "left" for n in numeric])
+
+
+def _block(block: Block, doc: Document) -> list[str]:
+    if isinstance(block, Heading):
+        return ["#" * block.level + " " + block.text, ""]
+    if isinstance(block, Text):
+        return [block.text, ""]
+    if isinstance(block, Bullets):
+        return [*(f"- {item}" for item in block.items), ""]
+    if isinstance(block, Contents):
+        return [*(f"{i}. [{h.text}](#{h.anchor})" for i, h in enumerate(doc.sections(), 1)), ""]
+    if isinstance(block, Details):
+        return [f"## {block.summary}", "", *(line for b in block.blocks for line in _block(b, doc))]
+    if isinstance(block, Table):
+        return [f"**{block.title}**", "", table_markdown(block), ""]
+    if isinstance(block, Figure):
+        out = [f"![{block.title}]({FIGURE_DIR}/{block.file_name})", ""]
+        return out + ([f"_{block.caption}_", ""] if block.caption else [])
+    raise TypeError(f"unknown block {type(block).__name__}")
 
 
 def render(doc: Document) -> str:
     """The document as markdown; figures are referenced under ``figures/``."""
     out = [f"# {doc.title}", ""]
     for block in doc.blocks:
-        if isinstance(block, Heading):
-            out += ["#" * block.level + " " + block.text, ""]
-        elif isinstance(block, Text):
-            out += [block.text, ""]
-        elif isinstance(block, Bullets):
-            out += [f"- {item}" for item in block.items] + [""]
-        elif isinstance(block, Table):
-            out += [f"**{block.title}**", "", table_markdown(block.frame, block.floatfmt), ""]
-        elif isinstance(block, Figure):
-            out += [f"![{block.title}]({FIGURE_DIR}/{block.file_name})", ""]
-            if block.caption:
-                out += [f"_{block.caption}_", ""]
+        out += _block(block, doc)
     return "\n".join(out)
 
 
@@ -47,5 +71,5 @@ def write(doc: Document, path: Path) -> list[Path]:
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for fig in doc.figures():
-        written.append(write_atomically(fig_dir / fig.file_name, fig.png))
+        written.append(write_atomically(fig_dir / fig.file_name, fig.image.data))
     return [*written, write_atomically(path, render(doc))]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 from typing import Any
 
 import matplotlib
@@ -13,16 +14,61 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
+from matplotlib.text import Text
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
-DPI = 100
+from mpcbench.reports.document import Image
+
+DPI = 200  # figures are shown at half their pixel width: sharp on 2x screens
+MAX_WIDTH_PX = 2300  # shown at <= 1150 px, inside the report's 1200 px column
+plt.rcParams.update({"font.size": 9, "legend.fontsize": 7.5, "xtick.labelsize": 8, "ytick.labelsize": 8,
+                     "axes.titlesize": 9.5, "axes.labelsize": 9, "axes.formatter.useoffset": False})
 
 
-def png(fig: Figure) -> bytes:
-    """Render and close ``fig``; its PNG bytes."""
+def smallest_font(fig: Figure) -> float:
+    """The smallest font size [pt] of any text drawn in ``fig`` (tick labels, legends, annotations)."""
+    sizes = [t.get_fontsize() for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+    return float(min(sizes)) if sizes else float(plt.rcParams["font.size"])
+
+
+def png(fig: Figure) -> Image:
+    """Render and close ``fig``: PNG at DPI (less if it would be wider than MAX_WIDTH_PX)."""
+    fig.canvas.draw()  # lay out first, so tick labels exist and are measured
+    width_in = fig.get_tightbbox().width
+    dpi = min(DPI, MAX_WIDTH_PX / max(width_in, 1e-9))
+    font = smallest_font(fig)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    return buf.getvalue()
+    data = buf.getvalue()
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return Image(data, width, height, float(dpi), font)
+
+
+def plain_log_ticks(axis: Any) -> None:
+    """Plain numbers on a log axis (0.5, 1, 2, 5, 10; 1e-08), never 10^k or 2x10^0.
+
+    Call it after the data is drawn: the ticks depend on how many decades the axis spans.
+    """
+    lo, hi = axis.get_view_interval()
+    span = math.log10(hi / lo) if lo > 0 and hi > lo else 99.0
+    if span < 0.6:
+        axis.set_major_locator(MaxNLocator(nbins=4))
+    elif span < 1.6:
+        axis.set_major_locator(LogLocator(base=10, subs=(1.0, 1.5, 2.0, 3.0, 5.0, 7.0)))
+    elif span < 4:
+        axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    else:
+        axis.set_major_locator(LogLocator(base=10, subs=(1.0,)))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
+    axis.set_minor_formatter(NullFormatter())
+
+
+# Line style and marker per drawn backend, so that paths that coincide stay visible.
+STYLES: tuple[tuple[Any, str], ...] = (("-", "o"), ((0, (6, 2)), "s"), ((0, (4, 1.5, 1, 1.5)), "^"),
+                                       ((0, (1.5, 1.5)), "D"), ((0, (8, 2, 1, 2, 1, 2)), "v"),
+                                       ((0, (3, 3)), "P"), ((0, (10, 3)), "X"), ((0, (2, 1)), "*"))
+PANELS_PER_ROW = 4
 
 
 def _pose(ax: Any, x: float, y: float, theta: float, color: str, label: str) -> None:
@@ -32,66 +78,113 @@ def _pose(ax: Any, x: float, y: float, theta: float, color: str, label: str) -> 
     ax.annotate(label, (x, y), textcoords="offset points", xytext=(6, -12), fontsize=8, color=color)
 
 
-def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, np.ndarray]],
-               show_predictions: bool = True) -> bytes:
-    """Closed-loop paths with robot and obstacle circles, and predicted horizons.
-
-    ``episodes`` holds (label, steps of one episode, final state) triples.
-    """
+def _scene(ax: Any, config: dict[str, Any]) -> None:
+    """Obstacles (filled, and grown by the robot radius, dotted), start and goal poses."""
     prob = config["problem"]
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for obs in prob["obstacles"]:
         ax.add_patch(Circle((obs["x"], obs["y"]), obs["radius"], color="0.4", alpha=0.8))
         ax.add_patch(Circle((obs["x"], obs["y"]), obs["radius"] + prob["robot_radius"], fill=False,
                             ls=":", color="0.4"))
-    for i, (label, steps, final) in enumerate(episodes):
-        color = colors[i % len(colors)]
-        xs = np.append(steps.x.to_numpy(), final[0])
-        ys = np.append(steps.y.to_numpy(), final[1])
-        ax.plot(xs, ys, "-", color=color, lw=1.6, label=f"{label} ({len(steps)} steps)")
-        every = max(1, len(xs) // 12)
-        for x, y in zip(xs[::every], ys[::every], strict=True):
-            ax.add_patch(Circle((x, y), prob["robot_radius"], fill=False, color=color, alpha=0.35))
-        if show_predictions and "pred_x" in steps:
-            for px, py in zip(steps.pred_x.iloc[::every], steps.pred_y.iloc[::every], strict=True):
-                ax.plot(px, py, "--", color=color, lw=0.7, alpha=0.6)
     start, goal = config["start"], prob["goal"]
     _pose(ax, start[0], start[1], start[2], "k", "start")
     _pose(ax, goal[0], goal[1], goal[2], "tab:red", "goal")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    return png(fig)
 
 
-def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -> bytes:
+def _xy(steps: pd.DataFrame, final: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.append(steps.x.to_numpy(), final[0]), np.append(steps.y.to_numpy(), final[1])
+
+
+def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, np.ndarray]],
+               show_predictions: bool = True) -> tuple[Image, str]:
+    """Closed-loop paths, and a caption saying what was drawn.
+
+    ``episodes`` holds (label, steps of one episode, final state) triples. One path: one panel
+    with the robot's circle and the predicted horizons every k steps. Several: an overlay
+    (a line style and marker per backend, the first drawn widest, so coinciding paths stay
+    visible) above one small panel per backend with its robot circles and predicted horizons.
+    """
+    prob = config["problem"]
+    n = len(episodes)
+    cols = min(n, PANELS_PER_ROW)
+    rows = 0 if n == 1 else -(-n // cols)
+    panel_h = 10.5 / cols * 0.75
+    fig = plt.figure(figsize=(6.6, 5.2) if n == 1 else (10.5, 5.6 + panel_h * rows))
+    grid = fig.add_gridspec(1 + rows, cols, height_ratios=[5.6] + [panel_h] * rows)
+    overlay = fig.add_subplot(grid[0, :])
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    drew_pred = drew_cut = False
+    every_k = 1
+    for i, (label, steps, final) in enumerate(episodes):
+        color, (ls, marker) = colors[i % len(colors)], STYLES[i % len(STYLES)]
+        xs, ys = _xy(steps, final)
+        every = max(1, len(xs) // 10)
+        every_k = every
+        lw = 1.6 if n == 1 else max(0.9, 3.4 - 0.45 * i)
+        overlay.plot(xs, ys, ls=ls, color=color, lw=lw, marker=marker, ms=4.5, markevery=(i % every, every),
+                     mfc="none" if i % 2 else color, label=f"{label} ({len(steps)} steps)")
+        cut = steps[steps.clearance < -1e-6] if "clearance" in steps else steps.iloc[:0]
+        for ax in ([overlay] if n == 1 else [overlay, fig.add_subplot(grid[1 + i // cols, i % cols])]):
+            if ax is not overlay:
+                ax.plot(xs, ys, ls="-", color=color, lw=1.3)
+                ax.set_title(label, fontsize=8)
+                ax.tick_params(labelsize=7)
+            if ax is not overlay or n == 1:
+                for x, y in zip(xs[::every], ys[::every], strict=True):
+                    ax.add_patch(Circle((x, y), prob["robot_radius"], fill=False, color=color, alpha=0.35))
+                if show_predictions and "pred_x" in steps:
+                    # on top of the path, in black with the nodes marked: a plan that the loop then
+                    # follows lies on the path, and would vanish under it in the path's own colour
+                    for px, py in zip(steps.pred_x.iloc[::every], steps.pred_y.iloc[::every], strict=True):
+                        ax.plot(px, py, "-", color="k", lw=0.6, alpha=0.45, marker=".", ms=2.5, zorder=4)
+                        drew_pred = True
+                ax.plot(cut.x, cut.y, "x", color="tab:red", ms=7, mew=1.6)
+                drew_cut = drew_cut or not cut.empty
+            _scene(ax, config)
+    overlay.set_xlabel("x [m]")
+    overlay.set_ylabel("y [m]")
+    overlay.legend(loc="best")
+    fig.tight_layout()
+    parts = ([f"{n} backends overlaid (a line style and marker each), then one panel per backend"]
+             if n > 1 else [])
+    if drew_pred:
+        parts.append(f"thin black lines with dots: the predicted horizon (its nodes) every {every_k} steps")
+    parts.append(f"hollow circles: the robot every {every_k} steps")
+    if prob["obstacles"]:
+        parts.append("grey: obstacle, dotted: obstacle grown by the robot radius")
+    if drew_cut:
+        parts.append("red x: a step whose path cuts into the grown obstacle")
+    return png(fig), "; ".join(parts)
+
+
+def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -> tuple[Image, str]:
     """Applied controls as stairs against time (the paper's Figs. 4-5), with the bounds."""
     prob = config["problem"]
-    fig, axes = plt.subplots(2, 1, figsize=(6.4, 4.6), sharex=True)
-    for label, steps in episodes:
+    fig, axes = plt.subplots(2, 1, figsize=(6.6, 4.6), sharex=True)
+    for i, (label, steps) in enumerate(episodes):
         for ax, col in zip(axes, ("v", "omega"), strict=True):
             t = np.append(steps.t.to_numpy(), steps.t.to_numpy()[-1] + prob["dt"])
             vals = steps[col].to_numpy()
-            ax.stairs(vals, t, label=label, lw=1.4, baseline=None)
+            ax.stairs(vals, t, label=label, lw=max(0.9, 2.6 - 0.5 * i), ls=STYLES[i % len(STYLES)][0],
+                      baseline=None)
     for ax, i, unit in ((axes[0], 0, "v [m/s]"), (axes[1], 1, "omega [rad/s]")):
         for bound in (prob["u_min"][i], prob["u_max"][i]):
             ax.axhline(bound, ls=":", color="0.5", lw=0.8)
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].legend()
     axes[1].set_xlabel("t [s]")
-    return png(fig)
+    what = "applied controls, held over each step" + (", a line style per backend" if len(episodes) > 1 else "")
+    return png(fig), what + "; dotted: the control bounds"
 
 
-def solve_times(steps: pd.DataFrame, dt: float | None = None) -> bytes:
+def solve_times(steps: pd.DataFrame, dt: float | None = None) -> Image:
     """Per-step solve time of every episode, one panel per scenario, log scale."""
     names = list(dict.fromkeys(steps.scenario))
     cols = min(3, len(names))
     rows = (len(names) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names, strict=False):
         sub = steps[steps.scenario == name]
         episodes = sub.groupby(["variant", "solver"], sort=True)
@@ -107,18 +200,19 @@ def solve_times(steps: pd.DataFrame, dt: float | None = None) -> bytes:
         if dt is not None:
             ax.axhline(dt * 1e3, ls=":", color="tab:red", lw=0.8)
         ax.set_yscale("log")
-        ax.set_title(name, fontsize=9)
+        plain_log_ticks(ax.yaxis)
+        ax.set_title(name)
         ax.set_xlabel("step")
         ax.set_ylabel("solve time [ms]")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=6)
+        ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(names):]:
         ax.set_visible(False)
     fig.tight_layout()
     return png(fig)
 
 
-def prediction_error(table: pd.DataFrame) -> bytes:
+def prediction_error(table: pd.DataFrame) -> Image:
     """Largest open-loop position error of Euler and RK4 against the exact solution, vs N."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for (maneuver, integrator), sub in table.groupby(["maneuver", "integrator"], sort=True):
@@ -129,25 +223,45 @@ def prediction_error(table: pd.DataFrame) -> bytes:
     ax.set_xlabel("horizon N")
     ax.set_ylabel("max position error [m]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend()
     return png(fig)
 
 
-def trend(history: pd.DataFrame) -> bytes:
+def run_labels(history: pd.DataFrame) -> list[str]:
+    """One x label per recorded run, oldest first: its date (UTC) and commit, the run id where two coincide."""
+    first = history.drop_duplicates("run_id").set_index("run_id")
+    labels = []
+    for run in dict.fromkeys(history.run_id):
+        date = pd.to_datetime(first.loc[run, "date"], utc=True, errors="coerce")
+        when = date.strftime("%Y-%m-%d %H:%M") if not pd.isna(date) else str(first.loc[run, "date"])[:16]
+        labels.append(f"{when}\n{(first.loc[run, 'commit'] or '-')[:7]}")
+    seen: dict[str, int] = {}
+    for label in labels:
+        seen[label] = seen.get(label, 0) + 1
+    runs = list(dict.fromkeys(history.run_id))
+    return [f"{lbl}\nrun {runs[i][:6]}" if seen[lbl] > 1 else lbl for i, lbl in enumerate(labels)]
+
+
+def trend(history: pd.DataFrame) -> Image:
     """Median step time and steps per (scenario, backend) across recorded runs."""
     runs = list(dict.fromkeys(history.run_id))
-    first = history.drop_duplicates("run_id").set_index("run_id")
-    labels = [f"{first.loc[r, 'commit'] or '-'}\n{str(first.loc[r, 'date'])[5:16]}" for r in runs]
-    fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.5), sharex=True)
-    for (scenario, solver), sub in history.groupby(["scenario", "solver"], sort=True):
+    labels = run_labels(history)
+    fig, axes = plt.subplots(2, 1, figsize=(10.0, 6.5), sharex=True)
+    keys = [k for k in ("scenario", "variant", "solver") if k in history]
+    for i, (key, sub) in enumerate(history.groupby(keys, sort=True)):
         x = [runs.index(r) for r in sub.run_id]
-        axes[0].plot(x, sub.solve_time_median_s * 1e3, marker="o", ms=3, lw=1, label=f"{scenario} {solver}")
-        axes[1].plot(x, sub.steps, marker="o", ms=3, lw=1)
+        label = " ".join(str(k) for k in key if str(k))
+        ls = STYLES[(i // 10) % len(STYLES)][0]
+        axes[0].plot(x, sub.solve_time_median_s * 1e3, marker="o", ms=3, lw=1, ls=ls, label=label)
+        axes[1].plot(x, sub.steps, marker="o", ms=3, lw=1, ls=ls)
     axes[0].set_yscale("log")
+    plain_log_ticks(axes[0].yaxis)
     axes[0].set_ylabel("median step [ms]")
     axes[1].set_ylabel("steps")
-    axes[1].set_xticks(range(len(runs)), labels, fontsize=6)
+    axes[1].set_xticks(range(len(runs)), labels, fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=6, ncol=2)
+    axes[1].legend(*axes[0].get_legend_handles_labels(), fontsize=7, ncol=4, loc="upper center",
+                   bbox_to_anchor=(0.5, -0.25))
+    fig.tight_layout()
     return png(fig)

@@ -9,11 +9,11 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.reports import accuracy, plots, speed
-from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text
+from mpcbench.reports.document import Block, Bullets, Contents, Details, Document, Figure, Heading, Table, Text
 
 
 def header_table(meta: dict[str, Any]) -> pd.DataFrame:
-    """Run metadata as a two-column table: version, commit, date, machine, package versions."""
+    """Run metadata as a two-column table: version, commit, date, machine, command."""
     git = meta.get("git", {})
     commit = git.get("commit") or "none: not run from mpcbench's own checkout"
     if git.get("dirty"):
@@ -30,17 +30,82 @@ def header_table(meta: dict[str, Any]) -> pd.DataFrame:
         ("command", meta.get("command", "")),
         ("run wall time [s]", f"{meta.get('wall_time_s', float('nan')):.1f}"),
     ]
-    rows += [(f"package {k}", v) for k, v in sorted(meta.get("packages", {}).items())]
     return pd.DataFrame(rows, columns=["field", "value"])
 
 
+def package_table(meta: dict[str, Any]) -> pd.DataFrame:
+    """The versions of the packages the run used."""
+    return pd.DataFrame(sorted(meta.get("packages", {}).items()), columns=["package", "version"])
+
+
 MAX_EPISODE_ROWS = 300
+IDENTITY = ("scenario", "variant", "solver", "horizon", "integrator", "profile", "warm_start")
+TIME_COLUMNS = ("build_time_s", "first_solve_time_s", "solve_time_median_s", "solve_time_p95_s",
+                "solver_iterations_mean", "solver_failures", "deadline_misses")
 
 
-def episodes_table(results: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
-    """One row per episode with the schema's report columns (the first MAX_EPISODE_ROWS)."""
-    cols = [c for c in columns if c in results]
-    return results[cols].head(MAX_EPISODE_ROWS).rename(columns=columns)
+def episode_tables(results: pd.DataFrame, columns: dict[str, tuple[str, str, str]]) -> tuple[list[Table], str]:
+    """The episodes as two tables (outcomes; times), and a line naming what all of them share.
+
+    Seconds are shown in ms, rates in %; identity columns that hold one value for every
+    episode (a single profile, say) are named in the line instead of repeated in each row.
+    """
+    shown = results.head(MAX_EPISODE_ROWS)
+    same = [c for c in IDENTITY if c in shown and c not in ("scenario", "solver") and shown[c].nunique() <= 1]
+    shared = ", ".join(f"{columns.get(c, (c, '', ''))[0]} {shown[c].iloc[0]}" for c in same
+                       if len(shown) and str(shown[c].iloc[0]))
+    ident = [c for c in IDENTITY if c in shown and c in columns and c not in same]
+
+    def table(title: str, names: list[str]) -> Table:
+        frame, formats = pd.DataFrame(index=shown.index), {}
+        for name in [*ident, *names]:
+            label, unit, fmt = columns[name]
+            values = shown[name]
+            if unit == "s":
+                label, values, fmt = f"{label} [ms]", values * 1e3, "sig3"
+            elif name == "success_rate":
+                label, values, fmt = f"{label} [%]", values * 100.0, ".0f"
+            elif unit:
+                label = f"{label} [{unit}]"
+            frame[label] = values
+            if fmt:
+                formats[label] = fmt
+        return Table(title, frame.reset_index(drop=True), formats=formats)
+
+    rest = [c for c in columns if c in shown and c not in IDENTITY]
+    outcome = [c for c in rest if c not in TIME_COLUMNS]
+    times = [c for c in rest if c in TIME_COLUMNS]
+    cut = "" if len(results) <= MAX_EPISODE_ROWS else (
+        f" (the first {MAX_EPISODE_ROWS} of {len(results)}; all are in results.parquet)")
+    out = [table(f"Episode outcomes{cut}", outcome)]
+    if times:
+        out.append(table(f"Episode times{cut}", times))
+    return out, shared
+
+
+def collision_text(results: pd.DataFrame) -> tuple[str, pd.DataFrame]:
+    """Collisions in one sentence (how deep, where) and a table of the colliding episodes."""
+    hit = results[results.status == "collision"]
+    if hit.empty:
+        return "", pd.DataFrame()
+    depth = hit.collision_depth if "collision_depth" in hit else pd.Series(np.nan, index=hit.index)
+    depth = depth.where(depth > 0, -hit.min_clearance) * 1e3
+    where = hit.collision_at if "collision_at" in hit else pd.Series("", index=hit.index)
+    between = int((where == "between samples").sum())
+    nodes = int((where == "node").sum())
+    place = (f"between samples in {between} and at a node in {nodes}" if between or nodes
+             else "(this run does not record where)")
+    converged = int(hit.termination.eq("converged").sum()) if "termination" in hit else 0
+    n = len(hit)
+    text = (f"{n} episode{'s' if n != 1 else ''} end{'s' if n == 1 else ''} `collision`: the robot's path cut at "
+            f"most {depth.max():.1f} mm (median {depth.median():.1f} mm) into the obstacle grown by the robot "
+            f"radius, {place}. Obstacle constraints hold at the nodes only, so the continuous path can cut a "
+            f"corner between two samples; `termination` says how the loop itself ended ({converged} of them "
+            "reached the goal).")
+    table = pd.DataFrame({"scenario": hit.scenario, "variant": hit.variant, "backend": hit.solver,
+                          "cut [mm]": depth, "where": where, "termination": hit.termination})
+    table = table.reset_index(drop=True)
+    return text, table
 
 
 def settings_table(meta: dict[str, Any], profiles: list[str] | None = None) -> pd.DataFrame:
@@ -101,52 +166,82 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
         return []
     figure = config.get("figure") or name
     note = f" ({len(paths)} of {len(sub)} episodes)" if len(paths) < len(sub) else ""
-    out = [Figure(f"{name}: closed-loop trajectories ({figure}){note}", f"{name}-trajectory.png",
-                  plots.trajectory(config, paths, show_predictions=len(paths) <= 2),
-                  "dashed: predicted horizons; circles: robot (hollow) and obstacle (filled), "
-                  "dotted: obstacle grown by the robot radius")]
+    image, caption = plots.trajectory(config, paths)
+    out = [Figure(f"{name}: closed-loop trajectories ({figure}){note}", f"{name}-trajectory.png", image, caption)]
     if len(stairs) <= 3:
-        out.append(Figure(f"{name}: control actions", f"{name}-controls.png",
-                          plots.controls(config, stairs)))
+        image, caption = plots.controls(config, stairs)
+        out.append(Figure(f"{name}: control actions", f"{name}-controls.png", image, caption))
     return out
 
 
-def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any], columns: dict[str, str],
-                 title: str = "mpcbench report") -> Document:
+def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str) -> list[str]:
+    """Three lines: what ran, how the episodes ended, and the paper's claims or the fastest backend."""
+    n, scen, back = len(results), results.scenario.nunique(), results.solver.nunique()
+    counts = results.status.value_counts()
+    ended = ", ".join(f"{k} {v}" for k, v in counts.items())
+    lines = [f"{n} episode{'s' if n != 1 else ''}: {scen} scenario{'s' if scen != 1 else ''}, "
+             f"{back} backend{'s' if back != 1 else ''}.",
+             f"Outcomes: {ended}" + (" (collisions explained under Episodes)." if "collision" in counts else ".")]
+    if claims is not None and not claims.empty:
+        c = claims.verdict.value_counts()
+        lines.append(f"Paper claims: {c.get('reproduced', 0)} reproduced, {c.get('differs', 0)} differ, "
+                     f"{c.get('not reproduced', 0)} not reproduced, of {len(claims)} checked.")
+    else:
+        lines.append(fastest)
+    return lines
+
+
+def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any],
+                 columns: dict[str, tuple[str, str, str]], title: str = "mpcbench report",
+                 notes: Mapping[str, str] | None = None) -> Document:
     """The report of a run from its tables by name.
 
     ``results`` and ``steps`` are required; ``claims`` (paper vs ours), ``prediction_error``,
     ``scaling`` and ``trend`` add their sections when present. ``columns`` maps the results
-    columns shown in the episode table to their labels (the result schema's ``report``).
+    columns shown in the episode tables to their labels and units (the result schema's ``report``);
+    ``notes`` adds a sentence to a table's section by table name (``claims``: the tolerance rule).
+    Order: verdict, contents, scoreboard, the sections, then run metadata (folded in HTML).
     """
     results, steps = tables["results"], tables["steps"]
     assert results is not None and steps is not None
     claims, prediction = tables.get("claims"), tables.get("prediction_error")
     scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
-    doc.add(Heading("Run"), Table("Run metadata", header_table(meta)))
-    profiles = sorted(set(results.profile)) if "profile" in results and len(results) else None
-    settings = settings_table(meta, profiles)
-    if not settings.empty:
-        doc.add(Table("Backend settings (effective, as passed to each solver)", settings))
+    board, n_common = speed.scoreboard(results, steps)
+    doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common)), box=True), Contents())
+    n_back = results.solver.nunique()
+    doc.add(Heading("Scoreboard"),
+            Text("`success`: episodes that reached the goal without a collision or a solver failure; "
+                 "`goal reached`: the loop converged, collision or not; median and p95 over every steady step "
+                 "(each episode's first solve is reported apart). `times the fastest`: the shifted geometric "
+                 f"mean (shift {speed.SHIFT_S * 1e3:.1f} ms) of each episode's median step time, divided by the "
+                 "fastest backend's, so 2.00 reads \"twice as slow as the fastest\"; an episode whose solver "
+                 "failed counts at the deadline dt. "
+                 + (f"It is computed on the {n_common} episode{'s' if n_common != 1 else ''} common to all "
+                    f"{n_back} backends." if n_back > 1 else "")),
+            Table("Scoreboard", board, formats=speed.SCOREBOARD_FORMATS))
     if claims is not None and not claims.empty:
         counts = claims.verdict.value_counts().to_dict()
         doc.add(Heading("Paper vs mpcbench"),
                 Text("Each of the paper's claims beside what this run measured. "
-                     + ", ".join(f"{v}: {n}" for v, n in counts.items()) + "."),
+                     + ", ".join(f"{v}: {n}" for v, n in counts.items()) + ". " + (notes or {}).get("claims", "")),
                 Table("Paper vs mpcbench", claims))
     assumptions = _assumptions(meta)
     if assumptions:
         doc.add(Heading("Assumptions"),
                 Text("What the paper leaves open and this run chose:"), Bullets(assumptions))
+    episode_tabs, shared = episode_tables(results, columns)
     doc.add(Heading("Episodes"),
-            Text("`steps`: closed-loop MPC steps until ||x - goal|| <= tol or a stop; "
-                 "`min_clearance`: smallest robot-to-obstacle boundary distance along the plant "
-                 "path, checked between samples (negative = collision); solve times are per "
-                 "`Backend.solve` call, the median and p95 without the first solve."),
-            Table("All episodes" if len(results) <= MAX_EPISODE_ROWS else
-                  f"Episodes (the first {MAX_EPISODE_ROWS} of {len(results)}; all are in results.parquet)",
-                  episodes_table(results, columns)))
+            Text("`steps`: closed-loop MPC steps until ||x - goal|| <= tol or a stop; `status` is how the "
+                 "episode is judged, `termination` why the loop ended (they differ on a collision); "
+                 "`min clearance`: smallest robot-to-obstacle boundary distance along the plant path, checked "
+                 "between samples (negative = collision, a dash where there is no obstacle); `accurate steps`: "
+                 "judged steps within the profile's tolerances; step times without the first solve."
+                 + (f" Every episode: {shared}." if shared else "")))
+    collided, hit = collision_text(results)
+    if collided:
+        doc.add(Text(collided), Table("Collisions", hit, formats={"cut [mm]": ".1f"}))
+    doc.add(*episode_tabs)
     for name in dict.fromkeys(results.scenario):
         figs = _scenario_figures(str(name), results, steps, meta)
         if figs:
@@ -156,7 +251,9 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
         doc.add(Heading("Solve time per step"),
                 Figure("Solve time of every step", "solve-times.png",
                        plots.solve_times(steps, float(dts[0]) if len(dts) == 1 else None),
-                       "dotted red: the sampling time (deadline)"))
+                       "one panel per scenario, a line per episode (or the median and a 10-90 % band "
+                       "per backend when there are many)" + ("; dotted red: the sampling time (deadline)"
+                                                             if len(dts) == 1 else "")))
     machine = meta.get("machine", {})
     where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
     doc.add(*speed.section(results, steps, scaling, where, meta.get("backends", {})))
@@ -164,12 +261,30 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     if trend is not None and not trend.empty:
         doc.add(Heading("History"),
                 Text(f"{trend.run_id.nunique()} recorded runs of these scenarios and backends, oldest first."),
-                Figure("Trend across recorded runs", "history-trend.png", plots.trend(trend)))
+                Figure("Trend across recorded runs", "history-trend.png", plots.trend(trend),
+                       "x: each run's date (UTC) and commit; top: median step time, bottom: steps"))
     if prediction is not None and not prediction.empty:
         doc.add(Heading("Euler vs RK4 prediction error"),
                 Text("Open-loop prediction of the same control sequence by each integrator, "
                      "against the exact unicycle solution, for growing N (dt = 0.2 s)."),
                 Figure("Prediction error against N", "prediction-error.png",
-                       plots.prediction_error(prediction)),
-                Table("Prediction error [m]", prediction, floatfmt=".3g"))
+                       plots.prediction_error(prediction), "solid: Euler, dashed: RK4; log scale"),
+                Table("Largest open-loop position error [m] by horizon N", prediction_table(prediction),
+                      floatfmt=".2g"))
+    profiles = sorted(set(results.profile)) if "profile" in results and len(results) else None
+    settings = settings_table(meta, profiles)
+    run_blocks: list[Block] = [Table("Run metadata", header_table(meta))]
+    if not settings.empty:
+        run_blocks.append(Table("Backend settings (effective, as passed to each solver)", settings))
+    run_blocks.append(Table("Package versions", package_table(meta)))
+    doc.add(Heading("Run"), Details("Run metadata, backend settings and package versions", run_blocks))
     return doc
+
+
+
+def prediction_table(prediction: pd.DataFrame) -> pd.DataFrame:
+    """The prediction study as one row per manoeuvre and integrator, one column per N."""
+    wide = prediction.pivot_table(index=["maneuver", "integrator"], columns="horizon", values="max_position_error",
+                                  sort=False)
+    wide.columns = [f"N={n}" for n in wide.columns]
+    return wide.reset_index()

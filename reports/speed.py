@@ -11,8 +11,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from mpcbench.reports.document import Block, Figure, Heading, Table, Text
-from mpcbench.reports.plots import png
+from mpcbench.reports.document import Block, Figure, Heading, Image, Table, Text
+from mpcbench.reports.plots import STYLES, plain_log_ticks, png
 
 SHIFT_S = 1e-4  # shift of the shifted geometric mean [s]
 
@@ -31,34 +31,141 @@ def growth_exponent(table: pd.DataFrame) -> dict[str, float]:
     return out
 
 
-def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
-    """Per backend: step-time statistics, relative shifted geometric mean, success rates.
+PROBLEM = ["scenario", "variant", "profile", "warm_start"]  # what makes two backends' episodes comparable
 
-    The shifted geometric mean is taken over episodes of the per-step median, relative to the
-    fastest backend; an episode whose solver failed is counted at the deadline dt.
+
+def _problem_keys(results: pd.DataFrame) -> list[str]:
+    return [k for k in PROBLEM if k in results]
+
+
+def common_problems(results: pd.DataFrame) -> pd.DataFrame:
+    """The episodes of the problems (scenario, variant, profile, warm start) that every backend ran."""
+    keys = _problem_keys(results)
+    counts = results.groupby(keys, sort=False).solver.nunique()
+    common = counts[counts == results.solver.nunique()].index
+    return results.set_index(keys).loc[common].reset_index() if len(common) else results.iloc[:0]
+
+
+def episode_time(eps: pd.DataFrame) -> np.ndarray:
+    """Per episode, the per-step median solve time [s]; an episode the solver ended counts at dt."""
+    return np.where(eps.failed | eps.solve_time_median_s.isna(), eps.dt, eps.solve_time_median_s)
+
+
+def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame, int]:
+    """Per backend: success rate, times slower than the fastest, median and p95 step time.
+
+    "times the fastest" is the shifted geometric mean of the per-episode step time over the
+    episodes common to all the backends, divided by the smallest; returns the table and the
+    number of common episodes (per backend).
     """
+    common = common_problems(results)
+    n_common = len(common) // max(1, results.solver.nunique())
+    steady = steps[steps.steady] if "steady" in steps else steps.iloc[:0]
+    rows = []
+    for solver, eps in results.groupby("solver", sort=False):
+        times = steady[steady.solver == solver].solve_time_s.to_numpy()
+        mine = common[common.solver == solver]
+        rows.append({
+            "backend": solver,
+            "episodes": len(eps),
+            "success [%]": 100.0 * float((eps.status == "converged").mean()),
+            "goal reached [%]": 100.0 * float(eps.converged.mean()),
+            "sgm": shifted_geomean(episode_time(mine)) if len(mine) else np.nan,
+            "median [ms]": float(np.median(times)) * 1e3 if times.size else np.nan,
+            "p95 [ms]": float(np.percentile(times, 95)) * 1e3 if times.size else np.nan,
+        })
+    df = pd.DataFrame(rows)
+    df.insert(4, "times the fastest", df.sgm / df.sgm.min())
+    df = df.drop(columns="sgm").sort_values(["times the fastest", "backend"], na_position="last")
+    return df.reset_index(drop=True), n_common
+
+
+SCOREBOARD_FORMATS = {"success [%]": ".0f", "goal reached [%]": ".0f", "times the fastest": ".2f",
+                      "median [ms]": "sig3", "p95 [ms]": "sig3"}
+
+
+def fastest_line(board: pd.DataFrame, n_common: int) -> str:
+    """The verdict's speed line: the fastest backend that succeeded, and by how much."""
+    ranked = board.dropna(subset=["times the fastest"])
+    if len(ranked) < 2:
+        return "Speed: one backend only, nothing to rank." if len(board) < 2 else (
+            "Speed: no episode was run by every backend, so none is ranked.")
+    best = ranked["success [%]"].max()
+    winner = ranked[ranked["success [%]"] == best].iloc[0]
+    others = ranked[ranked.backend != winner.backend]
+    nxt = others.iloc[0]
+    factor = float(nxt["times the fastest"] / winner["times the fastest"])
+    rel = f"{factor:.2f} times faster than {nxt.backend}, the next" if factor >= 1 else (
+        f"{nxt.backend} is {1 / factor:.2f} times faster but succeeds less often")
+    return (f"Fastest that succeeded most often ({best:.0f} %): `{winner.backend}`, {rel} "
+            f"(shifted geometric mean of step time over the {n_common} episodes every backend ran).")
+
+
+def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
+    """Per backend, what the scoreboard leaves out: the worst step, deadline misses, harness overhead."""
     steady = steps[steps.steady]
     rows = []
     for solver, eps in results.groupby("solver", sort=False):
         times = steady[steady.solver == solver].solve_time_s.to_numpy()
-        per_episode = np.where(eps.failed | eps.solve_time_median_s.isna(), eps.dt, eps.solve_time_median_s)
         solved = steps[steps.solver == solver].solver_ok
         rows.append({
-            "solver": solver,
-            "episodes": len(eps),
-            "median_ms": np.median(times) * 1e3 if times.size else np.nan,
-            "p95_ms": np.percentile(times, 95) * 1e3 if times.size else np.nan,
-            "max_ms": np.max(times) * 1e3 if times.size else np.nan,
-            "sgm_s": shifted_geomean(per_episode),
-            "goal_reached": float(eps.converged.mean()),
-            "steps_solved": float(solved.mean()) if len(solved) else np.nan,
-            "deadline_misses": int(eps.deadline_misses.sum()),
-            "overhead_us": float(eps.overhead_per_step_s.median()) * 1e6
+            "backend": solver,
+            "steps": len(steps[steps.solver == solver]),
+            "max [ms]": np.max(times) * 1e3 if times.size else np.nan,
+            "first solve median [ms]": float(eps.first_solve_time_s.median()) * 1e3,
+            "steps solved [%]": 100.0 * float(solved.mean()) if len(solved) else np.nan,
+            "deadline misses": int(eps.deadline_misses.sum()),
+            "harness per step [us]": float(eps.overhead_per_step_s.median()) * 1e6
             if "overhead_per_step_s" in eps else np.nan,
         })
-    df = pd.DataFrame(rows)
-    df.insert(5, "sgm_relative", df.sgm_s / df.sgm_s.min())
-    return df.drop(columns="sgm_s").sort_values("sgm_relative").reset_index(drop=True)
+    return pd.DataFrame(rows)
+
+
+def performance_profile(results: pd.DataFrame, accurate_only: bool = False) -> tuple[pd.DataFrame, int]:
+    """Dolan-More profile data: per backend, the ratio r = t / t_best on every common problem.
+
+    A problem is one episode's configuration; t its per-step median solve time. A backend
+    that failed the episode (or, with ``accurate_only``, whose judged steps were less than
+    95 % within the profile's tolerances) has r = inf there. Returns ratios (problems x
+    backends) and the number of problems.
+    """
+    common = common_problems(results)
+    if common.empty:
+        return pd.DataFrame(), 0
+    t = pd.Series(np.where(common.failed | common.solve_time_median_s.isna(), np.inf,
+                           common.solve_time_median_s), index=common.index)
+    if accurate_only:
+        t[~(common.success_rate >= 0.95)] = np.inf
+    common = common.assign(t=t)
+    table = common.pivot_table(index=_problem_keys(common), columns="solver", values="t", aggfunc="min")
+    best = table.min(axis=1)
+    ratios = table.div(best.where(np.isfinite(best)), axis=0)
+    return ratios, len(table)
+
+
+def profile_figure(panels: list[tuple[str, pd.DataFrame]]) -> Image:
+    """Performance profiles: the share of problems on which a backend is within tau of the best."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False, sharey=True)
+    for ax, (title, ratios) in zip(axes[0], panels, strict=True):
+        finite = ratios.to_numpy()[np.isfinite(ratios.to_numpy())]
+        top = max(2.0, float(finite.max()) * 1.2) if finite.size else 2.0
+        taus = np.geomspace(1.0, top, 400)
+        for i, solver in enumerate(ratios.columns):
+            r = ratios[solver].to_numpy()
+            share = [(r <= tau).mean() for tau in taus]
+            ls, _ = STYLES[i % len(STYLES)]
+            ax.step(taus, share, where="post", ls=ls, lw=1.5, label=str(solver))
+        ax.set_xscale("log")
+        ax.set_xlim(1.0, top)
+        plain_log_ticks(ax.xaxis)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("tau: step time within tau times the best backend's")
+        ax.set_title(f"{title} ({len(ratios)} problems)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].set_ylabel("share of problems")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return png(fig)
 
 
 def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame:
@@ -74,19 +181,19 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
     for num, den in pairs:
         if num in med and den in med:
             label = f"{num} : {den}"
-            for scenario in med.index:
+            for scenario in med.index[med[num].notna() & med[den].notna()]:
                 rows.append({"ratio": label, "scenario": scenario,
-                             "numerator_ms": med.loc[scenario, num] * 1e3,
-                             "denominator_ms": med.loc[scenario, den] * 1e3,
-                             "ratio_value": med.loc[scenario, num] / med.loc[scenario, den]})
+                             "numerator [ms]": med.loc[scenario, num] * 1e3,
+                             "denominator [ms]": med.loc[scenario, den] * 1e3,
+                             "times": med.loc[scenario, num] / med.loc[scenario, den]})
     if "rti-osqp" in med and "overhead_per_step_s" in results:
-        over = results[results.solver == "rti-osqp"].set_index("scenario").overhead_per_step_s
+        over = results[results.solver == "rti-osqp"].groupby("scenario").overhead_per_step_s.median()
         for scenario in med.index:
             if scenario in over:
                 rows.append({"ratio": "harness overhead per step : rti-osqp step", "scenario": scenario,
-                             "numerator_ms": over[scenario] * 1e3,
-                             "denominator_ms": med.loc[scenario, "rti-osqp"] * 1e3,
-                             "ratio_value": over[scenario] / med.loc[scenario, "rti-osqp"]})
+                             "numerator [ms]": over[scenario] * 1e3,
+                             "denominator [ms]": med.loc[scenario, "rti-osqp"] * 1e3,
+                             "times": over[scenario] / med.loc[scenario, "rti-osqp"]})
     return pd.DataFrame(rows)
 
 
@@ -95,38 +202,41 @@ def own_time_table(steps: pd.DataFrame) -> pd.DataFrame:
     if "reported_time_s" not in steps:
         return pd.DataFrame()
     sub = steps[steps.reported_time_s > 0]
-    rows = [{"solver": s, "route_ms": g.inner_time_s.median() * 1e3,
-             "solver_own_ms": g.reported_time_s.median() * 1e3,
-             "ratio": float((g.inner_time_s / g.reported_time_s).median())}
+    rows = [{"backend": s, "route [ms]": g.inner_time_s.median() * 1e3,
+             "solver's own [ms]": g.reported_time_s.median() * 1e3,
+             "times": float((g.inner_time_s / g.reported_time_s).median())}
             for s, g in sub.groupby("solver", sort=True)]
     return pd.DataFrame(rows)
 
 
-def distribution_figure(steps: pd.DataFrame, dt: float | None) -> bytes:
-    """Box plots of steady-state per-step solve times, one panel per scenario."""
+def distribution_figure(steps: pd.DataFrame, dt: float | None) -> Image:
+    """Box plots of steady-state per-step solve times, one panel per scenario, at most 4 per row."""
     steady = steps[steps.steady]
     names = list(dict.fromkeys(steady.scenario))
-    fig, axes = plt.subplots(1, len(names), figsize=(5.0 * len(names), 0.28 * steady.solver.nunique() + 1.5),
-                             squeeze=False, sharey=True)
+    cols = min(4, len(names))
+    rows = -(-len(names) // cols)
     order = steady.groupby("solver").solve_time_s.median().sort_values().index.tolist()
-    for ax, name in zip(axes[0], names, strict=True):
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols + 1.2, (0.24 * len(order) + 1.3) * rows),
+                             squeeze=False, sharey=True)
+    for ax, name in zip(axes.flat, names, strict=False):
         sub = steady[steady.scenario == name]
         data = [sub[sub.solver == s].solve_time_s.to_numpy() * 1e3 for s in order]
         ax.boxplot([d if d.size else [np.nan] for d in data], orientation="horizontal", tick_labels=order,
-                   showfliers=True,
-                   flierprops={"markersize": 2})
+                   showfliers=True, flierprops={"markersize": 2})
         if dt is not None:
             ax.axvline(dt * 1e3, ls=":", color="tab:red", lw=0.8)
         ax.set_xscale("log")
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("solve time per step [ms]")
+        plain_log_ticks(ax.xaxis)
+        ax.set_title(name)
+        ax.set_xlabel("step time [ms]")
         ax.grid(alpha=0.3, which="both", axis="x")
-    axes[0][0].tick_params(axis="y", labelsize=7)
+    for ax in list(axes.flat)[len(names):]:
+        ax.set_visible(False)
     fig.tight_layout()
     return png(fig)
 
 
-def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
+def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> Image:
     """Per-step median solve time against N, log-log, with each backend's growth exponent."""
     fig, ax = plt.subplots(figsize=(9.0, 6.0))
     styles = {"sqp-": ":", "rti-": "-", "cvxpy-": "-."}  # NLP backends: thick solid
@@ -142,11 +252,38 @@ def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> bytes:
                 lw=2.2 if nlp else 1.1, color=colors[i % len(colors)], label=label)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    plain_log_ticks(ax.xaxis)
+    plain_log_ticks(ax.yaxis)
     ax.set_xlabel("horizon N")
     ax.set_ylabel("median solve time per step [ms]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6, ncol=3, loc="upper left")
+    ax.legend(fontsize=7, ncol=3, loc="upper left")
     return png(fig)
+
+
+PROFILE_GUIDE = ("How to read it: at tau = 1, the share of problems on which a backend was the fastest; "
+                 "further right, the share it solved within tau times the fastest's step time; the curve "
+                 "that is highest and reaches 1 soonest is best, and where a curve stops below 1 the "
+                 "backend failed the rest.")
+
+
+def profile_blocks(results: pd.DataFrame) -> list[Block]:
+    """Performance profiles of step time over the run's episodes (and over accurate solves only)."""
+    ratios, n = performance_profile(results)
+    if n < 1 or ratios.shape[1] < 2:
+        return []
+    panels = [("every solve", ratios)]
+    if "success_rate" in results and results.success_rate.notna().any():
+        accurate, _ = performance_profile(results, accurate_only=True)
+        panels.append(("accurate solves only", accurate))
+    caption = ("per backend, the share of problems (episode configurations every backend ran) on which its "
+               "per-step median solve time is within tau times the best; failed episodes never count")
+    if len(panels) > 1:
+        caption += ("; right: an episode counts only when at least 95 % of its judged steps were within the "
+                    "profile's tolerances")
+    return [Heading("Performance profiles", 3), Text(PROFILE_GUIDE),
+            Figure("Performance profiles of step time (Dolan-More)", "speed-profiles.png",
+                   profile_figure(panels), caption)]
 
 
 def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | None,
@@ -159,36 +296,42 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
         Heading("Speed"),
         Text(f"Measured on {machine}, every backend in this one run. Per-step times are the wall time of "
              "`Backend.solve` (perf_counter_ns around the call only), without each episode's first solve. "
-             f"`sgm_relative`: shifted geometric mean (shift {SHIFT_S * 1e3:.1f} ms) over episodes of the "
-             "per-step median, relative to the fastest; an episode whose solver failed counts at the deadline "
-             "dt. `goal_reached`: episodes that converged; `steps_solved`: steps whose solver reported success; "
-             "`overhead_us`: the harness's own time per step (loop wall time minus solve times). The "
-             "linearized backends (sqp-*, rti-*, cvxpy-*) keep each obstacle out with a half-plane per node "
-             "tangent to the grown obstacle, facing the linearization point, where the NLP backends use the "
-             "exact distance; node 0 (the measured state) carries no obstacle row in the QPs."),
-        Table("Speed per backend", backend_table(results, steps), floatfmt=".3g"),
+             "`steps solved`: steps whose solver reported success; `harness per step`: the harness's own time "
+             "per step (loop wall time minus solve times). The linearized backends (sqp-*, rti-*, cvxpy-*) "
+             "keep each obstacle out with a half-plane per node tangent to the grown obstacle, facing the "
+             "linearization point, where the NLP backends use the exact distance; node 0 (the measured state) "
+             "carries no obstacle row in the QPs."),
+        Table("Speed per backend (beside the scoreboard)", backend_table(results, steps),
+              formats={"max [ms]": "sig3", "first solve median [ms]": "sig3", "steps solved [%]": ".1f",
+                       "harness per step [us]": "sig3"}),
     ]
+    blocks += profile_blocks(results)
     ratios = ratio_table(results, backends)
     if not ratios.empty:
-        blocks.append(Table("Speed ratios (same run)", ratios, floatfmt=".3g"))
+        blocks.append(Table("Speed ratios (same run): numerator / denominator step time", ratios,
+                            formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"}))
     own = own_time_table(steps)
     if not own.empty:
         blocks += [Text("qpsolvers routes: median time of the whole route call inside the QP step "
                         "(building the qpsolvers Problem, conversion, solve) against the solver's own cold-start "
                         "time as qpsolvers reports it (build + solve)."),
-                   Table("qpsolvers route vs the solver's own time", own, floatfmt=".3g")]
+                   Table("qpsolvers route vs the solver's own time", own,
+                         formats={"route [ms]": "sig3", "solver's own [ms]": "sig3", "times": ".2f"})]
     blocks.append(Figure("Per-step solve time distributions", "speed-distributions.png",
                          distribution_figure(steps, float(dts[0]) if len(dts) == 1 else None),
-                         "boxes: quartiles; dotted red: the deadline dt"))
+                         "one panel per scenario; boxes: quartiles, whiskers 1.5 IQR, dots: outliers"
+                         + ("; dotted red: the deadline dt" if len(dts) == 1 else "")))
     if scaling is not None and not scaling.empty:
         exps = growth_exponent(scaling)
+        by_n = scaling.pivot_table(index="solver", columns="horizon", values="solve_time_median_s",
+                                   sort=False) * 1e3
+        by_n.columns = [f"N={c}" for c in by_n.columns]
         blocks += [Figure("Per-step time against the horizon N", "speed-scaling.png",
                           scaling_figure(scaling, exps),
                           "fig7 from its start, 8 closed-loop steps per point; legend: fitted growth exponent"),
-                   Table("Scaling: median step time [s] by N",
-                         scaling.pivot_table(index="solver", columns="horizon", values="solve_time_median_s",
-                                             sort=False).reset_index(), floatfmt=".3g"),
+                   Table("Scaling: median step time [ms] by N",
+                         by_n.reset_index().rename(columns={"solver": "backend"}), floatfmt="sig3"),
                    Table("Growth exponent p (time ~ N^p)",
-                         pd.DataFrame(sorted(exps.items(), key=lambda kv: kv[1]), columns=["solver", "p"]),
+                         pd.DataFrame(sorted(exps.items(), key=lambda kv: kv[1]), columns=["backend", "p"]),
                          floatfmt=".2f")]
     return blocks

@@ -39,7 +39,9 @@ def test_compare_with_itself_passes(base_run, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "compared 2 episodes" in out and "verdict: no regression" in out
     md = (tmp_path / "c" / "compare.md").read_text()
-    assert "**Regressions**" in md and "**Speed ratios**" in md
+    # nothing regressed: the section says so in words, and no empty tables are shown
+    assert "## Regressions" in md and "None in 2 paired episodes." in md and "**Speed ratios**" in md
+    assert "**Improvements**" not in md and "Only in base" not in md
     assert "data:image/png;base64," in (tmp_path / "c" / "compare.html").read_text()
 
 
@@ -52,7 +54,9 @@ def test_a_worse_episode_fails_and_is_named(base_run, tmp_path, capsys):
     new = _copy(base_run, tmp_path / "worse", worsen)
     assert main(["compare", str(base_run), str(new)]) == 1
     out = capsys.readouterr().out
-    assert "REGRESSION fig7 rti-osqp: no longer converges (converged -> stuck)" in out
+    # one line for one change: the worse status and the lost convergence are the same regression
+    assert "REGRESSION fig7 rti-osqp: status worse, no longer converges (converged -> stuck)" in out
+    assert out.count("converged -> stuck") == 1
     assert "REGRESSION fig7 rti-osqp: larger final error" in out
     assert "ipopt-ms" not in out.split("verdict")[0].split("REGRESSION", 1)[1]
     assert "verdict: REGRESSED" in out
