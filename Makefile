@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: paper test lint pytest install acados bench bench-save bench-compare guard baseline clean
+.PHONY: paper test test-slow lint pytest install acados report-check bench bench-save bench-compare guard baseline clean
 
 # acados from source (a tarball or a checkout with its submodules), into .acados/, with
 # acados_template installed into the venv and a t_renderer that needs no download.
@@ -35,14 +35,34 @@ $(ACADOS_STAMP): $(STAMP)
 paper: $(STAMP)
 	$(BIN)/mpcbench paper --out runs/paper --overwrite
 
+# The reports as a reader sees them: the paper's and a speed run's report.html opened in
+# headless Chromium at 1400x900 (no sideways scroll, images at >= half size, text >= 9 px, no
+# network request), full-page screenshots in runs/paper/screenshots/ and runs/speed/screenshots/.
+# Debian's chromium is installed when missing (apt-get, as root or through sudo); playwright
+# (PyPI, in the test extra) drives it, pointed at that executable.
+SUDO := $(shell test "$$(id -u)" = 0 || echo sudo)
+report-check: $(STAMP)
+	command -v chromium >/dev/null || { $(SUDO) apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium >/dev/null; }
+	$(BIN)/python -c "import playwright" 2>/dev/null || $(BIN)/python -m pip install -q --prefer-binary playwright
+	$(BIN)/mpcbench paper --out runs/paper --overwrite --quiet
+	$(BIN)/mpcbench run examples/speed.toml --out runs/speed --overwrite --no-history --quiet
+	$(BIN)/mpcbench report runs/paper --check
+	$(BIN)/mpcbench report runs/speed --check
+
+# `make test`: lint and every test but those marked slow (kill points at every write, wheel
+# builds, code generation; about 3 minutes); `make test-slow` runs those (.ci/run runs both).
 test: lint pytest
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
 pytest: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not slow"
 
 # Micro-benchmarks of one warm-started MPC step per backend (not part of `make test`).
 bench: $(STAMP)

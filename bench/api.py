@@ -242,8 +242,9 @@ def render(out: Path, result: store.Run, history: Path | None = None, title: str
     claims = claims[claims.verdict != paper.NOT_RUN].reset_index(drop=True)
     tables: dict[str, pd.DataFrame | None] = dict(result.tables) | {
         "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result)}
-    doc = build_report(tables, result.meta, schema.report_columns(), title=title or TITLES[kind_of(result.meta)],
-                       notes={"claims": paper.TOLERANCE_RULE})
+    kind = kind_of(result.meta)
+    doc = build_report(tables, result.meta, schema.report_columns(), title=title or TITLES[kind],
+                       notes={"claims": paper.TOLERANCE_RULE}, paper=kind == "paper")
     folder.record(out, [*markdown.write(doc, out / "report.md"), *html.write(doc, out / "report.html")])
 
 

@@ -60,9 +60,12 @@ class Outcome:
 
 
 def find_chromium(given: str | None) -> str:
-    """The Chromium executable: --chromium, $CHROMIUM, or Debian's on PATH."""
-    for candidate in (given, os.environ.get("CHROMIUM"), shutil.which("chromium"),
-                      shutil.which("chromium-browser")):
+    """The Chromium executable: ``given`` (which must exist), else $CHROMIUM, else Debian's on PATH."""
+    if given:
+        if not Path(given).is_file():
+            raise BrowserMissing(f"chromium = {given!r}: no such file")
+        return given
+    for candidate in (os.environ.get("CHROMIUM"), shutil.which("chromium"), shutil.which("chromium-browser")):
         if candidate and Path(candidate).exists():
             return candidate
     raise BrowserMissing(f"no Chromium found: {BROWSER_HINT}, or pass --chromium PATH")

@@ -34,7 +34,7 @@ def table_markdown(table: Table) -> str:
         return "_(none)_"
     # A "|" inside a cell would end the cell: escape it.
     rows = [[c.replace("|", "\\|") for c in row] for row in rows]
-    return tabulate(rows, headers, tablefmt="github", disable_numparse=True,
+    return tabulate(rows, headers, tablefmt="pipe", disable_numparse=True,
                     colalign=["right" if n else "left" for n in numeric])
 
 

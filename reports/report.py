@@ -174,15 +174,20 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
     return out
 
 
-def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str) -> list[str]:
-    """Three lines: what ran, how the episodes ended, and the paper's claims or the fastest backend."""
-    n, scen, back = len(results), results.scenario.nunique(), results.solver.nunique()
+def _n(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, paper: bool) -> list[str]:
+    """Three lines: what ran, how the episodes ended, and the paper's claims (paper) or the fastest backend."""
+    keys = [k for k in speed.PROBLEM if k in results]
+    problems = len(results.drop_duplicates(keys)) if len(results) else 0
     counts = results.status.value_counts()
     ended = ", ".join(f"{k} {v}" for k, v in counts.items())
-    lines = [f"{n} episode{'s' if n != 1 else ''}: {scen} scenario{'s' if scen != 1 else ''}, "
-             f"{back} backend{'s' if back != 1 else ''}.",
+    lines = [f"{_n(len(results), 'episode')}: {_n(problems, 'problem')} (from "
+             f"{_n(results.scenario.nunique(), 'scenario')}) and {_n(results.solver.nunique(), 'backend')}.",
              f"Outcomes: {ended}" + (" (collisions explained under Episodes)." if "collision" in counts else ".")]
-    if claims is not None and not claims.empty:
+    if paper and claims is not None and not claims.empty:
         c = claims.verdict.value_counts()
         lines.append(f"Paper claims: {c.get('reproduced', 0)} reproduced, {c.get('differs', 0)} differ, "
                      f"{c.get('not reproduced', 0)} not reproduced, of {len(claims)} checked.")
@@ -193,13 +198,14 @@ def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str) ->
 
 def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any],
                  columns: dict[str, tuple[str, str, str]], title: str = "mpcbench report",
-                 notes: Mapping[str, str] | None = None) -> Document:
+                 notes: Mapping[str, str] | None = None, paper: bool = False) -> Document:
     """The report of a run from its tables by name.
 
     ``results`` and ``steps`` are required; ``claims`` (paper vs ours), ``prediction_error``,
     ``scaling`` and ``trend`` add their sections when present. ``columns`` maps the results
     columns shown in the episode tables to their labels and units (the result schema's ``report``);
-    ``notes`` adds a sentence to a table's section by table name (``claims``: the tolerance rule).
+    ``notes`` adds a sentence to a table's section by table name (``claims``: the tolerance rule);
+    ``paper``: the verdict counts the paper's claims rather than naming the fastest backend.
     Order: verdict, contents, scoreboard, the sections, then run metadata (folded in HTML).
     """
     results, steps = tables["results"], tables["steps"]
@@ -208,7 +214,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
     board, n_common = speed.scoreboard(results, steps)
-    doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common)), box=True), Contents())
+    doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common), paper), box=True), Contents())
     n_back = results.solver.nunique()
     doc.add(Heading("Scoreboard"),
             Text("`success`: episodes that reached the goal without a collision or a solver failure; "

@@ -43,6 +43,7 @@ def _first_plan(name, scenario, tmp_path):
 
 
 @needs_acados
+@pytest.mark.slow
 def test_a_run_keeps_the_generated_code_in_its_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("MPCBENCH_BUILD_DIR", raising=False)
@@ -78,6 +79,7 @@ def test_the_t_renderer_stand_in_renders_like_tera(tmp_path):
 
 
 @needs_acados
+@pytest.mark.slow
 def test_generated_code_never_outlives_a_call_or_leaves_its_folder(tmp_path, monkeypatch):
     import os
 

@@ -34,7 +34,8 @@ def _ipopt(scenario: str) -> dict:
 
 
 @pytest.mark.parametrize("scenario", ["fig6", "fig7"])
-@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n.endswith("-jit") else n
+                                  for n in ALL])  # compiling takes 8 s an episode
 def test_same_closed_loop_outcome_as_ipopt(name, scenario):
     _require(name)
     ref = _ipopt(scenario)["summary"]

@@ -417,7 +417,8 @@ def test_bad_out_folders(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "loop"]
 
 
-@pytest.mark.parametrize("scheduler", ["not an address", "tcp://127.0.0.1:1"])
+@pytest.mark.parametrize("scheduler", ["not an address",
+                                       pytest.param("tcp://127.0.0.1:1", marks=pytest.mark.slow)])  # 10 s
 def test_a_bad_scheduler_writes_nothing(tmp_path, capsys, scheduler):
     pytest.importorskip("distributed")
     out = tmp_path / "out"
