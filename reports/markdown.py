@@ -48,7 +48,7 @@ def _block(block: Block, doc: Document) -> list[str]:
     if isinstance(block, Contents):
         return [*(f"{i}. [{h.text}](#{h.anchor})" for i, h in enumerate(doc.sections(), 1)), ""]
     if isinstance(block, Details):
-        return [f"## {block.summary}", "", *(line for b in block.blocks for line in _block(b, doc))]
+        return [f"### {block.summary}", "", *(line for b in block.blocks for line in _block(b, doc))]
     if isinstance(block, Table):
         return [f"**{block.title}**", "", table_markdown(block), ""]
     if isinstance(block, Figure):

@@ -223,8 +223,8 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                  f"mean (shift {speed.SHIFT_S * 1e3:.1f} ms) of each episode's median step time, divided by the "
                  "fastest backend's, so 2.00 reads \"twice as slow as the fastest\"; an episode whose solver "
                  "failed counts at the deadline dt. "
-                 + (f"It is computed on the {n_common} episode{'s' if n_common != 1 else ''} common to all "
-                    f"{n_back} backends." if n_back > 1 else "")),
+                 + (f"It is computed on the {_n(n_common, 'episode')} common to "
+                    + ("both backends." if n_back == 2 else f"all {n_back} backends.") if n_back > 1 else "")),
             Table("Scoreboard", board, formats=speed.SCOREBOARD_FORMATS))
     if claims is not None and not claims.empty:
         counts = claims.verdict.value_counts().to_dict()

@@ -119,7 +119,8 @@ def test_the_report_opens_on_a_verdict_and_contents_and_ends_on_the_run(obstacle
     assert first.count("\n- ") == 3 and "Fastest that succeeded" in first
     assert "1. [Scoreboard](#scoreboard)" in first
     sections = re.findall(r"^## (.+)$", md, re.M)
-    assert sections[0] == "Scoreboard" and sections[-1] == "Run metadata, backend settings and package versions"
+    assert sections[0] == "Scoreboard" and sections[-1] == "Run"
+    assert md.rstrip().split("\n### ")[-1].startswith("Run metadata, backend settings and package versions")
     page = (obstacle_run / "report.html").read_text()
     assert page.index('<ul class="verdict">') < page.index("<nav>") < page.index('id="scoreboard"')
     assert "<details><summary>Run metadata" in page and page.index("<details>") > page.index('id="speed"')
@@ -224,4 +225,4 @@ def test_document_flattens_details_for_figures_and_contents():
     doc = Document("t")
     doc.add(Heading("A"), Details("More", [Heading("B"), Text("x")]))
     assert [h.text for h in doc.sections()] == ["A", "B"]
-    assert "<details><summary>More</summary>" in html.render(doc) and "## More" in markdown.render(doc)
+    assert "<details><summary>More</summary>" in html.render(doc) and "### More" in markdown.render(doc)
