@@ -154,7 +154,7 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "backends": registry.describe(solvers),
         "scenarios": {s.scenario.label: s.scenario.config() | {
             "description": s.scenario.description, "figure": s.scenario.figure,
-            "assumptions": list(s.scenario.assumptions)} for s in specs},
+            "assumptions": list(s.scenario.assumptions), "controls": _controls(s.scenario)} for s in specs},
         "studies": list(dict.fromkeys(wanted)),
         "episodes": len(specs),
         "executor": opts.executor,
@@ -223,6 +223,12 @@ def _trend(history: Path | None, result: store.Run) -> pd.DataFrame | None:
     keys = set(zip(result.results.scenario, result.results.solver, strict=True))
     df = df[[k in keys for k in zip(df.scenario, df.solver, strict=True)]]
     return df if df.run_id.nunique() >= 2 else None
+
+
+def _controls(sc: Scenario) -> dict[str, list[str]]:
+    """The model's control names and units, for the report's control plots (not part of the config)."""
+    model = sc.problem.dynamics
+    return {"names": list(model.controls), "units": list(model.units[model.nx:])}
 
 
 def kind_of(meta: dict[str, Any]) -> str:

@@ -226,12 +226,20 @@ def cmd_solvers(_args: argparse.Namespace) -> int:
 
 
 def cmd_scenarios(_args: argparse.Namespace) -> int:
-    """List the built-in scenario sets and the generators with their parameters."""
+    """List the models, the built-in scenario sets and the generators with their parameters."""
+    from mpcbench.solvers.models import MODELS
+
+    print("models (model = NAME; model_params = {...}):")
+    for m in MODELS.values():
+        params = ", ".join(f"{k}={v:g}" for k, v in m.params)
+        print(f"  {m.name:13s} states ({', '.join(m.states)}), controls ({', '.join(m.controls)})"
+              f"{'; ' + params if params else ''}; plant {'exact' if m.exact_flow else 'cvodes'}: "
+              f"{m.description}")
     for set_name, scenarios in BUILTIN_SETS.items():
         print(f"set {set_name}:")
         for s in scenarios:
             p = s.problem
-            print(f"  {s.label:26s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
+            print(f"  {s.label:26s} {p.model:12s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
                   f"obstacles={len(p.obstacles)} solvers={','.join(s.solvers)}  {s.description}")
     from mpcbench.bench import generators
 

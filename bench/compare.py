@@ -26,7 +26,7 @@ from mpcbench.bench.store import Run
 LABEL = ["scenario", "variant", "solver"]
 BOOTSTRAP = 2000
 MATCHES = ("auto", "label", "config")
-NAMES = ("name", "variant", "description", "figure", "assumptions")  # not part of what a scenario is
+NAMES = ("name", "variant", "description", "figure", "assumptions", "controls")  # not what a scenario is
 
 
 class CompareError(ValueError):
@@ -205,7 +205,7 @@ def _config_changes(pairs: pd.DataFrame, base: Run, new: Run) -> pd.DataFrame:
         label = f"{r.scenario}[{r.variant}]" if r.variant else r.scenario
         a, b = _flatten(cb.get(label, {})), _flatten(cn.get(label, {}))
         for key in sorted(set(a) | set(b)):
-            if a.get(key) != b.get(key) and key not in ("assumptions", "description", "figure"):
+            if a.get(key) != b.get(key) and key.split(".")[0] not in NAMES[2:]:
                 rows.append({"episode": _label(r), "field": key, "base": a.get(key), "new": b.get(key)})
     return pd.DataFrame(rows, columns=["episode", "field", "base", "new"])
 

@@ -37,7 +37,10 @@ COMMON = {
     "region": Param([-1.5, 1.5, -1.5, 1.5], "xmin, xmax, ymin, ymax of starts, goals and obstacles"),
     "min_distance": Param(1.0, "smallest start-goal distance [m]"),
     "attempts": Param(200, "draws per scenario before giving up"),
+    "model": Param("", "robot model: unicycle, bicycle or unicycle-dyn (its base scenario unless base is "
+                       "given: mehrez-free, bicycle-gap without its obstacles, dyn-fig6)"),
 }
+MODEL_BASES = {"unicycle": "mehrez-free", "bicycle": "bicycle-gap", "unicycle-dyn": "dyn-fig6"}
 SPECIFIC = {
     "random-poses": {},
     "obstacle-field": {
@@ -203,14 +206,24 @@ def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -
         isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in region)
     if not (numbers and region[0] < region[1] and region[2] < region[3]):
         raise GeneratorError(f"region = {region!r}: expected [xmin, xmax, ymin, ymax], finite numbers, min < max")
+    model = p["model"]
+    if model and model not in MODEL_BASES:
+        raise GeneratorError(f"model = {model!r}: expected one of {', '.join(MODEL_BASES)}")
     try:
-        base = builtin(str(p["base"]))[0]
+        base = builtin(str(p["base"] if "base" in given or not model else MODEL_BASES[model]))[0]
     except ProblemError as exc:
         raise GeneratorError(f"base: {exc}") from None
+    if model and base.problem.model != model:
+        raise GeneratorError(f"model = {model!r}: base {base.name!r} is a {base.problem.model} scenario")
+    if model and "base" not in given:
+        base = base.with_(obstacles=())  # the model's base gives weights and bounds, not its map
+    nx = base.problem.dynamics.nx
     out = []
     for i in range(p["count"]):
         rng = np.random.default_rng([p["seed"], i])
         fields = BUILDERS[kind](rng, p, base)
+        for key in ("start", "goal"):  # poses are (x, y, theta); further states start at rest
+            fields[key] = tuple(fields[key]) + (0.0,) * (nx - len(fields[key]))
         try:
             out.append(base.with_(name=name, variant=f"{i:04d}", seed=int(p["seed"]), figure="",
                                   description=f"{kind} #{i} (seed {p['seed']})", **fields))

@@ -16,6 +16,7 @@ from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
+from mpcbench.solvers.problem import ProblemError
 
 
 @dataclass(frozen=True)
@@ -36,10 +37,18 @@ class EpisodeSpec:
 
 
 def expand(scenarios: list[Scenario], solvers: list[str] | None, quality: str = "sample") -> list[EpisodeSpec]:
-    """Cartesian product of scenarios and backends (each scenario's own list when ``None``)."""
+    """Cartesian product of scenarios and backends (each scenario's own list when ``None``).
+
+    A pair whose backend lacks a feature the scenario uses is refused here, in one line,
+    before anything runs.
+    """
     specs: list[EpisodeSpec] = []
     for sc in scenarios:
         for solver in solvers if solvers is not None else list(sc.solvers):
+            spec = registry.REGISTRY.get(solver)
+            why = spec.rejects(sc.problem) if spec is not None else None
+            if why:
+                raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
             specs.append(EpisodeSpec(sc, solver, quality))
     return specs
 

@@ -44,7 +44,8 @@ class Scenario:
     name : scenario name (built-in names follow the paper's figures)
     problem : the OCP handed to every backend
     start : initial plant state
-    plant : how the simulated robot moves: ``"exact"`` (default), ``"euler"`` or ``"rk4"``
+    plant : how the simulated robot moves: ``"exact"`` (default: the closed-form flow, or
+        ``"cvodes"``, CasADi's CVODES at tol 1e-12, for a model without one), ``"euler"`` or ``"rk4"``
     max_steps : closed-loop step limit (paper: 100)
     tol : stop when ``||x - goal||_2 <= tol`` (paper: 1e-2)
     stuck_window : end as ``stuck`` when the error has not dropped by ``stuck_tol`` over this
@@ -108,6 +109,9 @@ class Scenario:
         self.problem.check_free("start", start)
         if self.plant not in PLANT_METHODS:
             raise ProblemError("plant", self.plant, f"expected one of {', '.join(PLANT_METHODS)}")
+        if self.plant == "exact" and self.problem.dynamics.exact_flow is None:
+            # no closed form (unicycle-dyn): the most accurate plant there is, recorded as such
+            object.__setattr__(self, "plant", "cvodes")
         for name in ("max_steps", "stuck_window"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < (name == "max_steps"):
@@ -241,7 +245,46 @@ def _builtin() -> dict[str, list[Scenario]]:
                  plant="euler", solvers=("ipopt-ss", "ipopt-ms"), figure="[1]",
                  assumptions=mehrez_note, description="reference [1] with its obstacle at (0.5, 0.5)"),
     ]
-    return {"paper": paper, "mehrez": mehrez}
+    return {"paper": paper, "mehrez": mehrez, "robots": _robots()}
+
+
+def _robots() -> list[Scenario]:
+    """Scenarios of the other models: a kinematic car, and the unicycle driven by accelerations.
+
+    The car parks between two obstacles and threads a gap; the accelerated unicycle drives the
+    paper's figs. 6 and 7 (its velocity bounds become state bounds).
+    """
+    car: dict[str, Any] = {"model": "bicycle", "model_params": {"wheelbase": 0.3}, "integrator": "rk4",
+                           "dt": 0.2, "Q": (10.0, 10.0, 0.5), "R": (0.2, 0.2), "robot_radius": 0.12,
+                           "terminal_weight": (200.0, 200.0, 20.0),
+                           "u_min": (-0.5, -0.6), "u_max": (0.5, 0.6)}
+    slot = (Obstacle(-0.55, 0.0, 0.2), Obstacle(0.55, 0.0, 0.2))
+    dyn: dict[str, Any] = {"model": "unicycle-dyn", "integrator": "rk4", "dt": 0.2, "horizon": 30,
+                           "Q": (1.0, 5.0, 0.1, 0.5, 0.5), "R": (0.1, 0.05),
+                           "u_min": (-1.0, -2.0), "u_max": (1.0, 2.0), "goal": (1.8, 1.2, 0.0, 0.0, 0.0)}
+    why = ("The bicycle's wheelbase 0.3 m, steering |delta| <= 0.6 rad, |v| <= 0.5 m/s and the terminal "
+           "weight are this suite's choice, not the paper's.",)
+    dyn_why = (REFERENCE_NOTE, "Acceleration limits |a| <= 1 m/s^2, |alpha| <= 2 rad/s^2 and the weights on "
+               "v and omega (0.5) are this suite's choice; the plant is CVODES at tol 1e-12 (no closed form).")
+    return [
+        Scenario("bicycle-park", OcpProblem(horizon=40, goal=(0.0, 0.0, 0.0), obstacles=slot, **car),
+                 start=(0.9, 0.55, 0.0), max_steps=120, figure="robots", assumptions=why,
+                 solvers=("ipopt-ms",),
+                 description="kinematic car: reverse parallel parking into a slot between two obstacles"),
+        Scenario("bicycle-gap", OcpProblem(horizon=30, goal=(1.4, 0.0, 0.0),
+                                           obstacles=(Obstacle(0.0, 0.36, 0.2), Obstacle(0.0, -0.36, 0.2)),
+                                           **car),
+                 start=(-1.4, 0.2, 0.0), figure="robots", assumptions=why, solvers=("ipopt-ms",),
+                 description="kinematic car through a gap 0.32 m wide (its diameter: 0.24 m)"),
+        Scenario("dyn-fig6", OcpProblem(state_min=(-2.0, -2.0, -math.inf, -0.6, -PI / 4),
+                                        state_max=(2.0, 2.0, math.inf, 0.6, PI / 4), **dyn),
+                 start=(0.0, 0.0, 0.0, 0.0, 0.0), figure="Fig. 6 (accelerations)", assumptions=dyn_why,
+                 solvers=("ipopt-ms",), description="fig6 with acceleration inputs, |v| <= 0.6 as a state bound"),
+        Scenario("dyn-fig7", OcpProblem(state_min=(-2.0, -2.0, -math.inf, -1.6, -PI / 4),
+                                        state_max=(2.0, 2.0, math.inf, 1.6, PI / 4), **dyn),
+                 start=(0.0, 0.0, 0.0, 0.0, 0.0), figure="Fig. 7 (accelerations)", assumptions=dyn_why,
+                 solvers=("ipopt-ms",), description="fig7 with acceleration inputs, |v| <= 1.6 as a state bound"),
+    ]
 
 
 BUILTIN_SETS: dict[str, list[Scenario]] = _builtin()

@@ -161,20 +161,23 @@ def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, n
 def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -> tuple[Image, str]:
     """Applied controls as stairs against time (the paper's Figs. 4-5), with the bounds."""
     prob = config["problem"]
-    fig, axes = plt.subplots(2, 1, figsize=(6.6, 4.6), sharex=True)
+    # run.json records each scenario's control names and units (runs before it: the unicycle's)
+    controls = config.get("controls") or {"names": ["v", "omega"], "units": ["m/s", "rad/s"]}
+    names, units = list(controls["names"]), list(controls["units"]) or [""] * len(controls["names"])
+    fig, axes = plt.subplots(len(names), 1, figsize=(6.6, 2.3 * len(names)), sharex=True, squeeze=False)
+    axes = axes[:, 0]
     for i, (label, steps) in enumerate(episodes):
-        for ax, col in zip(axes, ("v", "omega"), strict=True):
-            t = np.append(steps.t.to_numpy(), steps.t.to_numpy()[-1] + prob["dt"])
-            vals = steps[col].to_numpy()
-            ax.stairs(vals, t, label=label, lw=max(0.9, 2.6 - 0.5 * i), ls=STYLES[i % len(STYLES)][0],
-                      baseline=None)
-    for ax, i, unit in ((axes[0], 0, "v [m/s]"), (axes[1], 1, "omega [rad/s]")):
+        t = np.append(steps.t.to_numpy(), steps.t.to_numpy()[-1] + prob["dt"])
+        for ax, col in zip(axes, names, strict=True):
+            ax.stairs(steps[col].to_numpy(), t, label=label, lw=max(0.9, 2.6 - 0.5 * i),
+                      ls=STYLES[i % len(STYLES)][0], baseline=None)
+    for i, (ax, name) in enumerate(zip(axes, names, strict=True)):
         for bound in (prob["u_min"][i], prob["u_max"][i]):
             ax.axhline(bound, ls=":", color="0.5", lw=0.8)
-        ax.set_ylabel(unit)
+        ax.set_ylabel(f"{name} [{units[i]}]" if units[i] else name)
         ax.grid(alpha=0.3)
     axes[0].legend()
-    axes[1].set_xlabel("t [s]")
+    axes[-1].set_xlabel("t [s]")
     what = "applied controls, held over each step" + (", a line style per backend" if len(episodes) > 1 else "")
     return png(fig), what + "; dotted: the control bounds"
 

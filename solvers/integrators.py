@@ -32,7 +32,8 @@ def rk4(f: Rhs, x: Any, u: Any, dt: Any) -> Any:
 
 
 INTEGRATORS: dict[str, Callable[[Rhs, Any, Any, Any], Any]] = {"euler": euler, "rk4": rk4}
-PLANT_METHODS = ("exact", "euler", "rk4")
+PLANT_METHODS = ("exact", "cvodes", "euler", "rk4")
+CVODES_TOL = 1e-12  # abstol and reltol of the CVODES plant
 
 
 def discretize(model: Model, integrator: str, dt: float | None = None) -> ca.Function:
@@ -52,8 +53,10 @@ def discretize(model: Model, integrator: str, dt: float | None = None) -> ca.Fun
 class Plant:
     """The simulated robot: integrates the model independently of any controller.
 
-    ``method="exact"`` uses the model's closed-form flow (the default for the unicycle);
-    ``"euler"`` or ``"rk4"`` integrate one step of length ``dt`` with that scheme.
+    ``method="exact"`` uses the model's closed-form flow (the unicycle and the bicycle have
+    one); ``"cvodes"`` integrates the model with CasADi's CVODES at ``CVODES_TOL`` (for models
+    without a closed form); ``"euler"`` or ``"rk4"`` integrate one step of length ``dt`` with
+    that scheme.
     """
 
     def __init__(self, model: Model, method: str, dt: float) -> None:
@@ -64,13 +67,28 @@ class Plant:
         self.model = model
         self.method = method
         self.dt = dt
-        self._F = None if method == "exact" else discretize(model, method)
+        self._F = discretize(model, method) if method in INTEGRATORS else None
+        self._cvodes: dict[tuple[float, ...], ca.Function] = {}
+
+    def _integrator(self, taus: tuple[float, ...]) -> ca.Function:
+        """CVODES from t = 0 with output at ``taus`` (cached per grid)."""
+        if taus not in self._cvodes:
+            x, u = ca.SX.sym("x", self.model.nx), ca.SX.sym("u", self.model.nu)
+            dae = {"x": x, "p": u, "ode": self.model.rhs(x, u)}
+            self._cvodes[taus] = ca.integrator("plant", "cvodes", dae, 0.0, list(taus),
+                                               {"abstol": CVODES_TOL, "reltol": CVODES_TOL})
+        return self._cvodes[taus]
 
     def flow(self, x: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
         """State after holding ``u`` for ``tau`` seconds from ``x`` (0 <= tau <= dt)."""
-        if self._F is None:
+        if self.method == "exact":
             assert self.model.exact_flow is not None
             return self.model.exact_flow(x, u, tau)
+        if self.method == "cvodes":
+            if tau <= 0:
+                return np.array(x, dtype=float)
+            return np.asarray(self._integrator((float(tau),))(x0=x, p=u)["xf"]).ravel()
+        assert self._F is not None
         return np.asarray(self._F(x, u, tau)).ravel()
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -83,7 +101,11 @@ class Plant:
         Shapes: (K, nx), (K, nu) -> (K, samples + 1, nx).
         """
         taus = self.dt * np.arange(samples + 1) / samples
-        if self._F is None:
+        if self.method == "exact":
             assert self.model.exact_flow is not None
             return self.model.exact_flow(xs[:, None, :], us[:, None, :], taus[None, :])
+        if self.method == "cvodes":
+            F = self._integrator(tuple(float(t) for t in taus[1:]))
+            out = [np.vstack([x, np.asarray(F(x0=x, p=u)["xf"]).T]) for x, u in zip(xs, us, strict=True)]
+            return np.array(out).reshape(len(xs), samples + 1, self.model.nx)
         return np.array([[self.flow(x, u, tau) for tau in taus] for x, u in zip(xs, us, strict=True)])

@@ -1,4 +1,10 @@
-"""Dynamics written once as CasADi expressions; more models plug into ``MODELS``."""
+"""Dynamics written once as CasADi expressions; more models plug into ``MODELS``.
+
+Each model is a continuous-time ``xdot = rhs(x, u)`` with named states and controls, the
+indices of its planar position, optional parameters (the bicycle's wheelbase) and, where one
+exists, its closed-form flow for a control held constant (the plant then integrates it
+exactly; otherwise the plant is CasADi's CVODES at tight tolerance, see ``integrators``).
+"""
 
 from __future__ import annotations
 
@@ -23,6 +29,10 @@ class Model:
     exact_flow : closed-form solution ``x(t + tau)`` for a constant control, if known;
         it broadcasts over leading dimensions
     position : indices of the planar position (x, y) within the state
+    heading : index of the heading angle (for drawing), or -1
+    params : parameter names and their defaults; ``bind`` gives the model with other values
+    units : unit of each state then each control, for labels
+    description : one line
 
     """
 
@@ -32,6 +42,22 @@ class Model:
     rhs: Callable[[Any, Any], Any]
     exact_flow: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None
     position: tuple[int, int] = (0, 1)
+    heading: int = 2
+    params: tuple[tuple[str, float], ...] = ()
+    units: tuple[str, ...] = ()
+    description: str = ""
+    family: Callable[..., Model] | None = None  # builds the model for other parameter values
+
+    def bind(self, values: dict[str, float]) -> Model:
+        """The model with its parameters set to ``values`` (unknown names raise ``KeyError``)."""
+        known = dict(self.params)
+        unknown = set(values) - set(known)
+        if unknown:
+            raise KeyError(sorted(unknown)[0])
+        if not values or all(known[k] == v for k, v in values.items()):
+            return self
+        assert self.family is not None
+        return self.family(**(known | values))
 
     @property
     def nx(self) -> int:
@@ -81,6 +107,44 @@ UNICYCLE = Model(
     controls=("v", "omega"),
     rhs=_unicycle_rhs,
     exact_flow=_unicycle_exact,
+    units=("m", "m", "rad", "m/s", "rad/s"),
+    description="differential drive (the paper's): controls v and omega",
 )
 
-MODELS: dict[str, Model] = {UNICYCLE.name: UNICYCLE}
+
+def bicycle(wheelbase: float = 0.3) -> Model:
+    """Kinematic car, rear-axle reference: (x, y, theta), controls v and the steering angle delta.
+
+    ``theta' = v tan(delta) / L``: for a constant (v, delta) it is the unicycle with
+    ``omega = v tan(delta) / L``, so the plant integrates it exactly.
+    """
+    length = float(wheelbase)
+
+    def rhs(x: Any, u: Any) -> Any:
+        return ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[0] * ca.tan(u[1]) / length)
+
+    def exact(x: np.ndarray, u: np.ndarray, tau: Any) -> np.ndarray:
+        u = np.asarray(u, dtype=float)
+        omega = u[..., 0] * np.tan(u[..., 1]) / length
+        return _unicycle_exact(x, np.stack([u[..., 0], omega], axis=-1), tau)
+
+    return Model(name="bicycle", states=("x", "y", "theta"), controls=("v", "delta"), rhs=rhs,
+                 exact_flow=exact, params=(("wheelbase", length),), units=("m", "m", "rad", "m/s", "rad"),
+                 description="kinematic car, rear-axle reference: controls v and the steering angle delta",
+                 family=bicycle)
+
+
+def _unicycle_dyn_rhs(x: Any, u: Any) -> Any:
+    return ca.vertcat(x[3] * ca.cos(x[2]), x[3] * ca.sin(x[2]), x[4], u[0], u[1])
+
+
+UNICYCLE_DYN = Model(
+    name="unicycle-dyn",
+    states=("x", "y", "theta", "v", "omega"),
+    controls=("a", "alpha"),
+    rhs=_unicycle_dyn_rhs,
+    units=("m", "m", "rad", "m/s", "rad/s", "m/s^2", "rad/s^2"),
+    description="unicycle driven by accelerations: v and omega are states (bounded as states)",
+)
+
+MODELS: dict[str, Model] = {m.name: m for m in (UNICYCLE, bicycle(), UNICYCLE_DYN)}

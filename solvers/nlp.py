@@ -66,6 +66,17 @@ def obstacle_rows(problem: OcpProblem, x: Any) -> list[Any]:
     ]
 
 
+def substep_states(problem: OcpProblem, Fh: ca.Function, x: Any, u: Any) -> list[Any]:
+    """The integrator's states at ``obstacle_substeps`` evenly spaced times inside one interval.
+
+    ``Fh(x, u, h)`` is the problem's integrator with the step length as an input: each point
+    is one step of length ``j dt / (k + 1)`` from the interval's start, as the controller
+    predicts it.
+    """
+    k = problem.obstacle_substeps if problem.obstacles else 0
+    return [Fh(x, u, problem.dt * j / (k + 1)) for j in range(1, k + 1)]
+
+
 def shift(traj: np.ndarray) -> np.ndarray:
     """Drop the first row and repeat the last: the warm start for the next step."""
     return np.vstack([traj[1:], traj[-1:]])
@@ -120,6 +131,7 @@ class NlpBackend:
         model = problem.dynamics
         nx, nu, n = model.nx, model.nu, problem.horizon
         F = discretize(model, problem.integrator, problem.dt)
+        self._Fh = discretize(model, problem.integrator)  # the step length as an input (substeps)
         p = ca.SX.sym("p", 2 * nx)
         x0, goal = p[:nx], p[nx:]
         if self.transcription == "single":
@@ -158,8 +170,11 @@ class NlpBackend:
             xs.append(F(xs[k], us[k]))
         g, lbg, ubg = [], [], []
         lo, hi = problem.state_min, problem.state_max
-        for x in xs:
+        for k, x in enumerate(xs):
             rows = obstacle_rows(problem, x)
+            if k < n:
+                rows += [r for xi in substep_states(problem, self._Fh, x, us[k])
+                         for r in obstacle_rows(problem, xi)]
             g += rows
             lbg += [0.0] * len(rows)
             ubg += [np.inf] * len(rows)
@@ -191,6 +206,9 @@ class NlpBackend:
                 lbg += [0.0] * nx
                 ubg += [0.0] * nx
             rows = obstacle_rows(problem, xs[k])
+            if k < n:  # a stage constraint of (x_k, u_k): fatrop's structure still holds
+                rows += [r for xi in substep_states(problem, self._Fh, xs[k], us[k])
+                         for r in obstacle_rows(problem, xi)]
             g += rows
             lbg += [0.0] * len(rows)
             ubg += [np.inf] * len(rows)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -51,6 +52,12 @@ def _number(name: str, value: Any) -> float:
     return float(value)
 
 
+@functools.lru_cache(maxsize=64)
+def bound_model(name: str, params: tuple[tuple[str, float], ...]) -> Model:
+    """``MODELS[name]`` with ``params`` (a problem holds names and numbers, so it pickles)."""
+    return MODELS[name].bind(dict(params))
+
+
 @dataclass(frozen=True)
 class Obstacle:
     """A circular obstacle centred at (x, y)."""
@@ -87,6 +94,10 @@ class OcpProblem:
     robot_radius : radius of the robot's bounding circle [m]
     goal : target state
     u_ref : reference control
+    model : the robot model (``solvers.models.MODELS``); ``model_params`` its parameters
+    obstacle_substeps : k > 0 keeps obstacles out at k points inside each interval too (the
+        NLP backends at the integrator's intermediate states, exactly; the linearized ones by
+        half-planes at the linearized intermediate states), so the path between samples stays clear
 
     """
 
@@ -105,12 +116,33 @@ class OcpProblem:
     robot_radius: float = 0.15
     goal: tuple[float, ...] = (1.5, 1.5, 0.0)
     u_ref: tuple[float, ...] = (0.0, 0.0)
+    model_params: tuple[tuple[str, float], ...] = ()
+    obstacle_substeps: int = 0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         if self.model not in MODELS:
             raise ProblemError("model", self.model, f"expected one of {', '.join(MODELS)}")
-        model = MODELS[self.model]
+        params = self.model_params
+        if isinstance(params, dict):
+            params = tuple(sorted(params.items()))
+        try:
+            values = {str(k): _number(f"model_params.{k}", v) for k, v in params}
+            model = bound_model(self.model, tuple(sorted(values.items())))
+        except KeyError as exc:
+            known = ", ".join(k for k, _ in MODELS[self.model].params) or "none"
+            raise ProblemError("model_params", dict(params), f"{exc.args[0]!r} is not a parameter of "
+                               f"{self.model} (its parameters: {known})") from None
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, ProblemError):
+                raise
+            raise ProblemError("model_params", self.model_params, "expected a table of numbers") from None
+        if any(v <= 0 for v in values.values()):
+            raise ProblemError("model_params", values, "parameters must be positive")
+        set_(self, "model_params", tuple(sorted(values.items())))
+        if (isinstance(self.obstacle_substeps, bool) or not isinstance(self.obstacle_substeps, int)
+                or not 0 <= self.obstacle_substeps <= 50):
+            raise ProblemError("obstacle_substeps", self.obstacle_substeps, "expected an integer from 0 to 50")
         nx, nu = model.nx, model.nu
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon <= 0:
             raise ProblemError("horizon", self.horizon, "must be a positive integer")
@@ -151,8 +183,8 @@ class OcpProblem:
 
     @property
     def dynamics(self) -> Model:
-        """The model object named by ``model``."""
-        return MODELS[self.model]
+        """The model named by ``model``, with ``model_params``."""
+        return bound_model(self.model, self.model_params)
 
     def clearance(self, x: Any, y: Any) -> Any:
         """Smallest distance between robot and obstacle boundaries (inf without obstacles).

@@ -102,6 +102,8 @@ class BackendSpec:
     description : one line for ``mpcbench solvers``
     cold_drops : settings that make no sense without a warm start, left out under ``cold``
     hint : how to install it, where that is not a pip extra
+    lacks : problem features (``OcpProblem`` fields) it does not implement; a scenario that
+        uses one is refused with one line when the grid is loaded (``rejects``)
 
     """
 
@@ -116,6 +118,14 @@ class BackendSpec:
     description: str = ""
     cold_drops: tuple[str, ...] = ()
     hint: str = ""
+    lacks: Mapping[str, str] = field(default_factory=dict)
+
+    def rejects(self, problem: Any) -> str | None:
+        """Why this backend cannot solve ``problem`` (a feature it lacks is in use), or ``None``."""
+        for feature, why in self.lacks.items():
+            if feature == "obstacle_substeps" and problem.obstacle_substeps and problem.obstacles:
+                return f"obstacle_substeps = {problem.obstacle_substeps}: {why}"
+        return None
 
     @property
     def qp_form(self) -> str:
@@ -216,6 +226,7 @@ for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
         # acados' libhpipm.so and CasADi's share a soname: whichever loads first serves both, so
         # an acados episode runs in a worker of its own (measured: sqp-hpipm failed after one)
         quirks=frozenset({"own_process"}),
+        lacks={"obstacle_substeps": "not implemented for acados (obstacles are h(x) at the nodes only)"},
         description=f"acados {_what}, PARTIAL_CONDENSING_HPIPM, ERK, Gauss-Newton; C code generated per problem")
 
 # -- the QP routes ----------------------------------------------------------------------------------
@@ -316,7 +327,9 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
                     for p in PROFILES}
         out[name] = BackendSpec("mpcbench.solvers.sqp:SqpBackend", {"mode": mode}, settings,
                                 (CASADI, *route.requires), route.extra, route, reference=reference,
-                                description=f"{_MODES[mode]}, {route.what}")
+                                description=f"{_MODES[mode]}, {route.what}",
+                                lacks={"obstacle_substeps": "not implemented for the linearized QP routes "
+                                       "yet (their half-planes sit at the nodes); use an NLP backend"})
     return out
 
 

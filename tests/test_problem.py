@@ -27,7 +27,7 @@ def test_defaults_are_valid_and_normalized():
         ({"state_min": (0, 0, 0), "state_max": (1, -1, 1)}, "state_min[1]", 0.0),
         ({"goal": (0.5, 0.5, 0.0), "obstacles": (Obstacle(0.5, 0.5, 0.1),)}, "goal", [0.5, 0.5, 0.0]),
         ({"goal": (1.0, float("nan"), 0.0)}, "goal", (1.0, float("nan"), 0.0)),
-        ({"model": "bicycle"}, "model", "bicycle"),
+        ({"model": "tricycle"}, "model", "tricycle"),
     ],
 )
 def test_invalid_fields_name_field_and_value(kwargs, field, value):

@@ -1,0 +1,133 @@
+"""More robots: each model's plant against its prediction, every backend on every model, substeps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpcbench.bench.cli import main
+from mpcbench.bench.episode import run_episode
+from mpcbench.bench.generators import generate
+from mpcbench.bench.jobs import expand
+from mpcbench.bench.pool import in_child
+from mpcbench.bench.scenarios import builtin
+from mpcbench.solvers import registry
+from mpcbench.solvers.integrators import Plant, discretize
+from mpcbench.solvers.models import MODELS
+from mpcbench.solvers.problem import OcpProblem, ProblemError
+
+CONTROLS = {"unicycle": [0.5, 0.6], "bicycle": [0.5, 0.4], "unicycle-dyn": [0.8, -1.5]}
+STARTS = {"unicycle": [0.1, -0.2, 0.3], "bicycle": [0.1, -0.2, 0.3], "unicycle-dyn": [0.1, -0.2, 0.3, 0.4, 0.5]}
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_the_prediction_converges_to_the_plant_at_its_order(name):
+    """One step of Euler (local error ~ dt^2) and RK4 (~ dt^5) against the plant (exact or CVODES)."""
+    model = MODELS[name]
+    x, u = np.array(STARTS[name]), np.array(CONTROLS[name])
+    plant = Plant(model, "exact" if model.exact_flow else "cvodes", 0.2)
+    for integrator, order in (("euler", 2), ("rk4", 5)):
+        F = discretize(model, integrator)
+        errs = [np.linalg.norm(np.asarray(F(x, u, h)).ravel() - plant.flow(x, u, h)) for h in (0.2, 0.1)]
+        assert np.log2(errs[0] / errs[1]) == pytest.approx(order, abs=0.35), (integrator, errs)
+
+
+def test_the_cvodes_plant_matches_the_closed_form():
+    model = MODELS["bicycle"]
+    x, u = np.array(STARTS["bicycle"]), np.array(CONTROLS["bicycle"])
+    exact, cvodes = Plant(model, "exact", 0.2), Plant(model, "cvodes", 0.2)
+    np.testing.assert_allclose(cvodes.step(x, u), exact.step(x, u), atol=1e-9)
+    xs, us = np.array([x, x + 0.1]), np.array([u, u * 0.5])
+    np.testing.assert_allclose(cvodes.paths(xs, us, 4), exact.paths(xs, us, 4), atol=1e-9)
+
+
+def test_the_bicycle_is_the_unicycle_with_omega_from_the_steering_angle():
+    bike = MODELS["bicycle"].bind({"wheelbase": 0.5})
+    x, (v, delta) = np.array(STARTS["bicycle"]), CONTROLS["bicycle"]
+    np.testing.assert_allclose(bike.exact_flow(x, np.array([v, delta]), 0.3),
+                               MODELS["unicycle"].exact_flow(x, np.array([v, v * np.tan(delta) / 0.5]), 0.3))
+
+
+def test_model_inputs_are_checked_in_one_line():
+    with pytest.raises(ProblemError, match=r"model_params = \{'wheel': 0.5\}: 'wheel' is not a parameter of "
+                                           r"bicycle \(its parameters: wheelbase\)"):
+        OcpProblem(model="bicycle", model_params={"wheel": 0.5})
+    with pytest.raises(ProblemError, match=r"^Q = \(1.0, 5.0, 0.1\): expected 5 numbers, got 3$"):
+        OcpProblem(model="unicycle-dyn")
+    with pytest.raises(ProblemError, match="obstacle_substeps = -1"):
+        OcpProblem(obstacle_substeps=-1)
+    assert OcpProblem(model="bicycle", model_params={"wheelbase": 0.5}).dynamics.params == (("wheelbase", 0.5),)
+
+
+def test_a_model_without_a_closed_form_gets_the_cvodes_plant_and_says_so():
+    sc = builtin("dyn-fig6")[0]
+    assert sc.plant == "cvodes" and sc.config()["plant"] == "cvodes"
+
+
+# Every backend on a car that parks between two obstacles and on the acceleration-driven
+# unicycle: the same outcome as IPOPT. The whole registry runs under `make test-slow`.
+CORE = {"ipopt-ms", "ipopt-ss", "fatrop-ms", "rti-osqp", "sqp-osqp", "rti-hpipm", "rti-piqp", "acados-rti"}
+EXPECTED = {"bicycle-park": (14, 0.0068), "dyn-fig6": (76, 0.0100)}
+
+
+@pytest.mark.parametrize("scenario", list(EXPECTED))
+@pytest.mark.parametrize("name", [n if n in CORE else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in registry.REGISTRY])
+def test_every_backend_closes_the_loop_on_every_model(name, scenario, tmp_path, monkeypatch):
+    if not registry.is_available(name):
+        pytest.skip(f"{name}: {registry.install_hint(name)}")
+    monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))  # generated code (acados) goes here
+    sc = builtin(scenario)[0]
+    if "own_process" in registry.REGISTRY[name].quirks:  # acados' HPIPM would shadow CasADi's here
+        summary = in_child(_summary, sc, name, timeout=600)
+    else:
+        summary = _summary(sc, name)
+    steps, error = EXPECTED[scenario]
+    # the goal is reached by every backend; between samples the car may graze a slot's corner
+    # (ipopt-ms by 0.3 mm: constraints hold at the nodes), never more than 1 mm
+    assert summary["termination"] == "converged", (name, summary["status"], summary["termination"])
+    assert summary["min_clearance"] > -1e-3, summary["min_clearance"]
+    assert abs(summary["steps"] - steps) <= 2 and summary["final_error"] == pytest.approx(error, abs=2e-3)
+
+
+def _summary(sc, name):
+    return run_episode(sc, name, quality="off").summary
+
+
+@pytest.mark.parametrize("name", ["ipopt-ms", "ipopt-ss", "fatrop-ms"])
+def test_substeps_keep_the_path_clear_between_samples_in_every_nlp_backend(name):
+    sc = builtin("fig8-9")[0]
+    cut = run_episode(sc, name, quality="off").summary
+    clear = run_episode(sc.with_(obstacle_substeps=2), name, quality="off").summary
+    assert cut["collided"] and cut["collision_at"] == "between samples" and cut["collision_depth"] > 5e-3
+    assert not clear["collided"] and clear["min_clearance"] >= -1e-6, clear["min_clearance"]
+
+
+def test_a_terminal_cost_reaches_every_nlp_backend():
+    sc = builtin("fig8-9")[0].with_(terminal_weight=(50.0, 50.0, 5.0))
+    errors = {name: run_episode(sc, name, quality="off").summary["final_error"]
+              for name in ("ipopt-ss", "ipopt-ms", "fatrop-ms")}
+    assert all(err < 0.025 for err in errors.values()), errors  # without it all stall at 0.039 m
+
+
+def test_backends_without_substeps_refuse_them_in_one_line(tmp_path, capsys):
+    sc = builtin("fig8-9")[0].with_(obstacle_substeps=2)
+    with pytest.raises(ProblemError, match=r"solver = 'rti-osqp': cannot run scenario fig8-9: "
+                                           r"obstacle_substeps = 2: not implemented"):
+        expand([sc], ["rti-osqp"])
+    grid = tmp_path / "grid.toml"
+    grid.write_text('solvers = ["ipopt-ms", "acados-rti"]\n[[scenario]]\nname = "sub"\nbase = "fig8-9"\n'
+                    "obstacle_substeps = 2\n")
+    assert main(["run", str(grid), "--out", str(tmp_path / "out"), "--no-history"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "acados-rti" in err[0] and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("model", ["bicycle", "unicycle-dyn"])
+def test_generators_take_a_model(model):
+    for kind in ("random-poses", "obstacle-field", "narrow-gap"):
+        scenarios = generate(kind, f"g-{model}", count=2, seed=1, model=model)
+        assert [s.problem.model for s in scenarios] == [model, model]
+        nx = MODELS[model].nx
+        assert all(len(s.start) == nx and len(s.problem.goal) == nx for s in scenarios)
+    assert generate("random-poses", "g", count=1, model=model)[0].problem.obstacles == ()
