@@ -52,6 +52,9 @@ def _number(name: str, value: Any) -> float:
     return float(value)
 
 
+NEUTRAL: dict[str, Any] = {"model_params": (), "obstacle_substeps": 0}
+
+
 @functools.lru_cache(maxsize=64)
 def bound_model(name: str, params: tuple[tuple[str, float], ...]) -> Model:
     """``MODELS[name]`` with ``params`` (a problem holds names and numbers, so it pickles)."""
@@ -207,12 +210,20 @@ class OcpProblem:
             raise ProblemError(name, list(state), "the robot there overlaps an obstacle")
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (JSON/TOML friendly)."""
+        """Plain-data form (JSON/TOML friendly).
+
+        Fields added after 0.1.0 whose default switches nothing on (``NEUTRAL``) are left out
+        while at that default, so that episode ids made before they existed stay the same.
+        """
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name in NEUTRAL and value == NEUTRAL[f.name]:
+                continue
             if f.name == "obstacles":
                 value = [{"x": o.x, "y": o.y, "radius": o.radius} for o in value]
+            elif f.name == "model_params":
+                value = dict(value)
             elif isinstance(value, tuple):
                 value = list(value)
             out[f.name] = value

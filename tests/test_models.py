@@ -131,3 +131,10 @@ def test_generators_take_a_model(model):
         nx = MODELS[model].nx
         assert all(len(s.start) == nx and len(s.problem.goal) == nx for s in scenarios)
     assert generate("random-poses", "g", count=1, model=model)[0].problem.obstacles == ()
+
+
+def test_new_problem_fields_at_their_defaults_keep_earlier_episode_ids():
+    fig7 = builtin("fig7")[0]
+    assert {"model_params", "obstacle_substeps"}.isdisjoint(fig7.config()["problem"])
+    assert fig7.with_(obstacle_substeps=2).config()["problem"]["obstacle_substeps"] == 2
+    assert builtin("bicycle-park")[0].config()["problem"]["model_params"] == {"wheelbase": 0.3}
