@@ -246,11 +246,19 @@ def render(out: Path, result: store.Run, history: Path | None = None, title: str
     prediction = result.tables.get(paper.PREDICTION_TABLE)
     claims = paper.claims_table(result.results, result.steps, prediction)
     claims = claims[claims.verdict != paper.NOT_RUN].reset_index(drop=True)
+    placement = paper.placement_table(result.results)
+    terminal, substeps = paper.terminal_table(result.results), paper.substeps_table(result.results)
     tables: dict[str, pd.DataFrame | None] = dict(result.tables) | {
-        "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result)}
+        "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result),
+        "open_placement": placement if len(placement) else None,
+        "open_terminal": terminal if terminal["terminal weight"].nunique() > 1 else None,
+        "open_substeps": substeps if len(substeps) > 1 else None}
     kind = kind_of(result.meta)
     doc = build_report(tables, result.meta, schema.report_columns(), title=title or TITLES[kind],
-                       notes={"claims": paper.TOLERANCE_RULE}, paper=kind == "paper")
+                       notes={"claims": paper.TOLERANCE_RULE, "open_terminal": paper.terminal_answer(terminal),
+                              "open_substeps": paper.substeps_answer(substeps),
+                              "open_placement": paper.placement_answer(placement)},
+                       paper=kind == "paper")
     folder.record(out, [*markdown.write(doc, out / "report.md"), *html.write(doc, out / "report.html")])
 
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.scenarios import PLACEMENT_ACROSS, PLACEMENT_ALONG, TERMINAL_WEIGHT, builtin, placement_variant
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import discretize
@@ -192,11 +192,143 @@ CLAIMS: tuple[Claim, ...] = (
           _stuck("fig8-9", "ipopt-ss", expect_converged=False)),
     Claim("Fig. 9", "multiple shooting with the obstacle converges", "converges",
           _stuck("fig8-9", "ipopt-ms", expect_converged=True)),
+    Claim("Figs. 8-9", "there are obstacle positions where the obstacle holds single shooting back and not "
+          "multiple shooting (obstacle-placement map)", "such positions exist", lambda r, _s, _p: _placement(r)),
     Claim("Sec. II-B", "Euler prediction deteriorates as N grows, RK4 does not", "qualitative",
           _euler_rk4),
     Claim("eq. (8)", "the cost as printed (identity weights) gives Fig. 7's 32 steps", "32 steps",
           _steps("eq8-unweighted", "ipopt-ms", 32)),
 )
+
+
+# -- the paper's open questions (fig8-9 varied; scenarios.open_questions) -----------------------
+SS_STUCK_MS_CONVERGES = "SS held back, MS gets past"
+NEAR_GOAL = 0.1  # [m]: an episode that ends this close got past the obstacle (the goal stall is another matter)
+
+
+def _past(ep: pd.Series) -> bool:
+    return ep.termination == "converged" or float(ep.final_error) < NEAR_GOAL
+
+
+def _outcome(ss: pd.Series, ms: pd.Series) -> str:
+    """How SS and MS fared at one obstacle position.
+
+    Every fig8-9 episode without a terminal cost stalls about 4 cm from the goal, whatever the
+    obstacle does; what the paper's Figs. 8-9 are about is being held back by the obstacle (a
+    local minimum in front of it), so an episode counts as getting past when it converges or
+    ends within NEAR_GOAL of the goal.
+    """
+    a, b = _past(ss), _past(ms)
+    return ("both get past" if a and b else SS_STUCK_MS_CONVERGES if b else
+            "MS held back, SS gets past" if a else "both held back")
+
+
+def placement_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Per obstacle position: where it is, how SS and MS ended, and which of the four outcomes that is."""
+    sub = results[results.scenario == "fig8-9-placement"]
+    rows = []
+    for t in PLACEMENT_ALONG:
+        for d in PLACEMENT_ACROSS:
+            v = placement_variant(t, d)
+            ss = sub[(sub.variant == v) & (sub.solver == "ipopt-ss")]
+            ms = sub[(sub.variant == v) & (sub.solver == "ipopt-ms")]
+            if ss.empty or ms.empty:
+                continue
+            a, b = ss.iloc[0], ms.iloc[0]
+            rows.append({"along": t, "across [m]": d, "SS": str(a.termination), "MS": str(b.termination),
+                         "SS final error [m]": float(a.final_error), "MS final error [m]": float(b.final_error),
+                         "outcome": _outcome(a, b)})
+    return pd.DataFrame(rows)
+
+
+def _placement(results: pd.DataFrame) -> tuple[str, str, str]:
+    table = placement_table(results)
+    if table.empty:
+        return "-", NOT_RUN, "the obstacle-placement study is not in this run"
+    counts = table.outcome.value_counts()
+    hits = int(counts.get(SS_STUCK_MS_CONVERGES, 0))
+    ours = "; ".join(f"{k}: {v}" for k, v in counts.items()) + f" (of {len(table)} positions)"
+    where = "see the obstacle-placement map under The paper's open questions"
+    if hits:
+        return ours, REPRODUCED, f"{hits} position{'s' if hits != 1 else ''}; {where}"
+    return ours, NOT_REPRODUCED, f"no position; {where}"
+
+
+def placement_answer(table: pd.DataFrame) -> str:
+    """Where, if anywhere, the paper's Figs. 8-9 claim holds."""
+    if table.empty:
+        return ""
+    hits = table[table.outcome == SS_STUCK_MS_CONVERGES]
+    counts = ", ".join(f"{k} {v}" for k, v in table.outcome.value_counts().items())
+    if hits.empty:
+        return (f"Over {len(table)} obstacle positions ({counts}; getting past: converging or ending within "
+                f"{NEAR_GOAL:g} m of the goal), single shooting is never held back where multiple shooting gets "
+                "past: the paper's claim holds nowhere in this region.")
+    where = ", ".join(f"({r.along:.1f}, {r[2]:+.2f} m)" for r in hits.itertuples())
+    return (f"Over {len(table)} obstacle positions ({counts}; getting past: converging or ending within "
+            f"{NEAR_GOAL:g} m of the goal), the paper's claim holds at {where} (along, across).")
+
+
+def terminal_table(results: pd.DataFrame) -> pd.DataFrame:
+    """fig8-9 without and with the terminal cost, for SS and MS."""
+    rows = []
+    for scenario, weight in (("fig8-9", "none"), ("fig8-9-terminal", f"diag{TERMINAL_WEIGHT}")):
+        for solver in ("ipopt-ss", "ipopt-ms"):
+            ep = _ep(results, scenario, solver)
+            if ep is not None:
+                rows.append({"terminal weight": weight, "backend": solver, "termination": str(ep.termination),
+                             "steps": int(ep.steps), "final error [m]": float(ep.final_error),
+                             "final x [m]": float(ep.final_x), "final y [m]": float(ep.final_y)})
+    return pd.DataFrame(rows)
+
+
+def terminal_answer(table: pd.DataFrame) -> str:
+    """The two terminal-cost questions, answered in one sentence from ``table``."""
+    with_p = table[table["terminal weight"] != "none"]
+    without = table[table["terminal weight"] == "none"]
+    if with_p.empty or without.empty:
+        return ""
+    gone = (with_p.termination == "converged").all()
+    same = len(with_p) == 2 and abs(with_p["final x [m]"].diff().iloc[-1]) + abs(
+        with_p["final y [m]"].diff().iloc[-1]) < 1e-3
+    return (f"With the terminal cost the stall {'disappears' if gone else 'remains'}: final error "
+            f"{without['final error [m]'].max():.4f} m without it, "
+            f"{with_p['final error [m]'].max():.4f} m with it; "
+            f"single and multiple shooting then {'end at the same point' if same else 'end at different points'}.")
+
+
+def substeps_table(results: pd.DataFrame) -> pd.DataFrame:
+    """fig8-9 with ipopt-ms for k = 0 (the paper's formulation) and each k of the substep study."""
+    rows = []
+    base = _ep(results, "fig8-9", "ipopt-ms")
+    eps = [(0, base)] if base is not None else []
+    sub = results[(results.scenario == "fig8-9-substeps") & (results.solver == "ipopt-ms")]
+    eps += [(int(str(r.variant).split("=")[1]), r) for _, r in sub.iterrows()]
+    for k, ep in sorted(eps, key=lambda kv: kv[0]):
+        depth = float(ep.get("collision_depth", max(0.0, -ep.min_clearance)))
+        rows.append({"k": k, "collision": bool(ep.collided), "cut [mm]": depth * 1e3,
+                     "where": str(ep.get("collision_at", "")) or "-",
+                     "median step [ms]": float(ep.solve_time_median_s) * 1e3, "termination": str(ep.termination)})
+    df = pd.DataFrame(rows)
+    if not df.empty and (df.k == 0).any():
+        df["times k = 0"] = df["median step [ms]"] / float(df.loc[df.k == 0, "median step [ms]"].iloc[0])
+    return df
+
+
+def substeps_answer(table: pd.DataFrame) -> str:
+    """The smallest k with no collision, and what it costs per step."""
+    if table.empty or "times k = 0" not in table:
+        return ""
+    clear = table[~table.collision & (table.k > 0)]
+    if clear.empty:
+        return f"No k up to {int(table.k.max())} keeps the path clear between samples."
+    k = clear.iloc[0]
+    later = table[(table.k > k.k) & table.collision]
+    again = ", ".join(str(int(v)) for v in later.k)
+    tail = (f" (k = {again} cut again, by at most {later['cut [mm]'].max():.1f} mm: a different path, and "
+            "points between the substeps)" if not later.empty else "")
+    return (f"The smallest k with no collision is {int(k.k)}: its median step takes "
+            f"{k['median step [ms]']:.2f} ms, {k['times k = 0']:.1f} times the paper's formulation{tail}.")
 
 
 def claims_table(results: pd.DataFrame, steps: pd.DataFrame | None,

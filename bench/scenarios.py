@@ -12,6 +12,8 @@ import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+import numpy as np
+
 from mpcbench.solvers.integrators import PLANT_METHODS
 from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
 from mpcbench.solvers.registry import PROFILES, WARM_STARTS
@@ -229,6 +231,7 @@ def _builtin() -> dict[str, list[Scenario]]:
         fig7.with_(name="eq8-unweighted", figure="eq. (8)", Q=(1.0, 1.0, 1.0), R=(1.0, 1.0),
                    description="fig7 with the cost exactly as printed in eq. 8 (identity weights)"),
     ]
+    paper += open_questions(next(sc for sc in paper if sc.name == "fig8-9"))
     mehrez_note = (REFERENCE_NOTE,
                    "As in the reference [1] workshop code: Euler prediction and an Euler plant "
                    "(its shift.m), N = 20 without and N = 14 with the obstacle, robot diameter "
@@ -246,6 +249,50 @@ def _builtin() -> dict[str, list[Scenario]]:
                  assumptions=mehrez_note, description="reference [1] with its obstacle at (0.5, 0.5)"),
     ]
     return {"paper": paper, "mehrez": mehrez, "robots": _robots()}
+
+
+TERMINAL_WEIGHT = (50.0, 50.0, 5.0)
+SUBSTEPS = (1, 2, 3, 4)
+PLACEMENT_ALONG = (0.3, 0.4, 0.5, 0.6, 0.7)  # obstacle centre: this fraction of the start-goal segment,
+PLACEMENT_ACROSS = (-0.15, -0.05, 0.05, 0.15)  # moved this far [m] to its left (+) or right (-)
+
+
+def placement_variant(along: float, across: float) -> str:
+    """The variant name of one obstacle position of the placement study."""
+    return f"t={along:.1f},d={across:+.2f}"
+
+
+def open_questions(fig89: Scenario) -> list[Scenario]:
+    """fig8-9 varied to answer what the paper leaves open (studies in the paper report).
+
+    With a terminal cost: does the stall disappear, and do single and multiple shooting then
+    differ? With obstacle substeps: the smallest k that keeps the path clear between samples,
+    and its cost. Over obstacle positions near the start-goal segment: where single shooting
+    gets stuck while multiple shooting converges (the paper's Figs. 8-9), if anywhere.
+    """
+    note = ("Open question, not in the paper: fig8-9 varied by mpcbench (terminal weight "
+            f"P = diag{TERMINAL_WEIGHT}, obstacle substeps, obstacle positions).",)
+    study = {"assumptions": (*fig89.assumptions, *note), "figure": "Figs. 8-9 (open)"}
+    start, goal = np.array(fig89.start[:2]), np.array(fig89.problem.goal[:2])
+    axis = (goal - start) / np.linalg.norm(goal - start)
+    normal = np.array([-axis[1], axis[0]])
+    obstacle = fig89.problem.obstacles[0]
+    placements = []
+    for t in PLACEMENT_ALONG:
+        for d in PLACEMENT_ACROSS:
+            cx, cy = start + t * (goal - start) + d * normal
+            placements.append(fig89.with_(
+                name="fig8-9-placement", variant=placement_variant(t, d),
+                obstacles=(Obstacle(float(cx), float(cy), obstacle.radius),),
+                description="fig8-9 with the obstacle moved along and across the start-goal segment", **study))
+    return [
+        fig89.with_(name="fig8-9-terminal", terminal_weight=TERMINAL_WEIGHT,
+                    description="fig8-9 with a terminal cost", **study),
+        *[fig89.with_(name="fig8-9-substeps", variant=f"k={k}", obstacle_substeps=k, solvers=("ipopt-ms",),
+                      description="fig8-9 with the obstacle kept out at k points inside each interval", **study)
+          for k in SUBSTEPS],
+        *placements,
+    ]
 
 
 def _robots() -> list[Scenario]:

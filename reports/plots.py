@@ -268,3 +268,31 @@ def trend(history: pd.DataFrame) -> Image:
                    bbox_to_anchor=(0.5, -0.25))
     fig.tight_layout()
     return png(fig)
+
+
+OUTCOME_COLORS = {"both get past": "#4c9a5b", "SS held back, MS gets past": "#e3a21a",
+                  "MS held back, SS gets past": "#5b7bd6", "both held back": "#b84a4a"}
+
+
+def placement_map(table: pd.DataFrame) -> tuple[Image, str]:
+    """The obstacle-placement study as a map: one cell per obstacle position, coloured by outcome."""
+    alongs, acrosses = sorted(set(table["along"])), sorted(set(table["across [m]"]))
+    fig, ax = plt.subplots(figsize=(7.5, 3.8))
+    for r in table.itertuples():
+        i, j = alongs.index(r.along), acrosses.index(r[2])
+        ax.add_patch(plt.Rectangle((i - 0.45, j - 0.45), 0.9, 0.9, color=OUTCOME_COLORS.get(r.outcome, "0.7")))
+        ax.annotate(f"SS {r[5]:.3f}\nMS {r[6]:.3f}", (i, j), ha="center", va="center", fontsize=7, color="white")
+    ax.set_xlim(-0.5, len(alongs) - 0.5)
+    ax.set_ylim(-0.5, len(acrosses) - 0.5)
+    ax.set_xticks(range(len(alongs)), [f"{a:.1f}" for a in alongs])
+    ax.set_yticks(range(len(acrosses)), [f"{d:+.2f}" for d in acrosses])
+    ax.set_xlabel("obstacle centre along the start-goal segment (fraction of its length)")
+    ax.set_ylabel("across the segment [m] (+: left)")
+    present = [k for k in OUTCOME_COLORS if k in set(table.outcome)]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=OUTCOME_COLORS[k]) for k in present]
+    ax.legend(handles, present, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=4, fontsize=7.5)
+    fig.tight_layout()
+    caption = ("one cell per obstacle position of fig8-9 (same start, goal and radius), coloured by whether "
+               "single (SS) and multiple shooting (MS) got past the obstacle; the numbers are their final "
+               "errors [m]")
+    return png(fig), caption

@@ -277,6 +277,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                        plots.prediction_error(prediction), "solid: Euler, dashed: RK4; log scale"),
                 Table("Largest open-loop position error [m] by horizon N", prediction_table(prediction),
                       floatfmt=".2g"))
+    doc.add(*open_questions(tables, notes or {}))
     profiles = sorted(set(results.profile)) if "profile" in results and len(results) else None
     settings = settings_table(meta, profiles)
     run_blocks: list[Block] = [Table("Run metadata", header_table(meta))]
@@ -294,3 +295,27 @@ def prediction_table(prediction: pd.DataFrame) -> pd.DataFrame:
                                   sort=False)
     wide.columns = [f"N={n}" for n in wide.columns]
     return wide.reset_index()
+
+
+def open_questions(tables: Mapping[str, pd.DataFrame | None], notes: Mapping[str, str]) -> list[Block]:
+    """The paper's open questions on fig8-9: terminal cost, substeps, obstacle placement."""
+    terminal, substeps, placement = (tables.get(k) for k in ("open_terminal", "open_substeps", "open_placement"))
+    blocks: list[Block] = []
+    if terminal is not None and not terminal.empty:
+        blocks += [Heading("With a terminal cost", 3), Text(notes.get("open_terminal", "")),
+                   Table("fig8-9 without and with a terminal cost", terminal, formats={"final error [m]": ".4f"})]
+    if substeps is not None and not substeps.empty:
+        blocks += [Heading("With obstacle substeps", 3), Text(notes.get("open_substeps", "")),
+                   Table("fig8-9 with ipopt-ms, obstacles kept out at k points inside each interval", substeps,
+                         formats={"cut [mm]": ".2f", "median step [ms]": "sig3", "times k = 0": ".2f"})]
+    if placement is not None and not placement.empty:
+        image, caption = plots.placement_map(placement)
+        blocks += [Heading("Where single shooting is stuck and multiple shooting converges", 3),
+                   Text(notes.get("open_placement", "")),
+                   Figure("Obstacle-placement map", "placement-map.png", image, caption),
+                   Table("Obstacle positions and outcomes", placement,
+                         formats={"SS final error [m]": ".4f", "MS final error [m]": ".4f"})]
+    if not blocks:
+        return []
+    return [Heading("The paper's open questions"),
+            Text("fig8-9 varied where the paper is silent; these runs are part of the reproduction."), *blocks]

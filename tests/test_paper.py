@@ -1,3 +1,4 @@
+import pandas as pd
 import pytest
 
 from mpcbench.bench import paper
@@ -59,3 +60,46 @@ def test_prediction_study_measures_euler_against_rk4():
 @pytest.mark.parametrize(("paper_steps", "tol"), [(30, 3), (37, 4), (10, 2)])
 def test_step_tolerance(paper_steps, tol):
     assert paper.step_tolerance(paper_steps) == tol
+
+
+def _ep(scenario, solver, variant="", **kw):
+    base = {"scenario": scenario, "variant": variant, "solver": solver, "termination": "stuck", "status": "stuck",
+            "converged": False, "steps": 62, "final_error": 0.0387, "final_x": 1.761, "final_y": 1.2,
+            "collided": False, "collision_depth": 0.0, "collision_at": "", "min_clearance": 0.01,
+            "solve_time_median_s": 2e-3}
+    return base | kw
+
+
+def test_the_placement_map_counts_where_the_obstacle_holds_single_shooting_back():
+    from mpcbench.bench.scenarios import PLACEMENT_ACROSS, PLACEMENT_ALONG, placement_variant
+
+    rows = []
+    for t in PLACEMENT_ALONG:
+        for d in PLACEMENT_ACROSS:
+            v = placement_variant(t, d)
+            held = t == 0.5 and d == 0.05  # only here does SS stop in front of the obstacle
+            rows += [_ep("fig8-9-placement", "ipopt-ss", v, final_error=0.9 if held else 0.04),
+                     _ep("fig8-9-placement", "ipopt-ms", v, final_error=0.04)]
+    table = paper.placement_table(pd.DataFrame(rows))
+    assert len(table) == len(PLACEMENT_ALONG) * len(PLACEMENT_ACROSS)
+    assert table.outcome.value_counts().to_dict() == {"both get past": 19, paper.SS_STUCK_MS_CONVERGES: 1}
+    ours, verdict, reason = paper._placement(pd.DataFrame(rows))
+    assert verdict == paper.REPRODUCED and reason.startswith("1 position;") and ours.endswith("(of 20 positions)")
+    assert "(0.5, +0.05 m)" in paper.placement_answer(table)
+
+
+def test_the_substep_and_terminal_answers_come_from_the_runs():
+    rows = [_ep("fig8-9", "ipopt-ms", collided=True, collision_depth=6.7e-3, collision_at="between samples"),
+            _ep("fig8-9-substeps", "ipopt-ms", "k=1", collided=True, collision_depth=1.5e-3,
+                solve_time_median_s=3e-3),
+            _ep("fig8-9-substeps", "ipopt-ms", "k=2", solve_time_median_s=4e-3),
+            _ep("fig8-9", "ipopt-ss"), _ep("fig8-9-terminal", "ipopt-ss", final_error=0.019, final_x=1.781),
+            _ep("fig8-9-terminal", "ipopt-ms", final_error=0.021, final_x=1.779)]
+    results = pd.DataFrame(rows)
+    sub = paper.substeps_table(results)
+    assert list(sub.k) == [0, 1, 2] and list(sub.collision) == [True, True, False]
+    assert paper.substeps_answer(sub).startswith("The smallest k with no collision is 2: its median step takes "
+                                                 "4.00 ms, 2.0 times the paper's formulation")
+    answer = paper.terminal_answer(paper.terminal_table(results))
+    assert answer.startswith("With the terminal cost the stall remains: final error 0.0387 m without it, "
+                             "0.0210 m with it; single and multiple shooting then end at different points")
