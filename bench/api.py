@@ -251,7 +251,7 @@ def render(out: Path, result: store.Run, history: Path | None = None, title: str
     tables: dict[str, pd.DataFrame | None] = dict(result.tables) | {
         "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result),
         "open_placement": placement if len(placement) else None,
-        "open_terminal": terminal if terminal["terminal weight"].nunique() > 1 else None,
+        "open_terminal": terminal if not terminal.empty and terminal["terminal weight"].nunique() > 1 else None,
         "open_substeps": substeps if len(substeps) > 1 else None}
     kind = kind_of(result.meta)
     doc = build_report(tables, result.meta, schema.report_columns(), title=title or TITLES[kind],

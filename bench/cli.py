@@ -221,7 +221,10 @@ def cmd_solvers(_args: argparse.Namespace) -> int:
     for name, spec in registry.REGISTRY.items():
         missing = registry.missing_modules(name)
         state = "available" if not missing else f"missing {', '.join(missing)}: {registry.install_hint(name)}"
-        print(f"{name:28s} {state:12s}  {spec.description}")
+        from mpcbench.solvers.plugins import FOUND
+
+        plugin = f" (plugin {FOUND[name]})" if name in FOUND else ""
+        print(f"{name:28s} {state:12s}  {spec.description}{plugin}")
     return 0
 
 
@@ -361,6 +364,11 @@ def _terminate(signum: int, _frame: object) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mpcbench`` console script."""
     args = parser().parse_args(argv)
+    from mpcbench.solvers import plugins
+
+    plugins.load()
+    for line in dict.fromkeys(plugins.ERRORS):  # a broken plugin: one line each, and carry on
+        print(f"mpcbench: warning: {line}", file=sys.stderr)
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         code: int = args.func(args)

@@ -284,6 +284,8 @@ def terminal_table(results: pd.DataFrame) -> pd.DataFrame:
 
 def terminal_answer(table: pd.DataFrame) -> str:
     """The two terminal-cost questions, answered in one sentence from ``table``."""
+    if table.empty:
+        return ""
     with_p = table[table["terminal weight"] != "none"]
     without = table[table["terminal weight"] == "none"]
     if with_p.empty or without.empty:

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
+
+from mpcbench.solvers import plugins
 
 
 @dataclass(frozen=True)
@@ -148,3 +150,10 @@ UNICYCLE_DYN = Model(
 )
 
 MODELS: dict[str, Model] = {m.name: m for m in (UNICYCLE, bicycle(), UNICYCLE_DYN)}
+
+
+def _named(model: Model, name: str) -> Model:
+    return model if model.name == name else replace(model, name=name)
+
+
+plugins.target(plugins.MODEL_GROUP, MODELS, Model, _named)  # a plugin's models join MODELS

@@ -58,6 +58,10 @@ NEUTRAL: dict[str, Any] = {"model_params": (), "obstacle_substeps": 0}
 @functools.lru_cache(maxsize=64)
 def bound_model(name: str, params: tuple[tuple[str, float], ...]) -> Model:
     """``MODELS[name]`` with ``params`` (a problem holds names and numbers, so it pickles)."""
+    if name not in MODELS:  # a plugin's model, in a process that has not looked for plugins yet
+        from mpcbench.solvers import plugins
+
+        plugins.load()
     return MODELS[name].bind(dict(params))
 
 
@@ -124,6 +128,10 @@ class OcpProblem:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
+        if self.model not in MODELS:
+            from mpcbench.solvers import plugins
+
+            plugins.load()  # a plugin's model (entry point group mpcbench.models)
         if self.model not in MODELS:
             raise ProblemError("model", self.model, f"expected one of {', '.join(MODELS)}")
         params = self.model_params

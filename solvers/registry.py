@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from mpcbench.solvers import plugins
 from mpcbench.solvers.base import Backend, SolverNotFound
 
 # Tolerance profiles (qpbenchmark's idea): every record maps each to its solver's own options.
@@ -342,6 +343,9 @@ def register(name: str, spec: BackendSpec) -> None:
     REGISTRY[name] = spec
 
 
+plugins.target(plugins.BACKEND_GROUP, REGISTRY, BackendSpec)  # a plugin's backends join REGISTRY
+
+
 def unregister(name: str) -> None:
     """Remove a backend added with ``register``."""
     REGISTRY.pop(name, None)
@@ -377,6 +381,8 @@ def install_hint(name: str) -> str:
 
 def check_name(name: str) -> None:
     """Raise ``SolverNotFound`` for an unknown or uninstalled backend, with close matches or install hint."""
+    if name not in REGISTRY:
+        plugins.load()  # a plugin's backend (entry point group mpcbench.backends)
     if name not in REGISTRY:
         close = difflib.get_close_matches(name, list(REGISTRY), n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(close)}?" if close else f"; known: {', '.join(REGISTRY)}"

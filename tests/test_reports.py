@@ -185,7 +185,7 @@ def test_the_paper_table_states_its_rule_once_with_units(tmp_path):
     rule = paper.TOLERANCE_RULE
     assert "max(2, 10 %)" in rule and "25%" in rule
     claims = paper.CLAIMS
-    assert all(re.search(r"steps|m\b|same path|converges|stuck|qualitative", c.paper) for c in claims)
+    assert all(re.search(r"steps|m\b|same path|converges|stuck|qualitative|exist", c.paper) for c in claims)
 
 
 # -- compare ------------------------------------------------------------------------------------
