@@ -154,7 +154,7 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
 
 def _stage_cost(problem: OcpProblem, x: np.ndarray, u: np.ndarray) -> float:
     dx, du = x - np.array(problem.goal), u - np.array(problem.u_ref)
-    return float(np.dot(np.array(problem.Q) * dx, dx) + np.dot(np.array(problem.R) * du, du))
+    return float(dx @ problem.weight("Q") @ dx + du @ problem.weight("R") @ du)
 
 
 def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,

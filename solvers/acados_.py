@@ -101,26 +101,29 @@ class AcadosBackend:
             if not hasattr(opts, key):
                 raise ValueError(f"settings.{key} = {value!r}: not an acados solver option")
             setattr(opts, key, value)
-        q, r = np.array(problem.Q), np.array(problem.R)
-        p = np.array(problem.terminal_weight) if problem.terminal_weight else np.zeros(nx)
+        q, r, p = problem.weight("Q"), problem.weight("R"), problem.weight("terminal_weight")
         cost = ocp.cost
         cost.cost_type = cost.cost_type_0 = "LINEAR_LS"
         cost.cost_type_e = "LINEAR_LS"
         cost.Vx = cost.Vx_0 = np.vstack([np.eye(nx), np.zeros((nu, nx))])
         cost.Vu = cost.Vu_0 = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
-        cost.W = cost.W_0 = np.diag(2.0 * np.concatenate([q, r]))
+        cost.W = cost.W_0 = 2.0 * np.block([[q, np.zeros((nx, nu))], [np.zeros((nu, nx)), r]])
         cost.yref = cost.yref_0 = np.concatenate([problem.goal, problem.u_ref])
-        cost.Vx_e, cost.W_e, cost.yref_e = np.eye(nx), np.diag(2.0 * p), np.array(problem.goal)
+        cost.Vx_e, cost.W_e, cost.yref_e = np.eye(nx), 2.0 * p, np.array(problem.goal)
         con = ocp.constraints
         con.x0 = np.zeros(nx)
         con.lbu, con.ubu, con.idxbu = np.array(problem.u_min), np.array(problem.u_max), np.arange(nu)
-        if problem.state_min is not None and problem.state_max is not None:
-            lo, hi = np.array(problem.state_min), np.array(problem.state_max)
-            idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
-            if idx.size:
-                con.idxbx = con.idxbx_e = idx
-                con.lbx = con.lbx_e = np.maximum(lo[idx], -1e9)
-                con.ubx = con.ubx_e = np.minimum(hi[idx], 1e9)
+        lo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
+        hi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
+        idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
+        if idx.size:
+            con.idxbx = idx
+            con.lbx, con.ubx = np.maximum(lo[idx], -1e9), np.minimum(hi[idx], 1e9)
+        elo, ehi = problem.terminal_bounds(lo, hi)
+        idx_e = np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi))
+        if idx_e.size:  # x_N: the state bounds within the terminal box
+            con.idxbx_e = idx_e
+            con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)
         if problem.obstacles:
             ix, iy = m.position
             h = ca.vertcat(*[ca.sqrt((model.x[ix] - o.x) ** 2 + (model.x[iy] - o.y) ** 2)

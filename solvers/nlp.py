@@ -46,7 +46,7 @@ def stage_cost(problem: OcpProblem, x: Any, u: Any, goal: Any) -> Any:
     """Weighted squared deviation from the goal and the reference control."""
     dx = x - goal
     du = u - ca.DM(problem.u_ref)
-    return ca.dot(ca.DM(problem.Q) * dx, dx) + ca.dot(ca.DM(problem.R) * du, du)
+    return ca.bilin(ca.DM(problem.weight("Q")), dx, dx) + ca.bilin(ca.DM(problem.weight("R")), du, du)
 
 
 def terminal_cost(problem: OcpProblem, x: Any, goal: Any) -> Any:
@@ -54,7 +54,7 @@ def terminal_cost(problem: OcpProblem, x: Any, goal: Any) -> Any:
     if problem.terminal_weight is None:
         return 0
     dx = x - goal
-    return ca.dot(ca.DM(problem.terminal_weight) * dx, dx)
+    return ca.bilin(ca.DM(problem.weight("terminal_weight")), dx, dx)
 
 
 def obstacle_rows(problem: OcpProblem, x: Any) -> list[Any]:
@@ -178,8 +178,9 @@ class NlpBackend:
             g += rows
             lbg += [0.0] * len(rows)
             ubg += [np.inf] * len(rows)
-            if lo is not None and hi is not None:  # state bounds become constraint rows here
-                for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
+            box_lo, box_hi = problem.terminal_bounds(lo, hi) if k == n else (lo, hi)
+            if box_lo is not None and box_hi is not None:  # state bounds become constraint rows here
+                for i, (a, b) in enumerate(zip(box_lo, box_hi, strict=True)):
                     if np.isfinite(a) or np.isfinite(b):
                         g.append(x[i])
                         lbg.append(a)
@@ -221,8 +222,9 @@ class NlpBackend:
             return np.tile(ulo, n), np.tile(uhi, n)
         xlo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
         xhi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
-        lo = np.concatenate([np.tile(np.concatenate([xlo, ulo]), n), xlo])
-        hi = np.concatenate([np.tile(np.concatenate([xhi, uhi]), n), xhi])
+        elo, ehi = problem.terminal_bounds(xlo, xhi)
+        lo = np.concatenate([np.tile(np.concatenate([xlo, ulo]), n), np.asarray(elo)])
+        hi = np.concatenate([np.tile(np.concatenate([xhi, uhi]), n), np.asarray(ehi)])
         return lo, hi
 
     # -- solve -------------------------------------------------------------------------------

@@ -52,7 +52,31 @@ def _number(name: str, value: Any) -> float:
     return float(value)
 
 
-NEUTRAL: dict[str, Any] = {"model_params": (), "obstacle_substeps": 0}
+NEUTRAL: dict[str, Any] = {"model_params": (), "obstacle_substeps": 0, "terminal_min": None,
+                           "terminal_max": None}
+
+
+def _weights(name: str, value: Any, n: int) -> tuple[Any, ...]:
+    """A weight: ``n`` non-negative numbers (a diagonal), or an ``n`` x ``n`` matrix.
+
+    A matrix (rows of numbers) must be symmetric positive semi-definite. The value is kept as
+    given, so a diagonal keeps its old form (and its episodes their ids).
+    """
+    rows = list(value) if hasattr(value, "__iter__") and not isinstance(value, str | bytes) else None
+    if rows and all(hasattr(r, "__iter__") and not isinstance(r, str | bytes) for r in rows):
+        matrix = tuple(_floats(f"{name}[{i}]", r, n) for i, r in enumerate(rows))
+        if len(matrix) != n:
+            raise ProblemError(name, value, f"expected {n} rows of {n} numbers, got {len(matrix)} rows")
+        m = np.array(matrix)
+        if not np.allclose(m, m.T, rtol=0, atol=1e-12):
+            raise ProblemError(name, value, "the matrix must be symmetric")
+        if np.min(np.linalg.eigvalsh(m)) < -1e-12:
+            raise ProblemError(name, value, "the matrix must be positive semi-definite")
+        return matrix
+    weights = _floats(name, value, n)
+    if min(weights) < 0:
+        raise ProblemError(name, list(weights), "weights must be non-negative")
+    return weights
 
 
 @functools.lru_cache(maxsize=64)
@@ -86,7 +110,7 @@ class OcpProblem:
 
     The stage cost is ``(x - goal)' Q (x - goal) + (u - u_ref)' R (u - u_ref)`` summed over
     nodes 0..N-1, plus ``(x_N - goal)' P (x_N - goal)`` when ``terminal_weight`` is given.
-    Weights are diagonals. The angle error is not wrapped (as in the paper's reference code).
+    The angle error is not wrapped (as in the paper's reference code).
     Obstacles are kept at a distance ``robot_radius + radius`` at all N + 1 nodes.
 
     Attributes
@@ -94,7 +118,7 @@ class OcpProblem:
     horizon : N, number of control intervals
     dt : sampling time [s]
     integrator : ``"euler"`` or ``"rk4"``, the controller's prediction model
-    Q, R, terminal_weight : diagonal weights
+    Q, R, terminal_weight : weights: a diagonal (n numbers) or a symmetric PSD matrix (n rows)
     u_min, u_max : control bounds (v, omega)
     state_min, state_max : optional state bounds (use +-inf for free components)
     obstacles : circular obstacles
@@ -102,6 +126,7 @@ class OcpProblem:
     goal : target state
     u_ref : reference control
     model : the robot model (``solvers.models.MODELS``); ``model_params`` its parameters
+    terminal_min, terminal_max : optional box on the terminal state x_N (+-inf for free components)
     obstacle_substeps : k > 0 keeps obstacles out at k points inside each interval too (the
         NLP backends at the integrator's intermediate states, exactly; the linearized ones by
         half-planes at the linearized intermediate states), so the path between samples stays clear
@@ -125,6 +150,8 @@ class OcpProblem:
     u_ref: tuple[float, ...] = (0.0, 0.0)
     model_params: tuple[tuple[str, float], ...] = ()
     obstacle_substeps: int = 0
+    terminal_min: tuple[float, ...] | None = None
+    terminal_max: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -164,14 +191,11 @@ class OcpProblem:
             raise ProblemError("integrator", self.integrator, f"expected one of {', '.join(INTEGRATORS)}")
         for name, n in (("Q", nx), ("R", nu), ("terminal_weight", nx)):
             value = getattr(self, name)
-            if value is None:
-                continue
-            weights = _floats(name, value, n)
-            if min(weights) < 0:
-                raise ProblemError(name, list(weights), "weights must be non-negative")
-            set_(self, name, weights)
+            if value is not None:
+                set_(self, name, _weights(name, value, n))
         self._check_bounds("u_min", "u_max", nu, required=True)
         self._check_bounds("state_min", "state_max", nx, required=False)
+        self._check_bounds("terminal_min", "terminal_max", nx, required=False)
         set_(self, "goal", _floats("goal", self.goal, nx))
         set_(self, "u_ref", _floats("u_ref", self.u_ref, nu))
         if _number("robot_radius", self.robot_radius) < 0:
@@ -191,6 +215,28 @@ class OcpProblem:
                 raise ProblemError(f"{lo_name}[{i}]", a, f"lower bound above {hi_name}[{i}] = {b}")
         object.__setattr__(self, lo_name, lo)
         object.__setattr__(self, hi_name, hi)
+
+    def weight(self, name: str) -> np.ndarray:
+        """``Q``, ``R`` or ``terminal_weight`` as a matrix (zeros for a missing terminal weight)."""
+        value = getattr(self, name)
+        if value is None:
+            return np.zeros((self.dynamics.nx, self.dynamics.nx))
+        return np.array(value, dtype=float) if np.ndim(value) == 2 else np.diag(np.array(value, dtype=float))
+
+    def terminal_bounds(self, lo: Any, hi: Any) -> tuple[Any, Any]:
+        """Bounds of x_N: the state bounds ``lo``, ``hi`` (``None``: free) within the terminal box."""
+        if self.terminal_min is None or self.terminal_max is None:
+            return lo, hi
+        nx = self.dynamics.nx
+        lo = np.full(nx, -np.inf) if lo is None else np.asarray(lo, dtype=float)
+        hi = np.full(nx, np.inf) if hi is None else np.asarray(hi, dtype=float)
+        return np.maximum(lo, self.terminal_min), np.minimum(hi, self.terminal_max)
+
+    @property
+    def diagonal_weights(self) -> bool:
+        """Whether Q, R and the terminal weight are all diagonal (what the linearized QP routes take)."""
+        return all(np.count_nonzero(w - np.diag(np.diag(w))) == 0
+                   for w in (self.weight("Q"), self.weight("R"), self.weight("terminal_weight")))
 
     @property
     def dynamics(self) -> Model:
@@ -233,6 +279,6 @@ class OcpProblem:
             elif f.name == "model_params":
                 value = dict(value)
             elif isinstance(value, tuple):
-                value = list(value)
+                value = [list(v) if isinstance(v, tuple) else v for v in value]
             out[f.name] = value
         return out

@@ -52,8 +52,8 @@ class Judge:
     def __init__(self, problem: OcpProblem) -> None:
         self.problem = problem
         self._F = discretize(problem.dynamics, problem.integrator, problem.dt).map(problem.horizon)
-        self._q, self._r = np.array(problem.Q), np.array(problem.R)
-        self._p = np.array(problem.terminal_weight) if problem.terminal_weight else np.zeros(len(problem.Q))
+        self._q, self._r = problem.weight("Q"), problem.weight("R")
+        self._p = problem.weight("terminal_weight")
         self._u_ref = np.array(problem.u_ref)
         self._ulo, self._uhi = np.array(problem.u_min), np.array(problem.u_max)
         nx = problem.dynamics.nx
@@ -67,7 +67,8 @@ class Judge:
     def objective(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
         """The problem's objective of a plan."""
         dx, du = xs - goal, us - self._u_ref
-        return float(np.sum(dx[:-1] ** 2 * self._q) + np.sum(du**2 * self._r) + np.sum(dx[-1] ** 2 * self._p))
+        return float(np.einsum("ki,ij,kj->", dx[:-1], self._q, dx[:-1]) + np.einsum("ki,ij,kj->", du, self._r, du)
+                     + dx[-1] @ self._p @ dx[-1])
 
     def measure(self, x0: np.ndarray, goal: np.ndarray, xs: np.ndarray, us: np.ndarray) -> Measure:
         """The plan's gaps, violations and objective."""

@@ -123,9 +123,14 @@ class BackendSpec:
 
     def rejects(self, problem: Any) -> str | None:
         """Why this backend cannot solve ``problem`` (a feature it lacks is in use), or ``None``."""
+        uses = {"obstacle_substeps": bool(problem.obstacle_substeps and problem.obstacles),
+                "full_weights": not problem.diagonal_weights,
+                "terminal_box": problem.terminal_min is not None}
+        shown = {"obstacle_substeps": f"obstacle_substeps = {problem.obstacle_substeps}",
+                 "full_weights": "a non-diagonal weight matrix", "terminal_box": "a terminal box"}
         for feature, why in self.lacks.items():
-            if feature == "obstacle_substeps" and problem.obstacle_substeps and problem.obstacles:
-                return f"obstacle_substeps = {problem.obstacle_substeps}: {why}"
+            if uses.get(feature):
+                return f"{shown[feature]}: {why}"
         return None
 
     @property
@@ -330,7 +335,11 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
                                 (CASADI, *route.requires), route.extra, route, reference=reference,
                                 description=f"{_MODES[mode]}, {route.what}",
                                 lacks={"obstacle_substeps": "not implemented for the linearized QP routes "
-                                       "yet (their half-planes sit at the nodes); use an NLP backend"})
+                                       "yet (their half-planes sit at the nodes); use an NLP backend",
+                                       "full_weights": "the linearized QP routes take diagonal weights only "
+                                       "(their Hessians are diagonal); use an NLP backend or acados",
+                                       "terminal_box": "not implemented for the linearized QP routes yet; "
+                                       "use an NLP backend or acados"})
     return out
 
 

@@ -138,3 +138,58 @@ def test_new_problem_fields_at_their_defaults_keep_earlier_episode_ids():
     assert {"model_params", "obstacle_substeps"}.isdisjoint(fig7.config()["problem"])
     assert fig7.with_(obstacle_substeps=2).config()["problem"]["obstacle_substeps"] == 2
     assert builtin("bicycle-park")[0].config()["problem"]["model_params"] == {"wheelbase": 0.3}
+
+
+# -- costs and constraints: full weight matrices, a terminal box -------------------------------
+FULL_Q = [[1.0, 0.5, 0.0], [0.5, 5.0, 0.0], [0.0, 0.0, 0.1]]
+FULL_P = [[10.0, 2.0, 0.0], [2.0, 10.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def _first_plan(sc, name):
+    backend = registry.create(name)
+    backend.setup(sc.problem)
+    return backend.solve(np.array(sc.start), np.array(sc.problem.goal))
+
+
+@pytest.mark.parametrize("name", ["ipopt-ss", "fatrop-ms", "acados-sqp"])
+def test_full_weight_matrices_give_every_backend_ipopts_plan(name, tmp_path, monkeypatch):
+    if not registry.is_available(name):
+        pytest.skip(f"{name}: {registry.install_hint(name)}")
+    monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
+    sc = builtin("fig7")[0].with_(Q=FULL_Q, terminal_weight=FULL_P)
+    want = _first_plan(sc, "ipopt-ms")
+    if "own_process" in registry.REGISTRY[name].quirks:
+        got = in_child(_first_plan, sc, name, timeout=600)
+    else:
+        got = _first_plan(sc, name)
+    np.testing.assert_allclose(got.u_plan, want.u_plan, atol=2e-4)
+    # and the coupling matters: the diagonal alone plans differently
+    diag = _first_plan(builtin("fig7")[0].with_(terminal_weight=(10.0, 10.0, 1.0)), "ipopt-ms")
+    assert np.max(np.abs(np.asarray(diag.u_plan) - np.asarray(want.u_plan))) > 1e-2
+
+
+def test_weights_are_checked_in_one_line():
+    with pytest.raises(ProblemError, match=r"^Q = .*: the matrix must be symmetric$"):
+        OcpProblem(Q=[[1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    with pytest.raises(ProblemError, match=r"^R = .*: the matrix must be positive semi-definite$"):
+        OcpProblem(R=[[1.0, 2.0], [2.0, 1.0]])
+    with pytest.raises(ProblemError, match=r"^Q\[1\] = .*: expected 3 numbers, got 2$"):
+        OcpProblem(Q=[[1.0, 0.0, 0.0], [0.0, 1.0], [0.0, 0.0, 1.0]])
+    assert OcpProblem(Q=FULL_Q).weight("Q").tolist() == FULL_Q and not OcpProblem(Q=FULL_Q).diagonal_weights
+    assert OcpProblem().diagonal_weights and OcpProblem().to_dict()["Q"] == [1.0, 5.0, 0.1]
+
+
+@pytest.mark.parametrize("name", ["ipopt-ms", "ipopt-ss", "fatrop-ms"])
+def test_the_terminal_box_holds_the_last_predicted_state(name):
+    lo, hi = (1.79, 1.19, -0.05), (1.81, 1.21, 0.05)
+    sc = builtin("fig7")[0].with_(terminal_min=lo, terminal_max=hi, horizon=20)
+    x_n = np.asarray(_first_plan(sc, name).x_plan)[-1]
+    assert np.all(x_n >= np.array(lo) - 1e-6) and np.all(x_n <= np.array(hi) + 1e-6), x_n
+    free = np.asarray(_first_plan(builtin("fig7")[0].with_(horizon=20), name).x_plan)[-1]
+    assert not (np.all(free >= lo) and np.all(free <= hi))  # without the box it ends elsewhere
+
+
+@pytest.mark.parametrize("change", [{"Q": FULL_Q}, {"terminal_min": (0, 0, -1), "terminal_max": (2, 2, 1)}])
+def test_the_linearized_routes_refuse_what_they_lack_in_one_line(change):
+    with pytest.raises(ProblemError, match=r"^solver = 'rti-osqp': cannot run scenario fig7: "):
+        expand([builtin("fig7")[0].with_(**change)], ["rti-osqp"])
