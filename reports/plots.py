@@ -60,8 +60,15 @@ def plain_log_ticks(axis: Any) -> None:
         axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
     else:
         axis.set_major_locator(LogLocator(base=10, subs=(1.0,)))
-    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: plain(v)))
     axis.set_minor_formatter(NullFormatter())
+
+
+def plain(v: float) -> str:
+    """A tick label without an exponent where one is not needed: 1000, 12.5, 0.002, 1e-08."""
+    if v == 0 or 1e-3 <= abs(v) < 1e6:
+        return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+    return f"{v:.0e}"
 
 
 # Line style and marker per drawn backend, so that paths that coincide stay visible.

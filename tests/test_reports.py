@@ -61,7 +61,9 @@ def test_hyphenated_names_never_break_in_html():
 
 # -- figures ------------------------------------------------------------------------------------
 def test_log_ticks_are_plain_numbers():
-    for lo, hi in ((1.2, 3.5), (0.2, 40.0), (5.6e-9, 6.4e-9), (1e-8, 1e2)):
+    want = ["1000", "200", "12.5", "0.002", "1e-08"]
+    assert [plots.plain(v) for v in (1000.0, 200.0, 12.5, 0.002, 1e-8)] == want
+    for lo, hi in ((1.2, 3.5), (0.2, 40.0), (5.6e-9, 6.4e-9), (1e-8, 1e2), (1.0, 2000.0)):
         fig, ax = plt.subplots()
         ax.plot([0, 1], [lo, hi])
         ax.set_yscale("log")
@@ -70,7 +72,7 @@ def test_log_ticks_are_plain_numbers():
         labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
         plt.close(fig)
         assert len(labels) >= 2, (lo, hi, labels)
-        assert not any("$" in t or "\\times" in t or "10^" in t for t in labels), labels
+        assert not any("$" in t or "\\times" in t or "10^" in t or "e+" in t for t in labels), labels
 
 
 def test_every_figure_is_rendered_at_2x_with_readable_text(obstacle_run):
