@@ -14,6 +14,7 @@ import os
 import pickle
 import select
 import signal
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -60,8 +61,21 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+def _mute_stdout() -> None:
+    """Point this worker's standard output at /dev/null.
+
+    A worker has nothing to say there (results travel through its pipe, warnings go to
+    stderr), but solver libraries print from C: acados, for one, prints every QP failure,
+    and those lines would land in the middle of the user's progress display.
+    """
+    sys.stdout.flush()
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+
+
 def _worker(conn: Connection, parent: int) -> None:
     _die_with_parent(parent)
+    _mute_stdout()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler, inherited by fork
     while True:
@@ -195,6 +209,7 @@ def in_child(fn: Callable[..., Any], *args: Any, timeout: float = 3600.0) -> Any
     pid = os.fork()
     if pid == 0:  # child
         _die_with_parent(parent)
+        _mute_stdout()
         os.close(read_fd)
         try:
             data = pickle.dumps(fn(*args))

@@ -122,6 +122,8 @@ def cell(value: Any, fmt: str) -> str:
             return NA
         if fmt == "sig3":
             return sig(float(value))
+        if fmt == "d":
+            return str(round(value))
         if not fmt:
             return str(value)
         return format(float(value) if isinstance(value, int) and fmt[-1] in "eEfFgG%" else value, fmt)

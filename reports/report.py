@@ -61,6 +61,8 @@ def episode_tables(results: pd.DataFrame, columns: dict[str, tuple[str, str, str
         for name in [*ident, *names]:
             label, unit, fmt = columns[name]
             values = shown[name]
+            if pd.api.types.is_integer_dtype(values):  # -1: the schema's "not measured" (a crash)
+                values = values.astype("float64").where(values != -1)
             if unit == "s":
                 label, values, fmt = f"{label} [ms]", values * 1e3, "sig3"
             elif name == "success_rate":
@@ -178,6 +180,10 @@ def _n(n: int, word: str) -> str:
     return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
+STEP_COLUMNS = {"episode_id": "string", "scenario": "string", "variant": "string", "solver": "string",
+                "step": "int64", "steady": "bool", "solve_time_s": "float64", "solver_ok": "bool"}
+
+
 def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, paper: bool) -> list[str]:
     """Three lines: what ran, how the episodes ended, and the paper's claims (paper) or the fastest backend."""
     keys = [k for k in speed.PROBLEM if k in results]
@@ -210,6 +216,8 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     """
     results, steps = tables["results"], tables["steps"]
     assert results is not None and steps is not None
+    if steps.empty:  # no step at all (every episode crashed at setup): the same sections, empty
+        steps = pd.DataFrame({c: pd.Series(dtype=t) for c, t in STEP_COLUMNS.items()})
     claims, prediction = tables.get("claims"), tables.get("prediction_error")
     scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)

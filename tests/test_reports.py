@@ -228,3 +228,20 @@ def test_document_flattens_details_for_figures_and_contents():
     doc.add(Heading("A"), Details("More", [Heading("B"), Text("x")]))
     assert [h.text for h in doc.sections()] == ["A", "B"]
     assert "<details><summary>More</summary>" in html.render(doc) and "### More" in markdown.render(doc)
+
+
+def test_a_run_whose_every_episode_crashed_still_gets_its_report(tmp_path, capsys):
+    from mpcbench.solvers import registry
+    from mpcbench.solvers.registry import BackendSpec
+
+    registry.register("boom", BackendSpec("no_such_module_anywhere:Nope", description="always crashes"))
+    try:
+        out = tmp_path / "crashed"
+        assert main(["run", "--scenarios", "fig7", "--solvers", "boom", "--out", str(out), "--no-history",
+                     "--quiet", "--jobs", "1"]) == 0
+    finally:
+        registry.REGISTRY.pop("boom")
+    md = (out / "report.md").read_text()
+    assert "- Outcomes: crashed 1." in md
+    row = next(line for line in md.splitlines() if line.startswith("| fig7") and "boom" in line)
+    assert "crashed" in row and "-1" not in row  # a crash measured no steps: a dash, not -1
