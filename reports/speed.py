@@ -172,28 +172,31 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
     """Per scenario, each backend's per-step median solve time against its reference's, in this run.
 
     ``backends`` is run.json's record of each backend; its ``reference`` names the backend it
-    is measured against (the direct API for a wrapper, IPOPT for the fastest routes).
+    is measured against (the direct API for a wrapper, IPOPT for the fastest routes). Each
+    ratio is taken over the problems (scenario variants, profiles, warm starts) that both
+    ran, so the two medians always describe the same episodes; ``problems`` says how many.
     """
-    med = results.pivot_table(index="scenario", columns="solver", values="solve_time_median_s",
-                              aggfunc="median")
+    keys = _problem_keys(results)
     rows = []
     pairs = [(num, str(b["reference"])) for num, b in sorted(backends.items()) if b.get("reference")]
     for num, den in pairs:
-        if num in med and den in med:
-            label = f"{num} : {den}"
-            for scenario in med.index[med[num].notna() & med[den].notna()]:
-                rows.append({"ratio": label, "scenario": scenario,
-                             "numerator [ms]": med.loc[scenario, num] * 1e3,
-                             "denominator [ms]": med.loc[scenario, den] * 1e3,
-                             "times": med.loc[scenario, num] / med.loc[scenario, den]})
-    if "rti-osqp" in med and "overhead_per_step_s" in results:
-        over = results[results.solver == "rti-osqp"].groupby("scenario").overhead_per_step_s.median()
-        for scenario in med.index:
-            if scenario in over:
-                rows.append({"ratio": "harness overhead per step : rti-osqp step", "scenario": scenario,
-                             "numerator [ms]": over[scenario] * 1e3,
-                             "denominator [ms]": med.loc[scenario, "rti-osqp"] * 1e3,
-                             "times": over[scenario] / med.loc[scenario, "rti-osqp"]})
+        a = results[results.solver == num].set_index(keys).solve_time_median_s
+        b = results[results.solver == den].set_index(keys).solve_time_median_s
+        both = pd.concat({"num": a, "den": b}, axis=1, join="inner").dropna()
+        if both.empty:
+            continue
+        for scenario, sub in both.groupby(level="scenario", sort=True):
+            rows.append({"ratio": f"{num} : {den}", "scenario": scenario, "problems": len(sub),
+                         "numerator [ms]": float(sub.num.median()) * 1e3,
+                         "denominator [ms]": float(sub.den.median()) * 1e3,
+                         "times": float(sub.num.median() / sub.den.median())})
+    if "overhead_per_step_s" in results and (results.solver == "rti-osqp").any():
+        mine = results[results.solver == "rti-osqp"]
+        for scenario, sub in mine.groupby("scenario", sort=True):
+            rows.append({"ratio": "harness overhead per step : rti-osqp step", "scenario": scenario,
+                         "problems": len(sub), "numerator [ms]": float(sub.overhead_per_step_s.median()) * 1e3,
+                         "denominator [ms]": float(sub.solve_time_median_s.median()) * 1e3,
+                         "times": float(sub.overhead_per_step_s.median() / sub.solve_time_median_s.median())})
     return pd.DataFrame(rows)
 
 

@@ -245,3 +245,12 @@ def test_a_run_whose_every_episode_crashed_still_gets_its_report(tmp_path, capsy
     assert "- Outcomes: crashed 1." in md
     row = next(line for line in md.splitlines() if line.startswith("| fig7") and "boom" in line)
     assert "crashed" in row and "-1" not in row  # a crash measured no steps: a dash, not -1
+
+
+def test_speed_ratios_compare_the_same_problems():
+    rows = [{"scenario": "s", "variant": v, "solver": "fast", "solve_time_median_s": t}
+            for v, t in (("a", 1e-3), ("b", 1e-3), ("c", 9e-3))]
+    rows += [{"scenario": "s", "variant": v, "solver": "slow", "solve_time_median_s": 2e-3} for v in ("a", "b")]
+    table = speed.ratio_table(_results(rows), {"fast": {"reference": "slow"}, "slow": {}})
+    [row] = table.to_dict("records")
+    assert row["problems"] == 2 and row["times"] == pytest.approx(0.5)  # variant c, which slow lacks, is out
