@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
+from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.problem import OcpProblem
 from mpcbench.solvers.quiet import quiet
 
@@ -126,12 +127,23 @@ class AcadosBackend:
             con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)
         if problem.obstacles:
             ix, iy = m.position
-            h = ca.vertcat(*[ca.sqrt((model.x[ix] - o.x) ** 2 + (model.x[iy] - o.y) ** 2)
-                             - (o.radius + problem.robot_radius) for o in problem.obstacles])
-            model.con_h_expr = model.con_h_expr_e = h
-            k = len(problem.obstacles)
-            con.lh = con.lh_e = np.zeros(k)
-            con.uh = con.uh_e = np.full(k, OBSTACLE_UPPER)
+
+            def rows(x: Any) -> list[Any]:
+                return [ca.sqrt((x[ix] - o.x) ** 2 + (x[iy] - o.y) ** 2) - (o.radius + problem.robot_radius)
+                        for o in problem.obstacles]
+
+            # obstacle_substeps: h(x, u) at the integrator's states inside the interval (the
+            # ERK stages match the problem's integrator), as the NLP backends do
+            Fh = discretize(m, problem.integrator)
+            k = problem.obstacle_substeps
+            sub = [r for j in range(1, k + 1) for r in rows(Fh(model.x, model.u, problem.dt * j / (k + 1)))]
+            node = rows(model.x)
+            model.con_h_expr, model.con_h_expr_e = ca.vertcat(*node, *sub), ca.vertcat(*node)
+            con.lh, con.uh = np.zeros(len(node) + len(sub)), np.full(len(node) + len(sub), OBSTACLE_UPPER)
+            con.lh_e, con.uh_e = np.zeros(len(node)), np.full(len(node), OBSTACLE_UPPER)
+            if sub:  # node 0 is the measured state: only its interval's substeps
+                model.con_h_expr_0 = ca.vertcat(*sub)
+                con.lh_0, con.uh_0 = np.zeros(len(sub)), np.full(len(sub), OBSTACLE_UPPER)
         return ocp
 
     def _key(self, problem: OcpProblem, mode: str) -> str:

@@ -232,7 +232,6 @@ for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
         # acados' libhpipm.so and CasADi's share a soname: whichever loads first serves both, so
         # an acados episode runs in a worker of its own (measured: sqp-hpipm failed after one)
         quirks=frozenset({"own_process"}),
-        lacks={"obstacle_substeps": "not implemented for acados (obstacles are h(x) at the nodes only)"},
         description=f"acados {_what}, PARTIAL_CONDENSING_HPIPM, ERK, Gauss-Newton; C code generated per problem")
 
 # -- the QP routes ----------------------------------------------------------------------------------

@@ -103,6 +103,18 @@ def test_substeps_keep_the_path_clear_between_samples_in_every_nlp_backend(name)
     assert not clear["collided"] and clear["min_clearance"] >= -1e-6, clear["min_clearance"]
 
 
+@pytest.mark.parametrize("name", ["acados-sqp", "acados-rti"])
+def test_substeps_keep_the_path_clear_in_acados(name, tmp_path, monkeypatch):
+    if not registry.is_available(name):
+        pytest.skip(f"{name}: {registry.install_hint(name)}")
+    monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
+    sc = builtin("fig8-9")[0]
+    cut = in_child(_summary, sc, name, timeout=600)
+    clear = in_child(_summary, sc.with_(obstacle_substeps=2), name, timeout=600)
+    assert cut["collided"] and cut["collision_depth"] > 5e-3
+    assert not clear["collided"] and clear["solver_failures"] == 0  # h(x, u) at the substeps, as ipopt-ms
+
+
 def test_a_terminal_cost_reaches_every_nlp_backend():
     sc = builtin("fig8-9")[0].with_(terminal_weight=(50.0, 50.0, 5.0))
     errors = {name: run_episode(sc, name, quality="off").summary["final_error"]
@@ -116,11 +128,11 @@ def test_backends_without_substeps_refuse_them_in_one_line(tmp_path, capsys):
                                            r"obstacle_substeps = 2: not implemented"):
         expand([sc], ["rti-osqp"])
     grid = tmp_path / "grid.toml"
-    grid.write_text('solvers = ["ipopt-ms", "acados-rti"]\n[[scenario]]\nname = "sub"\nbase = "fig8-9"\n'
+    grid.write_text('solvers = ["ipopt-ms", "rti-hpipm"]\n[[scenario]]\nname = "sub"\nbase = "fig8-9"\n'
                     "obstacle_substeps = 2\n")
     assert main(["run", str(grid), "--out", str(tmp_path / "out"), "--no-history"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "acados-rti" in err[0] and not (tmp_path / "out").exists()
+    assert len(err) == 1 and "rti-hpipm" in err[0] and not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("model", ["bicycle", "unicycle-dyn"])
