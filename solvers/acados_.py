@@ -35,6 +35,7 @@ import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import discretize
+from mpcbench.solvers.nlp import obstacle_rows, substep_states
 from mpcbench.solvers.problem import OcpProblem
 from mpcbench.solvers.quiet import quiet
 
@@ -114,8 +115,7 @@ class AcadosBackend:
         con = ocp.constraints
         con.x0 = np.zeros(nx)
         con.lbu, con.ubu, con.idxbu = np.array(problem.u_min), np.array(problem.u_max), np.arange(nu)
-        lo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
-        hi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
+        lo, hi = problem.state_bounds()
         idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
         if idx.size:
             con.idxbx = idx
@@ -126,18 +126,11 @@ class AcadosBackend:
             con.idxbx_e = idx_e
             con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)
         if problem.obstacles:
-            ix, iy = m.position
-
-            def rows(x: Any) -> list[Any]:
-                return [ca.sqrt((x[ix] - o.x) ** 2 + (x[iy] - o.y) ** 2) - (o.radius + problem.robot_radius)
-                        for o in problem.obstacles]
-
-            # obstacle_substeps: h(x, u) at the integrator's states inside the interval (the
-            # ERK stages match the problem's integrator), as the NLP backends do
-            Fh = discretize(m, problem.integrator)
-            k = problem.obstacle_substeps
-            sub = [r for j in range(1, k + 1) for r in rows(Fh(model.x, model.u, problem.dt * j / (k + 1)))]
-            node = rows(model.x)
+            # the NLP backends' own rows: the node distance, and obstacle_substeps as h(x, u) at
+            # the integrator's states inside the interval (acados' ERK stages match it)
+            node = obstacle_rows(problem, model.x)
+            sub = [r for x in substep_states(problem, discretize(m, problem.integrator), model.x, model.u)
+                   for r in obstacle_rows(problem, x)]
             model.con_h_expr, model.con_h_expr_e = ca.vertcat(*node, *sub), ca.vertcat(*node)
             con.lh, con.uh = np.zeros(len(node) + len(sub)), np.full(len(node) + len(sub), OBSTACLE_UPPER)
             con.lh_e, con.uh_e = np.zeros(len(node)), np.full(len(node), OBSTACLE_UPPER)

@@ -216,12 +216,11 @@ class NlpBackend:
         return ca.vertcat(*w), xs, us, g, lbg, ubg
 
     def _variable_bounds(self, problem: OcpProblem) -> tuple[np.ndarray, np.ndarray]:
-        n, nx = problem.horizon, problem.dynamics.nx
+        n = problem.horizon
         ulo, uhi = np.array(problem.u_min), np.array(problem.u_max)
         if self.transcription == "single":
             return np.tile(ulo, n), np.tile(uhi, n)
-        xlo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
-        xhi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
+        xlo, xhi = problem.state_bounds()
         elo, ehi = problem.terminal_bounds(xlo, xhi)
         lo = np.concatenate([np.tile(np.concatenate([xlo, ulo]), n), np.asarray(elo)])
         hi = np.concatenate([np.tile(np.concatenate([xhi, uhi]), n), np.asarray(ehi)])

@@ -223,6 +223,13 @@ class OcpProblem:
             return np.zeros((self.dynamics.nx, self.dynamics.nx))
         return np.array(value, dtype=float) if np.ndim(value) == 2 else np.diag(np.array(value, dtype=float))
 
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``state_min``, ``state_max`` as arrays, -inf / +inf where free (or without bounds)."""
+        nx = self.dynamics.nx
+        lo = np.array(self.state_min, dtype=float) if self.state_min else np.full(nx, -np.inf)
+        hi = np.array(self.state_max, dtype=float) if self.state_max else np.full(nx, np.inf)
+        return lo, hi
+
     def terminal_bounds(self, lo: Any, hi: Any) -> tuple[Any, Any]:
         """Bounds of x_N: the state bounds ``lo``, ``hi`` (``None``: free) within the terminal box."""
         if self.terminal_min is None or self.terminal_max is None:

@@ -56,9 +56,7 @@ class Judge:
         self._p = problem.weight("terminal_weight")
         self._u_ref = np.array(problem.u_ref)
         self._ulo, self._uhi = np.array(problem.u_min), np.array(problem.u_max)
-        nx = problem.dynamics.nx
-        self._xlo = np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf)
-        self._xhi = np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf)
+        self._xlo, self._xhi = problem.state_bounds()
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
         self._radii = np.array([o.radius + problem.robot_radius for o in problem.obstacles])
         self._reference: NlpBackend | None = None

@@ -41,13 +41,13 @@ class Layout:
         """The layout of ``problem``'s linearized QP."""
         m = problem.dynamics
         nx = m.nx
+        x_lo, x_hi = problem.state_bounds()
         return cls(
             N=problem.horizon, nx=nx, nu=m.nu, n_obs=len(problem.obstacles), pos=m.position,
             q_diag=np.array(problem.Q), r_diag=np.array(problem.R),
             p_diag=np.array(problem.terminal_weight) if problem.terminal_weight else np.zeros(nx),
             u_ref=np.array(problem.u_ref), u_lo=np.array(problem.u_min), u_hi=np.array(problem.u_max),
-            x_lo=np.array(problem.state_min) if problem.state_min else np.full(nx, -np.inf),
-            x_hi=np.array(problem.state_max) if problem.state_max else np.full(nx, np.inf),
+            x_lo=x_lo, x_hi=x_hi,
         )
 
     @property
