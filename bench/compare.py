@@ -22,6 +22,7 @@ import pandas as pd
 
 from mpcbench.bench import schema, store
 from mpcbench.bench.store import Run
+from mpcbench.reports.document import plural
 
 LABEL = ["scenario", "variant", "solver"]
 BOOTSTRAP = 2000
@@ -254,11 +255,6 @@ def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: b
         speed=_speed(pairs, base, new, tol), config_changes=_config_changes(pairs, base, new),
         warnings=_environment_warnings(base, new), fail_on_speed=fail_on_speed,
     )
-
-
-def plural(n: int, word: str) -> str:
-    """``1 episode``, ``2 episodes``."""
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 def verdict_lines(c: Comparison) -> list[str]:

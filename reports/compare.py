@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from mpcbench.reports.document import Bullets, Contents, Document, Figure, Heading, Image, Table, Text
+from mpcbench.reports.document import Bullets, Contents, Document, Figure, Heading, Image, Table, Text, plural
 from mpcbench.reports.plots import plain_log_ticks, png
 
 
@@ -54,7 +54,7 @@ def build_compare(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], t
     if len(c.regressions):
         doc.add(Heading("Regressions"), rules, Table("Regressions", c.regressions))
     else:
-        doc.add(Heading("Regressions"), rules, Text(f"None in {_n(len(c.pairs), 'paired episode')}."))
+        doc.add(Heading("Regressions"), rules, Text(f"None in {plural(len(c.pairs), 'paired episode')}."))
     if len(c.improvements):
         doc.add(Heading("Improvements"), Table("Improvements", c.improvements))
     if not c.speed.empty:
@@ -83,11 +83,7 @@ def build_compare(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], t
     if len(c.only_base) or len(c.only_new):
         doc.add(Heading("Episodes in one run only"))
         if len(c.only_base):
-            doc.add(Table(f"Only in base ({_n(len(c.only_base), 'episode')})", c.only_base[cols]))
+            doc.add(Table(f"Only in base ({plural(len(c.only_base), 'episode')})", c.only_base[cols]))
         if len(c.only_new):
-            doc.add(Table(f"Only in new ({_n(len(c.only_new), 'episode')})", c.only_new[cols]))
+            doc.add(Table(f"Only in new ({plural(len(c.only_new), 'episode')})", c.only_new[cols]))
     return doc
-
-
-def _n(n: int, word: str) -> str:
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"

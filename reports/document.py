@@ -103,6 +103,11 @@ class Figure:
 Block = Heading | Text | Bullets | Contents | Details | Table | Figure
 
 
+def plural(n: int, word: str) -> str:
+    """``1 episode``, ``2 episodes``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
 def sig(value: float, digits: int = 3) -> str:
     """``value`` to ``digits`` significant digits, in plain notation (1230, 12.3, 0.0123)."""
     if value == 0:

@@ -32,15 +32,24 @@ def smallest_font(fig: Figure) -> float:
 
 
 def png(fig: Figure) -> Image:
-    """Render and close ``fig``: PNG at DPI (less if it would be wider than MAX_WIDTH_PX)."""
-    fig.canvas.draw()  # lay out first, so tick labels exist and are measured
-    width_in = fig.get_tightbbox().width
-    dpi = min(DPI, MAX_WIDTH_PX / max(width_in, 1e-9))
+    """Render and close ``fig``: PNG at DPI, or at the dpi that makes it MAX_WIDTH_PX wide if wider.
+
+    Rendered once (a second time only for a figure too wide); the smallest font is read after
+    that render, when every tick label exists.
+    """
+    def render(dpi: float) -> bytes:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        return buf.getvalue()
+
+    dpi: float = DPI
+    data = render(dpi)
+    width = int.from_bytes(data[16:20], "big")
+    if width > MAX_WIDTH_PX:
+        dpi = DPI * MAX_WIDTH_PX / width
+        data = render(dpi)
     font = smallest_font(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    data = buf.getvalue()
     width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     return Image(data, width, height, float(dpi), font)
 

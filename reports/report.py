@@ -9,7 +9,18 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.reports import accuracy, plots, speed
-from mpcbench.reports.document import Block, Bullets, Contents, Details, Document, Figure, Heading, Table, Text
+from mpcbench.reports.document import (
+    Block,
+    Bullets,
+    Contents,
+    Details,
+    Document,
+    Figure,
+    Heading,
+    Table,
+    Text,
+    plural,
+)
 
 
 def header_table(meta: dict[str, Any]) -> pd.DataFrame:
@@ -176,10 +187,6 @@ def _scenario_figures(name: str, results: pd.DataFrame, steps: pd.DataFrame,
     return out
 
 
-def _n(n: int, word: str) -> str:
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
-
-
 STEP_COLUMNS = {"episode_id": "string", "scenario": "string", "variant": "string", "solver": "string",
                 "step": "int64", "steady": "bool", "solve_time_s": "float64", "solver_ok": "bool"}
 
@@ -190,8 +197,9 @@ def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, pa
     problems = len(results.drop_duplicates(keys)) if len(results) else 0
     counts = results.status.value_counts()
     ended = ", ".join(f"{k} {v}" for k, v in counts.items())
-    lines = [f"{_n(len(results), 'episode')}: {_n(problems, 'problem')} (from "
-             f"{_n(results.scenario.nunique(), 'scenario')}) and {_n(results.solver.nunique(), 'backend')}.",
+    lines = [f"{plural(len(results), 'episode')}: {plural(problems, 'problem')} (from "
+             f"{plural(results.scenario.nunique(), 'scenario')}) and "
+             f"{plural(results.solver.nunique(), 'backend')}.",
              f"Outcomes: {ended}" + (" (collisions explained under Episodes)." if "collision" in counts else ".")]
     if paper and claims is not None and not claims.empty:
         c = claims.verdict.value_counts()
@@ -231,7 +239,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                  f"mean (shift {speed.SHIFT_S * 1e3:.1f} ms) of each episode's median step time, divided by the "
                  "fastest backend's, so 2.00 reads \"twice as slow as the fastest\"; an episode whose solver "
                  "failed counts at the deadline dt. "
-                 + (f"It is computed on the {_n(n_common, 'episode')} common to "
+                 + (f"It is computed on the {plural(n_common, 'episode')} common to "
                     + ("both backends." if n_back == 2 else f"all {n_back} backends.") if n_back > 1 else "")),
             Table("Scoreboard", board, formats=speed.SCOREBOARD_FORMATS))
     if claims is not None and not claims.empty:

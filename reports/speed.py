@@ -60,7 +60,7 @@ def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame
     """
     common = common_problems(results)
     n_common = len(common) // max(1, results.solver.nunique())
-    steady = steps[steps.steady] if "steady" in steps else steps.iloc[:0]
+    steady = steps[steps.steady]  # build_report gives an empty steps frame its columns
     rows = []
     for solver, eps in results.groupby("solver", sort=False):
         times = steady[steady.solver == solver].solve_time_s.to_numpy()
