@@ -332,13 +332,7 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
                     for p in PROFILES}
         out[name] = BackendSpec("mpcbench.solvers.sqp:SqpBackend", {"mode": mode}, settings,
                                 (CASADI, *route.requires), route.extra, route, reference=reference,
-                                description=f"{_MODES[mode]}, {route.what}",
-                                lacks={"obstacle_substeps": "not implemented for the linearized QP routes "
-                                       "yet (their half-planes sit at the nodes); use an NLP backend",
-                                       "full_weights": "the linearized QP routes take diagonal weights only "
-                                       "(their Hessians are diagonal); use an NLP backend or acados",
-                                       "terminal_box": "not implemented for the linearized QP routes yet; "
-                                       "use an NLP backend or acados"})
+                                description=f"{_MODES[mode]}, {route.what}")
     return out
 
 

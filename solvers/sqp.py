@@ -27,7 +27,7 @@ import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import discretize
-from mpcbench.solvers.nlp import shift
+from mpcbench.solvers.nlp import shift, substep_states
 from mpcbench.solvers.problem import OcpProblem
 from mpcbench.solvers.qp.forms import Layout, QpSolution, StageData
 
@@ -94,6 +94,15 @@ class Linearizer:
         self._lin = _Buffered(ca.Function("lin_all", [v], [lin_all]))
         self._F = _Buffered(ca.Function("step_all", [v], [ca.densify(ca.vec(F.map(N)(X, U)))]))
         self.nx, self.nu, self.N = nx, nu, N
+        self.S = problem.obstacle_substeps if problem.obstacles else 0
+        if self.S:  # positions of the substep points and their Jacobians in (x_k, u_k)
+            Fh = discretize(model, problem.integrator)
+            pos = list(model.position)
+            p = ca.vertcat(*[xi[pos] for xi in substep_states(problem, Fh, x, u)])  # (2 S,)
+            sub = ca.Function("sub", [x, u], [p, ca.jacobian(p, ca.vertcat(x, u))]).map(N)
+            ps, J = sub(X, U)
+            self._sub = _Buffered(ca.Function("sub_all", [v], [ca.densify(ca.vertcat(ca.vec(ps), ca.vec(J)))]))
+            self._sub_p = _Buffered(ca.Function("sub_pos", [v], [ca.densify(ca.vec(ps))]))
 
     def __call__(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
         """(F, A, B) at the N stages of (xs[:-1], us): shapes (N, nx), (N, nx, nx), (N, nx, nu)."""
@@ -108,6 +117,18 @@ class Linearizer:
     def step(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
         """F(x_k, u_k) for every stage, shape (N, nx)."""
         return self._F(xs[:-1], us).reshape(self.N, self.nx).copy()
+
+    def substeps(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Substep positions (N, S, 2) of every interval and their Jacobians (N, S, 2, nx + nu)."""
+        N, S, nxu = self.N, self.S, self.nx + self.nu
+        out = self._sub(xs[:-1], us)
+        p = out[: N * 2 * S].reshape(N, S, 2)
+        J = out[N * 2 * S:].reshape(N, nxu, 2 * S).transpose(0, 2, 1).reshape(N, S, 2, nxu)
+        return p.copy(), J.copy()
+
+    def substep_positions(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """Substep positions (N, S, 2), without Jacobians (for the merit function)."""
+        return self._sub_p(xs[:-1], us).reshape(self.N, self.S, 2).copy()
 
 
 class SqpBackend:
@@ -148,29 +169,41 @@ class SqpBackend:
         f, A, B = self.lin(xs, us)
         c = f - np.einsum("kij,kj->ki", A, xs[:-1]) - np.einsum("kij,kj->ki", B, us)
         p = xs[1:, list(self.layout.pos)]  # nodes 1..N
-        diff = p[:, None, :] - self._centers[None, :, :]
-        dist = np.linalg.norm(diff, axis=2, keepdims=True)
+        normal, d = self._half_planes(p)
+        sub_a, sub_b = self._substep_rows(xs, us)
+        return StageData(state, goal, A, B, c, normal, d, sub_a, sub_b)
+
+    def _half_planes(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normals (..., M, 2) and offsets (..., M) of the half-planes ``n . p >= d`` at points p (..., 2)."""
+        diff = p[..., None, :] - self._centers
+        dist = np.linalg.norm(diff, axis=-1, keepdims=True)
         normal = np.where(dist > 1e-9, diff / np.maximum(dist, 1e-9), np.array([1.0, 0.0]))
-        d = np.einsum("kjp,jp->kj", normal, self._centers) + self._radii[None, :]
-        return StageData(state, goal, A, B, c, normal, d)
+        return normal, np.einsum("...jp,jp->...j", normal, self._centers) + self._radii
+
+    def _substep_rows(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The half-planes at the substep points, linearized in (x_k, u_k): rows a . [x_k; u_k] >= b."""
+        L = self.layout
+        if not L.n_sub:
+            return np.zeros((L.N, 0, L.nx + L.nu)), np.zeros((L.N, 0))
+        p, J = self.lin.substeps(xs, us)  # (N, S, 2), (N, S, 2, nxu)
+        normal, d = self._half_planes(p)  # (N, S, M, 2), (N, S, M)
+        a = np.einsum("ksmp,kspc->ksmc", normal, J)
+        z = np.hstack([xs[:-1], us])
+        b = d - np.einsum("ksmp,ksp->ksm", normal, p) + np.einsum("ksmc,kc->ksm", a, z)
+        return a.reshape(L.N, L.n_sub, -1), b.reshape(L.N, L.n_sub)
 
     def cost(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
         """The problem's objective of a trajectory."""
-        L = self.layout
-        dx, du = xs - goal, us - L.u_ref
-        stage = np.sum(dx[:-1] ** 2 * L.q_diag) + np.sum(du**2 * L.r_diag)
-        return float(stage + np.sum(dx[-1] ** 2 * L.p_diag))
-
-    def _cost_gradient(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, ...]:
-        L = self.layout
-        gx = 2.0 * (xs - goal) * np.vstack([np.tile(L.q_diag, (L.N, 1)), L.p_diag])
-        return gx, 2.0 * (us - L.u_ref) * L.r_diag
+        return self.layout.cost(xs, us, goal)
 
     def violation(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray) -> float:
         """l1 norm of the nonlinear constraint violation (dynamics gaps, obstacles)."""
         gaps = np.abs(xs[1:] - self.lin.step(xs, us)).sum() + np.abs(xs[0] - state).sum()
         if len(self._radii):
-            p = xs[1:, list(self.layout.pos)]
+            points = [xs[1:, list(self.layout.pos)]]
+            if self.layout.n_sub:
+                points.append(self.lin.substep_positions(xs, us).reshape(-1, 2))
+            p = np.vstack(points)
             dist = np.linalg.norm(p[:, None, :] - self._centers[None, :, :], axis=2)
             gaps += np.maximum(0.0, self._radii[None, :] - dist).sum()
         return float(gaps)
@@ -179,7 +212,7 @@ class SqpBackend:
                      state: np.ndarray, goal: np.ndarray, mu: float) -> float:
         viol0 = self.violation(xs, us, state)
         phi0 = self.cost(xs, us, goal) + mu * viol0
-        gx, gu = self._cost_gradient(xs, us, goal)
+        gx, gu = self.layout.cost_gradient(xs, us, goal)
         slope = float(np.sum(gx * dx) + np.sum(gu * du)) - mu * viol0
         alpha = 1.0
         while alpha > MIN_STEP:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -94,13 +96,22 @@ def _summary(sc, name):
     return run_episode(sc, name, quality="off").summary
 
 
-@pytest.mark.parametrize("name", ["ipopt-ms", "ipopt-ss", "fatrop-ms"])
-def test_substeps_keep_the_path_clear_between_samples_in_every_nlp_backend(name):
+# NLP backends take the exact distance at the substeps, the linearized routes its half-planes
+# there (sparse OSQP, HPIPM's stage rows, PIQP, the condensed form through DAQP, cvxpy).
+SUBSTEP_BACKENDS = ["ipopt-ms", "ipopt-ss", "fatrop-ms", "rti-osqp", "sqp-osqp", "rti-hpipm", "rti-piqp",
+                    "rti-qpsolvers-daqp", "cvxpy-osqp"]
+
+
+@pytest.mark.parametrize("name", SUBSTEP_BACKENDS)
+def test_substeps_keep_the_path_clear_between_samples(name):
+    if not registry.is_available(name):
+        pytest.skip(f"{name}: {registry.install_hint(name)}")
     sc = builtin("fig8-9")[0]
     cut = run_episode(sc, name, quality="off").summary
     clear = run_episode(sc.with_(obstacle_substeps=2), name, quality="off").summary
     assert cut["collided"] and cut["collision_at"] == "between samples" and cut["collision_depth"] > 5e-3
     assert not clear["collided"] and clear["min_clearance"] >= -1e-6, clear["min_clearance"]
+    assert clear["final_error"] == pytest.approx(0.0376, abs=1e-3)  # where ipopt-ms stops with k = 2
 
 
 @pytest.mark.parametrize("name", ["acados-sqp", "acados-rti"])
@@ -122,17 +133,21 @@ def test_a_terminal_cost_reaches_every_nlp_backend():
     assert all(err < 0.025 for err in errors.values()), errors  # without it all stall at 0.039 m
 
 
-def test_backends_without_substeps_refuse_them_in_one_line(tmp_path, capsys):
+def test_a_backend_that_lacks_a_feature_refuses_it_in_one_line(tmp_path, capsys, monkeypatch):
+    # BackendSpec.lacks: a plugin backend (or a future built-in one) names what it does not implement
+    spec = dataclasses.replace(registry.REGISTRY["rti-osqp"], lacks={"obstacle_substeps": "not implemented here"})
+    monkeypatch.setitem(registry.REGISTRY, "rti-lacking", spec)
     sc = builtin("fig8-9")[0].with_(obstacle_substeps=2)
-    with pytest.raises(ProblemError, match=r"solver = 'rti-osqp': cannot run scenario fig8-9: "
-                                           r"obstacle_substeps = 2: not implemented"):
-        expand([sc], ["rti-osqp"])
+    with pytest.raises(ProblemError, match=r"^solver = 'rti-lacking': cannot run scenario fig8-9: "
+                                           r"obstacle_substeps = 2: not implemented here"):
+        expand([sc], ["rti-lacking"])
+    assert len(expand([builtin("fig8-9")[0]], ["rti-lacking"])) == 1  # without substeps it runs
     grid = tmp_path / "grid.toml"
-    grid.write_text('solvers = ["ipopt-ms", "rti-hpipm"]\n[[scenario]]\nname = "sub"\nbase = "fig8-9"\n'
+    grid.write_text('solvers = ["ipopt-ms", "rti-lacking"]\n[[scenario]]\nname = "sub"\nbase = "fig8-9"\n'
                     "obstacle_substeps = 2\n")
     assert main(["run", str(grid), "--out", str(tmp_path / "out"), "--no-history"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "rti-hpipm" in err[0] and not (tmp_path / "out").exists()
+    assert len(err) == 1 and "rti-lacking" in err[0] and not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("model", ["bicycle", "unicycle-dyn"])
@@ -157,13 +172,14 @@ FULL_Q = [[1.0, 0.5, 0.0], [0.5, 5.0, 0.0], [0.0, 0.0, 0.1]]
 FULL_P = [[10.0, 2.0, 0.0], [2.0, 10.0, 0.0], [0.0, 0.0, 1.0]]
 
 
-def _first_plan(sc, name):
-    backend = registry.create(name)
+def _first_plan(sc, name, profile="default"):
+    backend = registry.create(name, profile)
     backend.setup(sc.problem)
     return backend.solve(np.array(sc.start), np.array(sc.problem.goal))
 
 
-@pytest.mark.parametrize("name", ["ipopt-ss", "fatrop-ms", "acados-sqp"])
+@pytest.mark.parametrize("name", ["ipopt-ss", "fatrop-ms", "acados-sqp", "sqp-osqp", "sqp-hpipm", "sqp-piqp",
+                                  "sqp-qpsolvers-daqp", "cvxpy-osqp"])
 def test_full_weight_matrices_give_every_backend_ipopts_plan(name, tmp_path, monkeypatch):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
@@ -171,9 +187,9 @@ def test_full_weight_matrices_give_every_backend_ipopts_plan(name, tmp_path, mon
     sc = builtin("fig7")[0].with_(Q=FULL_Q, terminal_weight=FULL_P)
     want = _first_plan(sc, "ipopt-ms")
     if "own_process" in registry.REGISTRY[name].quirks:
-        got = in_child(_first_plan, sc, name, timeout=600)
+        got = in_child(_first_plan, sc, name, "high-accuracy", timeout=600)
     else:
-        got = _first_plan(sc, name)
+        got = _first_plan(sc, name, "high-accuracy")  # PIQP's default 1e-6 leaves 3.5e-4 at a bound
     np.testing.assert_allclose(got.u_plan, want.u_plan, atol=2e-4)
     # and the coupling matters: the diagonal alone plans differently
     diag = _first_plan(builtin("fig7")[0].with_(terminal_weight=(10.0, 10.0, 1.0)), "ipopt-ms")
@@ -191,17 +207,30 @@ def test_weights_are_checked_in_one_line():
     assert OcpProblem().diagonal_weights and OcpProblem().to_dict()["Q"] == [1.0, 5.0, 0.1]
 
 
-@pytest.mark.parametrize("name", ["ipopt-ms", "ipopt-ss", "fatrop-ms"])
+# Headed at the goal: a linearized route's first QP is linearized at rest, where the unicycle
+# cannot move sideways, so only a box on that heading's line is reachable by it.
+BOX_START = (0.0, 0.0, float(np.arctan2(1.2, 1.8)))
+
+
+@pytest.mark.parametrize("name", ["ipopt-ms", "ipopt-ss", "fatrop-ms", "sqp-osqp", "sqp-hpipm", "sqp-piqp",
+                                  "sqp-qpsolvers-daqp", "cvxpy-osqp"])
 def test_the_terminal_box_holds_the_last_predicted_state(name):
+    if not registry.is_available(name):
+        pytest.skip(f"{name}: {registry.install_hint(name)}")
     lo, hi = (1.79, 1.19, -0.05), (1.81, 1.21, 0.05)
-    sc = builtin("fig7")[0].with_(terminal_min=lo, terminal_max=hi, horizon=20)
-    x_n = np.asarray(_first_plan(sc, name).x_plan)[-1]
+    free_sc = builtin("fig7")[0].with_(horizon=20, start=BOX_START)
+    sc = free_sc.with_(terminal_min=lo, terminal_max=hi)
+    plan = _first_plan(sc, name)
+    x_n = np.asarray(plan.x_plan)[-1]
+    assert plan.status.success, plan.status
     assert np.all(x_n >= np.array(lo) - 1e-6) and np.all(x_n <= np.array(hi) + 1e-6), x_n
-    free = np.asarray(_first_plan(builtin("fig7")[0].with_(horizon=20), name).x_plan)[-1]
+    np.testing.assert_allclose(plan.u_plan, _first_plan(sc, "ipopt-ms").u_plan, atol=1e-4)
+    free = np.asarray(_first_plan(free_sc, name).x_plan)[-1]
     assert not (np.all(free >= lo) and np.all(free <= hi))  # without the box it ends elsewhere
 
 
-@pytest.mark.parametrize("change", [{"Q": FULL_Q}, {"terminal_min": (0, 0, -1), "terminal_max": (2, 2, 1)}])
-def test_the_linearized_routes_refuse_what_they_lack_in_one_line(change):
-    with pytest.raises(ProblemError, match=r"^solver = 'rti-osqp': cannot run scenario fig7: "):
-        expand([builtin("fig7")[0].with_(**change)], ["rti-osqp"])
+def test_a_box_the_linearization_cannot_reach_is_an_infeasible_qp_not_a_crash():
+    sc = builtin("fig7")[0].with_(horizon=20, terminal_min=(1.79, 1.19, -0.05), terminal_max=(1.81, 1.21, 0.05))
+    plan = _first_plan(sc, "sqp-osqp")  # at rest, heading 0: y cannot move in the first QP
+    assert plan.status.value == "infeasible" and np.all(np.isfinite(plan.u_plan))
+    assert _first_plan(sc, "ipopt-ms").status.success  # the NLP itself is feasible

@@ -12,10 +12,18 @@ from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.qp import forms
 from mpcbench.solvers.sqp import Linearizer, SqpBackend
 
+# fig8-9 as the paper has it, and with every feature the QP forms carry: substep rows (also on
+# u_0), full weight matrices, a terminal box (around where the NLP's plan ends)
+FEATURES = {"obstacle_substeps": 2, "Q": [[1.0, 0.5, 0.0], [0.5, 5.0, 0.0], [0.0, 0.0, 0.1]],
+            "terminal_weight": [[10.0, 2.0, 0.0], [2.0, 10.0, 0.0], [0.0, 0.0, 1.0]],
+            "terminal_min": (0.0, -5.0, -4.0), "terminal_max": (0.7, 5.0, 4.0)}
 
-@pytest.fixture
-def stage_data():
+
+@pytest.fixture(params=["paper", "features"])
+def stage_data(request):
     sc = builtin("fig8-9")[0]
+    if request.param == "features":
+        sc = sc.with_(**FEATURES)
     b = registry.create("sqp-osqp")
     assert isinstance(b, SqpBackend)
     b.setup(sc.problem)
@@ -49,9 +57,7 @@ def _sparse_solution(layout, stage):
     pat = forms.SparsePattern(layout, with_bounds=True)
     solver = osqp.OSQP()
     lo, hi = pat.bounds(stage)
-    import scipy.sparse as sp
-
-    solver.setup(P=sp.diags(forms.weights(layout), format="csc"), q=forms.linear_cost(layout, stage.goal),
+    solver.setup(P=forms.hessian(layout), q=forms.linear_cost(layout, stage.goal),
                  A=pat.matrix(stage), l=lo, u=hi, verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
                  max_iter=100000)
     res = solver.solve(raise_error=False)
@@ -74,6 +80,12 @@ def test_condensed_and_sparse_forms_agree(stage_data):
                                    + stage.c[k], atol=1e-6)
     p = xs_sparse[1:, :2]
     assert np.all(np.einsum("kjp,kp->kj", stage.obs_n, p) >= stage.obs_d - 1e-6)
+    z = np.hstack([xs_sparse[:-1], us_sparse])
+    assert np.all(np.einsum("kjc,kc->kj", stage.sub_a, z) >= stage.sub_b - 1e-6)
+    assert np.all(xs_sparse[-1] >= layout.xN_lo - 1e-6) and np.all(xs_sparse[-1] <= layout.xN_hi + 1e-6)
+    if layout.n_sub:  # the fixture's features are in force: some substep row and the box are active
+        assert np.min(np.einsum("kjc,kc->kj", stage.sub_a, z) - stage.sub_b) < 1e-5
+        assert xs_sparse[-1][0] == pytest.approx(0.7, abs=1e-6)
 
 
 def test_recovered_dynamics_multipliers_match_the_sparse_duals(stage_data):
@@ -97,3 +109,5 @@ def test_shifted_duals_move_one_stage(stage_data):
     np.testing.assert_array_equal(s[nx:2 * nx], y[2 * nx:3 * nx])  # dynamics k <- k+1
     np.testing.assert_array_equal(s[:nx], y[nx:2 * nx])  # initial <- old first dynamics
     np.testing.assert_array_equal(s[pat.n_eq - nx:pat.n_eq], y[pat.n_eq - nx:pat.n_eq])  # last repeated
+    start, per = pat.n_eq + pat.n_node_rows, layout.n_sub  # substep rows: interval k <- k+1
+    np.testing.assert_array_equal(s[start:start + per], y[start + per:start + 2 * per])

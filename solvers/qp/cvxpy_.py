@@ -1,9 +1,10 @@
 """The linearized QP through cvxpy, built once with Parameters (DPP).
 
 The problem is the sparse multiple-shooting QP of ``solvers/qp/forms.py``: states and
-controls as variables, the linearized dynamics ``x_{k+1} = A_k x_k + B_k u_k + c_k`` and the
-obstacle half-planes with their data as cvxpy Parameters. It is DPP, so cvxpy compiles it
-once; a step only assigns parameter values and calls ``solve`` again.
+controls as variables, the linearized dynamics ``x_{k+1} = A_k x_k + B_k u_k + c_k``, the
+obstacle half-planes (at the nodes and, with ``obstacle_substeps``, inside each interval) with
+their data as cvxpy Parameters, and the problem's weight matrices as constant factors. It is
+DPP, so cvxpy compiles it once; a step only assigns parameter values and calls ``solve`` again.
 """
 
 from __future__ import annotations
@@ -15,6 +16,12 @@ import numpy as np
 
 from mpcbench.solvers.base import StepStatus
 from mpcbench.solvers.qp.forms import Layout, QpSolution, StageData, checked, failed
+
+
+def factor(W: np.ndarray) -> np.ndarray:
+    """F with F F' = W for a symmetric PSD W (through its eigendecomposition: W may be singular)."""
+    vals, vecs = np.linalg.eigh(W)
+    return vecs * np.sqrt(np.clip(vals, 0.0, None))
 
 
 class CvxpyRoute:
@@ -54,23 +61,30 @@ class CvxpyRoute:
         cons += self._dyn
         ones = np.ones((N, 1))
         goal_rows = ones @ cp.reshape(self._goal, (1, nx), order="C")
-        cost = cp.sum(cp.multiply(np.tile(layout.q_diag, (N, 1)), cp.square(X[:-1] - goal_rows)))
-        cost += cp.sum(cp.multiply(np.tile(layout.r_diag, (N, 1)), cp.square(U - np.tile(layout.u_ref, (N, 1)))))
-        if np.any(layout.p_diag):
-            cost += cp.sum(cp.multiply(layout.p_diag, cp.square(X[N] - self._goal)))
+        # x' W x = ||x' F||^2 with W = F F' (a PSD factor), so full matrices stay DPP sums of squares
+        cost = cp.sum_squares((X[:-1] - goal_rows) @ factor(layout.q))
+        cost += cp.sum_squares((U - np.tile(layout.u_ref, (N, 1))) @ factor(layout.r))
+        if np.any(layout.p):
+            cost += cp.sum_squares(factor(layout.p).T @ (X[N] - self._goal))
         cons += [U >= np.tile(layout.u_lo, (N, 1)), U <= np.tile(layout.u_hi, (N, 1))]
-        for i in range(nx):
-            if np.isfinite(layout.x_lo[i]):
-                cons.append(X[1:, i] >= layout.x_lo[i])
-            if np.isfinite(layout.x_hi[i]):
-                cons.append(X[1:, i] <= layout.x_hi[i])
+        node_bounds = ((slice(1, N), layout.x_lo, layout.x_hi), (slice(N, N + 1), layout.xN_lo, layout.xN_hi))
+        for rows, lo, hi in node_bounds:
+            for i in range(nx if rows.stop > rows.start else 0):
+                if np.isfinite(lo[i]):
+                    cons.append(X[rows, i] >= lo[i])
+                if np.isfinite(hi[i]):
+                    cons.append(X[rows, i] <= hi[i])
         self._obs: list[Any] = []
         if M:
             self._n = [cp.Parameter((M, 2)) for _ in range(N)]
             self._d = cp.Parameter((N, M))
             pos = list(layout.pos)
             self._obs = [self._n[k] @ X[k + 1, pos] >= self._d[k] for k in range(N)]
-            cons += self._obs
+        if layout.n_sub:  # interval k's substep rows a . [x_k; u_k] >= b
+            self._sa = [cp.Parameter((layout.n_sub, nx + nu)) for _ in range(N)]
+            self._sb = cp.Parameter((N, layout.n_sub))
+            self._obs += [self._sa[k] @ cp.hstack([X[k], U[k]]) >= self._sb[k] for k in range(N)]
+        cons += self._obs
         self.problem = cp.Problem(cp.Minimize(cost), cons)
         assert self.problem.is_dpp()
         self._X, self._U = X, U
@@ -85,6 +99,10 @@ class CvxpyRoute:
             for k in range(self.layout.N):
                 self._n[k].value = stage.obs_n[k]
             self._d.value = stage.obs_d
+        if self.layout.n_sub:
+            for k in range(self.layout.N):
+                self._sa[k].value = stage.sub_a[k]
+            self._sb.value = stage.sub_b
         self._X.value, self._U.value = guess
         t0 = time.perf_counter()
         try:

@@ -3,8 +3,12 @@
 Around a trajectory (xbar, ubar) the dynamics become ``x_{k+1} = A_k x_k + B_k u_k + c_k``
 and each obstacle j at node k (k = 1..N) the half-plane ``n_kj . p_k >= d_kj``, tangent to
 the obstacle grown by the robot radius, facing the linearization point. Node 0 is the
-measured state and carries no obstacle row (no decision can change it). The cost is the
-problem's own quadratic cost, so its Hessian is exact (Gauss-Newton = exact Hessian here).
+measured state and carries no obstacle row (no decision can change it). With
+``obstacle_substeps`` the same half-planes are also taken at the integrator's intermediate
+states inside each interval k = 0..N-1; such a point is a function of (x_k, u_k), so its row
+``a . [x_k; u_k] >= b`` is a stage row of interval k (interval 0 included: u_0 moves it).
+The cost is the problem's own quadratic cost (full Q, R and terminal matrices), so its
+Hessian is exact (Gauss-Newton = exact Hessian here).
 """
 
 from __future__ import annotations
@@ -27,28 +31,53 @@ class Layout:
     nu: int
     n_obs: int
     pos: tuple[int, int]
-    q_diag: np.ndarray  # (nx,) stage state weight
-    r_diag: np.ndarray  # (nu,)
-    p_diag: np.ndarray  # (nx,) terminal weight (zeros without one)
+    q: np.ndarray  # (nx, nx) stage state weight
+    r: np.ndarray  # (nu, nu)
+    p: np.ndarray  # (nx, nx) terminal weight (zeros without one)
     u_ref: np.ndarray
     u_lo: np.ndarray
     u_hi: np.ndarray
-    x_lo: np.ndarray  # (nx,) -inf where free
+    x_lo: np.ndarray  # (nx,) -inf where free, nodes 1..N-1
     x_hi: np.ndarray
+    xN_lo: np.ndarray  # (nx,) node N: the state bounds within the terminal box
+    xN_hi: np.ndarray
+    substeps: int = 0  # obstacle points inside each interval (0 without obstacles)
 
     @classmethod
     def from_problem(cls, problem: OcpProblem) -> Layout:
         """The layout of ``problem``'s linearized QP."""
         m = problem.dynamics
-        nx = m.nx
         x_lo, x_hi = problem.state_bounds()
+        xN_lo, xN_hi = problem.terminal_bounds(x_lo, x_hi)
         return cls(
-            N=problem.horizon, nx=nx, nu=m.nu, n_obs=len(problem.obstacles), pos=m.position,
-            q_diag=np.array(problem.Q), r_diag=np.array(problem.R),
-            p_diag=np.array(problem.terminal_weight) if problem.terminal_weight else np.zeros(nx),
+            N=problem.horizon, nx=m.nx, nu=m.nu, n_obs=len(problem.obstacles), pos=m.position,
+            q=problem.weight("Q"), r=problem.weight("R"), p=problem.weight("terminal_weight"),
             u_ref=np.array(problem.u_ref), u_lo=np.array(problem.u_min), u_hi=np.array(problem.u_max),
-            x_lo=x_lo, x_hi=x_hi,
+            x_lo=x_lo, x_hi=x_hi, xN_lo=xN_lo, xN_hi=xN_hi,
+            substeps=problem.obstacle_substeps if problem.obstacles else 0,
         )
+
+    @property
+    def n_sub(self) -> int:
+        """Substep obstacle rows per interval (substeps x obstacles)."""
+        return self.substeps * self.n_obs
+
+    @property
+    def node_weights(self) -> np.ndarray:
+        """(N, nx, nx): the state weight of nodes 1..N (Q, ..., Q, terminal)."""
+        return np.concatenate([np.broadcast_to(self.q, (self.N - 1, self.nx, self.nx)), self.p[None]])
+
+    def cost(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
+        """The problem's objective of a trajectory."""
+        dx, du = xs - goal, us - self.u_ref
+        stage = np.einsum("ki,ij,kj->", dx[:-1], self.q, dx[:-1]) + np.einsum("ki,ij,kj->", du, self.r, du)
+        return float(stage + dx[-1] @ self.p @ dx[-1])
+
+    def cost_gradient(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient of ``cost`` in the states (N+1, nx) and the controls (N, nu)."""
+        dx = xs - goal
+        gx = np.vstack([2.0 * dx[:-1] @ self.q, 2.0 * self.p @ dx[-1]])
+        return gx, 2.0 * (us - self.u_ref) @ self.r
 
     @property
     def nz(self) -> int:
@@ -78,6 +107,15 @@ class StageData:
     c: np.ndarray  # (N, nx)
     obs_n: np.ndarray  # (N, M, 2) normals at nodes 1..N
     obs_d: np.ndarray  # (N, M)
+    sub_a: np.ndarray  # (N, n_sub, nx + nu) substep rows of interval k on [x_k; u_k]
+    sub_b: np.ndarray  # (N, n_sub) their lower bounds
+
+    @classmethod
+    def zero(cls, layout: Layout) -> StageData:
+        """All-zero data of ``layout``'s shapes (to fix a pattern before the first linearization)."""
+        N, nx, nu, M, S = layout.N, layout.nx, layout.nu, layout.n_obs, layout.n_sub
+        return cls(np.zeros(nx), np.zeros(nx), np.zeros((N, nx, nx)), np.zeros((N, nx, nu)), np.zeros((N, nx)),
+                   np.zeros((N, M, 2)), np.zeros((N, M)), np.zeros((N, S, nx + nu)), np.zeros((N, S)))
 
 
 @dataclass
@@ -110,39 +148,50 @@ def checked(status: StepStatus, z: np.ndarray) -> StepStatus:
     return status if not status.success or bool(np.all(np.isfinite(z))) else StepStatus.FAILED
 
 
-def weights(layout: Layout) -> np.ndarray:
-    """Diagonal of the sparse form's Hessian: 2 diag(Q, R, ..., Q, R, P)."""
-    stage = np.concatenate([layout.q_diag, layout.r_diag])
-    return 2.0 * np.concatenate([np.tile(stage, layout.N), layout.p_diag])
+def hessian(layout: Layout) -> sp.csc_matrix:
+    """The sparse form's Hessian 2 blockdiag(Q, R, ..., Q, R, P), stage-block structured.
+
+    Its pattern is the blocks' own (a diagonal weight gives a diagonal Hessian); stored
+    entries that are zero are dropped, so OSQP, PIQP and HPIPM see the true structure.
+    """
+    blocks = [layout.q, layout.r] * layout.N + [layout.p]
+    H = sp.block_diag([sp.csc_matrix(2.0 * b) for b in blocks], format="csc")
+    H.eliminate_zeros()
+    return H
 
 
 def linear_cost(layout: Layout, goal: np.ndarray) -> np.ndarray:
-    """q = -2 W z_ref of the sparse form."""
+    """q = -H z_ref of the sparse form."""
     zref = np.concatenate([np.tile(np.concatenate([goal, layout.u_ref]), layout.N), goal])
-    return -weights(layout) * zref
+    return -(hessian(layout) @ zref)
 
 
 def variable_bounds(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of z: controls always, states of nodes 1..N where bounded, x0 free."""
+    """Bounds of z: controls always, states of nodes 1..N where bounded, x0 free.
+
+    Node N takes the state bounds within the terminal box.
+    """
     free = np.full(layout.nx, np.inf)
     lo = np.concatenate([np.concatenate([-free, layout.u_lo]),
-                         np.tile(np.concatenate([layout.x_lo, layout.u_lo]), layout.N - 1), layout.x_lo])
+                         np.tile(np.concatenate([layout.x_lo, layout.u_lo]), layout.N - 1), layout.xN_lo])
     hi = np.concatenate([np.concatenate([free, layout.u_hi]),
-                         np.tile(np.concatenate([layout.x_hi, layout.u_hi]), layout.N - 1), layout.x_hi])
+                         np.tile(np.concatenate([layout.x_hi, layout.u_hi]), layout.N - 1), layout.xN_hi])
     return lo, hi
 
 
 class SparsePattern:
     """Fixed-pattern CSC matrices of the sparse form, filled from StageData in place.
 
-    Rows: initial condition (nx), dynamics (N nx), obstacles (N M), and, when
+    Rows: initial condition (nx), dynamics (N nx), obstacle rows (``n_obs_rows``: the node
+    half-planes, N M, then the substep rows, N n_sub, interval by interval), and, when
     ``with_bounds``, one identity row per bounded variable (OSQP keeps bounds in A).
     ``data(stage)`` returns the CSC data array in the matrix's own order, so a solver can
     update its copy without rebuilding the pattern.
     """
 
     def __init__(self, layout: Layout, with_bounds: bool) -> None:
-        N, nx, nu, M = layout.N, layout.nx, layout.nu, layout.n_obs
+        N, nx, nu, M, S = layout.N, layout.nx, layout.nu, layout.n_obs, layout.n_sub
+        nxu = nx + nu
         rows: list[np.ndarray] = []
         cols: list[np.ndarray] = []
         eye_r, eye_c = np.arange(nx), np.arange(nx)
@@ -150,18 +199,22 @@ class SparsePattern:
         cols.append(eye_c)  # x0 = state
         kk, ii, jj = np.meshgrid(np.arange(N), np.arange(nx), np.arange(nx), indexing="ij")
         rows.append((nx + kk * nx + ii).ravel())
-        cols.append((kk * (nx + nu) + jj).ravel())  # -A_k at x_k
+        cols.append((kk * nxu + jj).ravel())  # -A_k at x_k
         kk, ii, jj = np.meshgrid(np.arange(N), np.arange(nx), np.arange(nu), indexing="ij")
         rows.append((nx + kk * nx + ii).ravel())
-        cols.append((kk * (nx + nu) + nx + jj).ravel())  # -B_k at u_k
+        cols.append((kk * nxu + nx + jj).ravel())  # -B_k at u_k
         k2, i2 = np.meshgrid(np.arange(N), np.arange(nx), indexing="ij")
         rows.append((nx + k2 * nx + i2).ravel())
-        cols.append(((k2 + 1) * (nx + nu) + i2).ravel())  # +I at x_{k+1}
+        cols.append(((k2 + 1) * nxu + i2).ravel())  # +I at x_{k+1}
         self.n_eq = nx + N * nx
         kk, jj, pp = np.meshgrid(np.arange(N), np.arange(M), np.arange(2), indexing="ij")
         rows.append((self.n_eq + kk * M + jj).ravel())
-        cols.append(((kk + 1) * (nx + nu) + np.array(layout.pos)[pp]).ravel())  # n_kj . p_k
-        self.n_obs_rows = N * M
+        cols.append(((kk + 1) * nxu + np.array(layout.pos)[pp]).ravel())  # n_kj . p_k
+        self.n_node_rows = N * M
+        kk, jj, cc = np.meshgrid(np.arange(N), np.arange(S), np.arange(nxu), indexing="ij")
+        rows.append((self.n_eq + self.n_node_rows + kk * S + jj).ravel())
+        cols.append((kk * nxu + cc).ravel())  # a . [x_k; u_k]
+        self.n_obs_rows = N * M + N * S
         lo, hi = variable_bounds(layout)
         self.bounded = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi)) if with_bounds else np.array([], int)
         first_bound = self.n_eq + self.n_obs_rows
@@ -169,7 +222,7 @@ class SparsePattern:
         cols.append(self.bounded)
         self.n_rows = first_bound + len(self.bounded)
         r, c = np.concatenate(rows), np.concatenate(cols)
-        sizes = [nx, N * nx * nx, N * nx * nu, N * nx, N * M * 2, len(self.bounded)]
+        sizes = [nx, N * nx * nx, N * nx * nu, N * nx, N * M * 2, N * S * nxu, len(self.bounded)]
         self._offsets = np.cumsum([0, *sizes])  # where each block's values sit in the COO order
         ids = sp.coo_matrix((np.arange(1, len(r) + 1, dtype=float), (r, c)),
                             shape=(self.n_rows, layout.nz)).tocsc()
@@ -188,6 +241,7 @@ class SparsePattern:
         v[s[1]:s[2]] = -stage.A.ravel()
         v[s[2]:s[3]] = -stage.B.ravel()
         v[s[4]:s[5]] = stage.obs_n.ravel()
+        v[s[5]:s[6]] = stage.sub_a.ravel()
         return v[self.perm]
 
     def matrix(self, stage: StageData) -> sp.csc_matrix:
@@ -197,29 +251,33 @@ class SparsePattern:
     def bounds(self, stage: StageData) -> tuple[np.ndarray, np.ndarray]:
         """Row bounds l <= A z <= u (only the equality and obstacle parts change)."""
         lower, upper = self._lower, self._upper
-        nx, n_eq = self.layout.nx, self.n_eq
+        nx, n_eq, n_node = self.layout.nx, self.n_eq, self.n_node_rows
         lower[:nx] = upper[:nx] = stage.x0
         lower[nx:n_eq] = upper[nx:n_eq] = stage.c.ravel()
-        lower[n_eq:n_eq + self.n_obs_rows] = stage.obs_d.ravel()
+        lower[n_eq:n_eq + n_node] = stage.obs_d.ravel()
+        lower[n_eq + n_node:n_eq + self.n_obs_rows] = stage.sub_b.ravel()
         return lower.copy(), upper.copy()
 
     def shift_duals(self, y: np.ndarray) -> np.ndarray:
         """Shift row multipliers by one stage (the warm start of the next control step)."""
         L = self.layout
-        N, nx, M = L.N, L.nx, L.n_obs
+        N, nx = L.N, L.nx
         out = y.copy()
         dyn = y[nx:self.n_eq].reshape(N, nx)
         out[:nx] = dyn[0]
         out[nx:self.n_eq] = np.vstack([dyn[1:], dyn[-1:]]).ravel()
-        if M:
-            obs = y[self.n_eq:self.n_eq + N * M].reshape(N, M)
-            out[self.n_eq:self.n_eq + N * M] = np.vstack([obs[1:], obs[-1:]]).ravel()
+        start = self.n_eq
+        for per_stage in (L.n_obs, L.n_sub):  # node rows, then substep rows, N blocks each
+            if per_stage:
+                block = y[start:start + N * per_stage].reshape(N, per_stage)
+                out[start:start + N * per_stage] = np.vstack([block[1:], block[-1:]]).ravel()
+            start += N * per_stage
         if len(self.bounded):
             full = np.zeros(L.nz)
-            full[self.bounded] = y[self.n_eq + N * M:]
+            full[self.bounded] = y[self.n_eq + self.n_obs_rows:]
             full[: N * (nx + L.nu)] = np.concatenate([full[nx + L.nu: N * (nx + L.nu)],
                                                        full[(N - 1) * (nx + L.nu): N * (nx + L.nu)]])
-            out[self.n_eq + N * M:] = full[self.bounded]
+            out[self.n_eq + self.n_obs_rows:] = full[self.bounded]
         return out
 
 
@@ -227,8 +285,9 @@ class SparsePattern:
 class Condensed:
     """The controls-only QP: min 1/2 U'HU + f'U  s.t.  G U <= h, lb <= U <= ub.
 
-    ``s`` and ``gamma`` give the states of nodes 1..N as ``s + gamma U``; ``rows`` tells,
-    per row of G, the node (1..N) and the gradient of the row in that node's state.
+    ``s`` and ``gamma`` give the states of nodes 1..N as ``s + gamma U``; ``row_node`` and
+    ``row_grad`` tell, per row of G, the node (0..N; node 0 for interval 0's substep rows)
+    and the gradient of the row in that node's state.
     """
 
     H: np.ndarray
@@ -256,35 +315,42 @@ def condense(layout: Layout, stage: StageData) -> Condensed:
             gamma[k] = stage.A[k] @ gamma[k - 1]
         gamma[k][:, k * nu:(k + 1) * nu] = stage.B[k]
     gam = gamma.reshape(N * nx, N * nu)
-    qbar = np.concatenate([np.tile(layout.q_diag, N - 1), layout.p_diag])
-    rbar = np.tile(layout.r_diag, N)
-    H = 2.0 * (gam.T @ (qbar[:, None] * gam)) + np.diag(2.0 * rbar)
-    f = 2.0 * gam.T @ (qbar * (s.ravel() - np.tile(stage.goal, N))) - 2.0 * rbar * np.tile(layout.u_ref, N)
-    g_rows, h_rows, nodes, grads = [], [], [], []
-    pos = np.array(layout.pos)
-    for k in range(N):
-        blk = gamma[k]
-        for j in range(layout.n_obs):
-            n = stage.obs_n[k, j]
-            grad = np.zeros(nx)
-            grad[pos] = -n  # -n . p_k <= -d
-            g_rows.append(grad @ blk)
-            h_rows.append(-stage.obs_d[k, j] - grad @ s[k])
-            nodes.append(k + 1)
-            grads.append(grad)
-        for i in range(nx):
-            for sign, bound in ((1.0, layout.x_hi[i]), (-1.0, -layout.x_lo[i])):
-                if np.isfinite(bound):
-                    grad = np.zeros(nx)
-                    grad[i] = sign
-                    g_rows.append(sign * blk[i])
-                    h_rows.append(bound - sign * s[k, i])
-                    nodes.append(k + 1)
-                    grads.append(grad)
-    G = np.array(g_rows).reshape(-1, N * nu)
-    return Condensed(H=H, f=f, G=G, h=np.array(h_rows), lb=np.tile(layout.u_lo, N),
-                     ub=np.tile(layout.u_hi, N), s=s, gamma=gam, row_node=np.array(nodes, dtype=int),
-                     row_grad=np.array(grads).reshape(-1, nx))
+    w_gam = np.einsum("kij,kjl->kil", layout.node_weights, gamma).reshape(N * nx, N * nu)
+    w_dev = np.einsum("kij,kj->ki", layout.node_weights, s - stage.goal).ravel()
+    rbar = np.kron(np.eye(N), layout.r)
+    H = 2.0 * (gam.T @ w_gam) + 2.0 * rbar
+    f = 2.0 * gam.T @ w_dev - 2.0 * rbar @ np.tile(layout.u_ref, N)
+    # x_k in the controls: x_0 is fixed (no columns), x_k = s[k-1] + gamma[k-1] U for k >= 1
+    gam0 = np.concatenate([np.zeros((1, nx, N * nu)), gamma])  # (N+1, nx, N nu), node 0..N
+    s0 = np.vstack([stage.x0, s])  # (N+1, nx)
+    # row families (G rows, h, node, gradient in the node's state), starting from an empty one
+    fam: list[tuple[np.ndarray, ...]] = [(np.zeros((0, N * nu)), np.zeros(0), np.zeros(0, dtype=int),
+                                          np.zeros((0, nx)))]
+    if layout.n_sub:  # interval k's substep rows a . [x_k; u_k] >= b, as -a . [x_k; u_k] <= -b
+        ax, au = stage.sub_a[:, :, :nx], stage.sub_a[:, :, nx:]  # (N, S, nx), (N, S, nu)
+        rows = -np.einsum("kji,kil->kjl", ax, gam0[:N])
+        for k in range(N):
+            rows[k, :, k * nu:(k + 1) * nu] -= au[k]
+        h = -stage.sub_b + np.einsum("kji,ki->kj", ax, s0[:N])
+        fam.append((rows, h, np.repeat(np.arange(N), layout.n_sub), -ax))
+    if layout.n_obs:  # node k+1's half-planes -n . p <= -d
+        grad = np.zeros((N, layout.n_obs, nx))
+        grad[:, :, list(layout.pos)] = -stage.obs_n
+        rows = np.einsum("kji,kil->kjl", grad, gamma)
+        h = -stage.obs_d - np.einsum("kji,ki->kj", grad, s)
+        fam.append((rows, h, np.repeat(np.arange(1, N + 1), layout.n_obs), grad))
+    lo = np.vstack([np.tile(layout.x_lo, (N - 1, 1)), layout.xN_lo])  # (N, nx) node 1..N
+    hi = np.vstack([np.tile(layout.x_hi, (N - 1, 1)), layout.xN_hi])
+    for sign, bound in ((1.0, hi), (-1.0, -lo)):  # sign x_k,i <= bound where finite
+        node, i = np.nonzero(np.isfinite(bound))
+        grad = np.zeros((len(node), nx))
+        grad[np.arange(len(node)), i] = sign
+        fam.append((sign * gamma[node, i], bound[node, i] - sign * s[node, i], node + 1, grad))
+    return Condensed(H=H, f=f, G=np.vstack([part[0].reshape(-1, N * nu) for part in fam]),
+                     h=np.concatenate([part[1].ravel() for part in fam]), lb=np.tile(layout.u_lo, N),
+                     ub=np.tile(layout.u_hi, N), s=s, gamma=gam,
+                     row_node=np.concatenate([part[2] for part in fam]).astype(int),
+                     row_grad=np.vstack([part[3].reshape(-1, nx) for part in fam]))
 
 
 def expand(layout: Layout, stage: StageData, cq: Condensed, u: np.ndarray
@@ -307,7 +373,7 @@ def dynamics_multipliers(layout: Layout, stage: StageData, cq: Condensed, xs: np
     if len(z):
         np.add.at(row_terms, cq.row_node, z[:, None] * cq.row_grad)
     for k in range(N, 0, -1):
-        w = layout.p_diag if k == N else layout.q_diag
-        grad = 2.0 * w * (xs[k] - stage.goal) + row_terms[k]
+        w = layout.p if k == N else layout.q
+        grad = 2.0 * w @ (xs[k] - stage.goal) + row_terms[k]
         lam[k - 1] = grad + (stage.A[k].T @ lam[k] if k < N else 0.0)
     return lam[:N]

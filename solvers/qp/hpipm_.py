@@ -3,8 +3,9 @@
 HPIPM needs the OCP structure spelled out: variables stage by stage ``[x_k, u_k]``, and the
 rows interleaved per stage: the dynamics of stage k (``[-A_k -B_k I]``) followed by that
 stage's general constraints (the initial condition at stage 0, the obstacle rows of node k
-afterwards); ``N``, ``nx``, ``nu``, ``ng`` per stage are passed as options. Infinite bounds
-are capped at ``BOUND_CAP`` (HPIPM's relative stopping tests never pass with 1e8-sized bounds).
+afterwards, then the substep rows of interval k, which involve x_k and u_k); ``N``, ``nx``,
+``nu``, ``ng`` per stage are passed as options. Infinite bounds are capped at ``BOUND_CAP``
+(HPIPM's relative stopping tests never pass with 1e8-sized bounds).
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ from mpcbench.solvers.qp.forms import (
     StageData,
     checked,
     failed,
+    hessian,
     linear_cost,
     variable_bounds,
-    weights,
 )
 from mpcbench.solvers.quiet import quiet
 
@@ -52,14 +53,15 @@ class HpipmRoute:
     def setup(self, layout: Layout) -> None:
         """Order rows as HPIPM expects and build the conic solver for this pattern."""
         ca = self._ca
-        N, nx, M = layout.N, layout.nx, layout.n_obs
+        N, nx, M, S = layout.N, layout.nx, layout.n_obs, layout.n_sub
         self.layout = layout
         self.pattern = SparsePattern(layout, with_bounds=False)
-        n_eq = self.pattern.n_eq
+        n_eq, sub0 = self.pattern.n_eq, self.pattern.n_eq + self.pattern.n_node_rows
         order: list[int] = []
         for k in range(N):
             order += range(nx + k * nx, nx + (k + 1) * nx)  # dynamics of stage k
-            order += range(nx) if k == 0 else range(n_eq + (k - 1) * M, n_eq + k * M)
+            order += range(nx) if k == 0 else range(n_eq + (k - 1) * M, n_eq + k * M)  # x0 / node k
+            order += range(sub0 + k * S, sub0 + (k + 1) * S)  # interval k's substep rows
         order += range(n_eq + (N - 1) * M, n_eq + N * M)  # obstacles of node N
         self.order = np.array(order, dtype=int)
         ids = sp.csc_matrix((np.arange(1, len(self.pattern.perm) + 1, dtype=float), self.pattern.indices,
@@ -67,10 +69,11 @@ class HpipmRoute:
         ids.sort_indices()
         self._slot = ids.data.astype(np.int64) - 1  # CSC slot of the reordered A -> slot of A
         self._A_sp = ca.Sparsity(ids.shape[0], ids.shape[1], ids.indptr.tolist(), ids.indices.tolist())
-        H = sp.diags(weights(layout)).tocsc()
+        H = hessian(layout)
         self._H = ca.DM(H)
         self._lbx, self._ubx = variable_bounds(layout)
-        opts = {"N": N, "nx": [nx] * (N + 1), "nu": [layout.nu] * N + [0], "ng": [nx] + [M] * N,
+        ng = [nx + S] + [M + S] * (N - 1) + [M]
+        opts = {"N": N, "nx": [nx] * (N + 1), "nu": [layout.nu] * N + [0], "ng": ng,
                 "inf": BOUND_CAP, "error_on_fail": False, "print_problem": False, "hpipm": dict(self.settings)}
         with quiet(1):  # CasADi's HPIPM interface prints its dimensions at construction and first call
             self.solver = ca.conic("hpipm", "hpipm", {"h": self._H.sparsity(), "a": self._A_sp}, opts)

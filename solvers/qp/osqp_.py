@@ -6,10 +6,9 @@ import time
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from mpcbench.solvers.base import StepStatus
-from mpcbench.solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, checked, linear_cost, weights
+from mpcbench.solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData, checked, hessian, linear_cost
 
 
 class OsqpRoute:
@@ -45,10 +44,8 @@ class OsqpRoute:
 
         self.layout = layout
         self.pattern = SparsePattern(layout, with_bounds=True)
-        P = sp.diags(weights(layout), format="csc")
-        zero = StageData(np.zeros(layout.nx), np.zeros(layout.nx), np.zeros((layout.N, layout.nx, layout.nx)),
-                         np.zeros((layout.N, layout.nx, layout.nu)), np.zeros((layout.N, layout.nx)),
-                         np.zeros((layout.N, layout.n_obs, 2)), np.zeros((layout.N, layout.n_obs)))
+        P = hessian(layout)
+        zero = StageData.zero(layout)
         lo, hi = self.pattern.bounds(zero)
         self.solver = osqp.OSQP()
         self.solver.setup(P=P, q=np.zeros(layout.nz), A=self.pattern.matrix(zero), l=lo, u=hi,

@@ -24,9 +24,9 @@ from mpcbench.solvers.qp.forms import (
     StageData,
     checked,
     failed,
+    hessian,
     linear_cost,
     variable_bounds,
-    weights,
 )
 
 
@@ -66,14 +66,12 @@ class PiqpRoute:
         lo, hi = variable_bounds(layout)
         self._xl, self._xu = lo, hi
         self._hu = np.full(n_obs, np.inf)
-        zero = StageData(np.zeros(layout.nx), np.zeros(layout.nx), np.zeros((layout.N, layout.nx, layout.nx)),
-                         np.zeros((layout.N, layout.nx, layout.nu)), np.zeros((layout.N, layout.nx)),
-                         np.zeros((layout.N, layout.n_obs, 2)), np.zeros((layout.N, layout.n_obs)))
+        zero = StageData.zero(layout)
         A, G, b, hl = self._matrices(zero)
         self.solver = self._piqp.SparseSolver()
         for key, value in self.settings.items():
             setattr(self.solver.settings, key, value)
-        self.solver.setup(sp.diags(weights(layout), format="csc"), np.zeros(layout.nz), A, b,
+        self.solver.setup(hessian(layout), np.zeros(layout.nz), A, b,
                           G if n_obs else None, hl if n_obs else None, self._hu if n_obs else None,
                           self._xl, self._xu)
         self._goal: np.ndarray | None = None

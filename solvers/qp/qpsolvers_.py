@@ -53,7 +53,7 @@ class QpsolversRoute:
         """Fix the QP's pattern and the parts that do not change within an episode."""
         self.layout = layout
         self.pattern = SparsePattern(layout, with_bounds=False)
-        self._P = sp.diags(forms.weights(layout), format="csc")
+        self._P = forms.hessian(layout)
         self._lb, self._ub = forms.variable_bounds(layout)
         if "finite_bounds" in self.quirks:
             self._lb, self._ub = np.maximum(self._lb, -HIGHS_INF), np.minimum(self._ub, HIGHS_INF)
