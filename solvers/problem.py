@@ -241,7 +241,7 @@ class OcpProblem:
 
     @property
     def diagonal_weights(self) -> bool:
-        """Whether Q, R and the terminal weight are all diagonal (what the linearized QP routes take)."""
+        """Whether Q, R and the terminal weight are all diagonal (the ``lacks`` feature ``full_weights``)."""
         return all(np.count_nonzero(w - np.diag(np.diag(w))) == 0
                    for w in (self.weight("Q"), self.weight("R"), self.weight("terminal_weight")))
 
