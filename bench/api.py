@@ -25,7 +25,8 @@ from typing import Any
 
 import pandas as pd
 
-from mpcbench.bench import folder, paper, runner, schema, store, studies
+from mpcbench.bench import attribution, folder, paper, runner, schema, store, studies
+from mpcbench.bench import certify as certifylib
 from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
@@ -105,13 +106,15 @@ def report(results: pd.DataFrame, steps: pd.DataFrame, out: Path | str, meta: di
 
 
 def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str = "",
-        extra_studies: tuple[str, ...] = (), history: Path | None = None,
-        opts: runner.RunOptions | None = None, quiet: bool = False, progress: str | None = None
-        ) -> store.Run | None:
+            extra_studies: tuple[str, ...] = (), history: Path | None = None,
+            opts: runner.RunOptions | None = None, quiet: bool = False, progress: str | None = None,
+            certified: Sequence[certifylib.Certification] = ()) -> store.Run | None:
     """Run ``specs`` into ``out`` (isolated, incremental, resumable), then write the run and its report.
 
     The studies the scenarios declare, and ``extra_studies``, run after the episodes. Returns
     ``None`` when ``opts.resume`` finds the grid already complete (nothing is done).
+    ``certified``: what certifying the grid's generators found, kept in the folder
+    (``certified.json``, so that ``--resume`` need not certify again) and in run.json.
     """
     if kind not in RUN_KINDS:
         raise ValueError(f"kind = {kind!r}: expected one of {', '.join(RUN_KINDS)}")
@@ -130,19 +133,20 @@ def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: 
             print(f"all {len(specs)} episodes are in {out}/parts; writing its tables and report again",
                   file=sys.stderr)
         mode = progress or progresslib.choose(quiet, verbose=False)
-        return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet, mode)
+        return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet, mode, list(certified))
 
 
 def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, kind: str, command: str,
                 wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool,
-                progress: str) -> store.Run:
+                progress: str, certified: list[certifylib.Certification]) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
     solvers = list(dict.fromkeys(s.solver for s in specs))
     tables: dict[str, pd.DataFrame] = {}
     with build_dir(out / folder.BUILD):  # generated code stays inside the run folder
         try:
-            runner.run_grid(specs, todo, out, opts, progress)
+            runner.run_grid(specs, todo, out, opts, progress,
+                            {certifylib.FILE: certifylib.as_json(certified)} if certified else None)
         except KeyboardInterrupt:
             interrupted = True
         if not interrupted:
@@ -154,7 +158,13 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "backends": registry.describe(solvers),
         "scenarios": {s.scenario.label: s.scenario.config() | {
             "description": s.scenario.description, "figure": s.scenario.figure,
-            "assumptions": list(s.scenario.assumptions), "controls": _controls(s.scenario)} for s in specs},
+            "assumptions": list(s.scenario.assumptions), "controls": _controls(s.scenario),
+            **({"reference": s.scenario.reference_outcome} if s.scenario.reference else {})} for s in specs},
+        **({"certification": [{"name": c.name, "kind": c.kind, "certify": c.certify, "count": c.count,
+                               "kept": c.kept, "drawn": c.drawn, "rejected": c.rejected,
+                               "reference": certifylib.REFERENCE_NAME}
+                              for c in certified]}
+           if certified else {}),
         "studies": list(dict.fromkeys(wanted)),
         "episodes": len(specs),
         "executor": opts.executor,
@@ -252,7 +262,8 @@ def render(out: Path, result: store.Run, history: Path | None = None, title: str
         "results": result.results, "steps": result.steps, "claims": claims, "trend": _trend(history, result),
         "open_placement": placement if len(placement) else None,
         "open_terminal": terminal if not terminal.empty and terminal["terminal weight"].nunique() > 1 else None,
-        "open_substeps": substeps if len(substeps) > 1 else None}
+        "open_substeps": substeps if len(substeps) > 1 else None,
+        "attribution": attribution.summary(result.results)}
     kind = kind_of(result.meta)
     doc = build_report(tables, result.meta, schema.report_columns(), title=title or TITLES[kind],
                        notes={"claims": paper.TOLERANCE_RULE, "open_terminal": paper.terminal_answer(terminal),

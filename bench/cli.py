@@ -11,16 +11,20 @@ import os
 import shlex
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from mpcbench.bench import api, folder, quality, runner, store
+from mpcbench.bench import certify as certifylib
 from mpcbench.bench import compare as comparelib
 from mpcbench.bench import grid as gridlib
 from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
+from mpcbench.bench.generators import GeneratorError, Plan
 from mpcbench.bench.jobs import expand
+from mpcbench.bench.pool import LocalPool
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario, builtin
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
@@ -54,7 +58,15 @@ def _out(text: str) -> Path:
     return Path(text)
 
 
-def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]:
+Resolver = Callable[[list[Plan]], list[Scenario]]
+
+
+def _select(args: argparse.Namespace, resolve: Resolver | None = None) -> tuple[list[Scenario], list[str] | None]:
+    """The scenarios and backends the arguments name.
+
+    ``resolve`` certifies a grid's pending generators; without it they give their first
+    draws, uncertified.
+    """
     _out(args.out)
     scenarios: list[Scenario] = []
     solvers = _csv("solvers", args.solvers)
@@ -62,7 +74,9 @@ def _select(args: argparse.Namespace) -> tuple[list[Scenario], list[str] | None]
         raise UsageError(f"max-episodes = {args.max_episodes}: must be at least 1")
     if args.grid:
         g = gridlib.load(Path(args.grid), args.max_episodes)
-        scenarios += g.scenarios
+        pending = (resolve(g.pending) if resolve is not None else [s for p in g.pending for s in p.scenarios()]
+                   ) if g.pending else []
+        scenarios += g.with_certified(pending)
         solvers = solvers if solvers is not None else g.solvers
     for name in _csv("scenarios", args.scenarios) or []:
         scenarios += builtin(name)
@@ -87,7 +101,26 @@ def history_path(args: argparse.Namespace, out: Path | None = None) -> Path | No
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a grid or built-in scenarios against backends."""
-    scenarios, solvers = _select(args)
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"jobs = {args.jobs}: must be at least 1")
+    if not 0 < args.episode_timeout <= MAX_TIMEOUT_S:  # also refuses nan
+        raise UsageError(f"episode-timeout = {args.episode_timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
+    jobs = args.jobs or os.cpu_count() or 1
+    records: list[certifylib.Certification] = []
+
+    def resolve(plans: list[Plan]) -> list[Scenario]:
+        """Certify in the worker pool (or read back what the run folder holds)."""
+        pool = LocalPool(jobs, args.episode_timeout)
+        try:
+            with api.build_dir(None):
+                held = None if args.overwrite else Path(args.out)  # --overwrite certifies again
+                found, recs = certifylib.resolve(plans, held, pool.run, jobs, quiet=args.quiet)
+        except GeneratorError as exc:
+            raise UsageError(f"{args.grid}: {exc}") from None
+        records.extend(recs)
+        return found
+
+    scenarios, solvers = _select(args, resolve)
     if solvers is not None:
         solvers = registry.resolve(solvers)
     if len(scenarios) * (len(solvers) if solvers is not None else 1) > args.max_episodes:
@@ -98,17 +131,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
     for s in specs:
         registry.check_name(s.solver)
-    if args.jobs is not None and args.jobs < 1:
-        raise UsageError(f"jobs = {args.jobs}: must be at least 1")
-    if not 0 < args.episode_timeout <= MAX_TIMEOUT_S:  # also refuses nan
-        raise UsageError(f"episode-timeout = {args.episode_timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
-    opts = runner.RunOptions(jobs=args.jobs or os.cpu_count() or 1, executor=args.executor,
+    opts = runner.RunOptions(jobs=jobs, executor=args.executor,
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
                              resume=args.resume, overwrite=args.overwrite)
     out = Path(args.out)
     history = history_path(args, out)
     result = api.execute(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
-                     history=history, opts=opts, quiet=args.quiet, progress=_progress(args))
+                         history=history, opts=opts, quiet=args.quiet, progress=_progress(args),
+                         certified=records)
     if result is not None:
         _finish(args, result, out, history)
     return 0

@@ -1,11 +1,26 @@
-"""Seeded scenario generators: random poses, random obstacle fields, trap layouts.
+"""Seeded scenario generators: random poses, random obstacle fields, trap layouts, narrow gaps.
 
 Every generator is deterministic for its seed: scenario ``i`` draws from
 ``numpy.random.default_rng([seed, i])``, so adding scenarios never changes earlier ones.
+
+By default a generated scenario is **well-posed** (``formulation = "well-posed"``), so that
+its outcome depends on the solver rather than on artifacts every solver shares:
+
+- a terminal cost ``P = TERMINAL_FACTOR * Q`` (without one a unicycle stalls a few cm from
+  its goal, sideways: the quadratic cost's local minimum of a non-holonomic robot);
+- obstacle constraints that keep the continuous path clear: ``SUBSTEPS`` points inside each
+  interval, and a margin of ``MARGIN_SAFETY`` times the deepest cut a straight chord between
+  two constrained points can make into the smallest grown obstacle at the top speed;
+- a horizon long enough to cross the region's diagonal at the top speed.
+
+``formulation = "paper"`` keeps the base scenario's own formulation. ``sweep`` draws ``count``
+scenarios for each value of one parameter (a difficulty knob: obstacles, gap, depth, ...).
+Certification (``certify = true``) is done by ``bench/certify.py``: it draws past ``count``.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,7 +54,21 @@ COMMON = {
     "attempts": Param(200, "draws per scenario before giving up"),
     "model": Param("", "robot model: unicycle, bicycle or unicycle-dyn (its base scenario unless base is "
                        "given: mehrez-free, bicycle-gap without its obstacles, dyn-fig6)"),
+    "formulation": Param("well-posed", "well-posed: a terminal cost P = 200 Q, 2 obstacle substeps and a "
+                                       "margin, a horizon that crosses the region; paper: the base's own"),
+    "sweep": Param({}, "one parameter of this generator and its values, e.g. {gap = [0.5, 0.4, 0.3]}: "
+                       "count scenarios per value (a difficulty sweep)"),
+    "certify": Param(False, "keep drawing until count scenarios are each solved by the reference "
+                            "(ipopt-ms, high accuracy, collision-free to tol within max_steps)"),
+    "reference": Param(False, "run the reference on each scenario too, without rejecting any (so that "
+                              "failures are attributed; implied by certify)"),
+    "max_draws": Param(0, "certify: give up after this many draws per value (0: 10 x count + 20)"),
 }
+FORMULATIONS = ("well-posed", "paper")
+TERMINAL_FACTOR = 200.0  # P = 200 Q: 30 of 40 fields and traps reach tol, against 13 at 10 Q (closing note)
+SUBSTEPS = 2
+MARGIN_SAFETY = 2.0
+HORIZON_ROUND = 5  # the well-posed horizon is rounded up to a multiple of this
 MODEL_BASES = {"unicycle": "mehrez-free", "bicycle": "bicycle-gap", "unicycle-dyn": "dyn-fig6"}
 SPECIFIC = {
     "random-poses": {},
@@ -165,10 +194,131 @@ def _number(key: str, value: Any, positive: bool = False) -> float:
     return float(value)
 
 
-def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -> list[Scenario]:
-    """``count`` scenarios named ``name`` (variant ``0000``, ``0001``, ...) from generator ``kind``.
+def max_speed(problem: Any) -> float:
+    """The largest planar speed the model reaches within the control and state bounds.
 
-    ``max_count`` refuses a larger ``count`` before anything is generated.
+    Evaluated at every corner of the control box and of the bounded states other than the
+    position and heading (unbounded ones at 0), for headings every 45 degrees.
+    """
+    import casadi as ca
+
+    model = problem.dynamics
+    lo, hi = problem.state_bounds()
+    others = [i for i in range(model.nx) if i not in (*model.position, model.heading)]
+    state_sets = [[lo[i], hi[i]] if np.isfinite(lo[i]) and np.isfinite(hi[i]) else [0.0] for i in others]
+    best = 0.0
+    for u in itertools.product(*zip(problem.u_min, problem.u_max, strict=True)):
+        for vals in itertools.product(*state_sets):
+            for heading in np.linspace(0.0, 2 * math.pi, 8, endpoint=False):
+                x = np.zeros(model.nx)
+                x[others] = vals
+                if model.heading >= 0:
+                    x[model.heading] = heading
+                rate = np.array(ca.DM(model.rhs(ca.DM(x), ca.DM(np.array(u))))).ravel()
+                best = max(best, float(np.hypot(*rate[list(model.position)])))
+    return best
+
+
+def well_posed(sc: Scenario, region: list[float]) -> Scenario:
+    """``sc`` with the well-posed formulation (module docstring), each choice stated in its assumptions."""
+    p = sc.problem
+    speed = max_speed(p)
+    diagonal = math.hypot(region[1] - region[0], region[3] - region[2])
+    crossing = math.ceil(diagonal / max(speed * p.dt, 1e-9) / HORIZON_ROUND) * HORIZON_ROUND
+    horizon = max(p.horizon, crossing)
+    terminal = TERMINAL_FACTOR * p.weight("Q")
+    weight = tuple(np.diag(terminal)) if p.diagonal_weights else tuple(map(tuple, terminal))
+    changes: dict[str, Any] = {"terminal_weight": weight, "horizon": horizon}
+    notes = [f"Well-posed formulation: terminal weight P = {TERMINAL_FACTOR:g} Q; horizon N = {horizon} "
+             f"(crosses the region's {diagonal:.2f} m diagonal at {speed:.2f} m/s, dt = {p.dt:g} s)."]
+    if sc.problem.obstacles:
+        chord = speed * p.dt / (SUBSTEPS + 1)
+        smallest = min(o.radius for o in p.obstacles) + p.robot_radius
+        margin = MARGIN_SAFETY * (smallest - math.sqrt(max(smallest**2 - (chord / 2) ** 2, 0.0)))
+        changes |= {"obstacle_substeps": SUBSTEPS, "obstacle_margin": round(margin, 6)}
+        notes.append(f"Obstacles kept out at the nodes and {SUBSTEPS} points inside each interval, with a margin "
+                     f"of {margin * 1e3:.2f} mm ({MARGIN_SAFETY:g} x the cut of a {chord * 1e3:.0f} mm chord into "
+                     f"the smallest grown obstacle, radius {smallest:.3f} m).")
+    return sc.with_(assumptions=(*sc.assumptions, *notes), **changes)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A validated generator: draws scenario ``i`` (for a sweep value) on demand."""
+
+    kind: str
+    name: str
+    params: dict[str, Any]
+    base: Scenario
+
+    @property
+    def count(self) -> int:
+        """Scenarios per sweep value."""
+        return int(self.params["count"])
+
+    @property
+    def sweep(self) -> tuple[str, list[Any]]:
+        """The swept parameter and its values (``("", [None])`` without a sweep)."""
+        sweep = self.params["sweep"]
+        return next(iter(sweep.items())) if sweep else ("", [None])
+
+    @property
+    def certify(self) -> bool:
+        """Whether the scenarios must be certified by the reference first."""
+        return bool(self.params["certify"])
+
+    @property
+    def referenced(self) -> bool:
+        """Whether each scenario carries the reference's outcome (certified, or referenced only)."""
+        return bool(self.params["certify"] or self.params["reference"])
+
+    @property
+    def max_draws(self) -> int:
+        """Draws per sweep value before certification gives up."""
+        return int(self.params["max_draws"]) or 10 * self.count + 20
+
+    def draw(self, i: int, value: Any = None) -> Scenario:
+        """Scenario ``i`` (at sweep value ``value``)."""
+        knob, _ = self.sweep
+        p = self.params | ({knob: value} if knob else {})
+        rng = np.random.default_rng([p["seed"], i])
+        fields = BUILDERS[self.kind](rng, p, self.base)
+        nx = self.base.problem.dynamics.nx
+        for key in ("start", "goal"):  # poses are (x, y, theta); further states start at rest
+            fields[key] = tuple(fields[key]) + (0.0,) * (nx - len(fields[key]))
+        variant = f"{knob}={value},{i:04d}" if knob else f"{i:04d}"
+        tag = f", {knob} = {value}" if knob else ""
+        try:
+            sc = self.base.with_(name=self.name, variant=variant, seed=int(p["seed"]), figure="",
+                                 description=f"{self.kind} #{i} (seed {p['seed']}{tag})",
+                                 knob=knob, knob_value=float(value) if knob else 0.0, **fields)
+            return well_posed(sc, p["region"]) if p["formulation"] == "well-posed" else sc
+        except ProblemError as exc:
+            raise GeneratorError(f"{self.kind} #{i}: {exc}") from None
+
+    def scenarios(self) -> list[Scenario]:
+        """The first ``count`` draws at every sweep value (no certification)."""
+        _, values = self.sweep
+        return [self.draw(i, v) for v in values for i in range(self.count)]
+
+
+def _check_value(key: str, value: Any, default: Any) -> None:
+    """A generator-specific parameter: [low, high] for a range, else a positive number of its default's type."""
+    if isinstance(default, list):
+        ok = (isinstance(value, list) and len(value) == 2
+              and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                      for v in value) and 0 < value[0] <= value[1])
+        if not ok:
+            raise GeneratorError(f"{key} = {value!r}: expected [low, high] with 0 < low <= high")
+    elif isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf or (
+            isinstance(default, int) and not isinstance(value, int)):
+        raise GeneratorError(f"{key} = {value!r}: expected a positive {type(default).__name__}")
+
+
+def plan(kind: str, name: str, max_count: int | None = None, **given: Any) -> Plan:
+    """Validate generator ``kind``'s parameters; every error is one line naming the field and value.
+
+    ``max_count`` refuses a larger grid (count x sweep values) before anything is generated.
     """
     if kind not in BUILDERS:
         raise GeneratorError(f"kind = {kind!r}: unknown generator; known: {', '.join(BUILDERS)}")
@@ -178,29 +328,42 @@ def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -
         raise GeneratorError(f"{extra[0]} = {given[extra[0]]!r}: not a parameter of {kind!r}; "
                              f"known: {', '.join(known)}")
     p = {k: v.default for k, v in known.items()} | given
-    for key in ("count", "seed", "attempts"):
-        if isinstance(p[key], bool) or not isinstance(p[key], int) or p[key] < (0 if key == "seed" else 1):
-            kind_of = "non-negative" if key == "seed" else "positive"
+    for key in ("count", "seed", "attempts", "max_draws"):
+        low = 0 if key in ("seed", "max_draws") else 1
+        if isinstance(p[key], bool) or not isinstance(p[key], int) or p[key] < low:
+            kind_of = "non-negative" if low == 0 else "positive"
             raise GeneratorError(f"{key} = {p[key]!r}: expected a {kind_of} integer")
-    if max_count is not None and p["count"] > max_count:
-        raise GeneratorError(f"count = {p['count']}: more than the {max_count} episodes allowed "
-                             "(raise --max-episodes to run it)")
+    if p["formulation"] not in FORMULATIONS:
+        raise GeneratorError(f"formulation = {p['formulation']!r}: expected one of {', '.join(FORMULATIONS)}")
+    for key in ("certify", "reference"):
+        if not isinstance(p[key], bool):
+            raise GeneratorError(f"{key} = {p[key]!r}: expected true or false")
+    sweep = p["sweep"]
+    if not isinstance(sweep, dict) or len(sweep) > 1 or (
+            sweep and not isinstance(next(iter(sweep.values())), list)):
+        raise GeneratorError(f"sweep = {sweep!r}: expected one parameter and a list of its values, "
+                             "e.g. {gap = [0.5, 0.4]}")
+    if sweep:
+        knob, values = next(iter(sweep.items()))
+        if knob not in SPECIFIC[kind] or isinstance(known[knob].default, list):
+            numeric = [k for k, v in SPECIFIC[kind].items() if not isinstance(v.default, list)]
+            raise GeneratorError(f"sweep = {sweep!r}: {knob!r} is not a number parameter of {kind!r}; "
+                                 f"sweep one of: {', '.join(numeric) or 'none'}")
+        if not values or len(set(map(repr, values))) != len(values):
+            raise GeneratorError(f"sweep.{knob} = {values!r}: expected distinct values")
+        for v in values:
+            _check_value(f"sweep.{knob}", v, known[knob].default)
+    n_values = len(next(iter(sweep.values()))) if sweep else 1
+    if max_count is not None and p["count"] * n_values > max_count:
+        raise GeneratorError(f"count = {p['count']}: {p['count'] * n_values} scenarios, more than the "
+                             f"{max_count} episodes allowed (raise --max-episodes to run it)")
     try:
         check_name(name)
     except ProblemError as exc:
         raise GeneratorError(str(exc)) from None
     _number("min_distance", p["min_distance"], positive=True)
     for key in SPECIFIC[kind]:
-        value, default = p[key], known[key].default
-        if isinstance(default, list):
-            ok = (isinstance(value, list) and len(value) == 2
-                  and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                          for v in value) and 0 < value[0] <= value[1])
-            if not ok:
-                raise GeneratorError(f"{key} = {value!r}: expected [low, high] with 0 < low <= high")
-        elif isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf or (
-                isinstance(default, int) and not isinstance(value, int)):
-            raise GeneratorError(f"{key} = {value!r}: expected a positive {type(default).__name__}")
+        _check_value(key, p[key], known[key].default)
     region = p["region"]
     numbers = isinstance(region, list) and len(region) == 4 and all(
         isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in region)
@@ -217,16 +380,13 @@ def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -
         raise GeneratorError(f"model = {model!r}: base {base.name!r} is a {base.problem.model} scenario")
     if model and "base" not in given:
         base = base.with_(obstacles=())  # the model's base gives weights and bounds, not its map
-    nx = base.problem.dynamics.nx
-    out = []
-    for i in range(p["count"]):
-        rng = np.random.default_rng([p["seed"], i])
-        fields = BUILDERS[kind](rng, p, base)
-        for key in ("start", "goal"):  # poses are (x, y, theta); further states start at rest
-            fields[key] = tuple(fields[key]) + (0.0,) * (nx - len(fields[key]))
-        try:
-            out.append(base.with_(name=name, variant=f"{i:04d}", seed=int(p["seed"]), figure="",
-                                  description=f"{kind} #{i} (seed {p['seed']})", **fields))
-        except ProblemError as exc:
-            raise GeneratorError(f"{kind} #{i}: {exc}") from None
-    return out
+    return Plan(kind, name, p, base)
+
+
+def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -> list[Scenario]:
+    """``count`` scenarios named ``name`` (variant ``0000``, ``0001``, ...) from generator ``kind``.
+
+    ``max_count`` refuses a larger ``count`` before anything is generated. Certification is
+    not done here (``bench/certify.py`` draws past ``count``): these are the first draws.
+    """
+    return plan(kind, name, max_count, **given).scenarios()

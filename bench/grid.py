@@ -33,18 +33,18 @@ from __future__ import annotations
 
 import itertools
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from mpcbench.bench import studies
-from mpcbench.bench.generators import GeneratorError, generate
+from mpcbench.bench.generators import GeneratorError, Plan, plan
 from mpcbench.bench.scenarios import Scenario, builtin, builtin_names
 from mpcbench.solvers.problem import OcpProblem, ProblemError, shown
 
 PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
 SCENARIO_KEYS = {f.name for f in fields(Scenario)} - {"problem", "name", "variant", "assumptions",
-                                                      "figure"}
+                                                      "figure", "knob", "knob_value", "reference"}
 ENTRY_KEYS = PROBLEM_KEYS | SCENARIO_KEYS | {"name", "base", "grid", "assumptions", "replace"}
 TOP_KEYS = {"solvers", "scenarios", "scenario", "generator", "grid"}
 
@@ -58,10 +58,22 @@ class GridError(ValueError):
 
 @dataclass
 class Grid:
-    """Scenarios to run and, optionally, the backends for all of them."""
+    """Scenarios to run and, optionally, the backends for all of them.
+
+    ``pending``: generators whose scenarios need the reference first (``certify`` or
+    ``reference``; ``bench/certify.py`` resolves them in the worker pool), each scenario then
+    repeated ``repeats`` times.
+    """
 
     scenarios: list[Scenario]
     solvers: list[str] | None = None
+    pending: list[Plan] = field(default_factory=list)
+    repeats: int = 1
+
+    def with_certified(self, scenarios: list[Scenario]) -> list[Scenario]:
+        """Every scenario: the ones read from the file and the resolved ``pending`` ones, repeated."""
+        combos = [{"_rep": r} for r in range(1, self.repeats + 1)] if self.repeats > 1 else [{}]
+        return self.scenarios + [v for sc in scenarios for v in _vary("grid", sc, combos)]
 
 
 def _names(where: str, key: str, value: Any) -> list[str]:
@@ -117,7 +129,7 @@ def vary(scenarios: list[Scenario], axes: dict[str, list[Any]], where: str = "co
     return [v for sc in scenarios for v in _vary(where, sc, combos)]
 
 
-def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Scenario]:
+def _generator(where: str, entry: Any, max_count: int | None = None) -> Plan:
     if not isinstance(entry, dict):
         raise GridError(f"{where}: expected a [[generator]] table")
     kind, name = entry.get("kind"), entry.get("name", entry.get("kind"))
@@ -125,7 +137,7 @@ def _generator(where: str, entry: Any, max_count: int | None = None) -> list[Sce
         raise GridError(f"{where}: kind = {kind!r}: every generator needs a kind (and a name)")
     params = {k: v for k, v in entry.items() if k not in ("kind", "name")}
     try:
-        return generate(kind, name, max_count=max_count, **params)
+        return plan(kind, name, max_count=max_count, **params)
     except GeneratorError as exc:
         raise GridError(f"{where} {shown(name)}: {exc}") from None
 
@@ -221,7 +233,10 @@ def _count(path: Path, data: dict[str, Any], max_episodes: int) -> None:
                            PROBLEM_KEYS | SCENARIO_KEYS)
     for entry in data.get("generator", []) if isinstance(data.get("generator", []), list) else []:
         count = entry.get("count", 10) if isinstance(entry, dict) else 1
-        total += count if isinstance(count, int) and not isinstance(count, bool) and count > 0 else 1
+        sweep = entry.get("sweep", {}) if isinstance(entry, dict) else {}
+        values = next(iter(sweep.values()), [None]) if isinstance(sweep, dict) and sweep else [None]
+        per = count if isinstance(count, int) and not isinstance(count, bool) and count > 0 else 1
+        total += per * (len(values) if isinstance(values, list) else 1)
     axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
@@ -255,20 +270,34 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     gens = data.get("generator", [])
     if not isinstance(gens, list):
         raise GridError(f"{path}: generator = {gens!r}: expected [[generator]] tables")
+    pending: list[Plan] = []
     for i, entry in enumerate(gens):
-        scenarios += _generator(f"{path}: generator[{i}]", entry, max_episodes)
+        gen = _generator(f"{path}: generator[{i}]", entry, max_episodes)
+        if gen.referenced:
+            pending.append(gen)
+        else:
+            scenarios += gen.scenarios()
     axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise GridError(f"{path}: grid.repeats = {repeats!r}: expected a positive integer")
+    if pending and axes:
+        raise GridError(f"{path}: grid.{next(iter(axes))}: a [grid] axis would change the problems that "
+                        f"{pending[0].name!r} certifies against its reference; only grid.repeats goes with "
+                        "certify or reference (vary the generator's own parameters, or sweep one)")
     combos = _axes(str(path), axes, PROBLEM_KEYS | SCENARIO_KEYS)
     if repeats > 1:
         combos = [c | {"_rep": r} for c in combos for r in range(1, repeats + 1)]
     scenarios = [v for sc in scenarios for v in _vary(str(path), sc, combos)]
-    if not scenarios:
+    if not scenarios and not pending:
         raise GridError(f"{path}: no scenarios (add scenarios = [...] or [[scenario]] tables)")
     labels = [s.label for s in scenarios]
     dupes = sorted({x for x in labels if labels.count(x) > 1})
     if dupes:
         raise GridError(f"{path}: scenario {dupes[0]!r} is defined twice")
-    return Grid(scenarios=scenarios, solvers=solvers)
+    names = [s.name for s in scenarios] + [g.name for g in pending]
+    twice = sorted({n for n in [g.name for g in pending] if names.count(n) > 1})
+    if twice:
+        raise GridError(f"{path}: scenario {twice[0]!r} is defined twice (a certified generator needs a name "
+                        "of its own)")
+    return Grid(scenarios=scenarios, solvers=solvers, pending=pending, repeats=repeats)

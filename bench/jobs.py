@@ -11,6 +11,7 @@ import traceback
 from dataclasses import dataclass
 from typing import Any
 
+from mpcbench.bench.attribution import attribute
 from mpcbench.bench.episode import run_episode
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
@@ -71,6 +72,8 @@ def _identity(spec: EpisodeSpec) -> dict[str, Any]:
         "seed": sc.seed,
         "profile": sc.profile,
         "warm_start": sc.warm_start,
+        "knob": sc.knob,
+        "knob_value": sc.knob_value if sc.knob else float("nan"),
     }
 
 
@@ -79,8 +82,9 @@ Result = tuple[dict[str, Any], list[dict[str, Any]]]  # summary row, step rows
 
 def failed_row(spec: EpisodeSpec, status: Status, message: str) -> Result:
     """The result of an episode that produced none: ``crashed`` or ``timeout``, with why."""
-    return _identity(spec) | {"status": str(status), "failed": status.failed, "termination": str(status),
-                              "message": message}, []
+    row = _identity(spec) | {"status": str(status), "failed": status.failed, "termination": str(status),
+                             "message": message}
+    return row | attribute(spec.scenario.reference_outcome, row), []
 
 
 def run_one(spec: EpisodeSpec) -> Result:
@@ -97,4 +101,5 @@ def run_one(spec: EpisodeSpec) -> Result:
     steps = [ident_step | row for row in episode.steps
              for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
     wall = {"wall_time_s": time.perf_counter() - t0}
-    return ident | episode.summary | wall | {"message": ""}, steps
+    row = ident | episode.summary | wall | {"message": ""}
+    return row | attribute(spec.scenario.reference_outcome, row), steps

@@ -116,11 +116,12 @@ def _connect(opts: RunOptions) -> Any:
 
 
 def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts: RunOptions,
-             progress: str = "lines") -> None:
+             progress: str = "lines", files: dict[str, Any] | None = None) -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
 
     The caller holds the folder's lock. Broken parts of ``todo``'s episodes are named and
-    removed before they run again.
+    removed before they run again. ``files``: JSON files (name -> content) written first, once
+    the folder is known to take the run (``certified.json``).
     """
     client = _connect(opts)
     try:
@@ -136,6 +137,9 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
             print(f"mpcbench: warning: {len(broken) - 5} more broken parts run again", file=sys.stderr)
         for spec in todo:
             store.drop_part(out, spec.id)
+        for name, content in (files or {}).items():
+            store.write_json(out / name, content)
+            folder.record(out, [out / name])
         if _held_grid(out) is None:
             store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
                                                 "ids": sorted(s.id for s in specs)})

@@ -65,6 +65,11 @@ class Scenario:
         ``low-accuracy``: each backend's record maps it to its solver's own options)
     warm_start : ``shifted`` (the previous solution shifted by one stage), ``previous`` (as
         it was) or ``cold`` (nothing), primal and, where the solver takes them, dual
+    knob, knob_value : the generator parameter a difficulty sweep varies, and its value here
+        (``""`` outside a sweep); implied by the problem, so not part of the configuration
+    reference : the reference controller's outcome on this scenario (``bench/certify.py``:
+        status, steps, final_error, min_clearance, closed_loop_cost), or empty; derived from
+        the configuration, so not part of it
 
     """
 
@@ -85,6 +90,9 @@ class Scenario:
     studies: tuple[str, ...] = ()
     profile: str = "default"
     warm_start: str = "shifted"
+    knob: str = ""
+    knob_value: float = 0.0
+    reference: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         check_name(self.name)
@@ -130,6 +138,13 @@ class Scenario:
             raise ProblemError("profile", self.profile, f"expected one of {', '.join(PROFILES)}")
         if self.warm_start not in WARM_STARTS:
             raise ProblemError("warm_start", self.warm_start, f"expected one of {', '.join(WARM_STARTS)}")
+        if isinstance(self.reference, dict):
+            object.__setattr__(self, "reference", tuple(sorted(self.reference.items())))
+
+    @property
+    def reference_outcome(self) -> dict[str, Any]:
+        """``reference`` as a dict (empty for a scenario that was not certified)."""
+        return dict(self.reference)
 
     @property
     def label(self) -> str:

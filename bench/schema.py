@@ -149,6 +149,8 @@ COLUMNS: tuple[Column, ...] = (
     _e("seed", "int64"),
     _e("profile", "string", description="tolerance profile", report="profile", history=True),
     _e("warm_start", "string", description="warm-start policy", report="warm start", history=True),
+    _e("knob", "string", description="the generator parameter a difficulty sweep varies (empty outside one)"),
+    _e("knob_value", "float64", description="its value in this scenario"),
     # outcome
     _e("status", "string", description="the episode-status vocabulary (bench/status.py)",
        rule=Ranked(Status.rank, "status worse", "status better"), history=True, report="status"),
@@ -176,6 +178,15 @@ COLUMNS: tuple[Column, ...] = (
        rule=Threshold(+1, abs=0.05, rel=0.25, combine="sum", worse="jumpier controls"), history=True,
        report="control variation", fmt=".3f"),
     _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
+    # beside the scenario's reference outcome (certified or referenced generators, bench/certify.py)
+    _e("vs_reference", "string", description="same, worse or better than the reference (empty: no reference)",
+       rule=Ranked(lambda v: {"better": 0, "worse": 2}.get(v, 1), "worse than the reference",
+                   "now as good as the reference"), history=True, report="vs reference"),
+    _e("reference_status", "string", description="how the reference's episode ended"),
+    _e("steps_vs_reference", "float64", "", "steps minus the reference's (both converged)",
+       report="steps vs reference", fmt="+.0f"),
+    _e("failure_kind", "string", description="solver (the reference solved it) or formulation (it did not "
+                                             "either), for an episode that did not succeed"),
     # the plans' quality on the exact NLP (bench/quality.py), measured off the clock
     *(c for name, unit, what in (("dyn_gap", "", "largest dynamics gap under the problem's integrator"),
                                  ("u_violation", "", "largest control-bound violation of a plan"),

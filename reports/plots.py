@@ -312,3 +312,41 @@ def placement_map(table: pd.DataFrame) -> tuple[Image, str]:
                "single (SS) and multiple shooting (MS) got past the obstacle; the numbers are their final "
                "errors [m]")
     return png(fig), caption
+
+
+def sweep_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Success rate [%] per (generator, knob, knob value, backend) of a difficulty sweep's episodes.
+
+    ``reference [%]``: how often the reference solved those scenarios (NaN without references).
+    """
+    if "knob" not in results:
+        return pd.DataFrame()
+    swept = results[results.knob.fillna("") != ""]
+    if swept.empty:
+        return pd.DataFrame()
+    refd = swept.assign(ref_ok=(swept.reference_status == "converged").where(swept.reference_status != ""))
+    table = refd.groupby(["scenario", "knob", "knob_value", "solver"], sort=True).agg(
+        episodes=("status", "size"), success=("status", lambda s: 100.0 * float((s == "converged").mean())),
+        reference=("ref_ok", lambda s: 100.0 * float(s.mean()) if s.notna().any() else np.nan)).reset_index()
+    return table.rename(columns={"success": "success [%]", "reference": "reference [%]"})
+
+
+def sweep(table: pd.DataFrame) -> Image:
+    """Success rate against the difficulty knob, a line per backend, one panel per swept generator."""
+    panels = list(table.groupby(["scenario", "knob"], sort=True))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.6), squeeze=False)
+    for ax, ((name, knob), sub) in zip(axes[0], panels, strict=True):
+        for i, (solver, line) in enumerate(sub.groupby("solver", sort=True)):
+            ls, marker = STYLES[i % len(STYLES)]
+            ax.plot(line.knob_value, line["success [%]"], ls=ls, marker=marker, ms=4, lw=2.2 - 0.2 * (i % 5),
+                    label=str(solver))
+        ref = sub.groupby("knob_value")["reference [%]"].first()
+        if ref.notna().any():
+            ax.plot(ref.index, ref.to_numpy(), color="black", ls=":", lw=1.2, label="reference")
+        ax.set_xlabel(str(knob))
+        ax.set_ylabel("success [%]")
+        ax.set_ylim(-5, 105)
+        ax.set_title(f"{name}: success against {knob}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7.5)
+    return png(fig)

@@ -112,9 +112,9 @@ def collision_text(results: pd.DataFrame) -> tuple[str, pd.DataFrame]:
     n = len(hit)
     text = (f"{n} episode{'s' if n != 1 else ''} end{'s' if n == 1 else ''} `collision`: the robot's path cut at "
             f"most {depth.max():.1f} mm (median {depth.median():.1f} mm) into the obstacle grown by the robot "
-            f"radius, {place}. Obstacle constraints hold at the nodes only, so the continuous path can cut a "
-            f"corner between two samples; `termination` says how the loop itself ended ({converged} of them "
-            "reached the goal).")
+            f"radius, {place}. Obstacle constraints hold at the nodes (and, with `obstacle_substeps`, at points "
+            "inside each interval), so the continuous path can cut a corner between two constrained points; "
+            f"`termination` says how the loop itself ended ({converged} of them reached the goal).")
     table = pd.DataFrame({"scenario": hit.scenario, "variant": hit.variant, "backend": hit.solver,
                           "cut [mm]": depth, "where": where, "termination": hit.termination})
     table = table.reset_index(drop=True)
@@ -242,6 +242,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                  + (f"It is computed on the {plural(n_common, 'episode')} common to "
                     + ("both backends." if n_back == 2 else f"all {n_back} backends.") if n_back > 1 else "")),
             Table("Scoreboard", board, formats=speed.SCOREBOARD_FORMATS))
+    doc.add(*reference_section(results, tables.get("attribution"), meta))
     if claims is not None and not claims.empty:
         counts = claims.verdict.value_counts().to_dict()
         doc.add(Heading("Paper vs mpcbench"),
@@ -303,6 +304,46 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     doc.add(Heading("Run"), Details("Run metadata, backend settings and package versions", run_blocks))
     return doc
 
+
+
+ATTRIBUTION_FORMATS = {"solver failures [%]": ".1f", "same [%]": ".0f", "steps vs reference (median)": "+.1f"}
+
+
+def reference_section(results: pd.DataFrame, board: pd.DataFrame | None, meta: dict[str, Any]) -> list[Block]:
+    """Outcomes against the reference, what certification drew, and the difficulty sweep, where present.
+
+    ``board`` is ``bench.attribution.summary`` of the results.
+    """
+    board = board if board is not None else pd.DataFrame()
+    sweep = plots.sweep_table(results)
+    certs = meta.get("certification") or []
+    if board.empty and sweep.empty:
+        return []
+    blocks: list[Block] = [Heading("Against the reference")]
+    if certs:
+        table = pd.DataFrame([{"generator": c["name"], "kind": c["kind"],
+                               "certified": c["kept"] if c["certify"] else 0, "drawn": c["drawn"],
+                               "rejected": c["rejected"]} for c in certs])
+        blocks += [Text("A certified generator keeps drawing until each of its scenarios is solved by the "
+                        f"reference ({certs[0].get('reference', 'the reference')}, the scenario's own "
+                        "problem, off the clock): within tol of the goal, collision-free, within max_steps. "
+                        "`rejected`: draws the reference did not solve."),
+                   Table("Certification", table)]
+    if not board.empty:
+        solved = board["reference solved"].sum() / max(1, board.episodes.sum())
+        blocks += [Text(f"The reference solved {100 * solved:.0f} % of these scenarios. `solver failures`: "
+                        "episodes that did not succeed on a scenario the reference solved (attributable to the "
+                        "backend); `formulation failures`: the reference failed there too. `same`: the same "
+                        "outcome as the reference (converged within max(2, 10 %) of its steps, or failed as it "
+                        "did); `steps vs reference`: steps minus the reference's where both converged."),
+                   Table("Outcomes against the reference", board, formats=ATTRIBUTION_FORMATS)]
+    if not sweep.empty:
+        blocks += [Figure("Difficulty sweep", "difficulty-sweep.png", plots.sweep(sweep),
+                          "success rate against the generator's difficulty knob, a line per backend; dotted "
+                          "black: the reference, where it ran"),
+                   Details("The sweep's numbers", [Table("Difficulty sweep", sweep,
+                                                         formats={"success [%]": ".0f", "reference [%]": ".0f"})])]
+    return blocks
 
 
 def prediction_table(prediction: pd.DataFrame) -> pd.DataFrame:

@@ -54,6 +54,9 @@ def episode_time(eps: pd.DataFrame) -> np.ndarray:
 def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame, int]:
     """Per backend: success rate, times slower than the fastest, median and p95 step time.
 
+    With referenced scenarios, also ``solver failures [%]``: the share of the episodes on
+    scenarios the reference solved that did not succeed (attributable to the backend).
+
     "times the fastest" is the shifted geometric mean of the per-episode step time over the
     episodes common to all the backends, divided by the smallest; returns the table and the
     number of common episodes (per backend).
@@ -75,12 +78,19 @@ def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame
             "p95 [ms]": float(np.percentile(times, 95)) * 1e3 if times.size else np.nan,
         })
     df = pd.DataFrame(rows)
-    df.insert(4, "times the fastest", df.sgm / df.sgm.min())
+    if "failure_kind" in results and (results.reference_status.fillna("") != "").any():
+        # failures the backend is to blame for: on scenarios the reference solved (bench/attribution.py)
+        solved = results[results.reference_status == "converged"]
+        rate = solved.groupby("solver", sort=False).failure_kind.apply(
+            lambda k: 100.0 * float((k == "solver").mean()))
+        df.insert(3, "solver failures [%]", df.backend.map(rate))
+    df.insert(len(df.columns) - 3, "times the fastest", df.sgm / df.sgm.min())
     df = df.drop(columns="sgm").sort_values(["times the fastest", "backend"], na_position="last")
     return df.reset_index(drop=True), n_common
 
 
-SCOREBOARD_FORMATS = {"success [%]": ".0f", "goal reached [%]": ".0f", "times the fastest": ".2f",
+SCOREBOARD_FORMATS = {"success [%]": ".0f", "goal reached [%]": ".0f", "solver failures [%]": ".1f",
+                      "times the fastest": ".2f",
                       "median [ms]": "sig3", "p95 [ms]": "sig3"}
 
 

@@ -58,11 +58,11 @@ def terminal_cost(problem: OcpProblem, x: Any, goal: Any) -> Any:
 
 
 def obstacle_rows(problem: OcpProblem, x: Any) -> list[Any]:
-    """``||p - c|| - (r_obs + r_robot) >= 0`` for every obstacle (paper eq. 11)."""
+    """``||p - c|| - (r_obs + r_robot + margin) >= 0`` for every obstacle (paper eq. 11, margin 0)."""
     ix, iy = problem.dynamics.position
     return [
-        ca.sqrt((x[ix] - o.x) ** 2 + (x[iy] - o.y) ** 2) - (o.radius + problem.robot_radius)
-        for o in problem.obstacles
+        ca.sqrt((x[ix] - o.x) ** 2 + (x[iy] - o.y) ** 2) - float(keep)
+        for o, keep in zip(problem.obstacles, problem.keep_out(), strict=True)
     ]
 
 

@@ -53,7 +53,7 @@ def _number(name: str, value: Any) -> float:
 
 
 NEUTRAL: dict[str, Any] = {"model_params": (), "obstacle_substeps": 0, "terminal_min": None,
-                           "terminal_max": None}
+                           "terminal_max": None, "obstacle_margin": 0.0}
 
 
 def _weights(name: str, value: Any, n: int) -> tuple[Any, ...]:
@@ -130,6 +130,8 @@ class OcpProblem:
     obstacle_substeps : k > 0 keeps obstacles out at k points inside each interval too (the
         NLP backends at the integrator's intermediate states, exactly; the linearized ones by
         half-planes at the linearized intermediate states), so the path between samples stays clear
+    obstacle_margin : extra distance [m] the constraints keep from every grown obstacle (what
+        the path may cut between the constrained points); clearance is still measured without it
 
     """
 
@@ -152,6 +154,7 @@ class OcpProblem:
     obstacle_substeps: int = 0
     terminal_min: tuple[float, ...] | None = None
     terminal_max: tuple[float, ...] | None = None
+    obstacle_margin: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -200,6 +203,9 @@ class OcpProblem:
         set_(self, "u_ref", _floats("u_ref", self.u_ref, nu))
         if _number("robot_radius", self.robot_radius) < 0:
             raise ProblemError("robot_radius", self.robot_radius, "must be non-negative")
+        if not 0 <= _number("obstacle_margin", self.obstacle_margin) <= 1.0:
+            raise ProblemError("obstacle_margin", self.obstacle_margin, "expected a number from 0 to 1 [m]")
+        set_(self, "obstacle_margin", float(self.obstacle_margin))
         obstacles = tuple(o if isinstance(o, Obstacle) else Obstacle(**o) for o in self.obstacles)
         set_(self, "obstacles", obstacles)
         self.check_free("goal", self.goal)
@@ -215,6 +221,10 @@ class OcpProblem:
                 raise ProblemError(f"{lo_name}[{i}]", a, f"lower bound above {hi_name}[{i}] = {b}")
         object.__setattr__(self, lo_name, lo)
         object.__setattr__(self, hi_name, hi)
+
+    def keep_out(self) -> np.ndarray:
+        """The distance the constraints keep between the robot's centre and each obstacle's."""
+        return np.array([o.radius + self.robot_radius + self.obstacle_margin for o in self.obstacles])
 
     def weight(self, name: str) -> np.ndarray:
         """``Q``, ``R`` or ``terminal_weight`` as a matrix (zeros for a missing terminal weight)."""

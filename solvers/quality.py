@@ -58,7 +58,7 @@ class Judge:
         self._ulo, self._uhi = np.array(problem.u_min), np.array(problem.u_max)
         self._xlo, self._xhi = problem.state_bounds()
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
-        self._radii = np.array([o.radius + problem.robot_radius for o in problem.obstacles])
+        self._radii = problem.keep_out()
         self._reference: NlpBackend | None = None
         self.ref_seconds: list[float] = []  # what each reference solve cost (it prices the sampling)
 

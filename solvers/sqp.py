@@ -161,7 +161,7 @@ class SqpBackend:
         self.lin = Linearizer(problem)
         self.route.setup(self.layout)
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
-        self._radii = np.array([o.radius + problem.robot_radius for o in problem.obstacles])
+        self._radii = problem.keep_out()
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- pieces of an iteration --------------------------------------------------------------
