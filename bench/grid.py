@@ -275,8 +275,11 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
         gen = _generator(f"{path}: generator[{i}]", entry, max_episodes)
         if gen.referenced:
             pending.append(gen)
-        else:
+            continue
+        try:
             scenarios += gen.scenarios()
+        except GeneratorError as exc:
+            raise GridError(f"{path}: generator[{i}] {shown(gen.name)}: {exc}") from None
     axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:

@@ -98,11 +98,15 @@ def _summary(sc, name):
 
 # NLP backends take the exact distance at the substeps, the linearized routes its half-planes
 # there (sparse OSQP, HPIPM's stage rows, PIQP, the condensed form through DAQP, cvxpy).
-SUBSTEP_BACKENDS = ["ipopt-ms", "ipopt-ss", "fatrop-ms", "rti-osqp", "sqp-osqp", "rti-hpipm", "rti-piqp",
-                    "rti-qpsolvers-daqp", "cvxpy-osqp"]
+SUBSTEP_BACKENDS = ["ipopt-ms", "fatrop-ms", "rti-osqp", "rti-hpipm", "rti-qpsolvers-daqp"]
+SUBSTEP_SLOW = ["ipopt-ss", "sqp-osqp", "rti-piqp", "cvxpy-osqp"]
 
 
-@pytest.mark.parametrize("name", SUBSTEP_BACKENDS)
+def _slow(names):
+    return [pytest.param(n, marks=pytest.mark.slow) for n in names]
+
+
+@pytest.mark.parametrize("name", SUBSTEP_BACKENDS + _slow(SUBSTEP_SLOW))
 def test_substeps_keep_the_path_clear_between_samples(name):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
@@ -178,8 +182,8 @@ def _first_plan(sc, name, profile="default"):
     return backend.solve(np.array(sc.start), np.array(sc.problem.goal))
 
 
-@pytest.mark.parametrize("name", ["ipopt-ss", "fatrop-ms", "acados-sqp", "sqp-osqp", "sqp-hpipm", "sqp-piqp",
-                                  "sqp-qpsolvers-daqp", "cvxpy-osqp"])
+@pytest.mark.parametrize("name", ["ipopt-ss", "fatrop-ms", "acados-sqp", "sqp-osqp", "sqp-qpsolvers-daqp",
+                                  *_slow(["sqp-hpipm", "sqp-piqp", "cvxpy-osqp"])])
 def test_full_weight_matrices_give_every_backend_ipopts_plan(name, tmp_path, monkeypatch):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
@@ -212,8 +216,8 @@ def test_weights_are_checked_in_one_line():
 BOX_START = (0.0, 0.0, float(np.arctan2(1.2, 1.8)))
 
 
-@pytest.mark.parametrize("name", ["ipopt-ms", "ipopt-ss", "fatrop-ms", "sqp-osqp", "sqp-hpipm", "sqp-piqp",
-                                  "sqp-qpsolvers-daqp", "cvxpy-osqp"])
+@pytest.mark.parametrize("name", ["ipopt-ms", "fatrop-ms", "sqp-osqp", "sqp-qpsolvers-daqp",
+                                  *_slow(["ipopt-ss", "sqp-hpipm", "sqp-piqp", "cvxpy-osqp"])])
 def test_the_terminal_box_holds_the_last_predicted_state(name):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
