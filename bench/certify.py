@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,8 +91,9 @@ def attach(sc: Scenario, ref: dict[str, Any]) -> Scenario:
     return sc.with_(reference=tuple(sorted(ref.items())))
 
 
-def _references(batch: list[tuple[int, Scenario]], run_batch: RunBatch) -> dict[int, dict[str, Any]]:
-    """The reference's outcome on each draw of ``batch`` (draw index, scenario)."""
+def _references(batch: list[tuple[int, Scenario]], run_batch: RunBatch,
+                tick: Callable[[dict[str, Any]], None] | None = None) -> dict[int, dict[str, Any]]:
+    """The reference's outcome on each draw of ``batch`` (draw index, scenario); ``tick`` sees each as it comes."""
     specs = [reference_spec(sc) for _, sc in batch]
     index = {spec.scenario.label: i for (i, _), spec in zip(batch, specs, strict=True)}
     found: dict[int, dict[str, Any]] = {}
@@ -99,9 +102,35 @@ def _references(batch: list[tuple[int, Scenario]], run_batch: RunBatch) -> dict[
         row = result[0]
         label = f"{row['scenario']}[{row['variant']}]" if row.get("variant") else str(row["scenario"])
         found[index[label]] = outcome(row)
+        if tick is not None:
+            tick(found[index[label]])
 
     run_batch(specs, on_result)
     return found
+
+
+class _Lines:
+    """Progress of a certification: a line every 10 % of the draws or every 30 s."""
+
+    def __init__(self, what: str, say: Callable[[str], None] | None) -> None:
+        self.what, self.say = what, say
+        self.drawn = self.solved = 0
+        self.total = 1
+        self._last = time.monotonic()
+        self._next = 0
+
+    def batch(self, size: int) -> None:
+        self.total = self.drawn + size
+        self._next = self.drawn + max(1, size // 10)
+
+    def __call__(self, ref: dict[str, Any]) -> None:
+        self.drawn += 1
+        self.solved += ref["status"] == "converged"
+        now = time.monotonic()
+        if self.say is not None and (self.drawn >= self._next or now - self._last >= 30.0
+                                     or self.drawn == self.total):
+            self.say(f"{self.what}: {self.solved} of {self.drawn} drawn solved by the reference")
+            self._last, self._next = now, self.drawn + max(1, (self.total - self.drawn) // 10 or 1)
 
 
 def certify(plan: Plan, run_batch: RunBatch, jobs: int = 1, say: Callable[[str], None] | None = None
@@ -109,7 +138,8 @@ def certify(plan: Plan, run_batch: RunBatch, jobs: int = 1, say: Callable[[str],
     """The first ``count`` draws (per sweep value) the reference solves, and what certifying found.
 
     ``run_batch(specs, on_result)`` runs reference episodes (the worker pool); draws go to it
-    in batches a little larger than what is still missing. Raises ``GeneratorError`` when
+    in batches of what is still missing over the share solved so far, plus 10 % and a draw
+    per worker (the draws past the last one kept are not counted as rejected). Raises ``GeneratorError`` when
     ``max_draws`` draws do not give ``count`` certified scenarios. Without ``certify`` (a
     generator with ``reference = true``) every draw is kept.
     """
@@ -118,20 +148,20 @@ def certify(plan: Plan, run_batch: RunBatch, jobs: int = 1, say: Callable[[str],
     kept: list[Scenario] = []
     for value in values:
         at = f" at {knob} = {value}" if knob else ""
+        lines = _Lines(f"{'certifying' if plan.certify else 'reference for'} {plan.name}{at} "
+                       f"({plan.count} wanted)", say)
         found: dict[int, dict[str, Any]] = {}
         good: list[int] = []
         nxt = 0
         while len(good) < plan.count and nxt < plan.max_draws:
             missing = plan.count - len(good)
-            wanted = max(2 * jobs, missing + missing // 2 + 1) if plan.certify else missing
+            rate = len(good) / len(found) if found else 1.0  # draws the reference solved so far
+            wanted = math.ceil(missing / max(rate, 0.05) * 1.1) + jobs if plan.certify else missing
             size = min(plan.max_draws - nxt, wanted)
-            found |= _references([(i, plan.draw(i, value)) for i in range(nxt, nxt + size)], run_batch)
+            lines.batch(size)
+            found |= _references([(i, plan.draw(i, value)) for i in range(nxt, nxt + size)], run_batch, lines)
             nxt += size
             good = sorted(i for i, ref in found.items() if ref["status"] == "converged" or not plan.certify)
-            if say is not None:
-                solved = sum(ref["status"] == "converged" for ref in found.values())
-                say(f"{'certifying' if plan.certify else 'reference for'} {plan.name}{at}: {solved} of "
-                    f"{len(found)} drawn solved by the reference ({plan.count} wanted)")
         if len(good) < plan.count:
             raise GeneratorError(f"certify: {plan.name}{at}: only {len(good)} of {plan.count} scenarios solved by "
                                  f"the reference in {nxt} draws; raise max_draws or make the generator easier")

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench import schema, store
+from mpcbench.bench import attribution, schema, store
 from mpcbench.bench.store import Run
 from mpcbench.reports.document import plural
 
@@ -54,6 +54,7 @@ class Comparison:
     config_changes: pd.DataFrame
     warnings: list[str] = field(default_factory=list)
     fail_on_speed: bool = True
+    attribution: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     @property
     def speed_regressions(self) -> pd.DataFrame:
@@ -254,7 +255,23 @@ def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: b
         regressions=pd.DataFrame(worse, columns=cols), improvements=pd.DataFrame(better, columns=cols),
         speed=_speed(pairs, base, new, tol), config_changes=_config_changes(pairs, base, new),
         warnings=_environment_warnings(base, new), fail_on_speed=fail_on_speed,
+        attribution=_attribution(base.results, new.results),
     )
+
+
+def _attribution(base: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
+    """Per backend, solver-attributable failures and agreement with the reference in each run.
+
+    The same attribution as the report's (``bench/attribution.py``); empty when neither run
+    has referenced scenarios.
+    """
+    b, n = attribution.summary(base), attribution.summary(new)
+    if b.empty and n.empty:
+        return pd.DataFrame()
+    keep = ["backend", "episodes", "solver failures", "formulation failures", "same [%]"]
+    b = b[keep] if not b.empty else pd.DataFrame(columns=keep)
+    n = n[keep] if not n.empty else pd.DataFrame(columns=keep)
+    return b.merge(n, on="backend", how="outer", suffixes=(" base", " new"))
 
 
 def verdict_lines(c: Comparison) -> list[str]:
@@ -264,6 +281,12 @@ def verdict_lines(c: Comparison) -> list[str]:
              f"{len(c.only_new)} only in new" + (f", {renamed} paired by configuration across a rename"
                                                  if renamed else "") + ")"]
     lines += [f"warning: {w}" for w in c.warnings]
+    if not c.attribution.empty:
+        total = c.attribution.fillna(0)
+        lines.append(f"solver-attributable failures: {int(total['solver failures base'].sum())} in base, "
+                     f"{int(total['solver failures new'].sum())} in new (formulation failures: "
+                     f"{int(total['formulation failures base'].sum())}, "
+                     f"{int(total['formulation failures new'].sum())})")
     for _, r in c.regressions.iterrows():
         lines.append(f"REGRESSION {r.episode}: {r.kind} ({r.base} -> {r.new})")
     for _, r in c.speed_regressions.iterrows():

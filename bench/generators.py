@@ -237,8 +237,8 @@ def well_posed(sc: Scenario, region: list[float]) -> Scenario:
         margin = MARGIN_SAFETY * (smallest - math.sqrt(max(smallest**2 - (chord / 2) ** 2, 0.0)))
         changes |= {"obstacle_substeps": SUBSTEPS, "obstacle_margin": round(margin, 6)}
         notes.append(f"Obstacles kept out at the nodes and {SUBSTEPS} points inside each interval, with a margin "
-                     f"of {margin * 1e3:.2f} mm ({MARGIN_SAFETY:g} x the cut of a {chord * 1e3:.0f} mm chord into "
-                     f"the smallest grown obstacle, radius {smallest:.3f} m).")
+                     f"(obstacle_margin) of {MARGIN_SAFETY:g} x the cut of a {chord * 1e3:.0f} mm chord into the "
+                     "scenario's smallest grown obstacle.")
     return sc.with_(assumptions=(*sc.assumptions, *notes), **changes)
 
 

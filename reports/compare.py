@@ -57,6 +57,13 @@ def build_compare(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], t
         doc.add(Heading("Regressions"), rules, Text(f"None in {plural(len(c.pairs), 'paired episode')}."))
     if len(c.improvements):
         doc.add(Heading("Improvements"), Table("Improvements", c.improvements))
+    if not c.attribution.empty:
+        doc.add(Heading("Against the reference"),
+                Text("Failures on scenarios the reference solved are the backend's (`solver failures`); where the "
+                     "reference failed too, the formulation's. An episode whose `vs reference` turns `worse` is "
+                     "listed above as a regression."),
+                Table("Failures by kind, base and new", c.attribution, formats={"same [%] base": ".0f",
+                                                                                "same [%] new": ".0f"}))
     if not c.speed.empty:
         speed = c.speed.rename(columns={"solver": "backend", "base_ms": "base [ms]", "new_ms": "new [ms]",
                                         "ratio": "new / base", "ci_low": "95 % low", "ci_high": "95 % high"})

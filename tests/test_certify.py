@@ -10,7 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mpcbench.bench import api, certify
+from mpcbench.bench import api, certify, store
+from mpcbench.bench import compare as comparelib
 from mpcbench.bench.attribution import attribute, summary
 from mpcbench.bench.cli import main
 from mpcbench.bench.generators import GeneratorError, generate, max_speed, plan
@@ -133,7 +134,7 @@ def test_a_certified_grid_runs_resumes_without_certifying_again_and_reports_it(t
     out = tmp_path / "out"
     assert main(["run", str(grid), "--out", str(out), "--no-history", "--jobs", "2"]) == 0
     err = capsys.readouterr().err
-    assert re.search(r"certifying cp: (\d+) of \1 drawn solved by the reference \(2 wanted\)", err), err
+    assert re.search(r"certifying cp \(2 wanted\): (\d+) of \1 drawn solved by the reference", err), err
     held = json.loads((out / certify.FILE).read_text())
     (entry,) = held.values()
     assert entry["values"][0]["kept"] == [0, 1] and entry["certify"]
@@ -145,6 +146,13 @@ def test_a_certified_grid_runs_resumes_without_certifying_again_and_reports_it(t
     report = (out / "report.md").read_text()
     assert "## Against the reference" in report and "**Certification**" in report
     assert "solver failures [%]" in report
+    base = api.load(out)
+    worse = base.results.copy()
+    worse.loc[0, ["status", "converged", "vs_reference", "failure_kind"]] = ["stuck", False, "worse", "solver"]
+    c = comparelib.compare(base, store.Run(worse, base.steps, base.meta))
+    assert "worse than the reference" in set(c.regressions.kind)
+    lines = comparelib.verdict_lines(c)
+    assert "solver-attributable failures: 0 in base, 1 in new (formulation failures: 0, 0)" in lines
     (out / "parts" / f"{results.episode_id[0]}.json").unlink()  # one episode lost: resume runs it alone
     assert main(["run", str(grid), "--out", str(out), "--no-history", "--resume"]) == 0
     assert "certifying" not in capsys.readouterr().err  # read back from certified.json
