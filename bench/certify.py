@@ -69,8 +69,7 @@ class Certification:
 
 def key(plan: Plan) -> str:
     """Identity of a certification: the generator's parameters, the reference and the mpcbench version."""
-    params = {k: v for k, v in plan.params.items()}
-    blob = json.dumps({"kind": plan.kind, "name": plan.name, "params": params, "reference": REFERENCE_SOLVER,
+    blob = json.dumps({"kind": plan.kind, "name": plan.name, "params": plan.params, "reference": REFERENCE_SOLVER,
                        "profile": REFERENCE_PROFILE, "version": version()}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
