@@ -14,6 +14,7 @@ Hessian is exact (Gauss-Newton = exact Hessian here).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -62,7 +63,20 @@ class Layout:
         """Substep obstacle rows per interval (substeps x obstacles)."""
         return self.substeps * self.n_obs
 
-    @property
+    @cached_property
+    def hessian(self) -> sp.csc_matrix:
+        """The sparse form's Hessian 2 blockdiag(Q, R, ..., Q, R, P), stage-block structured.
+
+        Its pattern is the blocks' own (a diagonal weight gives a diagonal Hessian); stored
+        entries that are zero are dropped, so OSQP, PIQP and HPIPM see the true structure.
+        Built once: ``linear_cost`` needs it at every goal (every QP in the qpsolvers routes).
+        """
+        blocks = [self.q, self.r] * self.N + [self.p]
+        H = sp.block_diag([sp.csc_matrix(2.0 * b) for b in blocks], format="csc")
+        H.eliminate_zeros()
+        return H
+
+    @cached_property
     def node_weights(self) -> np.ndarray:
         """(N, nx, nx): the state weight of nodes 1..N (Q, ..., Q, terminal)."""
         return np.concatenate([np.broadcast_to(self.q, (self.N - 1, self.nx, self.nx)), self.p[None]])
@@ -149,15 +163,8 @@ def checked(status: StepStatus, z: np.ndarray) -> StepStatus:
 
 
 def hessian(layout: Layout) -> sp.csc_matrix:
-    """The sparse form's Hessian 2 blockdiag(Q, R, ..., Q, R, P), stage-block structured.
-
-    Its pattern is the blocks' own (a diagonal weight gives a diagonal Hessian); stored
-    entries that are zero are dropped, so OSQP, PIQP and HPIPM see the true structure.
-    """
-    blocks = [layout.q, layout.r] * layout.N + [layout.p]
-    H = sp.block_diag([sp.csc_matrix(2.0 * b) for b in blocks], format="csc")
-    H.eliminate_zeros()
-    return H
+    """The sparse form's Hessian (``Layout.hessian``, built once per layout)."""
+    return layout.hessian
 
 
 def linear_cost(layout: Layout, goal: np.ndarray) -> np.ndarray:
