@@ -194,12 +194,24 @@ def _number(key: str, value: Any, positive: bool = False) -> float:
     return float(value)
 
 
+_SPEEDS: dict[tuple[Any, ...], float] = {}
+
+
 def max_speed(problem: Any) -> float:
     """The largest planar speed the model reaches within the control and state bounds.
 
     Evaluated at every corner of the control box and of the bounded states other than the
-    position and heading (unbounded ones at 0), for headings every 45 degrees.
+    position and heading (unbounded ones at 0), for headings every 45 degrees. It depends on
+    the model and the bounds only, so it is computed once for all the draws of a generator.
     """
+    key = (problem.model, problem.model_params, problem.u_min, problem.u_max, problem.state_min,
+           problem.state_max)
+    if key not in _SPEEDS:
+        _SPEEDS[key] = _max_speed(problem)
+    return _SPEEDS[key]
+
+
+def _max_speed(problem: Any) -> float:
     import casadi as ca
 
     model = problem.dynamics
