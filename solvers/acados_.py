@@ -7,10 +7,14 @@ interval: the same discrete dynamics as every other backend), the control and st
 and the obstacles as nonlinear constraints ``h(x) = ||p - c|| - (r + r_robot) >= 0`` at nodes
 1..N (the terminal node included; node 0 is the measured state). Gauss-Newton Hessian.
 
-acados generates and compiles C code for each problem. The code goes into one folder per
-problem under the build directory (``$MPCBENCH_BUILD_DIR``, set by the harness inside the run
-folder; a temporary folder otherwise) and is reused by later episodes of the same problem, so
-the build time is paid once per problem and worker.
+acados generates and compiles C code once per problem *structure*: the model and its
+parameters, the integrator, the horizon and step, the number of obstacles and substeps, which
+states are bounded, the mode and the settings (``structure``). Everything else is set at
+run time on every stage after the solver is loaded: the weights (``W``), the goal (``yref``),
+the bound values, and the obstacles as stage parameters ``p = (x, y, keep-out)`` per obstacle.
+So a grid of obstacle fields of one shape compiles once. The code goes into one folder per
+structure under the build directory (``$MPCBENCH_BUILD_DIR``, set by the harness inside the
+run folder; a temporary folder otherwise) and is reused by later episodes.
 
 SQP globalizes with acados' merit backtracking (full steps ran into an infeasible QP on
 fig8-9, as a full-step SQP would). Warm start: acados keeps its last iterate (``previous``);
@@ -35,7 +39,7 @@ import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import discretize
-from mpcbench.solvers.nlp import obstacle_rows, substep_states
+from mpcbench.solvers.nlp import substep_states
 from mpcbench.solvers.problem import OcpProblem
 from mpcbench.solvers.quiet import quiet
 
@@ -53,6 +57,15 @@ def _load_libraries(acados: Path) -> None:
         path = acados / "lib" / name
         if path.is_file():
             ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+
+
+def _rows(problem: OcpProblem, x: Any, p: Any) -> list[Any]:
+    """``||pos - c_j|| - keep_j >= 0`` with obstacle j's centre and keep-out in ``p[3j:3j+3]``."""
+    import casadi as ca
+
+    ix, iy = problem.dynamics.position
+    return [ca.sqrt((x[ix] - p[3 * j]) ** 2 + (x[iy] - p[3 * j + 1]) ** 2) - p[3 * j + 2]
+            for j in range(len(problem.obstacles))]
 
 
 class AcadosBackend:
@@ -86,6 +99,7 @@ class AcadosBackend:
         model.f_expl_expr = m.rhs(model.x, model.u)
         ocp = at.AcadosOcp()
         ocp.model = model
+        ocp.name = model.name  # acados would append a hash of the values: the library is per structure
         opts = ocp.solver_options
         opts.N_horizon = N
         opts.tf = N * problem.dt
@@ -127,10 +141,13 @@ class AcadosBackend:
             con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)
         if problem.obstacles:
             # the NLP backends' own rows: the node distance, and obstacle_substeps as h(x, u) at
-            # the integrator's states inside the interval (acados' ERK stages match it)
-            node = obstacle_rows(problem, model.x)
+            # the integrator's states inside the interval (acados' ERK stages match it); the
+            # obstacles are parameters, so another field of the same shape reuses the code
+            model.p = ca.SX.sym("p", 3 * len(problem.obstacles))
+            ocp.parameter_values = self._parameters(problem)
+            node = _rows(problem, model.x, model.p)
             sub = [r for x in substep_states(problem, discretize(m, problem.integrator), model.x, model.u)
-                   for r in obstacle_rows(problem, x)]
+                   for r in _rows(problem, x, model.p)]
             model.con_h_expr, model.con_h_expr_e = ca.vertcat(*node, *sub), ca.vertcat(*node)
             con.lh, con.uh = np.zeros(len(node) + len(sub)), np.full(len(node) + len(sub), OBSTACLE_UPPER)
             con.lh_e, con.uh_e = np.zeros(len(node)), np.full(len(node), OBSTACLE_UPPER)
@@ -139,10 +156,54 @@ class AcadosBackend:
                 con.lh_0, con.uh_0 = np.zeros(len(sub)), np.full(len(sub), OBSTACLE_UPPER)
         return ocp
 
+    @staticmethod
+    def structure(problem: OcpProblem) -> dict[str, Any]:
+        """What the generated code depends on; the rest is set at run time (``_apply``)."""
+        lo, hi = problem.state_bounds()
+        elo, ehi = problem.terminal_bounds(lo, hi)
+        return {"model": problem.model, "model_params": dict(problem.model_params),
+                "integrator": problem.integrator, "horizon": problem.horizon, "dt": problem.dt,
+                "obstacles": len(problem.obstacles),
+                "substeps": problem.obstacle_substeps if problem.obstacles else 0,
+                "bounded": np.flatnonzero(np.isfinite(lo) | np.isfinite(hi)).tolist(),
+                "bounded_e": np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi)).tolist()}
+
     def _key(self, problem: OcpProblem, mode: str) -> str:
-        blob = json.dumps({"problem": problem.to_dict(), "mode": mode, "settings": self.settings},
+        blob = json.dumps({"structure": self.structure(problem), "mode": mode, "settings": self.settings},
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    @staticmethod
+    def _parameters(problem: OcpProblem) -> np.ndarray:
+        """Each obstacle's centre and keep-out distance, the stage parameters ``p``."""
+        return np.array([[o.x, o.y, keep] for o, keep in zip(problem.obstacles, problem.keep_out(), strict=True)],
+                        dtype=float).ravel()
+
+    def _apply(self, solver: Any, problem: OcpProblem) -> None:
+        """Set this problem's weights, bounds and obstacles on every stage of a loaded solver."""
+        N, nx, nu = problem.horizon, problem.dynamics.nx, problem.dynamics.nu
+        q, r, p = problem.weight("Q"), problem.weight("R"), problem.weight("terminal_weight")
+        W = 2.0 * np.block([[q, np.zeros((nx, nu))], [np.zeros((nu, nx)), r]])
+        lo, hi = problem.state_bounds()
+        idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
+        elo, ehi = problem.terminal_bounds(lo, hi)
+        idx_e = np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi))
+        params = self._parameters(problem)
+        for k in range(N + 1):
+            if params.size:
+                solver.set(k, "p", params)
+            if k == N:
+                solver.cost_set(k, "W", 2.0 * p)
+                if idx_e.size:
+                    solver.constraints_set(k, "lbx", np.maximum(elo[idx_e], -1e9))
+                    solver.constraints_set(k, "ubx", np.minimum(ehi[idx_e], 1e9))
+                continue
+            solver.cost_set(k, "W", W)
+            solver.constraints_set(k, "lbu", np.array(problem.u_min, dtype=float))
+            solver.constraints_set(k, "ubu", np.array(problem.u_max, dtype=float))
+            if k and idx.size:
+                solver.constraints_set(k, "lbx", np.maximum(lo[idx], -1e9))
+                solver.constraints_set(k, "ubx", np.minimum(hi[idx], 1e9))
 
     def _build(self, problem: OcpProblem, mode: str) -> Any:
         root = Path(os.environ.get("MPCBENCH_BUILD_DIR") or tempfile.gettempdir()) / "acados"
@@ -157,14 +218,20 @@ class AcadosBackend:
         os.chdir(where)  # acados writes beside the cwd too; keep all of it in the build folder
         try:
             with quiet(1, 2):  # acados_template prints what it reuses or compiles; a run's log is ours
-                return self._at.AcadosOcpSolver(ocp, json_file=json_file, build=not built, generate=not built,
-                                                verbose=False)
+                # acados' own reuse check compares values too (weights, bounds, parameters) and
+                # would regenerate; the key covers the structure and _apply sets the values
+                solver = self._at.AcadosOcpSolver(ocp, json_file=json_file, build=not built, generate=not built,
+                                                  verbose=False, check_reuse_possible=False)
         finally:
             os.chdir(cwd)
+        self.reused = self.reused and built  # both solvers of RTI were found built
+        self._apply(solver, problem)  # the code holds the first problem of this structure's values
+        return solver
 
     def setup(self, problem: OcpProblem) -> None:
         """Generate and compile (or reuse) the solver for ``problem`` (RTI: and its first-step SQP)."""
         _load_libraries(self.acados)
+        self.reused = True
         self.solver = self._build(problem, self.mode)
         self.first = self._build(problem, "sqp") if self.mode == "rti" else self.solver
         self.problem = problem

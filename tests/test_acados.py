@@ -43,6 +43,41 @@ def _first_plan(name, scenario, tmp_path):
 
 
 @needs_acados
+def test_one_build_per_structure_with_this_problems_values(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
+    assert in_child(_same_structure, tmp_path, timeout=600)
+
+
+def _same_structure(tmp_path):
+    import dataclasses
+
+    from mpcbench.solvers.problem import Obstacle
+
+    sc = builtin("fig8-9")[0]
+    first = registry.create("acados-sqp", "high-accuracy")
+    first.setup(sc.problem)
+    built = sorted(p.name for p in (tmp_path / "acados").iterdir())
+    # another field of the same shape: obstacles moved and grown, weights, bounds and margin changed
+    moved = tuple(Obstacle(o.x + 0.07, o.y - 0.05, o.radius * 1.2) for o in sc.problem.obstacles)
+    other = dataclasses.replace(
+        sc.problem, obstacles=moved, Q=(1.2, 5.0, 0.1), R=(0.6, 0.05), u_max=(0.55, 0.75), obstacle_margin=0.01)
+    assert first.structure(other) == first.structure(sc.problem)
+    ref = registry.create("ipopt-ms", "high-accuracy")
+    ref.setup(other)
+    x0, goal = np.array(sc.start), np.array(other.goal)
+    want = ref.solve(x0, goal)
+    backend = registry.create("acados-sqp", "high-accuracy")
+    backend.setup(other)
+    assert backend.reused  # the cache hit: the code of the first problem, this problem's values
+    assert sorted(p.name for p in (tmp_path / "acados").iterdir()) == built
+    got = backend.solve(x0, goal)
+    assert got.success, got.native_status
+    np.testing.assert_allclose(got.u_plan, want.u_plan, atol=1e-5)
+    assert got.cost == pytest.approx(want.cost, rel=1e-7)
+    return True
+
+
+@needs_acados
 @pytest.mark.slow
 def test_a_run_keeps_the_generated_code_in_its_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
