@@ -85,6 +85,7 @@ class AcadosBackend:
         self.name, self.mode, self.warm_start = name, mode, warm_start
         self.settings = dict(settings or {})
         self.acados = Path(acados_template.utils.get_acados_path())
+        self.reused = True  # whether setup found every solver it needed already built
 
     # -- build ------------------------------------------------------------------------------
     def _ocp(self, problem: OcpProblem, mode: str) -> Any:
@@ -212,7 +213,8 @@ class AcadosBackend:
         code = where / "c_generated_code"
         ocp.code_export_directory = str(code)
         json_file = "ocp.json"  # acados writes it into code_export_directory
-        built = (code / json_file).is_file() and any(code.glob("*.so"))
+        # the library acados names after the ocp (ours: the structure key), not any older build's
+        built = (code / json_file).is_file() and (code / f"libacados_ocp_solver_{ocp.name}.so").is_file()
         where.mkdir(parents=True, exist_ok=True)
         cwd = os.getcwd()
         os.chdir(where)  # acados writes beside the cwd too; keep all of it in the build folder
@@ -239,6 +241,7 @@ class AcadosBackend:
         self._u_ref = np.array(problem.u_ref)
         self._goal: np.ndarray | None = None
         self._started = False
+        self._last = (np.zeros((self.N + 1, self.nx)), np.zeros((self.N, self.nu)))
 
     # -- solve ------------------------------------------------------------------------------
     def _set_goal(self, goal: np.ndarray) -> None:
@@ -252,10 +255,9 @@ class AcadosBackend:
         self._goal = goal.copy()
 
     def _shift(self) -> None:
-        xs = self.solver.get_flat("x").reshape(self.N + 1, self.nx)
-        us = self.solver.get_flat("u").reshape(self.N, self.nu)
-        self.solver.set_flat("x", np.vstack([xs[1:], xs[-1:]]).ravel())
-        self.solver.set_flat("u", np.vstack([us[1:], us[-1:]]).ravel())
+        xs, us = self._last  # the iterate the last solve returned (no second read from acados)
+        self.solver.set_flat("x", np.concatenate([xs[1:], xs[-1:]]).ravel())
+        self.solver.set_flat("u", np.concatenate([us[1:], us[-1:]]).ravel())
 
     def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
         """One control step from ``state``."""
@@ -282,6 +284,7 @@ class AcadosBackend:
             self.solver.set_flat("x", xs.ravel())
             self.solver.set_flat("u", us.ravel())
         self._started = True
+        self._last = (xs, us)
         step_status = STATUS_MAP.get(status, StepStatus.FAILED)
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
             step_status = StepStatus.FAILED

@@ -17,7 +17,7 @@ import difflib
 import importlib
 import importlib.util
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from mpcbench.solvers import plugins
@@ -169,14 +169,23 @@ def check_policy(profile: str, warm_start: str) -> None:
 
 # -- the NLP backends ---------------------------------------------------------------------------
 # The reference code's IPOPT settings (DESIGN.md): its max_iter is 100.
-_IPOPT = {"print_time": False, "error_on_fail": False, "ipopt.max_iter": 100, "ipopt.print_level": 0,
+# record_time: CasADi's own wall time of the solve (t_wall_total), the reported_time_s column.
+_IPOPT = {"print_time": False, "record_time": True, "error_on_fail": False, "ipopt.max_iter": 100,
+          "ipopt.print_level": 0,
           "ipopt.sb": "yes", "ipopt.acceptable_tol": 1e-8, "ipopt.acceptable_obj_change_tol": 1e-6}
 # IPOPT warm started from the shifted previous primal-dual solution: measured on fig7 and
 # fig8-9 it cuts the median step time by 25-30% with the same closed-loop outcome, where JIT
 # code generation saved nothing (IPOPT's own overhead dominates) and cost seconds of build.
 _IPOPT_WARM = _IPOPT | {"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
                         "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6}
-_FATROP: dict[str, Any] = {"print_time": False, "error_on_fail": False, "fatrop.print_level": 0}
+# fatrop warm started: CasADi's fatrop interface takes the primal guess but neither
+# multipliers nor fatrop's warm_start_init_point, so the barrier starts small instead
+# (mu_init 1e-4, IPOPT's warm-start value). Measured closed loop, median step against fatrop's
+# own default (0.1): fig7 1074 -> 757 us (6 -> 3 iterations at the end), fig8-9 1318 -> 929 us,
+# fig6 1045 -> 752 us, same steps and final errors; 1e-3 and 1e-5 were no better.
+_FATROP: dict[str, Any] = {"print_time": False, "record_time": True, "error_on_fail": False,
+                           "fatrop.print_level": 0,
+                           "fatrop.mu_init": 1e-4}
 # bound_relax_factor: IPOPT relaxes bounds by 1e-8 by default, so its controls overshoot them by
 # as much (measured: 1.5e-8 on fig7), beyond the high-accuracy profile's tolerance.
 _IPOPT_HIGH = {"ipopt.tol": 1e-10, "ipopt.acceptable_tol": 1e-10, "ipopt.max_iter": 500,
@@ -209,7 +218,7 @@ REGISTRY: dict[str, BackendSpec] = {
 # The same NLPs with CasADi's JIT: every function compiled by gcc at setup (about 1.5 s per
 # episode for fig7 here), so that its cost and its gain are both measured.
 _JIT = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
-for _name in ("ipopt-ms", "ipopt-ss"):
+for _name in ("ipopt-ms", "ipopt-ss", "fatrop-ms"):
     _twin = REGISTRY[_name]
     REGISTRY[f"{_name}-jit"] = BackendSpec(
         _twin.route, _twin.options, {p: dict(v) | _JIT for p, v in _twin.settings.items()}, _twin.requires,
@@ -239,8 +248,11 @@ _OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
          "polishing": True,  # an active-set refinement: exact solutions for the SQP's fixed point
          "warm_starting": True, "max_iter": 10000}
 # RTI applies one QP per step: polishing and the last digits cost time and change nothing
-# measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4).
-_OSQP_RTI = {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "check_termination": 5}
+# measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4). Nor does OSQP's
+# data scaling, which it redoes at every matrix update: without it the median step fell
+# 218 -> 170 us on fig7 and 311 -> 230 us on fig8-9 (rti-osqp-codegen), with the same status in
+# all 30 of 20 obstacle fields and 10 traps (well-posed, seeds 7 and 3).
+_OSQP_RTI = {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "check_termination": 5, "scaling": 0}
 _OSQP_PROFILES = {"high-accuracy": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 50000},
                   "low-accuracy": {"eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": False}}
 
@@ -338,6 +350,15 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
 
 for _route in QP_ROUTES:
     REGISTRY.update(_qp_backends(_route))
+
+# The direct sparse routes again, with the linearization and the QP's values in CasADi-generated
+# C (solvers/compiled.py, gcc, cached in the build folder per structure); the uncompiled twins
+# stay, so that the report shows what compilation buys.
+for _name in ("sqp-osqp", "rti-osqp", "sqp-piqp", "rti-piqp"):
+    _twin = REGISTRY[_name]
+    REGISTRY[f"{_name}-codegen"] = replace(
+        _twin, options=dict(_twin.options) | {"compiled": True}, reference=_name,
+        description=_twin.description + "; linearization and QP data in generated C (gcc)")
 
 
 def register(name: str, spec: BackendSpec) -> None:

@@ -20,7 +20,7 @@ reported apart as the first solve).
 from __future__ import annotations
 
 import time
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import casadi as ca
 import numpy as np
@@ -29,7 +29,7 @@ from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.nlp import shift, substep_states
 from mpcbench.solvers.problem import OcpProblem
-from mpcbench.solvers.qp.forms import Layout, QpSolution, StageData
+from mpcbench.solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData
 
 ARMIJO = 1e-4
 MIN_STEP = 2.0**-12
@@ -52,6 +52,20 @@ class QpRoute(Protocol):
 
     def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
         """Solve the QP of this linearization."""
+        ...
+
+
+class DataRoute(QpRoute, Protocol):
+    """A sparse route that also takes the QP's values as they are (the compiled backends' route)."""
+
+    pattern: SparsePattern
+
+    def solve_data(self, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, goal: np.ndarray,
+                   guess: tuple[np.ndarray, np.ndarray], new_step: bool, z: np.ndarray | None = None) -> QpSolution:
+        """Solve with A's values in the pattern's CSC order and the row bounds ``lo``, ``hi``.
+
+        ``z`` is ``guess`` stacked as the sparse form's variables, where the caller has it.
+        """
         ...
 
 
@@ -148,21 +162,29 @@ class SqpBackend:
     """
 
     def __init__(self, name: str, route: QpRoute, mode: str = "sqp", max_iter: int = 50,
-                 tol: float = 1e-6, warm_start: str = "shifted") -> None:
+                 tol: float = 1e-6, warm_start: str = "shifted", compiled: bool = False) -> None:
         if mode not in ("sqp", "rti"):
             raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
         self.name, self.route, self.mode, self.warm_start = name, route, mode, warm_start
-        self.max_iter, self.tol = max_iter, tol
+        self.max_iter, self.tol, self.compiled = max_iter, tol, compiled
 
     def setup(self, problem: OcpProblem) -> None:
-        """Build the linearizer and the QP route."""
+        """Build the linearizer and the QP route (compiled: and the QP data's C library)."""
         self.problem = problem
         self.layout = Layout.from_problem(problem)
         self.lin = Linearizer(problem)
         self.route.setup(self.layout)
+        self._data: Any = None
+        if self.compiled:  # a sparse route with ``solve_data``: the QP's values come from generated C
+            from mpcbench.solvers.compiled import QpData
+
+            self._sparse = cast(DataRoute, self.route)
+            self._data = QpData(problem, self.layout, self._sparse.pattern)
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
         self._radii = problem.keep_out()
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._offset_goal: np.ndarray | None = None
+        self._offset_value = 0.0
 
     # -- pieces of an iteration --------------------------------------------------------------
     def _stage(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray, goal: np.ndarray) -> StageData:
@@ -195,6 +217,12 @@ class SqpBackend:
     def cost(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
         """The problem's objective of a trajectory."""
         return self.layout.cost(xs, us, goal)
+
+    def _offset(self, goal: np.ndarray) -> float:
+        """The cost's constant beyond the QP objective (``Layout.cost_offset``), kept per goal."""
+        if self._offset_goal is None or not np.array_equal(goal, self._offset_goal):
+            self._offset_goal, self._offset_value = goal.copy(), self.layout.cost_offset(goal)
+        return self._offset_value
 
     def violation(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray) -> float:
         """l1 norm of the nonlinear constraint violation (dynamics gaps, obstacles)."""
@@ -239,9 +267,15 @@ class SqpBackend:
         qp_iters, t_solve, t_own, mu, it = 0, 0.0, 0.0, 0.0, 0
         status, native = StepStatus.MAX_ITER, ""
         known_iters = True
+        cost = float("nan")
         for it in range(1, (1 if one_qp else self.max_iter) + 1):
-            stage = self._stage(xs, us, state, goal)
-            sol = self.route.solve(stage, (xs, us), new_step=it == 1)
+            if self._data is not None:
+                z = L.stack(xs, us)
+                values, head = self._data(z, state)
+                sol = self._sparse.solve_data(values, *self._sparse.pattern.bounds_from(head), goal, (xs, us),
+                                              new_step=it == 1, z=z)
+            else:
+                sol = self.route.solve(self._stage(xs, us, state, goal), (xs, us), new_step=it == 1)
             t_solve += sol.inner_time
             t_own += sol.reported_time
             known_iters &= sol.iterations >= 0
@@ -250,10 +284,12 @@ class SqpBackend:
             if not sol.ok:
                 status = sol.status
                 break
-            dx, du = sol.xs - xs, sol.us - us
             if one_qp:
                 xs, us, status = sol.xs, sol.us, sol.status
+                if np.isfinite(sol.objective):  # the plan is the QP's solution: its objective is the cost
+                    cost = sol.objective + self._offset(goal)
                 break
+            dx, du = sol.xs - xs, sol.us - us
             mu = max(mu, 1.1 * sol.multiplier_norm + 1e-3)
             alpha = self._line_search(xs, us, dx, du, state, goal, mu)
             xs, us = xs + alpha * dx, us + alpha * du
@@ -262,12 +298,13 @@ class SqpBackend:
                 break
         else:
             native = f"no convergence in {it} SQP iterations (last QP: {native})"
-        if np.all(np.isfinite(xs)) and np.all(np.isfinite(us)):
+        if np.isfinite(xs).all() and np.isfinite(us).all():
             self._prev = (xs, us)
         total = time.perf_counter() - t0
         return StepResult(
             u=us[0].copy(), u_plan=us, x_plan=xs, status=status, native_status=native,
-            iterations=qp_iters if known_iters else -1, cost=self.cost(xs, us, goal),
+            iterations=qp_iters if known_iters else -1,
+            cost=cost if np.isfinite(cost) else self.cost(xs, us, goal),
             prepare_time=total - t_solve, inner_time=t_solve,
             extra={"sqp_iterations": float(it), "reported_time_s": t_own},
         )

@@ -84,8 +84,13 @@ class Layout:
     def cost(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
         """The problem's objective of a trajectory."""
         dx, du = xs - goal, us - self.u_ref
-        stage = np.einsum("ki,ij,kj->", dx[:-1], self.q, dx[:-1]) + np.einsum("ki,ij,kj->", du, self.r, du)
+        stage = np.sum((dx[:-1] @ self.q) * dx[:-1]) + np.sum((du @ self.r) * du)
         return float(stage + dx[-1] @ self.p @ dx[-1])
+
+    def cost_offset(self, goal: np.ndarray) -> float:
+        """``cost - (1/2 z'Hz + q'z)`` of the sparse form (q = ``linear_cost``): 1/2 z_ref' H z_ref."""
+        zref = np.concatenate([np.tile(np.concatenate([goal, self.u_ref]), self.N), goal])
+        return 0.5 * float(zref @ (self.hessian @ zref))
 
     def cost_gradient(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of ``cost`` in the states (N+1, nx) and the controls (N, nu)."""
@@ -104,10 +109,12 @@ class Layout:
 
     def unstack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """z -> (states, controls)."""
-        nxu = self.nx + self.nu
-        stages = z[: self.N * nxu].reshape(self.N, nxu)
-        xs = np.vstack([stages[:, : self.nx], z[self.N * nxu:][None, :]])
-        return xs, stages[:, self.nx:].copy()
+        N, nx = self.N, self.nx
+        stages = z[: N * (nx + self.nu)].reshape(N, nx + self.nu)
+        xs = np.empty((N + 1, nx))
+        xs[:N] = stages[:, :nx]
+        xs[N] = z[N * (nx + self.nu):]
+        return xs, stages[:, nx:].copy()
 
 
 @dataclass
@@ -144,6 +151,7 @@ class QpSolution:
     iterations: int  # -1 where the solver does not report them
     inner_time: float  # seconds inside the solver call
     reported_time: float = float("nan")  # the solver's own time where a wrapper reports it
+    objective: float = float("nan")  # the sparse form's 1/2 z'Hz + q'z at the solution, where the solver reports it
 
     @property
     def ok(self) -> bool:
@@ -196,7 +204,7 @@ class SparsePattern:
     update its copy without rebuilding the pattern.
     """
 
-    def __init__(self, layout: Layout, with_bounds: bool) -> None:
+    def __init__(self, layout: Layout, with_bounds: bool, infinity: float = np.inf) -> None:
         N, nx, nu, M, S = layout.N, layout.nx, layout.nu, layout.n_obs, layout.n_sub
         nxu = nx + nu
         rows: list[np.ndarray] = []
@@ -238,8 +246,12 @@ class SparsePattern:
         self.shape = (self.n_rows, layout.nz)
         self._values = np.ones(len(r))
         self.layout = layout
-        self._lower = np.concatenate([np.zeros(self.n_eq + self.n_obs_rows), lo[self.bounded]])
-        self._upper = np.concatenate([np.zeros(self.n_eq), np.full(self.n_obs_rows, np.inf), hi[self.bounded]])
+        self._lower = np.concatenate([np.zeros(self.n_eq + self.n_obs_rows), lo[self.bounded]]).clip(-infinity)
+        self._upper = np.concatenate([np.zeros(self.n_eq), np.full(self.n_obs_rows, np.inf),
+                                      hi[self.bounded]]).clip(None, infinity)
+        # shift_duals as one gather: row r of the shifted multipliers is row _shift[r] (n_rows: zero)
+        self._shift = np.rint(self._shifted(np.arange(1.0, self.n_rows + 1)) - 1).astype(np.int64)
+        self._shift[self._shift < 0] = self.n_rows
 
     def data(self, stage: StageData) -> np.ndarray:
         """CSC data of A for this linearization."""
@@ -257,16 +269,26 @@ class SparsePattern:
 
     def bounds(self, stage: StageData) -> tuple[np.ndarray, np.ndarray]:
         """Row bounds l <= A z <= u (only the equality and obstacle parts change)."""
-        lower, upper = self._lower, self._upper
-        nx, n_eq, n_node = self.layout.nx, self.n_eq, self.n_node_rows
-        lower[:nx] = upper[:nx] = stage.x0
-        lower[nx:n_eq] = upper[nx:n_eq] = stage.c.ravel()
-        lower[n_eq:n_eq + n_node] = stage.obs_d.ravel()
-        lower[n_eq + n_node:n_eq + self.n_obs_rows] = stage.sub_b.ravel()
+        head = np.concatenate([stage.x0, stage.c.ravel(), stage.obs_d.ravel(), stage.sub_b.ravel()])
+        lower, upper = self.bounds_from(head)
         return lower.copy(), upper.copy()
+
+    def bounds_from(self, head: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Row bounds from the part that changes: ``head`` = (x0, c_k, node offsets, substep offsets).
+
+        The rows up to ``n_eq`` are equalities (both bounds = head), the obstacle rows have
+        ``head`` as lower bound. Returns the pattern's own buffers, valid until the next call.
+        """
+        self._lower[: len(head)] = head
+        self._upper[: self.n_eq] = head[: self.n_eq]
+        return self._lower, self._upper
 
     def shift_duals(self, y: np.ndarray) -> np.ndarray:
         """Shift row multipliers by one stage (the warm start of the next control step)."""
+        return np.append(y, 0.0)[self._shift]
+
+    def _shifted(self, y: np.ndarray) -> np.ndarray:
+        """``shift_duals`` spelled out (run once, on row numbers, to build the gather)."""
         L = self.layout
         N, nx = L.N, L.nx
         out = y.copy()

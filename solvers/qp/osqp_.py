@@ -43,42 +43,59 @@ class OsqpRoute:
         osqp = self._osqp
 
         self.layout = layout
-        self.pattern = SparsePattern(layout, with_bounds=True)
+        self.solver = osqp.OSQP()
+        # OSQP's infinity, so that the bounds go to its C solver as they are (the Python
+        # wrapper's update would clip them at every call)
+        self.pattern = SparsePattern(layout, with_bounds=True, infinity=float(self.solver.constant("OSQP_INFTY")))
         P = hessian(layout)
         zero = StageData.zero(layout)
         lo, hi = self.pattern.bounds(zero)
-        self.solver = osqp.OSQP()
         self.solver.setup(P=P, q=np.zeros(layout.nz), A=self.pattern.matrix(zero), l=lo, u=hi,
                           **self.settings)
+        # The solver object of OSQP's own binding (osqp >= 1.0): updates, warm starts and solves
+        # go to it directly; the Python wrapper adds a bounds clip, a derivative cache and an
+        # info namespace per call (about 30 us of a 170 us RTI step on fig7)
+        self._ext = self.solver._solver
+        self._no_duals = np.zeros(self.pattern.n_rows)
         self._y: np.ndarray | None = None
         self._goal: np.ndarray | None = None
 
     def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
         """Update the workspace with this linearization and solve."""
         lo, hi = self.pattern.bounds(stage)
-        update: dict[str, Any] = {"Ax": self.pattern.data(stage), "l": lo, "u": hi}
-        if self._goal is None or not np.array_equal(self._goal, stage.goal):
-            update["q"] = linear_cost(self.layout, stage.goal)
-            self._goal = stage.goal.copy()
-        self.solver.update(**update)
+        return self.solve_data(self.pattern.data(stage), lo, hi, stage.goal, guess, new_step)
+
+    def solve_data(self, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, goal: np.ndarray,
+                   guess: tuple[np.ndarray, np.ndarray], new_step: bool, z: np.ndarray | None = None) -> QpSolution:
+        """Solve with A's values (the pattern's CSC order) and the row bounds given as they are.
+
+        ``z``: the guess already stacked as the QP's variables (the primal warm start).
+        """
+        ext = self._ext
+        q = None
+        if self._goal is None or not np.array_equal(self._goal, goal):
+            q = linear_cost(self.layout, goal)
+            self._goal = goal.copy()
+        ext.update_data_vec(q=q, l=lo, u=hi)
+        ext.update_data_mat(P_x=None, P_i=None, A_x=values, A_i=None)
         if new_step:  # the primal guess is the SQP's start (its warm-start policy); the duals follow it
-            z = self.layout.stack(*guess)
+            z = self.layout.stack(*guess) if z is None else z
             if self._y is None or self.warm_start == "cold":
-                self.solver.warm_start(x=z, y=np.zeros(self.pattern.n_rows))
+                ext.warm_start(z, self._no_duals)
             elif self.warm_start == "previous":
-                self.solver.warm_start(x=z, y=self._y)
+                ext.warm_start(z, self._y)
             else:
-                self.solver.warm_start(x=z, y=self.pattern.shift_duals(self._y))
+                ext.warm_start(z, self.pattern.shift_duals(self._y))
         t0 = time.perf_counter()
-        res = self.solver.solve(raise_error=False)
+        ext.solve()
         t1 = time.perf_counter()
-        x = np.asarray(res.x)
-        status = checked(self.status_map.get(int(res.info.status_val), StepStatus.FAILED), x)
+        info, sol = ext.info, ext.solution
+        x = np.asarray(sol.x)
+        status = checked(self.status_map.get(int(info.status_val), StepStatus.FAILED), x)
         xs, us = self.layout.unstack(x) if status.success else guess
         mult = 0.0
         if status.success:
-            self._y = np.asarray(res.y).copy()
+            self._y = np.array(sol.y)
             mult = float(np.max(np.abs(self._y[: self.pattern.n_eq + self.pattern.n_obs_rows]), initial=0.0))
-        own = float(res.info.solve_time) + float(getattr(res.info, "polish_time", 0.0) or 0.0)
-        return QpSolution(status, str(res.info.status), xs, us, mult, int(res.info.iter), t1 - t0, own)
-
+        own = float(info.solve_time) + float(info.polish_time or 0.0)
+        return QpSolution(status, str(info.status), xs, us, mult, int(info.iter), t1 - t0, own, float(info.obj_val))

@@ -77,22 +77,31 @@ class PiqpRoute:
         self._goal: np.ndarray | None = None
 
     def _matrices(self, stage: StageData) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
-        data = self.pattern.data(stage)
+        lo, _ = self.pattern.bounds(stage)
+        return self._split(self.pattern.data(stage), lo)
+
+    def _split(self, data: np.ndarray, lo: np.ndarray) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """The pattern's values and lower row bounds -> A, G, b, h_l."""
         A = sp.csc_matrix((data[self._A_slot], self._A_ids.indices, self._A_ids.indptr), shape=self._A_ids.shape)
         G = sp.csc_matrix((data[self._G_slot], self._G_ids.indices, self._G_ids.indptr), shape=self._G_ids.shape)
-        lo, _ = self.pattern.bounds(stage)
         n_eq = self.pattern.n_eq
         return A, G, lo[:n_eq], lo[n_eq:n_eq + self.pattern.n_obs_rows]
 
     def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
         """Update PIQP's matrices and vectors with this linearization and solve."""
-        A, G, b, hl = self._matrices(stage)
+        lo, hi = self.pattern.bounds(stage)
+        return self.solve_data(self.pattern.data(stage), lo, hi, stage.goal, guess, new_step)
+
+    def solve_data(self, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, goal: np.ndarray,
+                   guess: tuple[np.ndarray, np.ndarray], new_step: bool, z: np.ndarray | None = None) -> QpSolution:
+        """Solve with A's values (the pattern's CSC order) and the row bounds given as they are (no guess: z unused)."""
+        A, G, b, hl = self._split(values, lo)
         update: dict[str, Any] = {"A": A, "b": b}
         if self.pattern.n_obs_rows:
             update |= {"G": G, "h_l": hl}
-        if self._goal is None or not np.array_equal(self._goal, stage.goal):
-            update["c"] = linear_cost(self.layout, stage.goal)
-            self._goal = stage.goal.copy()
+        if self._goal is None or not np.array_equal(self._goal, goal):
+            update["c"] = linear_cost(self.layout, goal)
+            self._goal = goal.copy()
         self.solver.update(**update)
         t0 = time.perf_counter()
         code = self.solver.solve()
