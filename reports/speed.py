@@ -210,6 +210,49 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
     return pd.DataFrame(rows)
 
 
+# The project's speed targets (issue 12): numerator, denominator, the largest ratio that meets it.
+# "fastest" is the fastest backend that is not acados, in this run.
+TARGETS = (("fatrop-ms", "ipopt-ms", 0.45), ("rti-osqp", "acados-rti", 1.5), ("fastest", "acados-rti", 1.0))
+
+
+def _pair_ratio(results: pd.DataFrame, num: str, den: str) -> tuple[float, float, float, int]:
+    """Median per-step times of ``num`` and ``den`` and the median of their per-problem ratios."""
+    keys = _problem_keys(results)
+    a = results[results.solver == num].set_index(keys).solve_time_median_s
+    b = results[results.solver == den].set_index(keys).solve_time_median_s
+    both = pd.concat({"num": a, "den": b}, axis=1, join="inner").dropna()
+    if both.empty:
+        return np.nan, np.nan, np.nan, 0
+    return float(both.num.median()), float(both.den.median()), float((both.num / both.den).median()), len(both)
+
+
+def target_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
+    """The speed targets as measured in this run, where both backends of a pair ran.
+
+    Each ratio is the median over the problems both ran of the per-step median time ratio.
+    Against acados-rti it is given twice: against its wall time (the same measure as every
+    backend's) and against acados' own ``time_tot`` (its C code alone, no Python interface).
+    """
+    ran = set(results.solver)
+    others = results[~results.solver.str.startswith("acados-")]
+    fastest = str(others.groupby("solver").solve_time_median_s.median().idxmin()) if len(others) else ""
+    rows = []
+    for num, den, target in TARGETS:
+        num = fastest if num == "fastest" else num
+        if num not in ran or den not in ran:
+            continue
+        t_num, t_den, ratio, n = _pair_ratio(results, num, den)
+        rows.append({"ratio": f"{num} : {den}", "problems": n, "numerator [ms]": t_num * 1e3,
+                     "denominator [ms]": t_den * 1e3, "times": ratio, "target": f"<= {target:g}",
+                     "holds": "yes" if ratio <= target else "no"})
+        if den.startswith("acados-") and "reported_time_s" in steps:
+            own = steps[(steps.solver == den) & steps.steady].reported_time_s.median()
+            rows.append({"ratio": f"{num} : {den}'s own time_tot", "problems": n, "numerator [ms]": t_num * 1e3,
+                         "denominator [ms]": own * 1e3, "times": t_num / own, "target": f"<= {target:g}",
+                         "holds": "yes" if t_num / own <= target else "no"})
+    return pd.DataFrame(rows)
+
+
 def own_time_table(steps: pd.DataFrame) -> pd.DataFrame:
     """Routes whose wrapper reports the solver's own time: the route's time in the QP against it."""
     if "reported_time_s" not in steps:
@@ -323,6 +366,14 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
     if not ratios.empty:
         blocks.append(Table("Speed ratios (same run): numerator / denominator step time", ratios,
                             formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"}))
+    targets = target_table(results, steps)
+    if not targets.empty:
+        blocks += [Text("The project's speed targets, in this run: each ratio is the median over the problems both "
+                        "backends ran of their per-step median times; `fastest` is this run's fastest backend "
+                        "that is not acados. Against acados-rti twice: its wall time (measured like every "
+                        "backend's) and acados' own `time_tot` (its C code alone)."),
+                   Table("Speed targets (same run)", targets,
+                         formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"})]
     own = own_time_table(steps)
     if not own.empty:
         blocks += [Text("qpsolvers routes: median time of the whole route call inside the QP step "

@@ -166,6 +166,22 @@ def test_the_scoreboard_ranks_on_the_episodes_every_backend_ran():
     assert "`fast`" in speed.fastest_line(board, n_common) and "4 episodes" in speed.fastest_line(board, n_common)
 
 
+def test_speed_targets_name_the_fastest_non_acados_backend_and_both_acados_times():
+    times = {"ipopt-ms": 2e-3, "fatrop-ms": 1e-3, "rti-osqp": 2.5e-4, "rti-osqp-codegen": 1.2e-4,
+             "acados-rti": 2e-4}
+    results = _results([{"scenario": "fig7", "solver": n, "solve_time_median_s": t} for n, t in times.items()])
+    steps = pd.DataFrame({"solver": "acados-rti", "steady": True, "solve_time_s": 2e-4,
+                          "reported_time_s": [1e-4, 1e-4]})
+    table = speed.target_table(results, steps).set_index("ratio")
+    assert table.loc["fatrop-ms : ipopt-ms", "times"] == pytest.approx(0.5)
+    assert table.loc["fatrop-ms : ipopt-ms", "holds"] == "no"  # target 0.45
+    assert table.loc["rti-osqp : acados-rti", "holds"] == "yes"  # 1.25 <= 1.5
+    assert table.loc["rti-osqp-codegen : acados-rti", "times"] == pytest.approx(0.6)
+    own = table.loc["rti-osqp-codegen : acados-rti's own time_tot"]
+    assert own["times"] == pytest.approx(1.2) and own["holds"] == "no"
+    assert "ipopt-ms : acados-rti" not in table.index
+
+
 def test_performance_profile_ratios_and_failures():
     rows = [{"scenario": "a", "solver": "x", "solve_time_median_s": 1e-3},
             {"scenario": "a", "solver": "y", "solve_time_median_s": 3e-3},
