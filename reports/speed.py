@@ -368,10 +368,11 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
                             formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"}))
     targets = target_table(results, steps)
     if not targets.empty:
-        blocks += [Text("The project's speed targets, in this run: each ratio is the median over the problems both "
-                        "backends ran of their per-step median times; `fastest` is this run's fastest backend "
-                        "that is not acados. Against acados-rti twice: its wall time (measured like every "
-                        "backend's) and acados' own `time_tot` (its C code alone)."),
+        blocks += [Text("The project's speed targets, in this run: each ratio is the median over the "
+                        "problems both backends ran of their per-step median times; `fastest` is this "
+                        "run's fastest backend that is not acados. Against acados-rti twice: its wall "
+                        "time (measured like every backend's) and acados' own `time_tot` (its C code "
+                        "alone)."),
                    Table("Speed targets (same run)", targets,
                          formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"})]
     own = own_time_table(steps)

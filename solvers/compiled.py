@@ -59,7 +59,8 @@ def compiled(fn: ca.Function) -> tuple[ca.Function, bool]:
         finally:
             os.chdir(cwd)
         code = src.read_bytes()
-        key = hashlib.sha256(code + " ".join(CFLAGS).encode() + str(ca.CasadiMeta.version()).encode()).hexdigest()[:16]
+        salt = (" ".join(CFLAGS) + str(ca.CasadiMeta.version())).encode()
+        key = hashlib.sha256(code + salt).hexdigest()[:16]
         where = build_root() / f"{fn.name()}-{key}"
         lib = where / f"{fn.name()}.so"
         hit = lib.is_file()

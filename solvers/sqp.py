@@ -61,7 +61,8 @@ class DataRoute(QpRoute, Protocol):
     pattern: SparsePattern
 
     def solve_data(self, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, goal: np.ndarray,
-                   guess: tuple[np.ndarray, np.ndarray], new_step: bool, z: np.ndarray | None = None) -> QpSolution:
+                   guess: tuple[np.ndarray, np.ndarray], new_step: bool,
+                   z: np.ndarray | None = None) -> QpSolution:
         """Solve with A's values in the pattern's CSC order and the row bounds ``lo``, ``hi``.
 
         ``z`` is ``guess`` stacked as the sparse form's variables, where the caller has it.

@@ -151,7 +151,7 @@ class QpSolution:
     iterations: int  # -1 where the solver does not report them
     inner_time: float  # seconds inside the solver call
     reported_time: float = float("nan")  # the solver's own time where a wrapper reports it
-    objective: float = float("nan")  # the sparse form's 1/2 z'Hz + q'z at the solution, where the solver reports it
+    objective: float = float("nan")  # the sparse form's 1/2 z'Hz + q'z at the solution, if the solver says
 
     @property
     def ok(self) -> bool:

@@ -66,7 +66,8 @@ class OsqpRoute:
         return self.solve_data(self.pattern.data(stage), lo, hi, stage.goal, guess, new_step)
 
     def solve_data(self, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, goal: np.ndarray,
-                   guess: tuple[np.ndarray, np.ndarray], new_step: bool, z: np.ndarray | None = None) -> QpSolution:
+                   guess: tuple[np.ndarray, np.ndarray], new_step: bool,
+                   z: np.ndarray | None = None) -> QpSolution:
         """Solve with A's values (the pattern's CSC order) and the row bounds given as they are.
 
         ``z``: the guess already stacked as the QP's variables (the primal warm start).
@@ -98,4 +99,5 @@ class OsqpRoute:
             self._y = np.array(sol.y)
             mult = float(np.max(np.abs(self._y[: self.pattern.n_eq + self.pattern.n_obs_rows]), initial=0.0))
         own = float(info.solve_time) + float(info.polish_time or 0.0)
-        return QpSolution(status, str(info.status), xs, us, mult, int(info.iter), t1 - t0, own, float(info.obj_val))
+        return QpSolution(status, str(info.status), xs, us, mult, int(info.iter), t1 - t0, own,
+                          float(info.obj_val))

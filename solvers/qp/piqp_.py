@@ -80,7 +80,8 @@ class PiqpRoute:
         lo, _ = self.pattern.bounds(stage)
         return self._split(self.pattern.data(stage), lo)
 
-    def _split(self, data: np.ndarray, lo: np.ndarray) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
+    def _split(self, data: np.ndarray, lo: np.ndarray
+               ) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray, np.ndarray]:
         """The pattern's values and lower row bounds -> A, G, b, h_l."""
         A = sp.csc_matrix((data[self._A_slot], self._A_ids.indices, self._A_ids.indptr), shape=self._A_ids.shape)
         G = sp.csc_matrix((data[self._G_slot], self._G_ids.indices, self._G_ids.indptr), shape=self._G_ids.shape)
@@ -93,8 +94,9 @@ class PiqpRoute:
         return self.solve_data(self.pattern.data(stage), lo, hi, stage.goal, guess, new_step)
 
     def solve_data(self, values: np.ndarray, lo: np.ndarray, hi: np.ndarray, goal: np.ndarray,
-                   guess: tuple[np.ndarray, np.ndarray], new_step: bool, z: np.ndarray | None = None) -> QpSolution:
-        """Solve with A's values (the pattern's CSC order) and the row bounds given as they are (no guess: z unused)."""
+                   guess: tuple[np.ndarray, np.ndarray], new_step: bool,
+                   z: np.ndarray | None = None) -> QpSolution:
+        """Solve with A's values (the pattern's CSC order) and the row bounds as they are (no guess, z unused)."""
         A, G, b, hl = self._split(values, lo)
         update: dict[str, Any] = {"A": A, "b": b}
         if self.pattern.n_obs_rows:
