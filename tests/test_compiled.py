@@ -22,7 +22,7 @@ def _problems():
     yield "bicycle", builtin("bicycle-park")[0].problem
 
 
-@pytest.mark.parametrize("with_bounds", [True, False])
+@pytest.mark.parametrize("with_bounds", [True, pytest.param(False, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("label,problem", list(_problems()), ids=lambda v: v if isinstance(v, str) else "")
 def test_generated_data_is_the_numpy_forms(label, problem, with_bounds, tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
