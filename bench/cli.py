@@ -248,7 +248,7 @@ def cmd_history(args: argparse.Namespace) -> int:
 
 def cmd_solvers(_args: argparse.Namespace) -> int:
     """List every backend with its availability."""
-    for name, spec in registry.REGISTRY.items():
+    for name, spec in (registry.REGISTRY | registry.INSTRUMENTS).items():
         missing = registry.missing_modules(name)
         state = "available" if not missing else f"missing {', '.join(missing)}: {registry.install_hint(name)}"
         from mpcbench.solvers.plugins import FOUND

@@ -141,7 +141,7 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         "final_error": errors[-1],
         **{f"final_{n}": float(v) for n, v in zip(model.states, xs[-1], strict=True)},
         **metrics.path_summary(positions, us, problem.dt, clear),
-        "closed_loop_cost": float(sum(_stage_cost(problem, xs[k], us[k]) for k in range(applied))),
+        "closed_loop_cost": _closed_loop_cost(problem, xs[:applied], us),
         "build_time_s": build_time,
         **metrics.timing_summary(solve_times, steady, problem.dt),
         **metrics.iteration_summary(np.array([r.iterations for r in results], dtype=float),
@@ -152,9 +152,10 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
     return summary, rows
 
 
-def _stage_cost(problem: OcpProblem, x: np.ndarray, u: np.ndarray) -> float:
-    dx, du = x - np.array(problem.goal), u - np.array(problem.u_ref)
-    return float(dx @ problem.weight("Q") @ dx + du @ problem.weight("R") @ du)
+def _closed_loop_cost(problem: OcpProblem, xs: np.ndarray, us: np.ndarray) -> float:
+    """Sum of the stage costs of the applied steps (states before each step, the clipped controls)."""
+    dx, du = xs - np.array(problem.goal), us - np.array(problem.u_ref)
+    return float(np.sum((dx @ problem.weight("Q")) * dx) + np.sum((du @ problem.weight("R")) * du))
 
 
 def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,

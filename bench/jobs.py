@@ -46,9 +46,9 @@ def expand(scenarios: list[Scenario], solvers: list[str] | None, quality: str = 
     specs: list[EpisodeSpec] = []
     for sc in scenarios:
         for solver in solvers if solvers is not None else list(sc.solvers):
-            if solver not in registry.REGISTRY:
+            if registry.spec_of(solver) is None:
                 registry.check_name(solver)  # loads plugins; an unknown name is refused in one line
-            spec = registry.REGISTRY.get(solver)
+            spec = registry.spec_of(solver)
             why = spec.rejects(sc.problem) if spec is not None else None
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")

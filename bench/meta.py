@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import json
 import platform
 import subprocess
@@ -18,8 +19,9 @@ PACKAGES = ("mpcbench", "casadi", "numpy", "scipy", "pandas", "pyarrow", "matplo
 EXECUTOR_PACKAGES = ("distributed",)
 
 
+@functools.cache
 def version() -> str:
-    """The installed mpcbench version."""
+    """The installed mpcbench version (read once per process: every episode id asks for it)."""
     try:
         return metadata.version("mpcbench")
     except metadata.PackageNotFoundError:

@@ -74,8 +74,7 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
     if (out / store.GRID).is_file():
         held = _held_grid(out)
         if held is None:
-            strays = {p.name.split(".")[0] for p in (out / store.PARTS).glob("*.json")} - ids \
-                if (out / store.PARTS).is_dir() else set()
+            strays = set(store.done_ids(_all_batches(out))) - ids
             if not opts.resume or strays:
                 raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
                                      "again" + ("" if opts.resume else ", or --resume if it is this grid"))
@@ -84,13 +83,13 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
                                  f"({held.get('episodes', '?')} episodes); choose another folder or pass "
                                  "--overwrite")
         if not opts.resume:
-            done = len(list((out / store.PARTS).glob("*.json"))) if (out / store.PARTS).is_dir() else 0
+            done = len(store.done_ids(store.scan_parts(out, ids)[0]))
             raise RunFolderError(f"out = '{out}': already holds this grid ({done} of {len(specs)} episodes "
                                  "done); pass --resume to finish it or --overwrite to start again")
         if not scan:
             return specs
-        rows, _ = store.scan_parts(out, ids)
-        return [s for s in specs if s.id not in rows]
+        held = store.done_ids(store.scan_parts(out, ids)[0])
+        return [s for s in specs if s.id not in held]
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
     try:
@@ -98,6 +97,17 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
     except folder.FolderError as exc:
         raise RunFolderError(str(exc)) from None
     return specs
+
+
+def _all_batches(out: Path) -> dict[str, store.Batch]:
+    """Every whole batch in ``out``, whatever episodes it holds."""
+    out_batches: dict[str, store.Batch] = {}
+    for name in store.batch_names(out):
+        try:
+            out_batches[name] = store.read_batch(out / store.PARTS, name)
+        except ValueError:
+            continue
+    return out_batches
 
 
 def _connect(opts: RunOptions) -> Any:
@@ -130,13 +140,13 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
         out.mkdir(parents=True, exist_ok=True)
         for stale in (out / store.PARTS).glob(".*.tmp"):  # a write cut short by a kill; never a result
             stale.unlink(missing_ok=True)
-        _, broken = store.scan_parts(out, {s.id for s in todo})
+        for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
+            orphan.unlink(missing_ok=True)
+        _, broken = store.scan_parts(out, {s.id for s in todo}, drop=True)
         for why in broken[:5]:
-            print(f"mpcbench: warning: {why}: its episode runs again", file=sys.stderr)
+            print(f"mpcbench: warning: {why}: its episodes run again", file=sys.stderr)
         if len(broken) > 5:
-            print(f"mpcbench: warning: {len(broken) - 5} more broken parts run again", file=sys.stderr)
-        for spec in todo:
-            store.drop_part(out, spec.id)
+            print(f"mpcbench: warning: {len(broken) - 5} more broken batches run again", file=sys.stderr)
         for name, content in (files or {}).items():
             store.write_json(out / name, content)
             folder.record(out, [out / name])
@@ -145,10 +155,11 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
                                                 "ids": sorted(s.id for s in specs)})
             folder.record(out, [out / store.GRID])
         bar = Progress(len(specs), len(specs) - len(todo), progress)
+        parts = store.PartWriter(out)
 
         def on_result(result: Result) -> None:
             row, steps = result
-            store.write_part(out, row, steps)
+            parts.add(row, steps)
             bar.finished(row)
 
         try:
@@ -158,6 +169,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
                 LocalPool(opts.jobs, opts.episode_timeout).run(
                     todo, on_result, lambda spec: bar.started(f"{spec.scenario.label} {spec.solver}"))
         finally:
+            parts.close()  # what finished is stored, however the run ends (but a kill -9)
             bar.close()
     finally:
         if client is not None:

@@ -130,91 +130,217 @@ def pq_names(path: Path) -> list[str]:
     return list(pq.read_schema(path).names)
 
 
-# -- incremental results: one part per finished episode ----------------------------------------
+# -- incremental results: batches of finished episodes -----------------------------------------
 PARTS = "parts"
 GRID = "grid.json"
 ROW_GROUP = 4_000  # steps per row group of the consolidated steps.parquet
+BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
+BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever comes first
+RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
 
 
-def write_part(out: Path, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
-    """Store one finished episode: its steps, then its summary row (the row marks it done)."""
-    parts = out / PARTS
-    parts.mkdir(parents=True, exist_ok=True)
-    eid = row["episode_id"]
-    if steps:
-        write_table(parts / f"{eid}.steps.parquet", steps_frame(steps))
-    write_json(parts / f"{eid}.json", row)
+def batch_policy() -> tuple[int, float]:
+    """Episodes and seconds per batch: ``$MPCBENCH_BATCH`` (``"K"`` or ``"K,T"``), else the defaults.
+
+    A value that does not parse falls back to the defaults (this is a tuning knob, not input).
+    """
+    raw = os.environ.get("MPCBENCH_BATCH", "")
+    try:
+        parts = [p for p in raw.split(",") if p.strip()]
+        episodes = max(1, int(parts[0])) if parts else BATCH_EPISODES
+        seconds = max(0.0, float(parts[1])) if len(parts) > 1 else BATCH_SECONDS
+    except ValueError:
+        return BATCH_EPISODES, BATCH_SECONDS
+    return episodes, seconds
 
 
-def _read_row(path: Path) -> dict[str, Any]:
-    row: dict[str, Any] = json.loads(path.read_text())
-    return {k: (float(v) if v in ("inf", "-inf") else v) for k, v in row.items()}
+class PartWriter:
+    """Finished episodes into ``parts/`` in batches: two files per batch, not two per episode.
+
+    A batch is ``<name>.steps.parquet`` (one row group per episode, in the order of the
+    batch's results) written first, then ``<name>.results.parquet`` (one row per episode),
+    each atomically: the results file marks the batch done, and it is the manifest of the
+    episode ids the batch holds. A batch is written when it holds ``episodes`` episodes or
+    ``seconds`` after the last write, and at ``close`` (also on Ctrl-C). A kill -9 loses at
+    most the episodes not yet written, which ``--resume`` runs again; a batch cut short is
+    never taken for a result (``scan_parts`` checks it whole).
+    """
+
+    def __init__(self, out: Path, episodes: int | None = None, seconds: float | None = None) -> None:
+        import time
+
+        env_episodes, env_seconds = batch_policy()
+        self.out = out / PARTS
+        self.episodes = episodes if episodes is not None else env_episodes
+        self.seconds = seconds if seconds is not None else env_seconds
+        self._clock = time.monotonic
+        self._rows: list[dict[str, Any]] = []
+        self._steps: list[list[dict[str, Any]]] = []
+        self._last = self._clock()
+
+    def add(self, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
+        """Buffer one finished episode; write the batch when it is due."""
+        self._rows.append(row)
+        self._steps.append(steps)
+        if len(self._rows) >= self.episodes or self._clock() - self._last >= self.seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the buffered episodes as one batch (nothing when there are none)."""
+        import uuid
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        self._last = self._clock()
+        if not self._rows:
+            return
+        results = results_frame(self._rows)
+        by_id = {r["episode_id"]: st for r, st in zip(self._rows, self._steps, strict=True)}
+        ordered = [by_id[eid] for eid in results.episode_id if by_id[eid]]
+        name = f"b-{uuid.uuid4().hex[:12]}"
+        self.out.mkdir(parents=True, exist_ok=True)
+        if ordered:
+            table = pa.Table.from_pandas(steps_frame([r for st in ordered for r in st]).pipe(
+                _in_order, [st[0]["episode_id"] for st in ordered]), preserve_index=False)
+
+            def write(path: Path) -> None:
+                with pq.ParquetWriter(path, table.schema) as writer:
+                    start = 0
+                    for st in ordered:  # one row group per episode: consolidation reads them in any order
+                        writer.write_table(table.slice(start, len(st)))
+                        start += len(st)
+
+            _atomic(self.out / f"{name}{STEPS_SUFFIX}", write)
+        write_table(self.out / f"{name}{RESULTS_SUFFIX}", results)
+        self._rows, self._steps = [], []
+
+    def close(self) -> None:
+        """Write what is buffered."""
+        self.flush()
 
 
-def read_part(out: Path, eid: str) -> dict[str, Any]:
-    """The summary row of episode ``eid``'s part, checked whole; raises ``ValueError`` saying why not."""
+def _in_order(steps: pd.DataFrame, ids: list[str]) -> pd.DataFrame:
+    """Steps grouped by episode in the order ``ids`` (each episode's steps in step order)."""
+    rank = {eid: i for i, eid in enumerate(ids)}
+    key = steps.episode_id.map(rank)
+    return steps.assign(_rank=key).sort_values(["_rank", "step"], kind="stable").drop(columns="_rank") \
+        .reset_index(drop=True)
+
+
+@dataclass
+class Batch:
+    """One whole batch on disk: its results rows and where each episode's steps are."""
+
+    name: str
+    results: pd.DataFrame
+    row_group: dict[str, int]  # episode id -> row group of the steps file (episodes with steps)
+
+
+def read_batch(parts: Path, name: str) -> Batch:
+    """Batch ``name`` checked whole; raises ``ValueError`` saying why not."""
     import pyarrow.parquet as pq
 
-    path = out / PARTS / f"{eid}.json"
+    rpath, spath = parts / f"{name}{RESULTS_SUFFIX}", parts / f"{name}{STEPS_SUFFIX}"
     try:
-        row = _read_row(path)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{PARTS}/{path.name}: unreadable ({type(exc).__name__})") from None
-    if not isinstance(row, dict) or row.get("episode_id") != eid or not isinstance(row.get("status"), str):
-        raise ValueError(f"{PARTS}/{path.name}: not the summary of episode {eid}")
-    steps = row.get("steps", 0)
-    if isinstance(steps, int) and steps > 0:
-        spath = out / PARTS / f"{eid}.steps.parquet"
+        results = pd.read_parquet(rpath)
+    except Exception as exc:  # pyarrow raises several types for a garbage file
+        raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
+    if "episode_id" not in results or "status" not in results or not results.episode_id.is_unique:
+        raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
+    counts = pd.to_numeric(results.get("steps", pd.Series(0, index=results.index)), errors="coerce").fillna(0)
+    with_steps = [str(e) for e, n in zip(results.episode_id, counts, strict=True) if n > 0]
+    if with_steps:
         try:
-            rows = pq.read_metadata(spath).num_rows
-        except Exception as exc:  # pyarrow raises several types for a garbage file
+            meta = pq.read_metadata(spath)
+        except Exception as exc:
             raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
-        if rows != steps:
-            raise ValueError(f"{PARTS}/{spath.name}: {rows} steps where the summary says {steps}")
-    return row
+        want = [int(n) for n in counts if n > 0]
+        got = [meta.row_group(i).num_rows for i in range(meta.num_row_groups)]
+        if got != want:
+            raise ValueError(f"{PARTS}/{spath.name}: {sum(got)} steps where the summaries say {sum(want)}")
+    return Batch(name, results, {eid: i for i, eid in enumerate(with_steps)})
 
 
-def scan_parts(out: Path, ids: set[str]) -> tuple[dict[str, dict[str, Any]], list[str]]:
-    """The whole parts of the episodes ``ids`` (id -> row), and why each broken one is not."""
+def batch_names(out: Path) -> list[str]:
+    """Names of the batches whose results file is in place (whole or not)."""
     parts = out / PARTS
-    rows: dict[str, dict[str, Any]] = {}
-    broken: list[str] = []
     if not parts.is_dir():
-        return rows, broken
-    for path in sorted(parts.glob("*.json")):
-        eid = path.name[: -len(".json")]
-        if path.name.startswith(".") or eid not in ids:
-            continue
+        return []
+    return sorted(p.name[: -len(RESULTS_SUFFIX)] for p in parts.glob(f"*{RESULTS_SUFFIX}")
+                  if not p.name.startswith("."))
+
+
+def scan_parts(out: Path, ids: set[str], drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
+    """The whole batches (name -> batch) holding any of ``ids``, and why each broken batch is not whole.
+
+    ``drop``: remove the broken batches (their episodes run again). An episode held by two
+    batches counts once (the first by name).
+    """
+    parts = out / PARTS
+    whole: dict[str, Batch] = {}
+    broken: list[str] = []
+    for name in batch_names(out):
         try:
-            rows[eid] = read_part(out, eid)
+            batch = read_batch(parts, name)
         except ValueError as exc:
             broken.append(str(exc))
-    return rows, broken
+            if drop:
+                drop_batch(out, name)
+            continue
+        if ids & set(batch.results.episode_id):
+            whole[name] = batch
+    return whole, broken
 
 
-def drop_part(out: Path, eid: str) -> None:
-    """Remove episode ``eid``'s part (a broken one, before it is run again)."""
-    for name in (f"{eid}.json", f"{eid}.steps.parquet"):
-        (out / PARTS / name).unlink(missing_ok=True)
+def done_ids(batches: dict[str, Batch]) -> dict[str, str]:
+    """Episode id -> the batch that holds it."""
+    held: dict[str, str] = {}
+    for name, batch in batches.items():
+        for eid in batch.results.episode_id:
+            held.setdefault(str(eid), name)
+    return held
+
+
+def drop_batch(out: Path, name: str) -> None:
+    """Remove batch ``name``'s files (a broken one: its episodes run again)."""
+    for suffix in (RESULTS_SUFFIX, STEPS_SUFFIX):
+        (out / PARTS / f"{name}{suffix}").unlink(missing_ok=True)
+
+
+def orphan_steps(out: Path) -> list[Path]:
+    """Steps files without their results file: a batch a kill cut between its two writes."""
+    parts = out / PARTS
+    if not parts.is_dir():
+        return []
+    done = set(batch_names(out))
+    return [p for p in parts.glob(f"*{STEPS_SUFFIX}")
+            if not p.name.startswith(".") and p.name[: -len(STEPS_SUFFIX)] not in done]
 
 
 def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
                 keep: Callable[[str], bool] | None = None) -> Run:
-    """results.parquet, steps.parquet and run.json from the parts of ``ids``.
+    """results.parquet, steps.parquet and run.json from the batches holding ``ids``.
 
-    Steps are streamed part by part (sorted like the results) in bounded row groups. The
-    returned run holds the step columns ``keep`` accepts (all by default), gathered on the
-    way, so the report needs no second read of steps.parquet.
+    Steps are streamed episode by episode (sorted like the results; each episode is one row
+    group of its batch) in bounded row groups. The returned run holds the step columns
+    ``keep`` accepts (all by default), gathered on the way, so the report needs no second read
+    of steps.parquet.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     parts = out / PARTS
-    held, _ = scan_parts(out, set(ids))
-    results = results_frame([held[i] for i in ids if i in held])
-    files = [parts / f"{i}.steps.parquet" for i in results.episode_id]
-    files = [f for f in files if f.is_file()]
-    arrow = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
+    wanted = set(ids)
+    batches, _ = scan_parts(out, wanted)
+    held = done_ids(batches)
+    frames = [b.results[b.results.episode_id.isin(wanted)] for b in batches.values()]
+    results = results_frame(pd.concat(frames, ignore_index=True).drop_duplicates("episode_id")) if frames \
+        else results_frame([])
+    files = {name: pq.ParquetFile(parts / f"{name}{STEPS_SUFFIX}") for name, b in batches.items() if b.row_group}
+    arrow = pa.unify_schemas([f.schema_arrow for f in files.values()]) if files else None
+    located = [(held[e], batches[held[e]].row_group[e]) for e in (results.episode_id if frames else [])
+               if e in batches[held[e]].row_group]
 
     kept: list[Any] = []
 
@@ -226,11 +352,11 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
         with pq.ParquetWriter(path, arrow) as writer:
             batch: list[Any] = []
             rows = 0
-            for f in files:
-                table = pq.read_table(f)
-                for name in arrow.names:
-                    if name not in table.column_names:
-                        table = table.append_column(name, pa.nulls(len(table), arrow.field(name).type))
+            for name, group in located:
+                table = files[name].read_row_group(group)
+                for col in arrow.names:
+                    if col not in table.column_names:
+                        table = table.append_column(col, pa.nulls(len(table), arrow.field(col).type))
                 batch.append(table.select(arrow.names).cast(arrow))
                 rows += len(table)
                 if rows >= ROW_GROUP:  # bounded memory, and few row groups for fast reads

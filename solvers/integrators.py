@@ -108,4 +108,9 @@ class Plant:
             F = self._integrator(tuple(float(t) for t in taus[1:]))
             out = [np.vstack([x, np.asarray(F(x0=x, p=u)["xf"]).T]) for x, u in zip(xs, us, strict=True)]
             return np.array(out).reshape(len(xs), samples + 1, self.model.nx)
-        return np.array([[self.flow(x, u, tau) for tau in taus] for x, u in zip(xs, us, strict=True)])
+        assert self._F is not None
+        # one call over every (period, time) pair: CasADi maps a function over inputs that are
+        # horizontal multiples of its own (about 40x faster than a call per point)
+        k, n = len(xs), samples + 1
+        out = self._F(np.repeat(xs, n, axis=0).T, np.repeat(us, n, axis=0).T, np.tile(taus, k)[None, :])
+        return np.asarray(out).T.reshape(k, n, self.model.nx)

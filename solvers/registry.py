@@ -361,6 +361,20 @@ for _name in ("sqp-osqp", "rti-osqp", "sqp-piqp", "rti-piqp"):
         description=_twin.description + "; linearization and QP data in generated C (gcc)")
 
 
+# Instruments: backends that measure the harness rather than solve (bench/ uses them like any
+# backend). Kept out of REGISTRY, so that "all", the solver lists and the tests over every
+# solver never include them; every lookup below finds them.
+INSTRUMENTS: dict[str, BackendSpec] = {
+    "null": BackendSpec("mpcbench.solvers.null:NullBackend", requires=(),
+                        description="instrument, not a solver: the shifted previous plan at once"),
+}
+
+
+def spec_of(name: str) -> BackendSpec | None:
+    """The record of a backend or instrument, or ``None``."""
+    return REGISTRY.get(name) or INSTRUMENTS.get(name)
+
+
 def register(name: str, spec: BackendSpec) -> None:
     """Add (or replace) a backend; used by plug-ins and by tests."""
     REGISTRY[name] = spec
@@ -381,7 +395,9 @@ def packages() -> list[str]:
 
 def missing_modules(name: str) -> list[str]:
     """Modules the backend needs that cannot be found (empty when available)."""
-    return [p.module for p in REGISTRY[name].requires if importlib.util.find_spec(p.module) is None]
+    spec = spec_of(name)
+    assert spec is not None, name
+    return [p.module for p in spec.requires if importlib.util.find_spec(p.module) is None]
 
 
 def is_available(name: str) -> bool:
@@ -396,7 +412,8 @@ def available() -> list[str]:
 
 def install_hint(name: str) -> str:
     """How to install what ``name`` is missing."""
-    spec, missing = REGISTRY[name], missing_modules(name)
+    spec, missing = spec_of(name), missing_modules(name)
+    assert spec is not None, name
     if spec.hint:
         return spec.hint
     return f"pip install 'mpcbench[{spec.extra}]'" if spec.extra else f"pip install {' '.join(missing)}"
@@ -404,6 +421,8 @@ def install_hint(name: str) -> str:
 
 def check_name(name: str) -> None:
     """Raise ``SolverNotFound`` for an unknown or uninstalled backend, with close matches or install hint."""
+    if name in INSTRUMENTS:
+        return
     if name not in REGISTRY:
         plugins.load()  # a plugin's backend (entry point group mpcbench.backends)
     if name not in REGISTRY:
@@ -437,7 +456,8 @@ def _load(factory: str) -> Any:
 def create(name: str, profile: str = "default", warm_start: str = "shifted") -> Backend:
     """Instantiate the backend ``name`` with its settings for ``profile`` and the policy ``warm_start``."""
     check_name(name)
-    spec = REGISTRY[name]
+    spec = spec_of(name)
+    assert spec is not None, name
     settings = spec.settings_for(profile, warm_start)
     cls = _load(spec.route)
     if spec.qp is not None:
@@ -451,4 +471,4 @@ def create(name: str, profile: str = "default", warm_start: str = "shifted") -> 
 
 def describe(names: list[str]) -> dict[str, dict[str, Any]]:
     """The records of ``names`` as plain data (run.json's ``backends``)."""
-    return {n: REGISTRY[n].describe() for n in names if n in REGISTRY}
+    return {n: spec.describe() for n in names if (spec := spec_of(n)) is not None}

@@ -153,7 +153,8 @@ def test_a_certified_grid_runs_resumes_without_certifying_again_and_reports_it(t
     assert "worse than the reference" in set(c.regressions.kind)
     lines = comparelib.verdict_lines(c)
     assert "solver-attributable failures: 0 in base, 1 in new (formulation failures: 0, 0)" in lines
-    (out / "parts" / f"{results.episode_id[0]}.json").unlink()  # one episode lost: resume runs it alone
+    for batch in (out / "parts").glob("*.results.parquet"):  # the stored episodes lost: resume runs them
+        batch.unlink()
     assert main(["run", str(grid), "--out", str(out), "--no-history", "--resume"]) == 0
     assert "certifying" not in capsys.readouterr().err  # read back from certified.json
 

@@ -344,20 +344,67 @@ def test_workers_die_with_mpcbench(tmp_path, how):
 
 
 # -- 6. corrupt folders recover --------------------------------------------------------------------
-def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, tmp_path, capsys):
+@pytest.mark.parametrize("damage", ["results", "steps", "short-steps"])
+def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, tmp_path, capsys, damage):
     out = tmp_path / "run"
     subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
-    parts = sorted((out / "parts").glob("*.json"))
-    parts[0].write_text(parts[0].read_text()[:20])
-    steps_file = parts[1].with_name(parts[1].name.replace(".json", ".steps.parquet"))
-    steps_file.write_bytes(b"garbage, not parquet")
+    [name] = store.batch_names(out)  # the two episodes were written as one batch
+    results_file = out / "parts" / f"{name}.results.parquet"
+    steps_file = out / "parts" / f"{name}.steps.parquet"
+    if damage == "results":
+        results_file.write_bytes(results_file.read_bytes()[:40])
+        named = results_file.name
+    elif damage == "steps":
+        steps_file.write_bytes(b"garbage, not parquet")
+        named = steps_file.name
+    else:  # a whole parquet file, one episode's steps short
+        table = pd.read_parquet(steps_file)
+        table.iloc[:-1].to_parquet(steps_file)
+        named = steps_file.name
     (out / "grid.json").write_text("{not json")
     code, _, err = _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--resume", "--no-history",
                         "--quiet")
     assert code == 0, err
-    assert parts[0].name in err and steps_file.name in err and "runs again" in err
+    assert named in err and "run again" in err
     assert len(store.load_run(out).results) == 2
     assert json.loads((out / "grid.json").read_text())["episodes"] == 2
+    assert not results_file.exists()  # the broken batch is gone, its episodes in a new one
+
+
+def _held(out: Path) -> set[str]:
+    """The episodes whose batch is stored whole."""
+    if not (out / "grid.json").is_file():
+        return set()
+    ids = set(json.loads((out / "grid.json").read_text())["ids"])
+    return set(store.done_ids(store.scan_parts(out, ids)[0]))
+
+
+@pytest.mark.slow
+def test_batches_survive_a_kill_at_every_write_with_every_episode_once(tmp_path, capsys):
+    """kill -9 at each atomic move of a run written in batches of 2, then --resume."""
+    grid = _grid(tmp_path, SMALL.replace("[10, 12]", "[10, 11, 12, 13, 14, 15]"))
+    env = os.environ | {"MPCBENCH_BATCH": "2,60"}
+    at = 1
+    while True:
+        out = tmp_path / f"k{at}"
+        res = subprocess.run([sys.executable, "-c", KILL, str(at), "run", grid, "--out", str(out), "--quiet",
+                              "--no-history", "--jobs", "1"], cwd=ROOT, capture_output=True, text=True,
+                             timeout=300, env=env)
+        if res.returncode == 0:  # past the last write: the run completed
+            break
+        assert res.returncode == -signal.SIGKILL, (at, res.returncode, res.stderr)
+        held = _held(out)
+        again = "--resume" if (out / "grid.json").is_file() else "--overwrite"
+        code, _, err = _cli(capsys, "run", grid, "--out", str(out), again, "--quiet", "--no-history",
+                            "--jobs", "1")
+        assert code == 0, (at, err)
+        got = pd.read_parquet(out / "results.parquet")
+        assert len(got) == 6 and got.episode_id.is_unique, at  # every episode exactly once
+        steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id", "step"])
+        assert not steps.duplicated().any() and len(steps) == got.steps.sum(), at
+        assert set(held) <= set(got.episode_id), at  # nothing stored before the kill was lost
+        at += 1
+    assert at >= 6  # batches (steps then results file, three times) and the tables were all kill points
 
 
 # -- 7. bad input: one line, exit 2, nothing written ------------------------------------------------
@@ -492,11 +539,12 @@ def test_a_full_disk_mid_run_is_one_line_and_resumable(tmp_path, capsys):
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert code == 2 and "Traceback" not in err, err
         assert lines[-1].startswith("mpcbench: error: ") and "No space left" in lines[-1]
-        done = len(list((out / "parts").glob("*.json")))
+        done = _held(out)
         subprocess.run(["mount", "-o", "remount,size=20m", str(disk)], check=True)
         code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--no-history", "--quiet", "--resume")
         assert code == 0, err
-        assert len(store.load_run(out).results) == 8 and done < 8
+        results = store.load_run(out).results
+        assert len(results) == 8 and done <= set(results.episode_id)  # what was stored is kept
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)
 

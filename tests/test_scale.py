@@ -47,28 +47,35 @@ def test_hanging_and_segfaulting_backends_end_as_timeout_and_crashed(tmp_path):
     assert r.loc["rti-osqp", "status"] == "converged" and r.loc["ipopt-ms", "status"] == "converged"
 
 
+def _held(out: Path) -> set[str]:
+    from mpcbench.bench import store
+
+    if not (out / "grid.json").is_file():
+        return set()
+    return set(store.done_ids(store.scan_parts(out, set(json.loads((out / "grid.json").read_text())["ids"]))[0]))
+
+
 def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
     grid = _grid(tmp_path, 30)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "mpcbench.bench.cli", "run", str(grid), "--out", str(out), "--jobs", "2",
            "--quiet", "--no-history"]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    parts = out / "parts"
+    # batches of 2 episodes: the run is killed with several batches written and more to come
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=os.environ | {"MPCBENCH_BATCH": "2"})
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and len(list(parts.glob("*.json"))) < 8:
+    while time.monotonic() < deadline and len(_held(out)) < 8:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    done_before = {p.name for p in parts.glob("*.json")}
+    done_before = _held(out)
     assert 8 <= len(done_before) < 30 and not (out / "results.parquet").exists()
-    for p in parts.glob("*.json"):  # every stored part is whole
-        json.loads(p.read_text())
     assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2  # needs --resume
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
     r = pd.read_parquet(out / "results.parquet")
     assert len(r) == 30 and r.episode_id.is_unique
     ids = set(json.loads((out / "grid.json").read_text())["ids"])
-    assert set(r.episode_id) == ids
+    assert set(r.episode_id) == ids and done_before <= ids
     steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id", "step"])
     assert not steps.duplicated().any() and set(steps.episode_id) <= ids
 

@@ -71,10 +71,16 @@ class Layout:
         entries that are zero are dropped, so OSQP, PIQP and HPIPM see the true structure.
         Built once: ``linear_cost`` needs it at every goal (every QP in the qpsolvers routes).
         """
-        blocks = [self.q, self.r] * self.N + [self.p]
-        H = sp.block_diag([sp.csc_matrix(2.0 * b) for b in blocks], format="csc")
-        H.eliminate_zeros()
-        return H
+        nx, nxu = self.nx, self.nx + self.nu
+        stage = np.zeros((nxu, nxu))
+        stage[:nx, :nx], stage[nx:, nx:] = self.q, self.r
+        i, j = np.nonzero(stage)  # the stage block's entries, repeated N times, then P's
+        off = (np.arange(self.N) * nxu)[:, None]
+        it, jt = np.nonzero(self.p)
+        rows = np.concatenate([(off + i).ravel(), self.N * nxu + it])
+        cols = np.concatenate([(off + j).ravel(), self.N * nxu + jt])
+        vals = 2.0 * np.concatenate([np.tile(stage[i, j], self.N), self.p[it, jt]])
+        return sp.csc_matrix((vals, (rows, cols)), shape=(self.nz, self.nz))
 
     @cached_property
     def node_weights(self) -> np.ndarray:
