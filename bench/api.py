@@ -39,6 +39,9 @@ RUN_KINDS = ("run", "paper")
 BUILD_VARIABLE = "MPCBENCH_BUILD_DIR"
 TITLES = {"run": "mpcbench report", "paper": "mpcbench: paper reproduction"}
 FULL_STEPS_UP_TO = 200  # larger grids keep the predicted horizons out of the report's memory
+# The report of a grid of any size holds the steps of at most this many episodes (a fixed
+# sample; episode-level tables use every episode), so that its memory does not grow with it.
+STEP_SAMPLE = 2_000
 
 
 @contextlib.contextmanager
@@ -172,7 +175,8 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "wall_time_s": time.perf_counter() - t0,
     }
     folder.unseal(out)
-    result = store.consolidate(out, [s.id for s in specs], meta, tables, keep=_keep_step_column(len(specs)))
+    result = store.consolidate(out, [s.id for s in specs], meta, tables, keep=_keep_step_column(len(specs)),
+                               sample=STEP_SAMPLE)
     written = (store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables))
     folder.record(out, [out / name for name in written])
     if interrupted:
@@ -205,8 +209,11 @@ def reproduce(out: Path, *, overwrite: bool = False, command: str = "", history:
                    progress=progress)
 
 
-def load(out: Path) -> store.Run:
-    """A stored run, with the step columns its report needs."""
+def load(out: Path, step_sample: int | None = None) -> store.Run:
+    """A stored run, with the step columns its report needs.
+
+    ``step_sample``: only the steps of at most that many episodes, as a large grid's report holds them.
+    """
     columns = None
     if (out / store.META).is_file() and (out / store.STEPS).is_file():
         import json
@@ -219,7 +226,7 @@ def load(out: Path) -> store.Run:
         keep = _keep_step_column(episodes)
         if keep is not None:
             columns = [c for c in store.pq_names(out / store.STEPS) if keep(c)]
-    return store.load_run(out, columns)
+    return store.load_run(out, columns, step_sample)
 
 
 def _trend(history: Path | None, result: store.Run) -> pd.DataFrame | None:

@@ -185,7 +185,7 @@ def cmd_agree(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
-    api.render(out, api.load(out), history_path(args, out))
+    api.render(out, api.load(out, api.STEP_SAMPLE), history_path(args, out))
     print(f"wrote {out / 'report.html'}")
     if not args.check:
         return 0

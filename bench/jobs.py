@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 import traceback
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from mpcbench.bench.attribution import attribute
@@ -31,9 +32,9 @@ class EpisodeSpec:
     solver: str
     quality: str = "sample"
 
-    @property
+    @cached_property
     def id(self) -> str:
-        """Stable episode id (hash of the configuration and mpcbench version)."""
+        """Stable episode id (hash of the configuration and mpcbench version), computed once."""
         return episode_id(self.scenario, self.solver, version())
 
 

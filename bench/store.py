@@ -49,13 +49,13 @@ def results_frame(rows: list[dict[str, Any]] | pd.DataFrame) -> pd.DataFrame:
     return df.sort_values(RESULT_KEY, kind="stable").reset_index(drop=True)
 
 
-def steps_frame(rows: list[dict[str, Any]] | pd.DataFrame) -> pd.DataFrame:
-    """Rows -> steps table with the schema's dtypes, sorted by episode and step."""
+def steps_frame(rows: list[dict[str, Any]] | pd.DataFrame, sort: bool = True) -> pd.DataFrame:
+    """Rows -> steps table with the schema's dtypes, sorted by episode and step (``sort``)."""
     df = pd.DataFrame(rows)
     if df.empty:
         return pd.DataFrame({c: pd.Series(dtype=schema.dtypes(schema.STEP)[c]) for c in STEP_KEY})
     df = schema.conform(df, schema.STEP)
-    return df.sort_values(STEP_KEY, kind="stable").reset_index(drop=True)
+    return df.sort_values(STEP_KEY, kind="stable").reset_index(drop=True) if sort else df.reset_index(drop=True)
 
 
 def _atomic(path: Path, write: Callable[[Path], object]) -> None:
@@ -92,8 +92,11 @@ def write_table(path: Path, df: pd.DataFrame) -> None:
     _atomic(path, lambda p: df.to_parquet(p, index=False))
 
 
-def load_run(path: Path, step_columns: list[str] | None = None) -> Run:
-    """Read a run folder (``step_columns``: read only those); older runs are read in today's schema."""
+def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None) -> Run:
+    """Read a run folder (``step_columns``: read only those); older runs are read in today's schema.
+
+    ``step_episodes``: read the steps of at most that many episodes (``step_sample``).
+    """
     if not (path / META).is_file() or not (path / RESULTS).is_file():
         raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
     try:
@@ -116,7 +119,12 @@ def load_run(path: Path, step_columns: list[str] | None = None) -> Run:
         if has_steps and step_columns is not None:
             names = pq_names(path / STEPS)
             step_columns = [c for c in step_columns if c in names]
-        steps = steps_frame(pd.read_parquet(path / STEPS, columns=step_columns)) if has_steps else steps_frame([])
+        chosen = step_sample(results.episode_id, step_episodes) if step_episodes is not None else None
+        filters = [("episode_id", "in", sorted(chosen))] if chosen is not None else None
+        steps = steps_frame(pd.read_parquet(path / STEPS, columns=step_columns, filters=filters)) \
+            if has_steps else steps_frame([])
+        if chosen is not None:
+            meta = meta | {"steps_sample": {"episodes": len(chosen), "of": len(results)}}
         tables = {str(n): pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
     except Exception as exc:
         raise RunError(f"run = '{path}': unreadable ({type(exc).__name__}: {str(exc)[:100]})") from None
@@ -157,8 +165,8 @@ def batch_policy() -> tuple[int, float]:
 class PartWriter:
     """Finished episodes into ``parts/`` in batches: two files per batch, not two per episode.
 
-    A batch is ``<name>.steps.parquet`` (one row group per episode, in the order of the
-    batch's results) written first, then ``<name>.results.parquet`` (one row per episode),
+    A batch is ``<name>.steps.parquet`` (each episode's steps together, in the order the
+    episodes finished) written first, then ``<name>.results.parquet`` (one row per episode),
     each atomically: the results file marks the batch done, and it is the manifest of the
     episode ids the batch holds. A batch is written when it holds ``episodes`` episodes or
     ``seconds`` after the last write, and at ``close`` (also on Ctrl-C). A kill -9 loses at
@@ -177,6 +185,7 @@ class PartWriter:
         self._rows: list[dict[str, Any]] = []
         self._steps: list[list[dict[str, Any]]] = []
         self._last = self._clock()
+        self._name = 0
 
     def add(self, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
         """Buffer one finished episode; write the batch when it is due."""
@@ -187,32 +196,19 @@ class PartWriter:
 
     def flush(self) -> None:
         """Write the buffered episodes as one batch (nothing when there are none)."""
-        import uuid
-
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+        import time
 
         self._last = self._clock()
         if not self._rows:
             return
-        results = results_frame(self._rows)
-        by_id = {r["episode_id"]: st for r, st in zip(self._rows, self._steps, strict=True)}
-        ordered = [by_id[eid] for eid in results.episode_id if by_id[eid]]
-        name = f"b-{uuid.uuid4().hex[:12]}"
+        # named by the clock: name order is write order, so the tables keep the order episodes finished in
+        name = f"b-{max(time.time_ns(), self._name + 1):016x}"
+        self._name = int(name[2:], 16)
         self.out.mkdir(parents=True, exist_ok=True)
-        if ordered:
-            table = pa.Table.from_pandas(steps_frame([r for st in ordered for r in st]).pipe(
-                _in_order, [st[0]["episode_id"] for st in ordered]), preserve_index=False)
-
-            def write(path: Path) -> None:
-                with pq.ParquetWriter(path, table.schema) as writer:
-                    start = 0
-                    for st in ordered:  # one row group per episode: consolidation reads them in any order
-                        writer.write_table(table.slice(start, len(st)))
-                        start += len(st)
-
-            _atomic(self.out / f"{name}{STEPS_SUFFIX}", write)
-        write_table(self.out / f"{name}{RESULTS_SUFFIX}", results)
+        steps = [r for st in self._steps for r in st]
+        if steps:  # each episode's steps together, in the order the episodes finished
+            write_table(self.out / f"{name}{STEPS_SUFFIX}", steps_frame(steps, sort=False))
+        write_table(self.out / f"{name}{RESULTS_SUFFIX}", results_frame(self._rows))
         self._rows, self._steps = [], []
 
     def close(self) -> None:
@@ -220,21 +216,18 @@ class PartWriter:
         self.flush()
 
 
-def _in_order(steps: pd.DataFrame, ids: list[str]) -> pd.DataFrame:
-    """Steps grouped by episode in the order ``ids`` (each episode's steps in step order)."""
-    rank = {eid: i for i, eid in enumerate(ids)}
-    key = steps.episode_id.map(rank)
-    return steps.assign(_rank=key).sort_values(["_rank", "step"], kind="stable").drop(columns="_rank") \
-        .reset_index(drop=True)
-
-
 @dataclass
 class Batch:
-    """One whole batch on disk: its results rows and where each episode's steps are."""
+    """One whole batch on disk: its results rows (its steps are ``<name>.steps.parquet``)."""
 
     name: str
     results: pd.DataFrame
-    row_group: dict[str, int]  # episode id -> row group of the steps file (episodes with steps)
+
+    @property
+    def has_steps(self) -> bool:
+        """Whether any of its episodes has a step."""
+        return bool(pd.to_numeric(self.results.get("steps"), errors="coerce").fillna(0).sum() > 0) \
+            if "steps" in self.results else False
 
 
 def read_batch(parts: Path, name: str) -> Batch:
@@ -249,17 +242,15 @@ def read_batch(parts: Path, name: str) -> Batch:
     if "episode_id" not in results or "status" not in results or not results.episode_id.is_unique:
         raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
     counts = pd.to_numeric(results.get("steps", pd.Series(0, index=results.index)), errors="coerce").fillna(0)
-    with_steps = [str(e) for e, n in zip(results.episode_id, counts, strict=True) if n > 0]
-    if with_steps:
+    want = int(counts.sum())
+    if want:
         try:
-            meta = pq.read_metadata(spath)
+            got = pq.read_metadata(spath).num_rows
         except Exception as exc:
             raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
-        want = [int(n) for n in counts if n > 0]
-        got = [meta.row_group(i).num_rows for i in range(meta.num_row_groups)]
         if got != want:
-            raise ValueError(f"{PARTS}/{spath.name}: {sum(got)} steps where the summaries say {sum(want)}")
-    return Batch(name, results, {eid: i for i, eid in enumerate(with_steps)})
+            raise ValueError(f"{PARTS}/{spath.name}: {got} steps where the summaries say {want}")
+    return Batch(name, results)
 
 
 def batch_names(out: Path) -> list[str]:
@@ -318,14 +309,22 @@ def orphan_steps(out: Path) -> list[Path]:
             if not p.name.startswith(".") and p.name[: -len(STEPS_SUFFIX)] not in done]
 
 
+def step_sample(ids: list[str] | pd.Series, size: int) -> set[str] | None:
+    """A fixed sample of ``size`` episode ids (the smallest, ids being hashes), or ``None`` for all."""
+    ids = sorted(set(map(str, ids)))
+    return None if len(ids) <= size else set(ids[:size])
+
+
 def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
-                keep: Callable[[str], bool] | None = None) -> Run:
+                keep: Callable[[str], bool] | None = None, sample: int | None = None) -> Run:
     """results.parquet, steps.parquet and run.json from the batches holding ``ids``.
 
-    Steps are streamed episode by episode (sorted like the results; each episode is one row
-    group of its batch) in bounded row groups. The returned run holds the step columns
+    Steps are streamed batch by batch, in the order the batches were written (each episode's
+    steps together; readers sort by episode and step), in bounded row groups. The returned run
+    holds the step columns
     ``keep`` accepts (all by default), gathered on the way, so the report needs no second read
-    of steps.parquet.
+    of steps.parquet; with ``sample``, only the steps of that many episodes (``step_sample``),
+    so that its memory does not grow with the grid.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -337,10 +336,9 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     frames = [b.results[b.results.episode_id.isin(wanted)] for b in batches.values()]
     results = results_frame(pd.concat(frames, ignore_index=True).drop_duplicates("episode_id")) if frames \
         else results_frame([])
-    files = {name: pq.ParquetFile(parts / f"{name}{STEPS_SUFFIX}") for name, b in batches.items() if b.row_group}
-    arrow = pa.unify_schemas([f.schema_arrow for f in files.values()]) if files else None
-    located = [(held[e], batches[held[e]].row_group[e]) for e in (results.episode_id if frames else [])
-               if e in batches[held[e]].row_group]
+    files = [parts / f"{name}{STEPS_SUFFIX}" for name, b in batches.items() if b.has_steps]
+    arrow = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
+    chosen = step_sample(results.episode_id, sample) if sample is not None and frames else None
 
     kept: list[Any] = []
 
@@ -350,24 +348,24 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
             return
         names = [n for n in arrow.names if keep is None or keep(n)]
         with pq.ParquetWriter(path, arrow) as writer:
-            batch: list[Any] = []
-            rows = 0
-            for name, group in located:
-                table = files[name].read_row_group(group)
+            for f in files:  # batch by batch, in the order they were written: memory of one batch
+                table = pq.read_table(f)
+                name = f.name[: -len(STEPS_SUFFIX)]
+                ids_here = table.column("episode_id").to_pylist()
+                mine = [held.get(e) == name for e in ids_here]  # wanted, and not held by an earlier batch
+                if not all(mine):
+                    table = table.filter(pa.array(mine))
                 for col in arrow.names:
                     if col not in table.column_names:
                         table = table.append_column(col, pa.nulls(len(table), arrow.field(col).type))
-                batch.append(table.select(arrow.names).cast(arrow))
-                rows += len(table)
-                if rows >= ROW_GROUP:  # bounded memory, and few row groups for fast reads
-                    merged = pa.concat_tables(batch)
-                    writer.write_table(merged)
-                    kept.append(merged.select(names))
-                    batch, rows = [], 0
-            if batch:
-                merged = pa.concat_tables(batch)
-                writer.write_table(merged)
-                kept.append(merged.select(names))
+                table = table.select(arrow.names).cast(arrow)
+                for start in range(0, len(table), ROW_GROUP):  # bounded row groups for fast reads
+                    writer.write_table(table.slice(start, ROW_GROUP))
+                if chosen is None:
+                    kept.append(table.select(names))
+                elif len(table):
+                    pick = pa.array([e in chosen for e in table.column("episode_id").to_pylist()])
+                    kept.append(table.filter(pick).select(names))
 
     write_table(out / RESULTS, results)
     _atomic(out / STEPS, write)
@@ -375,6 +373,8 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
         write_table(out / f"{name}.parquet", table)
     write_json(out / META, meta | {"tables": sorted(tables)})
     steps = steps_frame(pa.concat_tables(kept).to_pandas()) if kept else steps_frame([])
+    if chosen is not None:
+        meta = meta | {"steps_sample": {"episodes": len(chosen), "of": len(results)}}
     return Run(results=results, steps=steps, meta=meta | {"tables": sorted(tables)}, tables=tables)
 
 

@@ -231,6 +231,12 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     doc = Document(title)
     board, n_common = speed.scoreboard(results, steps)
     doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common), paper), box=True), Contents())
+    sample = meta.get("steps_sample")
+    if isinstance(sample, dict):  # a large grid: step-level figures from a fixed sample of its episodes
+        doc.add(Text("Step-level tables and figures (per-step times, distributions, trajectories) use the "
+                     f"steps of {sample.get('episodes')} of the {sample.get('of')} episodes, a fixed sample (the "
+                     "smallest "
+                     "episode ids); every episode-level table uses every episode."))
     n_back = results.solver.nunique()
     doc.add(Heading("Scoreboard"),
             Text("`success`: episodes that reached the goal without a collision or a solver failure; "
