@@ -42,6 +42,20 @@ FULL_STEPS_UP_TO = 200  # larger grids keep the predicted horizons out of the re
 # The report of a grid of any size holds the steps of at most this many episodes (a fixed
 # sample; episode-level tables use every episode), so that its memory does not grow with it.
 STEP_SAMPLE = 2_000
+# run.json describes at most this many scenarios (their configs, for the report's figures and
+# compare's pairing by configuration); past it, compare pairs the rest by label and config_key.
+SCENARIOS_IN_META = 2_000
+
+
+def _described(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
+    """One spec per scenario label, at most ``SCENARIOS_IN_META`` of them (the first in grid order)."""
+    seen: dict[str, EpisodeSpec] = {}
+    for s in specs:
+        if s.scenario.label not in seen:
+            if len(seen) >= SCENARIOS_IN_META:
+                break
+            seen[s.scenario.label] = s
+    return list(seen.values())
 
 
 @contextlib.contextmanager
@@ -162,7 +176,10 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "scenarios": {s.scenario.label: s.scenario.config() | {
             "description": s.scenario.description, "figure": s.scenario.figure,
             "assumptions": list(s.scenario.assumptions), "controls": _controls(s.scenario),
-            **({"reference": s.scenario.reference_outcome} if s.scenario.reference else {})} for s in specs},
+            **({"reference": s.scenario.reference_outcome} if s.scenario.reference else {})}
+            for s in _described(specs)},
+        **({"scenarios_described": SCENARIOS_IN_META} if len({s.scenario.label for s in specs}) > SCENARIOS_IN_META
+           else {}),
         **({"certification": [{"name": c.name, "kind": c.kind, "certify": c.certify, "count": c.count,
                                "kept": c.kept, "drawn": c.drawn, "rejected": c.rejected,
                                "reference": certifylib.REFERENCE_NAME}

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import itertools
 import tomllib
+from collections import Counter
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -294,12 +295,12 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     scenarios = [v for sc in scenarios for v in _vary(str(path), sc, combos)]
     if not scenarios and not pending:
         raise GridError(f"{path}: no scenarios (add scenarios = [...] or [[scenario]] tables)")
-    labels = [s.label for s in scenarios]
-    dupes = sorted({x for x in labels if labels.count(x) > 1})
+    counts = Counter(s.label for s in scenarios)  # linear: a grid may hold a million scenarios
+    dupes = sorted(x for x, n in counts.items() if n > 1)
     if dupes:
         raise GridError(f"{path}: scenario {dupes[0]!r} is defined twice")
-    names = [s.name for s in scenarios] + [g.name for g in pending]
-    twice = sorted({n for n in [g.name for g in pending] if names.count(n) > 1})
+    names = Counter([s.name for s in scenarios] + [g.name for g in pending])
+    twice = sorted({g.name for g in pending if names[g.name] > 1})
     if twice:
         raise GridError(f"{path}: scenario {twice[0]!r} is defined twice (a certified generator needs a name "
                         "of its own)")

@@ -1,7 +1,9 @@
 """Results on disk: results.parquet (one row per episode), steps.parquet (one per step), run.json.
 
 Every file is written to a temporary name in the same folder and moved into place, so a
-reader never sees a half-written file. Tables are sorted before writing so diffs are stable.
+reader never sees a half-written file. results.parquet is sorted before writing, so diffs
+are stable; steps.parquet holds each episode's steps together, episodes in the order they
+finished (readers sort by episode and step: ``steps_frame``).
 """
 
 from __future__ import annotations
@@ -120,15 +122,30 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
             names = pq_names(path / STEPS)
             step_columns = [c for c in step_columns if c in names]
         chosen = step_sample(results.episode_id, step_episodes) if step_episodes is not None else None
-        filters = [("episode_id", "in", sorted(chosen))] if chosen is not None else None
-        steps = steps_frame(pd.read_parquet(path / STEPS, columns=step_columns, filters=filters)) \
-            if has_steps else steps_frame([])
+        steps = steps_frame(_read_steps(path / STEPS, step_columns, chosen)) if has_steps else steps_frame([])
         if chosen is not None:
             meta = meta | {"steps_sample": {"episodes": len(chosen), "of": len(results)}}
         tables = {str(n): pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
     except Exception as exc:
         raise RunError(f"run = '{path}': unreadable ({type(exc).__name__}: {str(exc)[:100]})") from None
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+def _read_steps(path: Path, columns: list[str] | None, chosen: set[str] | None) -> pd.DataFrame:
+    """steps.parquet (``columns`` of it), or only the steps of the episodes ``chosen``, row group by row group."""
+    if chosen is None:
+        return pd.read_parquet(path, columns=columns)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path)
+    names = columns if columns is None or "episode_id" in columns else [*columns, "episode_id"]
+    keep = pa.array(sorted(chosen))
+    parts = []
+    for i in range(f.num_row_groups):  # memory of one row group at a time, not of the whole table
+        table = f.read_row_group(i, columns=names)
+        parts.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=keep)))
+    return pa.concat_tables(parts).to_pandas() if parts else pd.DataFrame(columns=names)
 
 
 def pq_names(path: Path) -> list[str]:
@@ -226,8 +243,14 @@ class Batch:
     @property
     def has_steps(self) -> bool:
         """Whether any of its episodes has a step."""
-        return bool(pd.to_numeric(self.results.get("steps"), errors="coerce").fillna(0).sum() > 0) \
-            if "steps" in self.results else False
+        return _step_count(self.results) > 0
+
+
+def _step_count(results: pd.DataFrame) -> int:
+    """Steps the summaries announce (an episode that produced none, e.g. crashed, counts -1 or NaN: none)."""
+    if "steps" not in results:
+        return 0
+    return int(pd.to_numeric(results.steps, errors="coerce").fillna(0).clip(lower=0).sum())
 
 
 def read_batch(parts: Path, name: str) -> Batch:
@@ -241,8 +264,7 @@ def read_batch(parts: Path, name: str) -> Batch:
         raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
     if "episode_id" not in results or "status" not in results or not results.episode_id.is_unique:
         raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
-    counts = pd.to_numeric(results.get("steps", pd.Series(0, index=results.index)), errors="coerce").fillna(0)
-    want = int(counts.sum())
+    want = _step_count(results)
     if want:
         try:
             got = pq.read_metadata(spath).num_rows
@@ -333,10 +355,17 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     wanted = set(ids)
     batches, _ = scan_parts(out, wanted)
     held = done_ids(batches)
-    frames = [b.results[b.results.episode_id.isin(wanted)] for b in batches.values()]
-    results = results_frame(pd.concat(frames, ignore_index=True).drop_duplicates("episode_id")) if frames \
-        else results_frame([])
     files = [parts / f"{name}{STEPS_SUFFIX}" for name, b in batches.items() if b.has_steps]
+    frames = [b.results for b in batches.values()]
+    if frames:
+        held_rows = pd.concat(frames, ignore_index=True).drop_duplicates("episode_id")
+        for b in batches.values():  # their rows are in held_rows now: one copy in memory, not two
+            b.results = b.results.iloc[:0]
+        held_rows = held_rows[held_rows.episode_id.isin(pd.Index(sorted(wanted)))]  # once, not per batch
+        results = results_frame(held_rows)
+        del held_rows
+    else:
+        results = results_frame([])
     arrow = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
     chosen = step_sample(results.episode_id, sample) if sample is not None and frames else None
 

@@ -104,9 +104,11 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     a, b = (pd.read_parquet(d / "results.parquet") for d in (local, remote))
     cols = [c for c in a.columns if c not in TIMING]
     pd.testing.assert_frame_equal(a[cols], b[cols])
-    sa = pd.read_parquet(local / "steps.parquet", columns=["episode_id", "step", "x", "y", "v", "omega"])
-    sb = pd.read_parquet(remote / "steps.parquet", columns=["episode_id", "step", "x", "y", "v", "omega"])
-    pd.testing.assert_frame_equal(sa.drop(columns="episode_id"), sb.drop(columns="episode_id"))
+    cols = ["episode_id", "step", "x", "y", "v", "omega"]
+    # steps.parquet keeps the order episodes finished in; compare them episode by episode
+    sa, sb = (pd.read_parquet(d / "steps.parquet", columns=cols).sort_values(["episode_id", "step"])
+              .reset_index(drop=True) for d in (local, remote))
+    pd.testing.assert_frame_equal(sa, sb)
 
 
 @pytest.mark.parametrize("kind", ["random-poses", "obstacle-field", "trap", "narrow-gap"])
