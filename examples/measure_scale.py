@@ -25,10 +25,30 @@ base = "mehrez-free"
 """
 
 
+def _batches(out: Path) -> list[tuple[float, int]]:
+    """(time written, episodes) of every batch of finished episodes in ``out/parts``, oldest first."""
+    import pyarrow.parquet as pq
+
+    found = []
+    for p in (out / "parts").glob("*.results.parquet") if (out / "parts").is_dir() else []:
+        try:
+            found.append((p.stat().st_mtime, pq.read_metadata(p).num_rows))
+        except (OSError, ValueError):  # moved into place while we looked
+            continue
+    return sorted(found)
+
+
+def done(out: Path) -> int:
+    """Episodes stored so far."""
+    return sum(n for _, n in _batches(out))
+
+
 def steady_rate(out: Path) -> float:
-    """Episodes per second between the first and the last finished episode (from the parts' times)."""
-    times = sorted(p.stat().st_mtime for p in (out / "parts").glob("*.json"))
-    return (len(times) - 1) / (times[-1] - times[0])
+    """Episodes per second between the first and the last batch written (the first batch's episodes excluded)."""
+    batches = _batches(out)
+    if len(batches) < 2:
+        return float("nan")
+    return sum(n for _, n in batches[1:]) / (batches[-1][0] - batches[0][0])
 
 
 def run(count: int, jobs: int, folder: Path, sample: bool = False) -> tuple[float, list[tuple[int, int]]]:
@@ -45,8 +65,7 @@ def run(count: int, jobs: int, folder: Path, sample: bool = False) -> tuple[floa
     while proc.poll() is None:
         if sample:
             try:
-                done = len(list((out / "parts").glob("*.json"))) if (out / "parts").is_dir() else 0
-                samples.append((done, ps.memory_info().rss))
+                samples.append((done(out), ps.memory_info().rss))
             except (psutil.Error, OSError):
                 pass
         time.sleep(0.1)
