@@ -253,16 +253,40 @@ def own_process(solver: str) -> bool:
     return spec is not None and "own_process" in spec.quirks
 
 
+DASK_BATCH = 16  # episodes per Dask task (fewer, so that the scheduler's cost per task is shared)
+
+
+def run_batch(specs: list[EpisodeSpec], timeout: float) -> list[Result]:
+    """Run ``specs`` one after the other, each in a forked child with its own wall-clock limit."""
+    return [run_forked(spec, timeout) for spec in specs]
+
+
+def dask_batches(specs: list[EpisodeSpec], workers: int, size: int = DASK_BATCH) -> list[list[EpisodeSpec]]:
+    """``specs`` in tasks of at most ``size`` episodes, and four tasks per worker or more when there are enough."""
+    size = max(1, min(size, len(specs) // max(1, 4 * workers)))
+    return [specs[i:i + size] for i in range(0, len(specs), size)]
+
+
 def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult) -> None:
-    """Run every spec on the Dask distributed cluster ``client`` is connected to."""
+    """Run every spec on the Dask distributed cluster ``client`` is connected to, a batch per task.
+
+    Results come back to the client, which stores them like the local pool's. A task whose
+    worker is lost is run again once (its whole batch, at most ``DASK_BATCH`` episodes); lost
+    twice, its episodes are recorded as ``crashed``.
+    """
     from distributed import as_completed
 
-    futures = {client.submit(run_forked, spec, timeout, key=f"episode-{spec.id}", retries=1, pure=False): spec
-               for spec in specs}
+    workers = max(1, len(client.scheduler_info().get("workers", {})))
+    futures = {client.submit(run_batch, batch, timeout, key=f"episodes-{batch[0].id}-{len(batch)}", retries=1,
+                             pure=False): batch
+               for batch in dask_batches(specs, workers)}
     for fut in as_completed(futures):
-        spec = futures[fut]
+        batch = futures[fut]
         try:
-            result = fut.result()
-        except Exception as exc:  # a worker lost twice: the episode is a result, not the end
-            result = failed_row(spec, Status.CRASHED, f"lost worker ({type(exc).__name__}: {exc})")
-        on_result(result)
+            results = fut.result()
+        except Exception as exc:  # a worker lost twice: the episodes are results, not the end
+            results = [failed_row(spec, Status.CRASHED, f"lost worker ({type(exc).__name__}: {exc})")
+                       for spec in batch]
+        for result in results:
+            on_result(result)
+        fut.release()  # the client keeps no result it has stored
