@@ -137,8 +137,13 @@ class LocalPool:
                 slot = self._spawn()
         raise RuntimeError("worker processes die as soon as they start")
 
-    def run(self, specs: list[EpisodeSpec], on_result: OnResult, on_start: OnStart | None = None) -> None:
-        """Run every spec; ``on_result`` gets each result as it finishes, ``on_start`` each spec as it starts."""
+    def run(self, specs: list[EpisodeSpec], on_result: OnResult, on_start: OnStart | None = None,
+            on_tick: Callable[[], None] | None = None) -> None:
+        """Run every spec; ``on_result`` gets each result as it finishes, ``on_start`` each spec as it starts.
+
+        ``on_tick`` is called at least once a second while episodes run (the runner writes a
+        batch that is due even when no episode finishes).
+        """
         queue = deque(specs)
         slots = [self._spawn() for _ in range(min(self.jobs, len(specs)))]
         try:
@@ -151,8 +156,11 @@ class LocalPool:
                             on_start(spec)
                 busy = [s for s in slots if s.spec is not None]
                 deadline = min(s.started + self.timeout for s in busy)
+                left = max(0.0, deadline - time.monotonic())
                 ready = wait([s.conn for s in busy] + [s.process.sentinel for s in busy],
-                             timeout=max(0.0, deadline - time.monotonic()))
+                             timeout=left if on_tick is None else min(left, 1.0))
+                if on_tick is not None:
+                    on_tick()
                 for i, slot in enumerate(slots):
                     if slot.spec is None:
                         continue

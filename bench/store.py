@@ -186,7 +186,8 @@ class PartWriter:
     episodes finished) written first, then ``<name>.results.parquet`` (one row per episode),
     each atomically: the results file marks the batch done, and it is the manifest of the
     episode ids the batch holds. A batch is written when it holds ``episodes`` episodes or
-    ``seconds`` after the last write, and at ``close`` (also on Ctrl-C). A kill -9 loses at
+    ``seconds`` after the last write (``tick`` checks that while no episode finishes), and at
+    ``close`` (also on Ctrl-C). A kill -9 loses at
     most the episodes not yet written, which ``--resume`` runs again; a batch cut short is
     never taken for a result (``scan_parts`` checks it whole).
     """
@@ -227,6 +228,11 @@ class PartWriter:
             write_table(self.out / f"{name}{STEPS_SUFFIX}", steps_frame(steps, sort=False))
         write_table(self.out / f"{name}{RESULTS_SUFFIX}", results_frame(self._rows))
         self._rows, self._steps = [], []
+
+    def tick(self) -> None:
+        """Write what is buffered once it is due (called while no episode finishes)."""
+        if self._rows and self._clock() - self._last >= self.seconds:
+            self.flush()
 
     def close(self) -> None:
         """Write what is buffered."""

@@ -163,3 +163,19 @@ def test_generator_failures_and_missing_scheduler_exit_2(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     with pytest.raises(GeneratorError):
         generate("trap", "t", count=1, width=-1.0, seed=0, min_distance=0.0)
+
+
+def test_a_finished_episode_is_written_within_the_batch_time_even_if_no_other_finishes(tmp_path):
+    from mpcbench.bench import store
+
+    row = {"episode_id": "0" * 16, "scenario": "s", "variant": "", "solver": "null", "status": "converged",
+           "steps": 1}
+    writer = store.PartWriter(tmp_path, episodes=100, seconds=0.2)
+    writer.add(row, [{"episode_id": "0" * 16, "scenario": "s", "variant": "", "solver": "null", "step": 0}])
+    writer.tick()
+    assert store.batch_names(tmp_path) == []  # not yet due
+    time.sleep(0.25)
+    writer.tick()  # what the pool calls at least once a second while episodes run
+    [name] = store.batch_names(tmp_path)
+    batch = store.read_batch(tmp_path / "parts", name)
+    assert list(batch.results.episode_id) == ["0" * 16]
