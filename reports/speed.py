@@ -178,6 +178,15 @@ def profile_figure(panels: list[tuple[str, pd.DataFrame]]) -> Image:
     return png(fig)
 
 
+def _paired(results: pd.DataFrame, num: str, den: str) -> list[tuple[str, pd.DataFrame]]:
+    """Per scenario, the per-step median times (``num``, ``den`` columns) of the problems both backends ran."""
+    keys = _problem_keys(results)
+    a = results[results.solver == num].set_index(keys).solve_time_median_s
+    b = results[results.solver == den].set_index(keys).solve_time_median_s
+    both = pd.concat({"num": a, "den": b}, axis=1, join="inner").dropna()
+    return [(str(sc), sub) for sc, sub in both.groupby(level="scenario", sort=True)]
+
+
 def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame:
     """Per scenario, each backend's per-step median solve time against its reference's, in this run.
 
@@ -186,16 +195,10 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
     ratio is taken over the problems (scenario variants, profiles, warm starts) that both
     ran, so the two medians always describe the same episodes; ``problems`` says how many.
     """
-    keys = _problem_keys(results)
     rows = []
     pairs = [(num, str(b["reference"])) for num, b in sorted(backends.items()) if b.get("reference")]
     for num, den in pairs:
-        a = results[results.solver == num].set_index(keys).solve_time_median_s
-        b = results[results.solver == den].set_index(keys).solve_time_median_s
-        both = pd.concat({"num": a, "den": b}, axis=1, join="inner").dropna()
-        if both.empty:
-            continue
-        for scenario, sub in both.groupby(level="scenario", sort=True):
+        for scenario, sub in _paired(results, num, den):
             rows.append({"ratio": f"{num} : {den}", "scenario": scenario, "problems": len(sub),
                          "numerator [ms]": float(sub.num.median()) * 1e3,
                          "denominator [ms]": float(sub.den.median()) * 1e3,
@@ -210,24 +213,13 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
     return pd.DataFrame(rows)
 
 
-# The project's speed targets (issue 12): numerator, denominator, the largest ratio that meets it.
-# "fastest" is the fastest backend that is not acados, in this run.
+# The project's speed targets (issue 12), set on fig7 with --jobs 1: numerator, denominator,
+# the largest ratio that meets it. "fastest" is this run's fastest backend that is not acados.
 TARGETS = (("fatrop-ms", "ipopt-ms", 0.45), ("rti-osqp", "acados-rti", 1.5), ("fastest", "acados-rti", 1.0))
 
 
-def _pair_ratio(results: pd.DataFrame, num: str, den: str) -> tuple[float, float, float, int]:
-    """Median per-step times of ``num`` and ``den`` and the median of their per-problem ratios."""
-    keys = _problem_keys(results)
-    a = results[results.solver == num].set_index(keys).solve_time_median_s
-    b = results[results.solver == den].set_index(keys).solve_time_median_s
-    both = pd.concat({"num": a, "den": b}, axis=1, join="inner").dropna()
-    if both.empty:
-        return np.nan, np.nan, np.nan, 0
-    return float(both.num.median()), float(both.den.median()), float((both.num / both.den).median()), len(both)
-
-
 def target_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
-    """The speed targets as measured in this run, where both backends of a pair ran.
+    """The speed targets as measured in this run, per scenario, where both backends of a pair ran.
 
     Each ratio is the median over the problems both ran of the per-step median time ratio.
     Against acados-rti it is given twice: against its wall time (the same measure as every
@@ -236,25 +228,27 @@ def target_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
     ran = set(results.solver)
     others = results[~results.solver.str.startswith("acados-")]
     fastest = str(others.groupby("solver").solve_time_median_s.median().idxmin()) if len(others) else ""
+    steady = steps[steps.steady] if "reported_time_s" in steps else steps.iloc[:0]
     rows = []
     for num, den, target in TARGETS:
         num = fastest if num == "fastest" else num
         if num not in ran or den not in ran:
             continue
-        t_num, t_den, ratio, n = _pair_ratio(results, num, den)
-        rows.append({"ratio": f"{num} : {den}", "problems": n, "numerator [ms]": t_num * 1e3,
-                     "denominator [ms]": t_den * 1e3, "times": ratio, "target": f"<= {target:g}",
-                     "holds": "yes" if ratio <= target else "no"})
-        if den.startswith("acados-") and "reported_time_s" in steps:
-            own = steps[(steps.solver == den) & steps.steady].reported_time_s.median()
-            rows.append({"ratio": f"{num} : {den}'s own time_tot", "problems": n, "numerator [ms]": t_num * 1e3,
-                         "denominator [ms]": own * 1e3, "times": t_num / own, "target": f"<= {target:g}",
-                         "holds": "yes" if t_num / own <= target else "no"})
+        for scenario, sub in _paired(results, num, den):
+            t_num = float(sub.num.median())
+            measured = [(f"{num} : {den}", float(sub.den.median()), float((sub.num / sub.den).median()))]
+            own = steady[(steady.solver == den) & (steady.scenario == scenario)].reported_time_s.median() \
+                if den.startswith("acados-") else np.nan
+            if np.isfinite(own):
+                measured.append((f"{num} : {den}'s own time_tot", float(own), t_num / float(own)))
+            rows += [{"ratio": label, "scenario": scenario, "problems": len(sub), "numerator [ms]": t_num * 1e3,
+                      "denominator [ms]": t_den * 1e3, "times": ratio, "target": f"<= {target:g}",
+                      "holds": "yes" if ratio <= target else "no"} for label, t_den, ratio in measured]
     return pd.DataFrame(rows)
 
 
 def own_time_table(steps: pd.DataFrame) -> pd.DataFrame:
-    """Routes whose wrapper reports the solver's own time: the route's time in the QP against it."""
+    """Backends whose solver reports its own time: the time of the call into the solver against it."""
     if "reported_time_s" not in steps:
         return pd.DataFrame()
     sub = steps[steps.reported_time_s > 0]
@@ -368,19 +362,20 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
                             formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"}))
     targets = target_table(results, steps)
     if not targets.empty:
-        blocks += [Text("The project's speed targets, in this run: each ratio is the median over the "
-                        "problems both backends ran of their per-step median times; `fastest` is this "
-                        "run's fastest backend that is not acados. Against acados-rti twice: its wall "
-                        "time (measured like every backend's) and acados' own `time_tot` (its C code "
-                        "alone)."),
+        blocks += [Text("The project's speed targets, set on fig7 with `--jobs 1`, as this run measured them "
+                        "per scenario: each ratio is the median over the problems both backends ran of their "
+                        "per-step median times; `fastest` is this run's fastest backend that is not acados. "
+                        "Against acados-rti twice: its wall time (measured like every backend's) and acados' "
+                        "own `time_tot` (its C code alone)."),
                    Table("Speed targets (same run)", targets,
                          formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"})]
     own = own_time_table(steps)
     if not own.empty:
-        blocks += [Text("qpsolvers routes: median time of the whole route call inside the QP step "
-                        "(building the qpsolvers Problem, conversion, solve) against the solver's own cold-start "
-                        "time as qpsolvers reports it (build + solve)."),
-                   Table("qpsolvers route vs the solver's own time", own,
+        blocks += [Text("Backends whose solver reports its own time: the median time of the call into the "
+                        "solver (for the qpsolvers routes: building the qpsolvers Problem, conversion, solve) "
+                        "against that own time (qpsolvers: its cold-start build + solve; IPOPT and fatrop: "
+                        "CasADi's `t_wall_total`; OSQP, PIQP, HPIPM, acados: their own timers)."),
+                   Table("Time in the solver call vs the solver's own time", own,
                          formats={"route [ms]": "sig3", "solver's own [ms]": "sig3", "times": ".2f"})]
     blocks.append(Figure("Per-step solve time distributions", "speed-distributions.png",
                          distribution_figure(steps, float(dts[0]) if len(dts) == 1 else None),

@@ -170,7 +170,7 @@ def test_speed_targets_name_the_fastest_non_acados_backend_and_both_acados_times
     times = {"ipopt-ms": 2e-3, "fatrop-ms": 1e-3, "rti-osqp": 2.5e-4, "rti-osqp-codegen": 1.2e-4,
              "acados-rti": 2e-4}
     results = _results([{"scenario": "fig7", "solver": n, "solve_time_median_s": t} for n, t in times.items()])
-    steps = pd.DataFrame({"solver": "acados-rti", "steady": True, "solve_time_s": 2e-4,
+    steps = pd.DataFrame({"solver": "acados-rti", "scenario": "fig7", "steady": True, "solve_time_s": 2e-4,
                           "reported_time_s": [1e-4, 1e-4]})
     table = speed.target_table(results, steps).set_index("ratio")
     assert table.loc["fatrop-ms : ipopt-ms", "times"] == pytest.approx(0.5)
@@ -180,6 +180,7 @@ def test_speed_targets_name_the_fastest_non_acados_backend_and_both_acados_times
     own = table.loc["rti-osqp-codegen : acados-rti's own time_tot"]
     assert own["times"] == pytest.approx(1.2) and own["holds"] == "no"
     assert "ipopt-ms : acados-rti" not in table.index
+    assert set(table.scenario) == {"fig7"}
 
 
 def test_performance_profile_ratios_and_failures():
