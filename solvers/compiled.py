@@ -12,8 +12,8 @@ keep-out per obstacle, an input, so one library serves every field of the same s
 
 The function's C code is generated with ``Function.generate``, compiled with ``gcc -O2`` into a
 shared library under the build directory (``$MPCBENCH_BUILD_DIR``/compiled/<hash of the C
-source>), loaded with ``casadi.external`` and called through ``Function.buffer`` on
-preallocated numpy arrays. The library is built once per structure and reused by every later
+source>), loaded with ``casadi.external`` and called on preallocated numpy arrays
+(``buffered.Buffered``). The library is built once per structure and reused by every later
 episode (and every worker) that generates the same source; ``build_time`` shows the cost.
 """
 
@@ -30,6 +30,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mpcbench.solvers.buffered import Buffered
 from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.nlp import substep_states
 from mpcbench.solvers.problem import OcpProblem
@@ -78,27 +79,16 @@ class QpData:
     """The compiled map (z, x0, obstacles) -> (CSC values of A, head of the row bounds)."""
 
     def __init__(self, problem: OcpProblem, layout: Layout, pattern: SparsePattern) -> None:
-        fn = self.function(problem, layout, pattern)
-        self._fn, self.reused = compiled(fn)
-        self.z = np.zeros(layout.nz)
-        self.x0 = np.zeros(layout.nx)
+        fn, self.reused = compiled(self.function(problem, layout, pattern))
+        self._call = Buffered(fn)
         self.obstacles = np.array([[o.x, o.y, keep] for o, keep in zip(problem.obstacles, problem.keep_out(),
                                                                          strict=True)], dtype=float).ravel()
-        self.values = np.zeros(fn.nnz_out(0))
-        self.head = np.zeros(fn.nnz_out(1))
-        self._buf, self._eval = self._fn.buffer()
-        # CasADi's typing stubs ask for a size argument the Python binding does not take.
-        for i, arr in enumerate((self.z, self.x0, self.obstacles)):
-            self._buf.set_arg(i, memoryview(arr))  # type: ignore[call-arg, arg-type]
-        for i, arr in enumerate((self.values, self.head)):
-            self._buf.set_res(i, memoryview(arr))  # type: ignore[call-arg, arg-type]
+        self._n_values = len(pattern.perm)
 
     def __call__(self, z: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values of A (the pattern's CSC order) and the changing bounds' head at ``z``."""
-        self.z[:] = z
-        self.x0[:] = x0
-        self._eval()
-        return self.values, self.head
+        out = self._call(z, x0, self.obstacles)
+        return out[: self._n_values], out[self._n_values:]
 
     @staticmethod
     def function(problem: OcpProblem, layout: Layout, pattern: SparsePattern) -> ca.Function:
@@ -150,4 +140,5 @@ class QpData:
                             *obs_n, *sub_a, ca.DM.ones(n_bounded))
         csc = values[pattern.perm.tolist()]
         head = ca.vertcat(x0, *c, *obs_d, *sub_b)
-        return ca.Function("mpcbench_qp_data", [z, x0, obs], [ca.densify(csc), ca.densify(head)])
+        # one input (z, x0, obstacles) and one output (values, head): the form ``Buffered`` calls
+        return ca.Function("mpcbench_qp_data", [ca.vertcat(z, x0, obs)], [ca.densify(ca.vertcat(csc, head))])

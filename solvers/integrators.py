@@ -12,6 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mpcbench.solvers.buffered import Buffered
 from mpcbench.solvers.models import Model
 
 Rhs = Callable[[Any, Any], Any]
@@ -70,14 +71,8 @@ class Plant:
         self._F = discretize(model, method) if method in INTEGRATORS else None
         self._cvodes: dict[tuple[float, ...], ca.Function] = {}
         if self._F is not None:  # one sample period through the buffer API (no DM conversion per step)
-            self._xu = np.zeros(model.nx + model.nu)
-            self._h = np.array([dt])
-            self._next = np.zeros(model.nx)
-            self._Fstep = ca.Function("plant_step", [xu := ca.SX.sym("xu", model.nx + model.nu)],
-                                      [self._F(xu[: model.nx], xu[model.nx:], dt)])
-            self._buf, self._eval = self._Fstep.buffer()
-            self._buf.set_arg(0, memoryview(self._xu))  # type: ignore[call-arg, arg-type]
-            self._buf.set_res(0, memoryview(self._next))  # type: ignore[call-arg, arg-type]
+            xu = ca.SX.sym("xu", model.nx + model.nu)
+            self._step = Buffered(ca.Function("plant_step", [xu], [self._F(xu[: model.nx], xu[model.nx:], dt)]))
 
     def _integrator(self, taus: tuple[float, ...]) -> ca.Function:
         """CVODES from t = 0 with output at ``taus`` (cached per grid)."""
@@ -104,10 +99,7 @@ class Plant:
         """State one sample period later."""
         if self._F is None:
             return self.flow(x, u, self.dt)
-        nx = self.model.nx
-        self._xu[:nx], self._xu[nx:] = x, u
-        self._eval()
-        return self._next.copy()
+        return self._step(x, u).copy()
 
     def paths(self, xs: np.ndarray, us: np.ndarray, samples: int) -> np.ndarray:
         """States at ``samples + 1`` evenly spaced times over each of K periods, both ends included.

@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
+from mpcbench.solvers.buffered import Buffered
 from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.nlp import shift, substep_states
 from mpcbench.solvers.problem import OcpProblem
@@ -70,28 +71,6 @@ class DataRoute(QpRoute, Protocol):
         ...
 
 
-class _Buffered:
-    """A CasADi function of one dense vector, called through ``Function.buffer``.
-
-    The buffer API evaluates into preallocated numpy memory, without the DM conversions
-    of an ordinary call (about 12 us instead of 60 us for the horizon's linearization).
-    """
-
-    def __init__(self, fn: ca.Function) -> None:
-        self._fn = fn  # keep the function alive as long as its buffer
-        self.arg = np.zeros(fn.nnz_in(0))
-        self.res = np.zeros(fn.nnz_out(0))
-        self._buf, self._eval = fn.buffer()
-        # CasADi's typing stubs ask for a size argument the Python binding does not take.
-        self._buf.set_arg(0, memoryview(self.arg))  # type: ignore[call-arg, arg-type]
-        self._buf.set_res(0, memoryview(self.res))  # type: ignore[call-arg, arg-type]
-
-    def __call__(self, *parts: np.ndarray) -> np.ndarray:
-        np.concatenate([p.ravel() for p in parts], out=self.arg)
-        self._eval()
-        return self.res
-
-
 class Linearizer:
     """Dynamics values and Jacobians over the horizon in one mapped CasADi call."""
 
@@ -106,8 +85,8 @@ class Linearizer:
         v = ca.vertcat(ca.vec(X), ca.vec(U))  # = [xs[:-1].ravel(), us.ravel()] in numpy order
         f, a, b = jac(X, U)
         lin_all = ca.densify(ca.vertcat(ca.vec(f), ca.vec(a), ca.vec(b)))
-        self._lin = _Buffered(ca.Function("lin_all", [v], [lin_all]))
-        self._F = _Buffered(ca.Function("step_all", [v], [ca.densify(ca.vec(F.map(N)(X, U)))]))
+        self._lin = Buffered(ca.Function("lin_all", [v], [lin_all]))
+        self._F = Buffered(ca.Function("step_all", [v], [ca.densify(ca.vec(F.map(N)(X, U)))]))
         self.nx, self.nu, self.N = nx, nu, N
         self.S = problem.obstacle_substeps if problem.obstacles else 0
         if self.S:  # positions of the substep points and their Jacobians in (x_k, u_k)
@@ -116,8 +95,8 @@ class Linearizer:
             p = ca.vertcat(*[xi[pos] for xi in substep_states(problem, Fh, x, u)])  # (2 S,)
             sub = ca.Function("sub", [x, u], [p, ca.jacobian(p, ca.vertcat(x, u))]).map(N)
             ps, J = sub(X, U)
-            self._sub = _Buffered(ca.Function("sub_all", [v], [ca.densify(ca.vertcat(ca.vec(ps), ca.vec(J)))]))
-            self._sub_p = _Buffered(ca.Function("sub_pos", [v], [ca.densify(ca.vec(ps))]))
+            self._sub = Buffered(ca.Function("sub_all", [v], [ca.densify(ca.vertcat(ca.vec(ps), ca.vec(J)))]))
+            self._sub_p = Buffered(ca.Function("sub_pos", [v], [ca.densify(ca.vec(ps))]))
 
     def __call__(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
         """(F, A, B) at the N stages of (xs[:-1], us): shapes (N, nx), (N, nx, nx), (N, nx, nu)."""
