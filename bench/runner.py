@@ -74,7 +74,7 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
     if (out / store.GRID).is_file():
         held = _held_grid(out)
         if held is None:
-            strays = set(store.done_ids(_all_batches(out))) - ids
+            strays = set(store.done_ids(store.scan_parts(out, None)[0])) - ids
             if not opts.resume or strays:
                 raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
                                      "again" + ("" if opts.resume else ", or --resume if it is this grid"))
@@ -97,17 +97,6 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
     except folder.FolderError as exc:
         raise RunFolderError(str(exc)) from None
     return specs
-
-
-def _all_batches(out: Path) -> dict[str, store.Batch]:
-    """Every whole batch in ``out``, whatever episodes it holds."""
-    out_batches: dict[str, store.Batch] = {}
-    for name in store.batch_names(out):
-        try:
-            out_batches[name] = store.read_batch(out / store.PARTS, name)
-        except ValueError:
-            continue
-    return out_batches
 
 
 def _connect(opts: RunOptions) -> Any:

@@ -12,7 +12,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,6 +162,8 @@ ROW_GROUP = 4_000  # steps per row group of the consolidated steps.parquet
 BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
 BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever comes first
 RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
+# steps.parquet's footer key: the batches whose steps it holds (their own steps files are removed)
+MERGED_KEY = b"mpcbench.batches"
 
 
 def batch_policy() -> tuple[int, float]:
@@ -259,8 +261,12 @@ def _step_count(results: pd.DataFrame) -> int:
     return int(pd.to_numeric(results.steps, errors="coerce").fillna(0).clip(lower=0).sum())
 
 
-def read_batch(parts: Path, name: str) -> Batch:
-    """Batch ``name`` checked whole; raises ``ValueError`` saying why not."""
+def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> Batch:
+    """Batch ``name`` checked whole; raises ``ValueError`` saying why not.
+
+    ``merged``: the batches whose steps the consolidated steps.parquet holds, with their step
+    counts (``merged_batches``); such a batch's own steps file is no longer needed.
+    """
     import pyarrow.parquet as pq
 
     rpath, spath = parts / f"{name}{RESULTS_SUFFIX}", parts / f"{name}{STEPS_SUFFIX}"
@@ -272,13 +278,35 @@ def read_batch(parts: Path, name: str) -> Batch:
         raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
     want = _step_count(results)
     if want:
-        try:
-            got = pq.read_metadata(spath).num_rows
-        except Exception as exc:
-            raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
+        if merged is not None and name in merged:
+            got = merged[name]
+        elif not spath.is_file():
+            raise ValueError(f"{PARTS}/{spath.name}: missing, and {STEPS} does not hold its steps")
+        else:
+            try:
+                got = pq.read_metadata(spath).num_rows
+            except Exception as exc:
+                raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
         if got != want:
             raise ValueError(f"{PARTS}/{spath.name}: {got} steps where the summaries say {want}")
     return Batch(name, results)
+
+
+def merged_batches(out: Path) -> dict[str, int]:
+    """Batch name -> steps, for the batches whose steps the consolidated steps.parquet holds.
+
+    Read from its footer (``MERGED_KEY``); an absent or unreadable steps.parquet holds none,
+    so those batches' episodes run again.
+    """
+    import pyarrow.parquet as pq
+
+    if not (out / STEPS).is_file():
+        return {}
+    try:
+        data = json.loads((pq.read_schema(out / STEPS).metadata or {}).get(MERGED_KEY, b"{}"))
+        return {str(k): int(v) for k, v in data.items()}
+    except Exception:  # garbage, or a steps.parquet not written by consolidate: holds no batch
+        return {}
 
 
 def batch_names(out: Path) -> list[str]:
@@ -290,8 +318,8 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
-def scan_parts(out: Path, ids: set[str], drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
-    """The whole batches (name -> batch) holding any of ``ids``, and why each broken batch is not whole.
+def scan_parts(out: Path, ids: set[str] | None, drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
+    """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not.
 
     ``drop``: remove the broken batches (their episodes run again). An episode held by two
     batches counts once (the first by name).
@@ -299,15 +327,16 @@ def scan_parts(out: Path, ids: set[str], drop: bool = False) -> tuple[dict[str, 
     parts = out / PARTS
     whole: dict[str, Batch] = {}
     broken: list[str] = []
+    merged = merged_batches(out)
     for name in batch_names(out):
         try:
-            batch = read_batch(parts, name)
+            batch = read_batch(parts, name, merged)
         except ValueError as exc:
             broken.append(str(exc))
             if drop:
                 drop_batch(out, name)
             continue
-        if ids & set(batch.results.episode_id):
+        if ids is None or ids & set(batch.results.episode_id):
             whole[name] = batch
     return whole, broken
 
@@ -347,11 +376,14 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
                 keep: Callable[[str], bool] | None = None, sample: int | None = None) -> Run:
     """results.parquet, steps.parquet and run.json from the batches holding ``ids``.
 
-    Steps are streamed batch by batch, in the order the batches were written (each episode's
-    steps together; readers sort by episode and step), in bounded row groups. The returned run
-    holds the step columns
-    ``keep`` accepts (all by default), gathered on the way, so the report needs no second read
-    of steps.parquet; with ``sample``, only the steps of that many episodes (``step_sample``),
+    Steps are streamed in bounded row groups: first those the previous steps.parquet already
+    holds, then batch by batch in the order the batches were written (each episode's steps
+    together; readers sort by episode and step). The new steps.parquet names in its footer
+    the batches it holds (``MERGED_KEY``), and once every table is in place their steps files
+    are removed, so the steps are on disk once. A kill before that leaves both copies, and
+    the footer says which one counts. The returned run holds the step columns ``keep``
+    accepts (all by default), gathered on the way, so the report needs no second read of
+    steps.parquet; with ``sample``, only the steps of that many episodes (``step_sample``),
     so that its memory does not grow with the grid.
     """
     import pyarrow as pa
@@ -359,9 +391,13 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
 
     parts = out / PARTS
     wanted = set(ids)
+    merged = merged_batches(out)
     batches, _ = scan_parts(out, wanted)
     held = done_ids(batches)
-    files = [parts / f"{name}{STEPS_SUFFIX}" for name, b in batches.items() if b.has_steps]
+    counts = {name: _step_count(b.results) for name, b in batches.items()}
+    counts = {name: n for name, n in counts.items() if n}
+    old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
+    files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
     frames = [b.results for b in batches.values()]
     if frames:
         held_rows = pd.concat(frames, ignore_index=True).drop_duplicates("episode_id")
@@ -372,22 +408,31 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
         del held_rows
     else:
         results = results_frame([])
-    arrow = pa.unify_schemas([pq.read_schema(f) for f in files]) if files else None
+    previous = pq.ParquetFile(out / STEPS) if old else None
+    sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
+    arrow = pa.unify_schemas(sources) if sources else None
     chosen = step_sample(results.episode_id, sample) if sample is not None and frames else None
 
     kept: list[Any] = []
+
+    def tables_of() -> Iterator[tuple[Any, set[str]]]:
+        """Each source (a row group of the previous steps.parquet, or a batch) and whose rows it keeps."""
+        if previous is not None:
+            for i in range(previous.num_row_groups):
+                yield previous.read_row_group(i), old
+        for f in files:
+            yield pq.read_table(f), {f.name[: -len(STEPS_SUFFIX)]}
 
     def write(path: Path) -> None:
         if arrow is None:
             steps_frame([]).to_parquet(path, index=False)
             return
         names = [n for n in arrow.names if keep is None or keep(n)]
-        with pq.ParquetWriter(path, arrow) as writer:
-            for f in files:  # batch by batch, in the order they were written: memory of one batch
-                table = pq.read_table(f)
-                name = f.name[: -len(STEPS_SUFFIX)]
+        footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(counts, sort_keys=True).encode()}
+        with pq.ParquetWriter(path, arrow.with_metadata(footer)) as writer:
+            for table, owners in tables_of():  # memory of one batch or row group at a time
                 ids_here = table.column("episode_id").to_pylist()
-                mine = [held.get(e) == name for e in ids_here]  # wanted, and not held by an earlier batch
+                mine = [held.get(e) in owners for e in ids_here]  # wanted, and not held by an earlier batch
                 if not all(mine):
                     table = table.filter(pa.array(mine))
                 for col in arrow.names:
@@ -407,6 +452,8 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
     write_json(out / META, meta | {"tables": sorted(tables)})
+    for name in counts:  # steps.parquet holds them now
+        (parts / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
     steps = steps_frame(pa.concat_tables(kept).to_pandas()) if kept else steps_frame([])
     if chosen is not None:
         meta = meta | {"steps_sample": {"episodes": len(chosen), "of": len(results)}}

@@ -149,11 +149,37 @@ def test_legacy_run_folders_are_recognised(tmp_path, capsys):
 
 
 # -- 3. resume judges completeness from the parts ----------------------------------------------------
-def _before_consolidation(small_run: Path, dst: Path) -> Path:
-    """A folder as it is when the last episode's part is written, before consolidation."""
-    src = small_run / "run"
+@pytest.fixture(scope="module")
+def unconsolidated(tmp_path_factory) -> Path:
+    """SMALL's folder as it is once its episodes are stored, killed before the first table is written.
+
+    (A consolidated folder is not that: consolidation moves the batches' steps into steps.parquet.)
+    """
+    base = tmp_path_factory.mktemp("unconsolidated")
+    grid = _grid(base, SMALL)
+    script = textwrap.dedent("""
+        import os, signal, sys
+        real = os.replace
+        def dying(a, b):
+            if os.path.basename(b) == "results.parquet":
+                os.kill(os.getpid(), signal.SIGKILL)
+            return real(a, b)
+        os.replace = dying
+        from mpcbench.bench.cli import main
+        sys.exit(main(sys.argv[1:]))
+    """)
+    res = subprocess.run([sys.executable, "-c", script, "run", grid, "--out", str(base / "run"), "--quiet",
+                          "--no-history", "--jobs", "1"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == -signal.SIGKILL, res.stderr
+    assert len(list((base / "run" / "parts").glob("*.steps.parquet"))) == 1
+    return base / "run"
+
+
+def _before_consolidation(unconsolidated: Path, dst: Path) -> Path:
+    """A folder as it is when the last episode's batch is written, before consolidation."""
     dst.mkdir()
-    subprocess.run(["cp", "-r", str(src / "parts"), str(src / "grid.json"), str(dst)], check=True)
+    subprocess.run(["cp", "-r", str(unconsolidated / "parts"), str(unconsolidated / "grid.json"), str(dst)],
+                   check=True)
     return dst
 
 
@@ -195,13 +221,14 @@ KILL = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_a_kill_at_every_point_of_consolidation_is_recovered_by_resume(small_run, tmp_path, capsys):
+def test_a_kill_at_every_point_of_consolidation_is_recovered_by_resume(small_run, unconsolidated, tmp_path,
+                                                                      capsys):
     grid = _grid(tmp_path, SMALL)
-    points = _count_replaces(_before_consolidation(small_run, tmp_path / "count"), grid)
+    points = _count_replaces(_before_consolidation(unconsolidated, tmp_path / "count"), grid)
     assert points >= 6  # results, steps, run.json, manifest updates ...
     want = pd.read_parquet(small_run / "run" / "results.parquet")
     for at in range(1, points + 1):
-        out = _before_consolidation(small_run, tmp_path / f"k{at}")
+        out = _before_consolidation(unconsolidated, tmp_path / f"k{at}")
         res = subprocess.run([sys.executable, "-c", KILL, str(at), "run", grid, "--out", str(out), "--resume",
                               "--quiet", "--no-history"], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert res.returncode == -signal.SIGKILL, (at, res.returncode, res.stderr)
@@ -344,10 +371,12 @@ def test_workers_die_with_mpcbench(tmp_path, how):
 
 
 # -- 6. corrupt folders recover --------------------------------------------------------------------
-@pytest.mark.parametrize("damage", ["results", "steps", "short-steps"])
-def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, tmp_path, capsys, damage):
+@pytest.mark.parametrize("damage", ["results", "steps", "short-steps", "merged-steps"])
+def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, unconsolidated, tmp_path, capsys, damage):
     out = tmp_path / "run"
-    subprocess.run(["cp", "-r", str(small_run / "run"), str(out)], check=True)
+    # a batch's own steps file exists until consolidation moves its steps into steps.parquet
+    source = small_run / "run" if damage == "merged-steps" else unconsolidated
+    subprocess.run(["cp", "-r", str(source), str(out)], check=True)
     [name] = store.batch_names(out)  # the two episodes were written as one batch
     results_file = out / "parts" / f"{name}.results.parquet"
     steps_file = out / "parts" / f"{name}.steps.parquet"
@@ -357,10 +386,14 @@ def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, tmp_path, ca
     elif damage == "steps":
         steps_file.write_bytes(b"garbage, not parquet")
         named = steps_file.name
-    else:  # a whole parquet file, one episode's steps short
+    elif damage == "short-steps":  # a whole parquet file, one episode's steps short
         table = pd.read_parquet(steps_file)
         table.iloc[:-1].to_parquet(steps_file)
         named = steps_file.name
+    else:  # the only copy of the batch's steps, in the consolidated steps.parquet
+        assert not steps_file.exists()
+        (out / "steps.parquet").write_bytes(b"garbage, not parquet")
+        named = f"{steps_file.name}: missing, and steps.parquet does not hold its steps"
     (out / "grid.json").write_text("{not json")
     code, _, err = _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--resume", "--no-history",
                         "--quiet")

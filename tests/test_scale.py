@@ -179,3 +179,47 @@ def test_a_finished_episode_is_written_within_the_batch_time_even_if_no_other_fi
     [name] = store.batch_names(tmp_path)
     batch = store.read_batch(tmp_path / "parts", name)
     assert list(batch.results.episode_id) == ["0" * 16]
+
+
+def _episode(i: int, steps: int) -> tuple[dict, list[dict]]:
+    eid = f"{i:016x}"
+    row = {"episode_id": eid, "scenario": "s", "variant": f"{i}", "solver": "null", "status": "converged",
+           "steps": steps}
+    return row, [{"episode_id": eid, "scenario": "s", "variant": f"{i}", "solver": "null", "step": k,
+                  "x": float(i + k)} for k in range(steps)]
+
+
+def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode_once(tmp_path):
+    """Batches -> steps.parquet, more batches -> steps.parquet again; a kill that left a copy behind."""
+    import shutil
+
+    from mpcbench.bench import store
+
+    out = tmp_path / "run"
+    writer = store.PartWriter(out, episodes=2, seconds=60)
+    episodes = [_episode(i, 3 + i % 4) for i in range(9)]
+    ids = [row["episode_id"] for row, _ in episodes]
+    for row, steps in episodes[:4]:
+        writer.add(row, steps)
+    store.consolidate(out, ids, {}, {})
+    assert list((out / "parts").glob("*.steps.parquet")) == []  # steps.parquet holds them now
+    assert set(store.merged_batches(out)) == set(store.batch_names(out))
+    for row, steps in episodes[4:6]:
+        writer.add(row, steps)
+    last = store.batch_names(out)[-1]
+    kept = tmp_path / "copy"
+    shutil.copy(out / "parts" / f"{last}.steps.parquet", kept)
+    store.consolidate(out, ids, {}, {})
+    shutil.copy(kept, out / "parts" / f"{last}.steps.parquet")  # as if killed before the removal
+    for row, steps in episodes[6:]:
+        writer.add(row, steps)
+    writer.close()
+    run = store.consolidate(out, ids, {}, {})
+    want = store.steps_frame([s for _, steps in episodes for s in steps])
+    got = store.steps_frame(pd.read_parquet(out / "steps.parquet"))
+    pd.testing.assert_frame_equal(got[want.columns], want, check_dtype=False)
+    assert len(run.results) == 9 and run.results.episode_id.is_unique
+    assert list((out / "parts").glob("*.steps.parquet")) == []
+    # every batch is whole, the steps of each counted in steps.parquet's footer
+    batches, broken = store.scan_parts(out, set(ids))
+    assert broken == [] and len(store.done_ids(batches)) == 9
