@@ -133,7 +133,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         registry.check_name(s.solver)
     opts = runner.RunOptions(jobs=jobs, executor=args.executor,
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
-                             resume=args.resume, overwrite=args.overwrite)
+                             resume=args.resume, overwrite=args.overwrite, shared_dir=args.shared_dir)
     out = Path(args.out)
     history = history_path(args, out)
     result = api.execute(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
@@ -324,6 +324,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--executor", choices=["local", "dask"], default="local",
                      help="where episodes run: worker processes here, or a Dask cluster")
     run.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:PORT), with --executor dask")
+    run.add_argument("--shared-dir", help="with --executor dask: the path at which the workers see --out (a "
+                                          "shared file system); they store the episodes there themselves")
     run.add_argument("--episode-timeout", type=float, default=300.0,
                      help=f"wall-clock limit of one episode [s]; beyond it the episode is '{Status.TIMEOUT}'")
     run.add_argument("--max-episodes", type=int, default=gridlib.MAX_EPISODES, help="refuse a larger grid")

@@ -36,7 +36,7 @@ LEGACY = {store.RESULTS, store.STEPS, store.META, store.GRID, "report.md", "repo
 LEGACY_FIGURE = re.compile(r".+-(trajectory|controls)\.png|solve-times\.png|speed-[a-z]+\.png|"
                            r"history-trend\.png|prediction-error\.png|compare-speed\.png")
 # a batch of finished episodes, and (older runs) a part of one episode
-PART = re.compile(r"b-[0-9a-f]{16}\.(results|steps)\.parquet|[0-9a-f]{16}(\.json|\.steps\.parquet)")
+PART = re.compile(r"b-[0-9a-f]{16}(-[0-9a-f]{8})?\.(results|steps)\.parquet|[0-9a-f]{16}(\.json|\.steps\.parquet)")
 TMP = re.compile(r"\..+\.tmp")  # a write mpcbench cut short (every write goes through one)
 
 

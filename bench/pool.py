@@ -20,8 +20,10 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import Any
 
+from mpcbench.bench import store
 from mpcbench.bench.jobs import EpisodeSpec, Result, failed_row, run_one
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
@@ -264,9 +266,30 @@ def own_process(solver: str) -> bool:
 DASK_BATCH = 16  # episodes per Dask task (fewer, so that the scheduler's cost per task is shared)
 
 
-def run_batch(specs: list[EpisodeSpec], timeout: float) -> list[Result]:
-    """Run ``specs`` one after the other, each in a forked child with its own wall-clock limit."""
-    return [run_forked(spec, timeout) for spec in specs]
+def run_batch(specs: list[EpisodeSpec], timeout: float, shared: str | None = None, tag: str = "") -> list[Result]:
+    """Run ``specs`` one after the other, each in a forked child with its own wall-clock limit.
+
+    ``shared``: the run folder as this worker sees it. The episodes are then stored there as
+    they finish (batches named with ``tag``, the task's), and only their summaries come back.
+    Run again after its worker was lost, the task skips the episodes its first run stored.
+    """
+    if shared is None:
+        return [run_forked(spec, timeout) for spec in specs]
+    out = Path(shared)
+    if not (out / store.PARTS).is_dir():
+        raise FileNotFoundError(f"shared-dir = '{shared}': no {store.PARTS}/ there on this worker")
+    stored = store.tagged_rows(out, tag)
+    writer = store.PartWriter(out, tag=tag)
+    try:
+        for spec in specs:
+            if spec.id not in stored:
+                row, steps = run_forked(spec, timeout)
+                writer.add(row, steps)
+                writer.tick()
+                stored[spec.id] = row
+    finally:
+        writer.close()
+    return [(stored[s.id], []) for s in specs]
 
 
 def dask_batches(specs: list[EpisodeSpec], workers: int, size: int = DASK_BATCH) -> list[list[EpisodeSpec]]:
@@ -275,26 +298,46 @@ def dask_batches(specs: list[EpisodeSpec], workers: int, size: int = DASK_BATCH)
     return [specs[i:i + size] for i in range(0, len(specs), size)]
 
 
-def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult) -> None:
+def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult,
+             shared: tuple[Path, str] | None = None, on_stored: Callable[[dict[str, Any]], None] | None = None,
+             size: int = DASK_BATCH) -> None:
     """Run every spec on the Dask distributed cluster ``client`` is connected to, a batch per task.
 
     Results come back to the client, which stores them like the local pool's. A task whose
-    worker is lost is run again once (its whole batch, at most ``DASK_BATCH`` episodes); lost
-    twice, its episodes are recorded as ``crashed``.
+    worker is lost is run again (its whole batch, at most ``size`` episodes); lost for good,
+    its episodes are recorded as ``crashed``.
+
+    ``shared``: (the run folder here, the same folder as the workers see it). The workers
+    store the episodes there as they finish, and only the summaries come back
+    (``on_stored``); a task run again after a lost worker runs only the episodes its first
+    run had not stored, and a task lost for good is recorded ``crashed`` for those alone.
     """
+    import hashlib
+
     from distributed import as_completed
 
     workers = max(1, len(client.scheduler_info().get("workers", {})))
-    futures = {client.submit(run_batch, batch, timeout, key=f"episodes-{batch[0].id}-{len(batch)}", retries=1,
-                             pure=False): batch
-               for batch in dask_batches(specs, workers)}
+    futures = {}
+    for batch in dask_batches(specs, workers, size):
+        tag = hashlib.sha256(batch[0].id.encode()).hexdigest()[:8]
+        fut = client.submit(run_batch, batch, timeout, str(shared[1]) if shared else None, tag,
+                            key=f"episodes-{batch[0].id}-{len(batch)}", retries=1, pure=False)
+        futures[fut] = (batch, tag)
     for fut in as_completed(futures):
-        batch = futures[fut]
+        batch, tag = futures[fut]
         try:
-            results = fut.result()
-        except Exception as exc:  # a worker lost twice: the episodes are results, not the end
-            results = [failed_row(spec, Status.CRASHED, f"lost worker ({type(exc).__name__}: {exc})")
-                       for spec in batch]
-        for result in results:
+            results, lost = fut.result(), []
+        except Exception as exc:  # a worker lost for good: the episodes are results, not the end
+            why = f"lost worker ({type(exc).__name__}: {exc})"
+            stored = store.tagged_rows(shared[0], tag) if shared is not None else {}
+            results = [(stored[s.id], []) for s in batch if s.id in stored]
+            lost = [failed_row(s, Status.CRASHED, why) for s in batch if s.id not in stored]
+        if shared is None:
+            for result in results:
+                on_result(result)
+        elif on_stored is not None:
+            for row, _ in results:
+                on_stored(row)
+        for result in lost:
             on_result(result)
         fut.release()  # the client keeps no result it has stored

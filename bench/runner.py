@@ -33,6 +33,7 @@ class RunOptions:
     episode_timeout: float = 300.0
     resume: bool = False
     overwrite: bool = False
+    shared_dir: str | None = None  # the run folder as the Dask workers see it: they store the episodes there
 
 
 def grid_id(specs: list[EpisodeSpec]) -> str:
@@ -62,6 +63,9 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
         raise RunFolderError(f"out = '{out}': exists and is not a folder")
     if opts.executor == "dask" and not opts.scheduler:
         raise RunFolderError("scheduler: --executor dask needs --scheduler ADDRESS")
+    if opts.shared_dir is not None and (opts.executor != "dask" or not str(opts.shared_dir).strip()):
+        raise RunFolderError(f"shared-dir = {opts.shared_dir!r}: expected the run folder's path on the Dask "
+                             "workers, with --executor dask")
     ids = {s.id for s in specs}
     if len(ids) != len(specs):
         raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
@@ -114,6 +118,33 @@ def _connect(opts: RunOptions) -> Any:
                              f"{str(exc)[:120]})") from None
 
 
+def _check_shared(client: Any, out: Path, shared: str) -> None:
+    """Refuse ``--shared-dir`` unless every Dask worker sees the run folder there (finds a file written here)."""
+    import secrets
+
+    parts = out / store.PARTS
+    parts.mkdir(exist_ok=True)
+    token = parts / f".shared-{secrets.token_hex(8)}"
+    token.write_text("mpcbench: is this folder shared with the workers?\n")
+    try:
+        seen = client.run(_sees, str(Path(shared) / store.PARTS / token.name))
+    except Exception as exc:  # distributed raises many types for a worker that cannot answer
+        seen = {f"{type(exc).__name__}: {str(exc)[:80]}": False}
+    finally:
+        token.unlink(missing_ok=True)
+    blind = sorted(w for w, ok in seen.items() if ok is not True)
+    if blind or not seen:
+        if not any(parts.iterdir()):
+            parts.rmdir()
+        raise RunFolderError(f"shared-dir = '{shared}': {len(blind) or 'no'} Dask worker(s) do not see the run "
+                             f"folder '{out}' there" + (f" ({blind[0]})" if blind else ""))
+
+
+def _sees(path: str) -> bool:
+    """On a worker: whether ``path`` is there."""
+    return Path(path).is_file()
+
+
 def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts: RunOptions,
              progress: str = "lines", files: dict[str, Any] | None = None) -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
@@ -127,6 +158,8 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
         if opts.overwrite:
             folder.clear(out)
         out.mkdir(parents=True, exist_ok=True)
+        if client is not None and opts.shared_dir is not None:
+            _check_shared(client, out, opts.shared_dir)
         for stale in (out / store.PARTS).glob(".*.tmp"):  # a write cut short by a kill; never a result
             stale.unlink(missing_ok=True)
         for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
@@ -153,7 +186,8 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
 
         try:
             if client is not None:
-                run_dask(todo, client, opts.episode_timeout, on_result)
+                shared = (out, opts.shared_dir) if opts.shared_dir is not None else None
+                run_dask(todo, client, opts.episode_timeout, on_result, shared, bar.finished)
             else:
                 LocalPool(opts.jobs, opts.episode_timeout).run(
                     todo, on_result, lambda spec: bar.started(f"{spec.scenario.label} {spec.solver}"), parts.tick)

@@ -194,7 +194,8 @@ class PartWriter:
     never taken for a result (``scan_parts`` checks it whole).
     """
 
-    def __init__(self, out: Path, episodes: int | None = None, seconds: float | None = None) -> None:
+    def __init__(self, out: Path, episodes: int | None = None, seconds: float | None = None,
+                 tag: str = "") -> None:
         import time
 
         env_episodes, env_seconds = batch_policy()
@@ -206,6 +207,7 @@ class PartWriter:
         self._steps: list[list[dict[str, Any]]] = []
         self._last = self._clock()
         self._name = 0
+        self._tag = f"-{tag}" if tag else ""  # a Dask task's: its batches, among every writer's
 
     def add(self, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
         """Buffer one finished episode; write the batch when it is due."""
@@ -222,8 +224,8 @@ class PartWriter:
         if not self._rows:
             return
         # named by the clock: name order is write order, so the tables keep the order episodes finished in
-        name = f"b-{max(time.time_ns(), self._name + 1):016x}"
-        self._name = int(name[2:], 16)
+        self._name = max(time.time_ns(), self._name + 1)
+        name = f"b-{self._name:016x}{self._tag}"
         self.out.mkdir(parents=True, exist_ok=True)
         steps = [r for st in self._steps for r in st]
         if steps:  # each episode's steps together, in the order the episodes finished
@@ -307,6 +309,26 @@ def merged_batches(out: Path) -> dict[str, int]:
         return {str(k): int(v) for k, v in data.items()}
     except Exception:  # garbage, or a steps.parquet not written by consolidate: holds no batch
         return {}
+
+
+def tagged_rows(out: Path, tag: str) -> dict[str, dict[str, Any]]:
+    """Episode id -> summary row, of the whole batches a writer with ``tag`` stored in ``out``.
+
+    A Dask task run again after its worker was lost asks this to skip what its first run
+    stored; a broken batch of the tag's is removed (its episodes run again).
+    """
+    parts, rows = out / PARTS, {}
+    merged = merged_batches(out)
+    for path in sorted(parts.glob(f"b-*-{tag}{RESULTS_SUFFIX}")):
+        name = path.name[: -len(RESULTS_SUFFIX)]
+        try:
+            batch = read_batch(parts, name, merged)
+        except ValueError:
+            drop_batch(out, name)
+            continue
+        for row in batch.results.to_dict("records"):
+            rows.setdefault(str(row["episode_id"]), row)
+    return rows
 
 
 def batch_names(out: Path) -> list[str]:

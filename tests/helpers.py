@@ -48,3 +48,44 @@ class SegfaultBackend(CrashingBackend):
             os.kill(os.getpid(), signal.SIGSEGV)
         self._calls += 1
         return self._inner.solve(state, goal)
+
+
+class WorkerKillingBackend:
+    """``null``, except that the first episode it runs kills the process that forked it (a Dask worker), once.
+
+    Once: the file ``$MPCBENCH_TEST_KILL_ONCE`` is created by the first; later episodes find it.
+    """
+
+    def __init__(self, name: str, settings: dict | None = None, warm_start: str = "shifted") -> None:
+        from mpcbench.solvers.null import NullBackend
+
+        self._inner = NullBackend(name, settings, warm_start)
+
+    def setup(self, problem):
+        import os
+        import signal
+        import time
+
+        try:
+            fd = os.open(os.environ["MPCBENCH_TEST_KILL_ONCE"], os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return self._inner.setup(problem)
+        os.close(fd)
+        os.kill(os.getppid(), signal.SIGKILL)  # the worker; this forked child dies with it
+        time.sleep(60)
+
+    def solve(self, state, goal):
+        return self._inner.solve(state, goal)
+
+
+def register_on_workers():
+    """A Dask worker plugin that registers ``test-kill-worker`` on every worker, restarted ones too."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class Register(WorkerPlugin):
+        name = "mpcbench-test-backends"
+
+        def setup(self, worker):
+            registry.register("test-kill-worker", registry.BackendSpec("tests.helpers:WorkerKillingBackend"))
+
+    return Register()

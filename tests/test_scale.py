@@ -94,21 +94,78 @@ def test_resuming_a_complete_grid_does_nothing_and_says_so(tmp_path, capsys):
 def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     grid = _grid(tmp_path, 3, '"rti-osqp", "fatrop-ms"')
-    local, remote = tmp_path / "local", tmp_path / "dask"
+    local, remote, shared = tmp_path / "local", tmp_path / "dask", tmp_path / "shared"
     # --quality off: sampled quality depends on timing (the sample is priced by the clock)
     assert main(["run", str(grid), "--out", str(local), "--jobs", "2", "--quiet", "--no-history",
                  "--quality", "off"]) == 0
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
-        assert main(["run", str(grid), "--out", str(remote), "--executor", "dask", "--scheduler",
-                     c.scheduler_address, "--quiet", "--no-history", "--quality", "off"]) == 0
-    a, b = (pd.read_parquet(d / "results.parquet") for d in (local, remote))
+        dask = ["--executor", "dask", "--scheduler", c.scheduler_address, "--quiet", "--no-history", "--quality",
+                "off"]
+        assert main(["run", str(grid), "--out", str(remote), *dask]) == 0
+        # the workers store the episodes themselves (here they see the folder at the same path)
+        assert main(["run", str(grid), "--out", str(shared), "--shared-dir", str(shared), *dask]) == 0
+    a, b, c_ = (pd.read_parquet(d / "results.parquet") for d in (local, remote, shared))
     cols = [c for c in a.columns if c not in TIMING]
     pd.testing.assert_frame_equal(a[cols], b[cols])
+    pd.testing.assert_frame_equal(a[cols], c_[cols])
     cols = ["episode_id", "step", "x", "y", "v", "omega"]
     # steps.parquet keeps the order episodes finished in; compare them episode by episode
-    sa, sb = (pd.read_parquet(d / "steps.parquet", columns=cols).sort_values(["episode_id", "step"])
-              .reset_index(drop=True) for d in (local, remote))
+    sa, sb, sc = (pd.read_parquet(d / "steps.parquet", columns=cols).sort_values(["episode_id", "step"])
+                  .reset_index(drop=True) for d in (local, remote, shared))
     pd.testing.assert_frame_equal(sa, sb)
+    pd.testing.assert_frame_equal(sa, sc)
+    from mpcbench.bench import store
+
+    assert all("-" in name[2:] for name in store.batch_names(shared))  # every batch a worker's (tagged)
+
+
+def test_shared_dir_the_workers_do_not_see_is_refused_in_one_line(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    out = tmp_path / "run"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+        assert main(["run", "--scenarios", "fig7", "--solvers", "null", "--out", str(out), "--executor", "dask",
+                     "--scheduler", c.scheduler_address, "--shared-dir", str(tmp_path / "elsewhere"),
+                     "--quiet", "--no-history"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "shared-dir = " in err[0] and "do not see the run folder" in err[0], err
+    assert not (out / "parts").exists() and not (out / "results.parquet").exists()
+    assert main(["run", "--scenarios", "fig7", "--solvers", "null", "--out", str(out), "--shared-dir", str(out),
+                 "--quiet", "--no-history"]) == 2  # without --executor dask
+    assert "with --executor dask" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path, monkeypatch):
+    """Tasks of five episodes; the third kills its worker, which is restarted and runs that task again."""
+    distributed = pytest.importorskip("distributed")
+    from mpcbench.bench import store
+    from mpcbench.bench.jobs import expand
+    from mpcbench.bench.pool import run_dask
+    from tests.helpers import register_on_workers
+
+    registry.register("test-kill-worker", BackendSpec("tests.helpers:WorkerKillingBackend"))
+    try:
+        scenarios = load(_grid(tmp_path, 20)).scenarios  # four tasks of five for the one worker
+        specs = expand(scenarios[:2], ["null"]) + expand(scenarios[2:3], ["test-kill-worker"]) \
+            + expand(scenarios[3:], ["null"])
+    finally:
+        registry.unregister("test-kill-worker")
+    out = tmp_path / "run"
+    (out / "parts").mkdir(parents=True)
+    monkeypatch.setenv("MPCBENCH_TEST_KILL_ONCE", str(tmp_path / "killed"))
+    monkeypatch.setenv("MPCBENCH_BATCH", "1")  # the workers store each episode as it finishes
+    stored, lost = [], []
+    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None)
+    with cluster, distributed.Client(cluster) as client:
+        client.register_plugin(register_on_workers())
+        run_dask(specs, client, 60.0, lost.append, (out, str(out)), stored.append, size=5)
+    assert (tmp_path / "killed").is_file()  # the worker was lost once
+    assert lost == [] and sorted(r["episode_id"] for r in stored) == sorted(s.id for s in specs)
+    batches, broken = store.scan_parts(out, None)
+    ids = [e for b in batches.values() for e in b.results.episode_id]
+    assert broken == [] and sorted(ids) == sorted(s.id for s in specs)  # each stored once: none ran twice
+    order = [b.results.episode_id.iloc[0] for _, b in sorted(batches.items())]  # a batch per episode
+    assert order[:2] == [specs[0].id, specs[1].id]  # stored before the loss, and not run again after it
 
 
 @pytest.mark.parametrize("kind", ["random-poses", "obstacle-field", "trap", "narrow-gap"])
