@@ -239,8 +239,9 @@ def well_posed(sc: Scenario, region: list[float]) -> Scenario:
     crossing = math.ceil(diagonal / max(speed * p.dt, 1e-9) / HORIZON_ROUND) * HORIZON_ROUND
     horizon = max(p.horizon, crossing)
     terminal = TERMINAL_FACTOR * p.weight("Q")
-    weight = tuple(np.diag(terminal)) if p.diagonal_weights else tuple(map(tuple, terminal))
-    changes: dict[str, Any] = {"terminal_weight": weight, "horizon": horizon}
+    weight = (tuple(map(float, np.diag(terminal))) if p.diagonal_weights
+              else tuple(tuple(map(float, row)) for row in terminal))
+    changes: dict[str, Any] = {"terminal_weight": _shared(weight), "horizon": horizon}
     notes = [f"Well-posed formulation: terminal weight P = {TERMINAL_FACTOR:g} Q; horizon N = {horizon} "
              f"(crosses the region's {diagonal:.2f} m diagonal at {speed:.2f} m/s, dt = {p.dt:g} s)."]
     if sc.problem.obstacles:
@@ -251,7 +252,15 @@ def well_posed(sc: Scenario, region: list[float]) -> Scenario:
         notes.append(f"Obstacles kept out at the nodes and {SUBSTEPS} points inside each interval, with a margin "
                      f"(obstacle_margin) of {MARGIN_SAFETY:g} x the cut of a {chord * 1e3:.0f} mm chord into the "
                      "scenario's smallest grown obstacle.")
-    return sc.with_(assumptions=(*sc.assumptions, *notes), **changes)
+    return sc.with_(assumptions=_shared((*sc.assumptions, *notes)), **changes)
+
+
+_SHARED: dict[Any, Any] = {}
+
+
+def _shared(value: Any) -> Any:
+    """One object for equal values (the many scenarios of a generator share their notes and weights)."""
+    return _SHARED.setdefault(value, value) if len(_SHARED) < 4096 else _SHARED.get(value, value)
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ REFERENCE_NOTE = (
 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Scenario:
     """One closed-loop task: an OCP, where the robot starts, and how the loop is run.
 

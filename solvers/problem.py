@@ -35,10 +35,13 @@ def _floats(name: str, value: Any, length: int | None, *, allow_inf: bool = Fals
     """Coerce ``value`` to a tuple of floats of ``length``, or raise ``ProblemError``."""
     if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
         raise ProblemError(name, value, "expected a list of numbers")
-    try:
-        out = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ProblemError(name, value, "expected a list of numbers") from None
+    if type(value) is tuple and all(type(v) is float for v in value):
+        out = value  # already in this form: kept, so that a problem's copies share it (a grid holds many)
+    else:
+        try:
+            out = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ProblemError(name, value, "expected a list of numbers") from None
     if length is not None and len(out) != length:
         raise ProblemError(name, value, f"expected {length} numbers, got {len(out)}")
     if any(math.isnan(v) or (not allow_inf and math.isinf(v)) for v in out):
@@ -65,6 +68,8 @@ def _weights(name: str, value: Any, n: int) -> tuple[Any, ...]:
     rows = list(value) if hasattr(value, "__iter__") and not isinstance(value, str | bytes) else None
     if rows and all(hasattr(r, "__iter__") and not isinstance(r, str | bytes) for r in rows):
         matrix = tuple(_floats(f"{name}[{i}]", r, n) for i, r in enumerate(rows))
+        if type(value) is tuple and all(a is b for a, b in zip(matrix, value, strict=False)):
+            matrix = value  # kept, as in _floats
         if len(matrix) != n:
             raise ProblemError(name, value, f"expected {n} rows of {n} numbers, got {len(matrix)} rows")
         m = np.array(matrix)
@@ -104,7 +109,7 @@ class Obstacle:
             raise ProblemError("obstacle.radius", self.radius, "must be positive")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class OcpProblem:
     """A point-stabilization optimal control problem, validated on construction.
 
