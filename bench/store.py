@@ -243,9 +243,16 @@ class PartWriter:
         self.flush()
 
 
+BATCH_COLUMNS = ("episode_id", "status", "steps")
+
+
 @dataclass
 class Batch:
-    """One whole batch on disk: its results rows (its steps are ``<name>.steps.parquet``)."""
+    """One whole batch on disk: its episodes' ids, statuses and step counts (``BATCH_COLUMNS``).
+
+    Its rows are ``<name>.results.parquet``, its steps ``<name>.steps.parquet`` or, once
+    consolidated, in steps.parquet.
+    """
 
     name: str
     results: pd.DataFrame
@@ -272,8 +279,8 @@ def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> 
     import pyarrow.parquet as pq
 
     rpath, spath = parts / f"{name}{RESULTS_SUFFIX}", parts / f"{name}{STEPS_SUFFIX}"
-    try:
-        results = pd.read_parquet(rpath)
+    try:  # only what says the batch is whole: the rows themselves are read where they are used
+        results = pd.read_parquet(rpath, columns=[c for c in BATCH_COLUMNS if c in pq.read_schema(rpath).names])
     except Exception as exc:  # pyarrow raises several types for a garbage file
         raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
     if "episode_id" not in results or "status" not in results or not results.episode_id.is_unique:
@@ -322,11 +329,11 @@ def tagged_rows(out: Path, tag: str) -> dict[str, dict[str, Any]]:
     for path in sorted(parts.glob(f"b-*-{tag}{RESULTS_SUFFIX}")):
         name = path.name[: -len(RESULTS_SUFFIX)]
         try:
-            batch = read_batch(parts, name, merged)
+            read_batch(parts, name, merged)
         except ValueError:
             drop_batch(out, name)
             continue
-        for row in batch.results.to_dict("records"):
+        for row in pd.read_parquet(path).to_dict("records"):
             rows.setdefault(str(row["episode_id"]), row)
     return rows
 
@@ -411,6 +418,9 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    # arrow's default pool (mimalloc) keeps what each streamed table freed, so the process would
+    # grow with the steps; the system allocator gives it back (20,000 episodes: 358 -> 313 MB peak)
+    pa.set_memory_pool(pa.system_memory_pool())
     parts = out / PARTS
     wanted = set(ids)
     merged = merged_batches(out)
@@ -420,20 +430,20 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     counts = {name: n for name, n in counts.items() if n}
     old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
     files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
-    frames = [b.results for b in batches.values()]
-    if frames:
-        held_rows = pd.concat(frames, ignore_index=True).drop_duplicates("episode_id")
-        for b in batches.values():  # their rows are in held_rows now: one copy in memory, not two
-            b.results = b.results.iloc[:0]
-        held_rows = held_rows[held_rows.episode_id.isin(pd.Index(sorted(wanted)))]  # once, not per batch
-        results = results_frame(held_rows)
-        del held_rows
+    if batches:  # gathered as arrow tables (compact), filtered once, and made a DataFrame once
+        rows = pa.concat_tables([pq.read_table(parts / f"{name}{RESULTS_SUFFIX}") for name in batches],
+                                promote_options="default")
+        eids = rows.column("episode_id").to_pandas()
+        rows = rows.filter(pa.array((~eids.duplicated() & eids.isin(pd.Index(sorted(wanted)))).to_numpy()))
+        del eids
+        results = results_frame(rows.to_pandas())
+        del rows
     else:
         results = results_frame([])
     previous = pq.ParquetFile(out / STEPS) if old else None
     sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
     arrow = pa.unify_schemas(sources) if sources else None
-    chosen = step_sample(results.episode_id, sample) if sample is not None and frames else None
+    chosen = step_sample(results.episode_id, sample) if sample is not None and batches else None
 
     kept: list[Any] = []
 
