@@ -430,12 +430,15 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     counts = {name: n for name, n in counts.items() if n}
     old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
     files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
-    if batches:  # gathered as arrow tables (compact), filtered once, and made a DataFrame once
+    # the usual case: each episode in one batch, and each wanted; then nothing need be filtered
+    clean = sum(len(b.results) for b in batches.values()) == len(held) and held.keys() <= wanted
+    if batches:  # gathered as arrow tables, filtered at most once, and made a DataFrame once
         rows = pa.concat_tables([pq.read_table(parts / f"{name}{RESULTS_SUFFIX}") for name in batches],
                                 promote_options="default")
-        eids = rows.column("episode_id").to_pandas()
-        rows = rows.filter(pa.array((~eids.duplicated() & eids.isin(pd.Index(sorted(wanted)))).to_numpy()))
-        del eids
+        if not clean:
+            eids = rows.column("episode_id").to_pandas()
+            rows = rows.filter(pa.array((~eids.duplicated() & eids.isin(pd.Index(sorted(wanted)))).to_numpy()))
+            del eids
         results = results_frame(rows.to_pandas())
         del rows
     else:
@@ -444,6 +447,7 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
     arrow = pa.unify_schemas(sources) if sources else None
     chosen = step_sample(results.episode_id, sample) if sample is not None and batches else None
+    sampled = pa.array(sorted(chosen)) if chosen is not None else None
 
     kept: list[Any] = []
 
@@ -463,9 +467,8 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
         footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(counts, sort_keys=True).encode()}
         with pq.ParquetWriter(path, arrow.with_metadata(footer)) as writer:
             for table, owners in tables_of():  # memory of one batch or row group at a time
-                ids_here = table.column("episode_id").to_pylist()
-                mine = [held.get(e) in owners for e in ids_here]  # wanted, and not held by an earlier batch
-                if not all(mine):
+                if not clean:  # wanted, and not held by an earlier batch
+                    mine = [held.get(e) in owners for e in table.column("episode_id").to_pylist()]
                     table = table.filter(pa.array(mine))
                 for col in arrow.names:
                     if col not in table.column_names:
@@ -476,8 +479,8 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
                 if chosen is None:
                     kept.append(table.select(names))
                 elif len(table):
-                    pick = pa.array([e in chosen for e in table.column("episode_id").to_pylist()])
-                    kept.append(table.filter(pick).select(names))
+                    kept.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=sampled))
+                                .select(names))
 
     write_table(out / RESULTS, results)
     _atomic(out / STEPS, write)
