@@ -233,7 +233,12 @@ def _max_speed(problem: Any) -> float:
 
 def well_posed(sc: Scenario, region: list[float]) -> Scenario:
     """``sc`` with the well-posed formulation (module docstring), each choice stated in its assumptions."""
-    p = sc.problem
+    return sc.with_(**_well_posed(sc.problem, sc.problem.obstacles, sc.assumptions, region))
+
+
+def _well_posed(p: Any, obstacles: tuple[Obstacle, ...], assumptions: tuple[str, ...],
+                region: list[float]) -> dict[str, Any]:
+    """The changes that make problem ``p`` (with ``obstacles``) well-posed, and the assumptions that say so."""
     speed = max_speed(p)
     diagonal = math.hypot(region[1] - region[0], region[3] - region[2])
     crossing = math.ceil(diagonal / max(speed * p.dt, 1e-9) / HORIZON_ROUND) * HORIZON_ROUND
@@ -244,15 +249,15 @@ def well_posed(sc: Scenario, region: list[float]) -> Scenario:
     changes: dict[str, Any] = {"terminal_weight": _shared(weight), "horizon": horizon}
     notes = [f"Well-posed formulation: terminal weight P = {TERMINAL_FACTOR:g} Q; horizon N = {horizon} "
              f"(crosses the region's {diagonal:.2f} m diagonal at {speed:.2f} m/s, dt = {p.dt:g} s)."]
-    if sc.problem.obstacles:
+    if obstacles:
         chord = speed * p.dt / (SUBSTEPS + 1)
-        smallest = min(o.radius for o in p.obstacles) + p.robot_radius
+        smallest = min(o.radius for o in obstacles) + p.robot_radius
         margin = MARGIN_SAFETY * (smallest - math.sqrt(max(smallest**2 - (chord / 2) ** 2, 0.0)))
         changes |= {"obstacle_substeps": SUBSTEPS, "obstacle_margin": round(margin, 6)}
         notes.append(f"Obstacles kept out at the nodes and {SUBSTEPS} points inside each interval, with a margin "
                      f"(obstacle_margin) of {MARGIN_SAFETY:g} x the cut of a {chord * 1e3:.0f} mm chord into the "
                      "scenario's smallest grown obstacle.")
-    return sc.with_(assumptions=_shared((*sc.assumptions, *notes)), **changes)
+    return changes | {"assumptions": _shared((*assumptions, *notes))}
 
 
 _SHARED: dict[Any, Any] = {}
@@ -309,11 +314,14 @@ class Plan:
             fields[key] = tuple(fields[key]) + (0.0,) * (nx - len(fields[key]))
         variant = f"{knob}={value},{i:04d}" if knob else f"{i:04d}"
         tag = f", {knob} = {value}" if knob else ""
+        if p["formulation"] == "well-posed":  # made here, so that the scenario is built (and checked) once
+            base = self.base.problem  # a builder changes only the poses and the obstacles
+            obstacles = fields.get("obstacles", base.obstacles)
+            fields |= _well_posed(base, obstacles, self.base.assumptions, p["region"])
         try:
-            sc = self.base.with_(name=self.name, variant=variant, seed=int(p["seed"]), figure="",
-                                 description=f"{self.kind} #{i} (seed {p['seed']}{tag})",
-                                 knob=knob, knob_value=float(value) if knob else 0.0, **fields)
-            return well_posed(sc, p["region"]) if p["formulation"] == "well-posed" else sc
+            return self.base.with_(name=self.name, variant=variant, seed=int(p["seed"]), figure="",
+                                   description=f"{self.kind} #{i} (seed {p['seed']}{tag})",
+                                   knob=knob, knob_value=float(value) if knob else 0.0, **fields)
         except ProblemError as exc:
             raise GeneratorError(f"{self.kind} #{i}: {exc}") from None
 
