@@ -3,8 +3,9 @@
 Locally, ``jobs`` persistent worker processes (forked once, so the solvers are already
 imported) take one episode at a time; the parent kills a worker whose episode exceeds the
 timeout (``timeout`` row) and replaces a worker that dies (``crashed`` row, with the signal).
-On Dask, each task forks a child for its episode, so the same timeout holds there, and a
-task whose worker is lost is re-run once before it is recorded as ``crashed``.
+On Dask, each task forks one child for its batch of episodes, each episode with its own
+deadline (a child killed at one, or dead, is replaced for the rest), so the same timeout
+holds there; a task whose worker is lost is run again before it is recorded as ``crashed``.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ import signal
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
@@ -208,53 +210,110 @@ class ChildFailed(RuntimeError):
         self.status = status
 
 
+def _read(f: Any, n: int, deadline: float) -> bytes | None:
+    """Exactly ``n`` bytes from pipe ``f`` by ``deadline`` (``TimeoutError`` past it), or ``None`` at its end."""
+    buf = bytearray()
+    while len(buf) < n:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([f], [], [], left)[0]:
+            raise TimeoutError
+        chunk = f.read(min(n - len(buf), 1 << 20))
+        if not chunk:
+            return None
+        buf += chunk
+    return bytes(buf)
+
+
+def _children(calls: list[Callable[[], Any]], timeout: float) -> Iterator[Any]:
+    """``call()`` of each of ``calls``, in order, in forked children, each within ``timeout`` seconds.
+
+    One child makes the calls one after the other and sends each result back (pickled) once
+    it has it, so a batch pays for one fork, not one per call. A call past its limit (its
+    child is killed) or whose child dies gives a ``ChildFailed`` in its place, and a new child
+    takes the calls after it.
+    """
+    i = 0
+    while i < len(calls):
+        read_fd, write_fd = os.pipe()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:  # child
+            _die_with_parent(parent)
+            _mute_stdout()
+            os.close(read_fd)
+            try:
+                with os.fdopen(write_fd, "wb") as f:
+                    for call in calls[i:]:
+                        data = pickle.dumps(call())
+                        f.write(len(data).to_bytes(8, "little") + data)
+                        f.flush()
+            finally:
+                os._exit(0)
+        os.close(write_fd)
+        alive = True
+        try:
+            with os.fdopen(read_fd, "rb", buffering=0) as f:
+                while i < len(calls):
+                    deadline = time.monotonic() + timeout
+                    try:
+                        head = _read(f, 8, deadline)
+                        data = _read(f, int.from_bytes(head, "little"), deadline) if head is not None else None
+                    except TimeoutError:
+                        os.kill(pid, signal.SIGKILL)
+                        os.waitpid(pid, 0)
+                        alive = False
+                        i += 1
+                        yield ChildFailed(Status.TIMEOUT, f"no result within {timeout:g} s; child killed")
+                        break
+                    if data is None:  # the child died before this call's result
+                        _, status = os.waitpid(pid, 0)
+                        alive = False
+                        code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+                        i += 1
+                        yield ChildFailed(Status.CRASHED, f"child {_signal_name(code)}")
+                        break
+                    i += 1
+                    yield pickle.loads(data)
+        finally:
+            if alive:  # done (it exits), or the caller stopped asking (it is killed)
+                if i < len(calls):
+                    os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+
+
 def in_child(fn: Callable[..., Any], *args: Any, timeout: float = 3600.0) -> Any:
     """``fn(*args)`` in a forked child with a wall-clock limit; its result comes back pickled.
 
     For work that must not share a process with other backends (``own_process`` quirk: two
-    copies of one native library) and for executors without a timeout of their own.
+    copies of one native library) and for executors without a timeout of their own. Raises
+    ``ChildFailed`` when the child is killed at its deadline or dies.
     """
-    read_fd, write_fd = os.pipe()
-    parent = os.getpid()
-    pid = os.fork()
-    if pid == 0:  # child
-        _die_with_parent(parent)
-        _mute_stdout()
-        os.close(read_fd)
-        try:
-            data = pickle.dumps(fn(*args))
-            with os.fdopen(write_fd, "wb") as f:
-                f.write(data)
-        finally:
-            os._exit(0)
-    os.close(write_fd)
-    chunks: list[bytes] = []
-    end = time.monotonic() + timeout
-    with os.fdopen(read_fd, "rb", buffering=0) as f:
-        while True:
-            left = end - time.monotonic()
-            if left <= 0 or not select.select([f], [], [], left)[0]:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-                raise ChildFailed(Status.TIMEOUT, f"no result within {timeout:g} s; child killed")
-            chunk = f.read(1 << 16)
-            if not chunk:
-                break
-            chunks.append(chunk)
-    _, status = os.waitpid(pid, 0)
-    if not chunks:
-        code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-        raise ChildFailed(Status.CRASHED, f"child {_signal_name(code)}")
-    return pickle.loads(b"".join(chunks))
+    [out] = _children([lambda: fn(*args)], timeout)
+    if isinstance(out, ChildFailed):
+        raise out
+    return out
+
+
+def forked_results(specs: list[EpisodeSpec], timeout: float) -> Iterator[Result]:
+    """Each episode's result, in order, run in forked children with a wall-clock limit each (``_children``).
+
+    For executors without a timeout of their own. An ``own_process`` backend's episode gets a
+    child of its own; the others share one as long as none fails.
+    """
+    runs: list[list[EpisodeSpec]] = [[]]
+    for spec in specs:
+        if own_process(spec.solver):
+            runs += [[spec], []]
+        else:
+            runs[-1].append(spec)
+    for run in runs:
+        for spec, out in zip(run, _children([partial(run_one, s) for s in run], timeout), strict=True):
+            yield failed_row(spec, out.status, str(out)) if isinstance(out, ChildFailed) else out
 
 
 def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
-    """Run one episode in a forked child with a wall-clock limit (for executors without one)."""
-    try:
-        result: Result = in_child(run_one, spec, timeout=timeout)
-    except ChildFailed as exc:
-        return failed_row(spec, exc.status, str(exc))
-    return result
+    """Run one episode in a forked child with a wall-clock limit."""
+    return next(forked_results([spec], timeout))
 
 
 def own_process(solver: str) -> bool:
@@ -274,19 +333,17 @@ def run_batch(specs: list[EpisodeSpec], timeout: float, shared: str | None = Non
     Run again after its worker was lost, the task skips the episodes its first run stored.
     """
     if shared is None:
-        return [run_forked(spec, timeout) for spec in specs]
+        return list(forked_results(specs, timeout))
     out = Path(shared)
     if not (out / store.PARTS).is_dir():
         raise FileNotFoundError(f"shared-dir = '{shared}': no {store.PARTS}/ there on this worker")
     stored = store.tagged_rows(out, tag)
     writer = store.PartWriter(out, tag=tag)
     try:
-        for spec in specs:
-            if spec.id not in stored:
-                row, steps = run_forked(spec, timeout)
-                writer.add(row, steps)
-                writer.tick()
-                stored[spec.id] = row
+        for row, steps in forked_results([s for s in specs if s.id not in stored], timeout):
+            writer.add(row, steps)
+            writer.tick()
+            stored[row["episode_id"]] = row
     finally:
         writer.close()
     return [(stored[s.id], []) for s in specs]
@@ -296,6 +353,13 @@ def dask_batches(specs: list[EpisodeSpec], workers: int, size: int = DASK_BATCH)
     """``specs`` in tasks of at most ``size`` episodes, and four tasks per worker or more when there are enough."""
     size = max(1, min(size, len(specs) // max(1, 4 * workers)))
     return [specs[i:i + size] for i in range(0, len(specs), size)]
+
+
+def task_tag(batch: list[EpisodeSpec]) -> str:
+    """The tag of a Dask task's batches in a shared run folder (from its first episode's id)."""
+    import hashlib
+
+    return hashlib.sha256(batch[0].id.encode()).hexdigest()[:8]
 
 
 def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult,
@@ -312,14 +376,12 @@ def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: O
     (``on_stored``); a task run again after a lost worker runs only the episodes its first
     run had not stored, and a task lost for good is recorded ``crashed`` for those alone.
     """
-    import hashlib
-
     from distributed import as_completed
 
     workers = max(1, len(client.scheduler_info().get("workers", {})))
     futures = {}
     for batch in dask_batches(specs, workers, size):
-        tag = hashlib.sha256(batch[0].id.encode()).hexdigest()[:8]
+        tag = task_tag(batch)
         fut = client.submit(run_batch, batch, timeout, str(shared[1]) if shared else None, tag,
                             key=f"episodes-{batch[0].id}-{len(batch)}", retries=1, pure=False)
         futures[fut] = (batch, tag)

@@ -140,7 +140,7 @@ def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path,
     distributed = pytest.importorskip("distributed")
     from mpcbench.bench import store
     from mpcbench.bench.jobs import expand
-    from mpcbench.bench.pool import run_dask
+    from mpcbench.bench.pool import run_dask, task_tag
     from tests.helpers import register_on_workers
 
     registry.register("test-kill-worker", BackendSpec("tests.helpers:WorkerKillingBackend"))
@@ -164,7 +164,8 @@ def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path,
     batches, broken = store.scan_parts(out, None)
     ids = [e for b in batches.values() for e in b.results.episode_id]
     assert broken == [] and sorted(ids) == sorted(s.id for s in specs)  # each stored once: none ran twice
-    order = [b.results.episode_id.iloc[0] for _, b in sorted(batches.items())]  # a batch per episode
+    tag = task_tag(specs[:5])  # the task that lost its worker
+    order = [b.results.episode_id.iloc[0] for name, b in sorted(batches.items()) if name.endswith(tag)]
     assert order[:2] == [specs[0].id, specs[1].id]  # stored before the loss, and not run again after it
 
 
@@ -280,3 +281,22 @@ def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode
     # every batch is whole, the steps of each counted in steps.parquet's footer
     batches, broken = store.scan_parts(out, set(ids))
     assert broken == [] and len(store.done_ids(batches)) == 9
+
+
+def _die() -> None:
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_one_child_runs_a_batch_and_a_failure_costs_only_its_own_call():
+    """A Dask task forks once for its batch; a call past its limit or whose child dies is replaced."""
+    from mpcbench.bench.pool import ChildFailed, _children
+
+    t0 = time.monotonic()
+    out = list(_children([os.getpid, os.getpid, _die, os.getpid, lambda: time.sleep(30), os.getpid], 1.0))
+    assert time.monotonic() - t0 < 20
+    first, second, died, third, hung, fourth = out
+    assert first == second != os.getpid()  # the first two calls shared one child
+    assert isinstance(died, ChildFailed) and died.status == "crashed" and "SIGKILL" in str(died)
+    assert third not in (first, os.getpid())  # a new child took the calls after the dead one
+    assert isinstance(hung, ChildFailed) and hung.status == "timeout" and "within 1 s" in str(hung)
+    assert fourth not in (first, third)
