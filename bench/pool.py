@@ -323,6 +323,9 @@ def own_process(solver: str) -> bool:
 
 
 DASK_BATCH = 16  # episodes per Dask task (fewer, so that the scheduler's cost per task is shared)
+# with --shared-dir a lost worker costs only what it had not stored, so a task may hold more,
+# and the workers write fewer, larger batches
+DASK_SHARED_BATCH = 64
 
 
 def run_batch(specs: list[EpisodeSpec], timeout: float, shared: str | None = None, tag: str = "") -> list[Result]:
@@ -364,12 +367,13 @@ def task_tag(batch: list[EpisodeSpec]) -> str:
 
 def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult,
              shared: tuple[Path, str] | None = None, on_stored: Callable[[dict[str, Any]], None] | None = None,
-             size: int = DASK_BATCH) -> None:
+             size: int | None = None) -> None:
     """Run every spec on the Dask distributed cluster ``client`` is connected to, a batch per task.
 
     Results come back to the client, which stores them like the local pool's. A task whose
-    worker is lost is run again (its whole batch, at most ``size`` episodes); lost for good,
-    its episodes are recorded as ``crashed``.
+    worker is lost is run again (its whole batch, at most ``size`` episodes: ``DASK_BATCH``
+    by default, ``DASK_SHARED_BATCH`` with ``shared``); lost for good, its episodes are
+    recorded as ``crashed``.
 
     ``shared``: (the run folder here, the same folder as the workers see it). The workers
     store the episodes there as they finish, and only the summaries come back
@@ -380,6 +384,7 @@ def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: O
 
     workers = max(1, len(client.scheduler_info().get("workers", {})))
     futures = {}
+    size = size or (DASK_SHARED_BATCH if shared is not None else DASK_BATCH)
     for batch in dask_batches(specs, workers, size):
         tag = task_tag(batch)
         fut = client.submit(run_batch, batch, timeout, str(shared[1]) if shared else None, tag,
