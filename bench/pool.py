@@ -244,8 +244,8 @@ def _children(calls: list[Callable[[], Any]], timeout: float) -> Iterator[Any]:
             try:
                 with os.fdopen(write_fd, "wb") as f:
                     for call in calls[i:]:
-                        data = pickle.dumps(call())
-                        f.write(len(data).to_bytes(8, "little") + data)
+                        blob = pickle.dumps(call())
+                        f.write(len(blob).to_bytes(8, "little") + blob)
                         f.flush()
             finally:
                 os._exit(0)

@@ -324,7 +324,8 @@ def tagged_rows(out: Path, tag: str) -> dict[str, dict[str, Any]]:
     A Dask task run again after its worker was lost asks this to skip what its first run
     stored; a broken batch of the tag's is removed (its episodes run again).
     """
-    parts, rows = out / PARTS, {}
+    parts = out / PARTS
+    rows: dict[str, dict[str, Any]] = {}
     merged = merged_batches(out)
     for path in sorted(parts.glob(f"b-*-{tag}{RESULTS_SUFFIX}")):
         name = path.name[: -len(RESULTS_SUFFIX)]
