@@ -89,6 +89,38 @@ def _select(args: argparse.Namespace, resolve: Resolver | None = None) -> tuple[
     return scenarios, solvers
 
 
+def grid_source(args: argparse.Namespace) -> str | None:
+    """A fingerprint of everything a run's episode ids come from, or ``None`` when it cannot be made.
+
+    The grid file's bytes, the options that choose or vary the episodes, mpcbench's version
+    and source files, and the installed plugins: equal fingerprints give the same grid, so a
+    ``--resume`` of a sealed folder with the same one need not generate it again.
+    """
+    import hashlib
+    import json
+    from importlib import metadata
+
+    import mpcbench
+    from mpcbench.solvers import plugins
+
+    h = hashlib.sha256()
+    options = {k: getattr(args, k, None) for k in ("scenarios", "solvers", "profile", "warm_start", "scaling",
+                                                    "max_episodes")}
+    h.update(json.dumps([options, metalib.version()], sort_keys=True, default=str).encode())
+    try:
+        if args.grid:
+            h.update(Path(args.grid).read_bytes())
+        for root, _, names in sorted(os.walk(Path(mpcbench.__file__).parent, followlinks=True)):
+            for name in sorted(n for n in names if n.endswith(".py")):
+                h.update(name.encode() + (Path(root) / name).read_bytes())
+    except OSError:
+        return None  # the run itself says what is wrong with the file
+    for group in (plugins.MODEL_GROUP, plugins.BACKEND_GROUP):
+        h.update(repr(sorted((ep.name, ep.value, ep.dist.version if ep.dist else "")
+                             for ep in metadata.entry_points(group=group))).encode())
+    return h.hexdigest()[:16]
+
+
 def history_path(args: argparse.Namespace, out: Path | None = None) -> Path | None:
     """Where this command records its run: --history, $MPCBENCH_HISTORY, or beside the output folder."""
     if getattr(args, "no_history", False):
@@ -106,6 +138,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not 0 < args.episode_timeout <= MAX_TIMEOUT_S:  # also refuses nan
         raise UsageError(f"episode-timeout = {args.episode_timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
     jobs = args.jobs or os.cpu_count() or 1
+    source = grid_source(args)
+    if args.resume and not args.overwrite and args.out.strip():
+        held = runner.complete(Path(args.out), source)
+        if held is not None:  # the same grid file, options and code as the sealed run: nothing to generate
+            print(f"nothing to do: all {held} episodes of this grid are already in {args.out}", file=sys.stderr)
+            return 0
     records: list[certifylib.Certification] = []
 
     def resolve(plans: list[Plan]) -> list[Scenario]:
@@ -133,7 +171,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         registry.check_name(s.solver)
     opts = runner.RunOptions(jobs=jobs, executor=args.executor,
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
-                             resume=args.resume, overwrite=args.overwrite, shared_dir=args.shared_dir)
+                             resume=args.resume, overwrite=args.overwrite, shared_dir=args.shared_dir,
+                             source=source)
     out = Path(args.out)
     history = history_path(args, out)
     result = api.execute(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),

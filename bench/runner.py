@@ -34,6 +34,7 @@ class RunOptions:
     resume: bool = False
     overwrite: bool = False
     shared_dir: str | None = None  # the run folder as the Dask workers see it: they store the episodes there
+    source: str | None = None  # the fingerprint of what made the grid (``grid.json``; ``complete``)
 
 
 def grid_id(specs: list[EpisodeSpec]) -> str:
@@ -48,6 +49,19 @@ def _held_grid(out: Path) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
+
+
+def complete(out: Path, source: str | None) -> int | None:
+    """The number of episodes, when ``out`` holds its whole grid, sealed, made from the same ``source``.
+
+    So that ``--resume`` on a complete grid need not generate the grid again: ``source`` is a
+    fingerprint of everything the episodes' ids come from (the CLI's ``grid_source``).
+    """
+    held = _held_grid(out) if source is not None and (out / store.GRID).is_file() else None
+    if held is None or held.get("source") != source or not isinstance(held.get("ids"), list):
+        return None
+    ids = set(map(str, held["ids"]))
+    return len(ids) if folder.sealed(out, held["grid"], ids) else None
 
 
 def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = True) -> list[EpisodeSpec]:
@@ -172,9 +186,10 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
         for name, content in (files or {}).items():
             store.write_json(out / name, content)
             folder.record(out, [out / name])
-        if _held_grid(out) is None:
+        held = _held_grid(out)
+        if held is None or held.get("source") != opts.source:  # (prepare checked it is this grid)
             store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
-                                                "ids": sorted(s.id for s in specs)})
+                                                "ids": sorted(s.id for s in specs), "source": opts.source})
             folder.record(out, [out / store.GRID])
         bar = Progress(len(specs), len(specs) - len(todo), progress)
         parts = store.PartWriter(out)

@@ -91,6 +91,33 @@ def test_resuming_a_complete_grid_does_nothing_and_says_so(tmp_path, capsys):
     assert (out / "results.parquet").stat().st_mtime_ns == before
 
 
+def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path, capsys, monkeypatch):
+    """The fingerprint in grid.json stands for the grid; any change to what made it takes the full path."""
+    from mpcbench.bench import grid as gridlib
+
+    grid = _grid(tmp_path, 2)
+    out = tmp_path / "run"
+    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 0
+    capsys.readouterr()
+    real = gridlib.load
+
+    def no_load(*args, **kwargs):
+        raise AssertionError("the grid was generated again")
+
+    monkeypatch.setattr(gridlib, "load", no_load)
+    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+    assert "nothing to do: all 2 episodes" in capsys.readouterr().err
+    monkeypatch.setattr(gridlib, "load", real)
+    grid.write_text(grid.read_text() + "# the same grid, another file\n")
+    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+    assert "nothing to do: all 2 episodes" in capsys.readouterr().err  # found the long way
+    grid.write_text(grid.read_text().replace("count = 2", "count = 3"))
+    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 2
+    assert "holds the results of a different grid" in capsys.readouterr().err
+    assert main(["run", str(grid.with_name("grid.toml")), "--solvers", "null", "--out", str(out), "--resume",
+                 "--quiet", "--no-history"]) == 2  # other options: the long way, and refused
+
+
 def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     grid = _grid(tmp_path, 3, '"rti-osqp", "fatrop-ms"')
