@@ -109,6 +109,8 @@ def grid_source(args: argparse.Namespace) -> str | None:
     h.update(json.dumps([options, metalib.version()], sort_keys=True, default=str).encode())
     try:
         if args.grid:
+            if not Path(args.grid).is_file():
+                return None  # a pipe (``<(...)``) is read once, by the grid loader; no fingerprint
             h.update(Path(args.grid).read_bytes())
         for root, _, names in sorted(os.walk(Path(mpcbench.__file__).parent, followlinks=True)):
             for name in sorted(n for n in names if n.endswith(".py")):

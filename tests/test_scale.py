@@ -118,6 +118,23 @@ def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path,
                  "--quiet", "--no-history"]) == 2  # other options: the long way, and refused
 
 
+def test_a_grid_read_from_a_pipe_is_read_once(tmp_path):
+    """``mpcbench run <(...)``: the fingerprint does not consume the pipe the grid loader reads."""
+    import threading
+
+    text = _grid(tmp_path, 2).read_text()
+    fifo = tmp_path / "grid.fifo"
+    os.mkfifo(fifo)
+    writer = threading.Thread(target=lambda: fifo.write_text(text))
+    writer.start()
+    try:
+        assert main(["run", str(fifo), "--solvers", "null", "--out", str(tmp_path / "run"), "--quiet",
+                     "--no-history"]) == 0
+    finally:
+        writer.join(5)
+    assert len(pd.read_parquet(tmp_path / "run" / "results.parquet")) == 2
+
+
 def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     grid = _grid(tmp_path, 3, '"rti-osqp", "fatrop-ms"')
