@@ -181,5 +181,6 @@ def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: flo
     }
     row |= {k: float(v) for k, v in res.extra.items()}
     plan = np.asarray(res.x_plan, dtype=float)
-    row |= {f"pred_{s}": plan[:, i].tolist() for i, s in enumerate(model.states)}
+    # arrays, not lists: the parent turns them into parquet list columns twice as fast (the same file)
+    row |= {f"pred_{s}": plan[:, i].copy() for i, s in enumerate(model.states)}
     return row
