@@ -231,14 +231,12 @@ def _max_speed(problem: Any) -> float:
     return best
 
 
-def well_posed(sc: Scenario, region: list[float]) -> Scenario:
-    """``sc`` with the well-posed formulation (module docstring), each choice stated in its assumptions."""
-    return sc.with_(**_well_posed(sc.problem, sc.problem.obstacles, sc.assumptions, region))
-
-
 def _well_posed(p: Any, obstacles: tuple[Obstacle, ...], assumptions: tuple[str, ...],
                 region: list[float]) -> dict[str, Any]:
-    """The changes that make problem ``p`` (with ``obstacles``) well-posed, and the assumptions that say so."""
+    """The changes that make problem ``p`` (with ``obstacles``) well-posed, and the assumptions saying so.
+
+    The formulation is the module docstring's; the caller builds the scenario once with these.
+    """
     speed = max_speed(p)
     diagonal = math.hypot(region[1] - region[0], region[3] - region[2])
     crossing = math.ceil(diagonal / max(speed * p.dt, 1e-9) / HORIZON_ROUND) * HORIZON_ROUND

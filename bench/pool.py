@@ -344,8 +344,7 @@ def run_batch(specs: list[EpisodeSpec], timeout: float, shared: str | None = Non
     writer = store.PartWriter(out, tag=tag)
     try:
         for row, steps in forked_results([s for s in specs if s.id not in stored], timeout):
-            writer.add(row, steps)
-            writer.tick()
+            writer.add(row, steps)  # written when due (episodes or seconds since the last write)
             stored[row["episode_id"]] = row
     finally:
         writer.close()

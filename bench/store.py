@@ -280,7 +280,8 @@ def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> 
 
     rpath, spath = parts / f"{name}{RESULTS_SUFFIX}", parts / f"{name}{STEPS_SUFFIX}"
     try:  # only what says the batch is whole: the rows themselves are read where they are used
-        results = pd.read_parquet(rpath, columns=[c for c in BATCH_COLUMNS if c in pq.read_schema(rpath).names])
+        f = pq.ParquetFile(rpath)
+        results = f.read(columns=[c for c in BATCH_COLUMNS if c in f.schema_arrow.names]).to_pandas()
     except Exception as exc:  # pyarrow raises several types for a garbage file
         raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
     if "episode_id" not in results or "status" not in results or not results.episode_id.is_unique:
