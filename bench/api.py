@@ -42,6 +42,10 @@ FULL_STEPS_UP_TO = 200  # larger grids keep the predicted horizons out of the re
 # The report of a grid of any size holds the steps of at most this many episodes (a fixed
 # sample; episode-level tables use every episode), so that its memory does not grow with it.
 STEP_SAMPLE = 2_000
+# Past this many episodes the end phase holds the summaries of a fixed sample of them (the
+# smallest ids) for the report; results.parquet and the history keep every one, streamed, and
+# the report's "Every episode" table counts them all (``reports.report.totals``).
+RESULT_SAMPLE = 20_000
 # run.json describes at most this many scenarios (their configs, for the report's figures and
 # compare's pairing by configuration); past it, compare pairs the rest by label and config_key.
 SCENARIOS_IN_META = 2_000
@@ -193,24 +197,33 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
     }
     folder.unseal(out)
     result = store.consolidate(out, [s.id for s in specs], meta, tables, keep=_keep_step_column(len(specs)),
-                               sample=STEP_SAMPLE)
+                               sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
     written = (store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables))
     folder.record(out, [out / name for name in written])
     if interrupted:
-        print(f"interrupted: {len(result.results)} of {len(specs)} episodes are stored in {out}; "
+        print(f"interrupted: {result.episodes} of {len(specs)} episodes are stored in {out}; "
               "finish with --resume", file=sys.stderr)
         raise KeyboardInterrupt
+    _count_every_episode(out, result)
     if history is not None:
-        try:
-            run_id = historylib.record(history, result.results, result.meta)
+        try:  # every episode, a row group at a time (the result may hold a sample)
+            run_id = historylib.record(history, store.iter_results(out), result.meta)
             if progress != "none":
                 print(f"recorded run {run_id} in {history}", file=sys.stderr)
         except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
             print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
     render(out, result, history)
-    if len(result.results) == len(specs):
+    if result.episodes == len(specs):
         folder.seal(out, runner.grid_id(specs))
     return result
+
+
+def _count_every_episode(out: Path, run_: store.Run) -> None:
+    """A run that holds a sample of its summaries gets the totals of every episode (``tables["totals"]``)."""
+    from mpcbench.reports.report import totals
+
+    if run_.sampled and "totals" not in run_.tables:
+        run_.tables["totals"] = totals(store.iter_results(out))
 
 
 def paper_specs() -> list[EpisodeSpec]:
@@ -226,10 +239,12 @@ def reproduce(out: Path, *, overwrite: bool = False, command: str = "", history:
                    progress=progress)
 
 
-def load(out: Path, step_sample: int | None = None) -> store.Run:
+def load(out: Path, step_sample: int | None = None, result_sample: int | None = None) -> store.Run:
     """A stored run, with the step columns its report needs.
 
-    ``step_sample``: only the steps of at most that many episodes, as a large grid's report holds them.
+    ``step_sample``: only the steps of at most that many episodes, as a large grid's report
+    holds them; ``result_sample``: only the summaries of at most that many, and then the
+    totals of every episode (``tables["totals"]``).
     """
     columns = None
     if (out / store.META).is_file() and (out / store.STEPS).is_file():
@@ -243,12 +258,14 @@ def load(out: Path, step_sample: int | None = None) -> store.Run:
         keep = _keep_step_column(episodes)
         if keep is not None:
             columns = [c for c in store.pq_names(out / store.STEPS) if keep(c)]
-    return store.load_run(out, columns, step_sample)
+    run_ = store.load_run(out, columns, step_sample, result_sample)
+    _count_every_episode(out, run_)
+    return run_
 
 
 def _trend(history: Path | None, result: store.Run) -> pd.DataFrame | None:
     """History rows of this run's (scenario, solver) pairs, when at least two runs hold them."""
-    if history is None or not history.is_file():
+    if history is None or not history.is_file() or result.sampled:  # a line per pair: none for a huge grid
         return None
     try:
         df = historylib.trend(history)
@@ -297,18 +314,25 @@ def render(out: Path, result: store.Run, history: Path | None = None, title: str
     folder.record(out, [*markdown.write(doc, out / "report.md"), *html.write(doc, out / "report.html")])
 
 
-def summary_table(results: pd.DataFrame) -> str:
+def summary_table(results: pd.DataFrame, every: pd.DataFrame | None = None) -> str:
     """Per backend, a small plain table: episodes, each status that occurred, failed, median step time.
 
     Every episode is counted under exactly one status, so the columns add up to ``episodes``.
+    ``every``: the totals of every episode when ``results`` holds a sample (the counts come
+    from it; the median step time from the sample, and its header says so).
     """
-    present = [str(s) for s in Status if (results.status == str(s)).any()]
-    header = ["backend", "episodes", *present, "failed", "median step [ms]"]
+    from mpcbench.reports.report import totals
+
+    counts = (every if every is not None else totals([store.results_frame(results)])).set_index("backend")
+    present = [str(s) for s in Status if str(s) in counts and counts[str(s)].sum() > 0]
+    header = ["backend", "episodes", *present, "failed",
+              "median step [ms]" + (f" ({len(results)}-episode sample)" if every is not None else "")]
+    medians = results.groupby("solver").solve_time_median_s.median()
     rows = []
-    for solver, eps in results.groupby("solver", sort=True):
-        median = eps.solve_time_median_s.median()
-        rows.append([str(solver), str(len(eps)), *(str(int((eps.status == s).sum())) for s in present),
-                     str(int(eps.failed.sum())), f"{median * 1e3:.3g}" if pd.notna(median) else "-"])
+    for solver, c in counts.sort_index().iterrows():
+        median = medians.get(solver, float("nan"))
+        rows.append([str(solver), str(int(c.episodes)), *(str(int(c[s])) for s in present),
+                     str(int(c.failed)), f"{median * 1e3:.3g}" if pd.notna(median) else "-"])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
                        for i, (c, w) in enumerate(zip(r, widths, strict=True))) for r in [header, *rows]]

@@ -191,7 +191,7 @@ def _progress(args: argparse.Namespace) -> str:
 
 def _finish(args: argparse.Namespace, result: store.Run, out: Path, history: Path | None) -> None:
     if not args.quiet:
-        print(api.summary_table(result.results), file=sys.stderr)
+        print(api.summary_table(result.results, result.tables.get("totals")), file=sys.stderr)
     where = f"; history {history}" if history is not None else ""
     print(f"wrote {out / 'report.html'} ({result.meta['wall_time_s']:.1f} s{where})")
 
@@ -226,7 +226,7 @@ def cmd_agree(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
-    api.render(out, api.load(out, api.STEP_SAMPLE), history_path(args, out))
+    api.render(out, api.load(out, api.STEP_SAMPLE, api.RESULT_SAMPLE), history_path(args, out))
     print(f"wrote {out / 'report.html'}")
     if not args.check:
         return 0

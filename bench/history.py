@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import uuid
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ from mpcbench.bench import schema
 
 FILE_NAME = "history.sqlite"
 DEFAULT_PATH = Path("runs") / FILE_NAME  # what `mpcbench history` reads without --db
+HISTORY_CHUNK = 4_096  # summaries turned into rows at a time
 
 
 def beside(out: Path) -> Path:
@@ -113,15 +115,24 @@ def open_read_only(path: Path) -> sqlite3.Connection:
     return conn
 
 
-def record(path: Path, results: pd.DataFrame, meta: dict[str, Any]) -> str:
-    """Add one run's summaries in a single transaction; returns the new run id."""
+def record(path: Path, results: pd.DataFrame | Iterable[pd.DataFrame], meta: dict[str, Any]) -> str:
+    """Add one run's summaries in a single transaction; returns the new run id.
+
+    ``results``: a table, or tables one after the other (``store.iter_results``), so that a
+    grid of any size is recorded holding one chunk at a time.
+    """
     run_id = uuid.uuid4().hex[:12]
     git = meta.get("git", {})
     machine = meta.get("machine", {})
     metrics = [c.name for c in schema.history_columns()]
-    rows = []
-    for r in results.to_dict("records"):
-        rows.append((run_id, r["scenario"], r["variant"], r["solver"], *(_plain(r.get(m)) for m in metrics)))
+    chunks = [results] if isinstance(results, pd.DataFrame) else results
+
+    def rows() -> Iterator[tuple[Any, ...]]:
+        for chunk in chunks:
+            for start in range(0, len(chunk), HISTORY_CHUNK):
+                for r in chunk.iloc[start:start + HISTORY_CHUNK].to_dict("records"):
+                    yield (run_id, r["scenario"], r["variant"], r["solver"], *(_plain(r.get(m)) for m in metrics))
+
     conn = connect(path)
     try:
         conn.execute("BEGIN IMMEDIATE")
@@ -131,7 +142,7 @@ def record(path: Path, results: pd.DataFrame, meta: dict[str, Any]) -> str:
                       json.dumps(meta.get("packages", {}), sort_keys=True), meta.get("command", ""),
                       meta.get("mpcbench_version")))
         names = ", ".join(["run_id", "scenario", "variant", "solver", *metrics])
-        conn.executemany(f"INSERT INTO summaries ({names}) VALUES ({', '.join('?' * (4 + len(metrics)))})", rows)
+        conn.executemany(f"INSERT INTO summaries ({names}) VALUES ({', '.join('?' * (4 + len(metrics)))})", rows())
         conn.execute("COMMIT")
     except BaseException:
         if conn.in_transaction:

@@ -8,6 +8,7 @@ finished (readers sort by episode and step: ``steps_frame``).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -43,6 +44,17 @@ class Run:
     steps: pd.DataFrame
     meta: dict[str, Any]
     tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    @property
+    def episodes(self) -> int:
+        """The episodes the run holds, also when ``results`` holds only a sample of them (``results_sample``)."""
+        sample = self.meta.get("results_sample")
+        return int(sample["of"]) if isinstance(sample, dict) and "of" in sample else len(self.results)
+
+    @property
+    def sampled(self) -> bool:
+        """Whether ``results`` holds only a sample of the run's episodes (a grid too large to hold)."""
+        return self.episodes > len(self.results)
 
 
 def results_frame(rows: list[dict[str, Any]] | pd.DataFrame) -> pd.DataFrame:
@@ -94,10 +106,13 @@ def write_table(path: Path, df: pd.DataFrame) -> None:
     _atomic(path, lambda p: df.to_parquet(p, index=False))
 
 
-def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None) -> Run:
+def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None,
+             result_episodes: int | None = None) -> Run:
     """Read a run folder (``step_columns``: read only those); older runs are read in today's schema.
 
-    ``step_episodes``: read the steps of at most that many episodes (``step_sample``).
+    ``result_episodes``: read the summaries of at most that many episodes (the smallest ids,
+    ``step_sample``; ``meta["results_sample"]`` says so); ``step_episodes``: the steps of at
+    most that many of them.
     """
     if not (path / META).is_file() or not (path / RESULTS).is_file():
         raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
@@ -109,7 +124,7 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
         raise RunError(f"run = '{path}': {META} is not an mpcbench run's metadata")
     # pyarrow and pandas raise many types for a garbage or wrong-shaped file: each is one line here
     try:
-        raw = pd.read_parquet(path / RESULTS)
+        raw, total = _read_results(path / RESULTS, result_episodes)
     except Exception as exc:
         raise RunError(f"run = '{path}': {RESULTS} unreadable ({type(exc).__name__})") from None
     missing = [c for c in ("episode_id", "scenario", "solver", "status") if c not in raw]
@@ -117,6 +132,8 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
         raise RunError(f"run = '{path}': {RESULTS} has no column {missing[0]!r}")
     try:
         results = results_frame(raw)
+        if total > len(results):
+            meta = meta | {"results_sample": {"episodes": len(results), "of": total}}
         has_steps = (path / STEPS).is_file()
         if has_steps and step_columns is not None:
             names = pq_names(path / STEPS)
@@ -124,11 +141,30 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
         chosen = step_sample(results.episode_id, step_episodes) if step_episodes is not None else None
         steps = steps_frame(_read_steps(path / STEPS, step_columns, chosen)) if has_steps else steps_frame([])
         if chosen is not None:
-            meta = meta | {"steps_sample": {"episodes": len(chosen), "of": len(results)}}
+            meta = meta | {"steps_sample": {"episodes": len(chosen), "of": total}}
         tables = {str(n): pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
     except Exception as exc:
         raise RunError(f"run = '{path}': unreadable ({type(exc).__name__}: {str(exc)[:100]})") from None
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+def _read_results(path: Path, size: int | None) -> tuple[pd.DataFrame, int]:
+    """results.parquet, or the rows of its ``size`` smallest episode ids (a row group at a time); and its rows."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path)
+    total = f.metadata.num_rows
+    if size is None or total <= size or "episode_id" not in f.schema_arrow.names:
+        return f.read().to_pandas(), total
+    smallest = pa.array([], pa.large_string())
+    for i in range(f.num_row_groups):  # the ``size`` smallest ids, one row group at a time
+        ids = pa.concat_arrays([smallest, f.read_row_group(i, columns=["episode_id"]).column(0)
+                                .combine_chunks().cast(pa.large_string())])
+        smallest = ids.take(pa.compute.array_sort_indices(ids)[:size])
+    parts = [t.filter(pa.compute.is_in(t.column("episode_id"), value_set=smallest))
+             for t in (f.read_row_group(i) for i in range(f.num_row_groups))]
+    return pa.concat_tables(parts).to_pandas(), total
 
 
 def _read_steps(path: Path, columns: list[str] | None, chosen: set[str] | None) -> pd.DataFrame:
@@ -159,6 +195,8 @@ def pq_names(path: Path) -> list[str]:
 PARTS = "parts"
 GRID = "grid.json"
 ROW_GROUP = 4_000  # steps per row group of the consolidated steps.parquet
+RESULT_ROWS = 16_384  # episodes per row group of the consolidated results.parquet
+RELEASE_EVERY = 16  # batches streamed between two ``release`` calls
 BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
 BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever comes first
 RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
@@ -404,18 +442,24 @@ def step_sample(ids: list[str] | pd.Series, size: int) -> set[str] | None:
 
 
 def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
-                keep: Callable[[str], bool] | None = None, sample: int | None = None) -> Run:
-    """results.parquet, steps.parquet and run.json from the batches holding ``ids``.
+                keep: Callable[[str], bool] | None = None, sample: int | None = None,
+                rows: int | None = None) -> Run:
+    """results.parquet, steps.parquet and run.json from the batches holding ``ids``, streamed.
 
-    Steps are streamed in bounded row groups: first those the previous steps.parquet already
-    holds, then batch by batch in the order the batches were written (each episode's steps
-    together; readers sort by episode and step). The new steps.parquet names in its footer
-    the batches it holds (``MERGED_KEY``), and once every table is in place their steps files
-    are removed, so the steps are on disk once. A kill before that leaves both copies, and
-    the footer says which one counts. The returned run holds the step columns ``keep``
-    accepts (all by default), gathered on the way, so the report needs no second read of
-    steps.parquet; with ``sample``, only the steps of that many episodes (``step_sample``),
-    so that its memory does not grow with the grid.
+    Both tables are written batch by batch, so memory holds one batch (or row group) at a
+    time, not the grid. results.parquet holds the episodes in the order their batches were
+    written, each batch's rows sorted (readers sort: ``results_frame``). Steps go first those
+    the previous steps.parquet already holds, then each batch's (each episode's steps
+    together). The new steps.parquet names in its footer the batches it holds
+    (``MERGED_KEY``), and once every table is in place their steps files are removed, so the
+    steps are on disk once. A kill before that leaves both copies, and the footer says which
+    one counts.
+
+    The returned run holds, gathered on the way so that the report reads nothing twice: with
+    ``rows``, the summaries of at most that many episodes (the smallest ids, ``step_sample``;
+    ``meta["results_sample"]`` says so and ``Run.episodes`` counts them all); the step columns
+    ``keep`` accepts (all by default), of at most ``sample`` episodes (the smallest ids again,
+    so a subset of the summaries held).
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -427,74 +471,168 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     wanted = set(ids)
     merged = merged_batches(out)
     batches, _ = scan_parts(out, wanted)
-    held = done_ids(batches)
+    held = {e: name for e, name in done_ids(batches).items() if e in wanted}  # the batch each episode counts from
     counts = {name: _step_count(b.results) for name, b in batches.items()}
     counts = {name: n for name, n in counts.items() if n}
     old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
     files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
     # the usual case: each episode in one batch, and each wanted; then nothing need be filtered
-    clean = sum(len(b.results) for b in batches.values()) == len(held) and held.keys() <= wanted
-    if batches:  # gathered as arrow tables, filtered at most once, and made a DataFrame once
-        rows = pa.concat_tables([pq.read_table(parts / f"{name}{RESULTS_SUFFIX}") for name in batches],
-                                promote_options="default")
-        if not clean:
-            eids = rows.column("episode_id").to_pandas()
-            rows = rows.filter(pa.array((~eids.duplicated() & eids.isin(pd.Index(sorted(wanted)))).to_numpy()))
-            del eids
-        results = results_frame(rows.to_pandas())
-        del rows
-    else:
-        results = results_frame([])
-    previous = pq.ParquetFile(out / STEPS) if old else None
-    sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
-    arrow = pa.unify_schemas(sources) if sources else None
-    chosen = step_sample(results.episode_id, sample) if sample is not None and batches else None
+    clean = sum(len(b.results) for b in batches.values()) == len(held)
+    summaries = step_sample(list(held), rows) if rows is not None else None
+    pool = list(summaries if summaries is not None else held)
+    chosen = step_sample(pool, sample) if sample is not None else None
     sampled = pa.array(sorted(chosen)) if chosen is not None else None
+    picked = pa.array(sorted(summaries)) if summaries is not None else None
+    shown: list[Any] = []
+
+    def write_results(path: Path) -> None:
+        if not batches:
+            results_frame([]).to_parquet(path, index=False)
+            return
+        # the schema's columns and types, then any other column a batch has (a plugin's); a batch is
+        # written sorted and conformed (``PartWriter``), and readers conform what an older one lacks
+        declared = pa.Schema.from_pandas(results_frame([]), preserve_index=False).remove_metadata()
+        files = [parts / f"{name}{RESULTS_SUFFIX}" for name in batches]
+        arrow = pa.unify_schemas([declared, *(pq.read_schema(f).remove_metadata() for f in files)],
+                                 promote_options="permissive")
+        for table in _stream(path, arrow, ((_read(f), {n}) for f, n in zip(files, batches, strict=True)),
+                             RESULT_ROWS, None if clean else held):
+            shown.append(table if picked is None
+                         else table.filter(pa.compute.is_in(table.column("episode_id"), value_set=picked)))
 
     kept: list[Any] = []
+    previous = pq.ParquetFile(out / STEPS) if old else None
 
-    def tables_of() -> Iterator[tuple[Any, set[str]]]:
+    def step_tables() -> Iterator[tuple[Any, set[str] | None]]:
         """Each source (a row group of the previous steps.parquet, or a batch) and whose rows it keeps."""
         if previous is not None:
             for i in range(previous.num_row_groups):
                 yield previous.read_row_group(i), old
         for f in files:
-            yield pq.read_table(f), {f.name[: -len(STEPS_SUFFIX)]}
+            yield _read(f), {f.name[: -len(STEPS_SUFFIX)]}
 
-    def write(path: Path) -> None:
-        if arrow is None:
+    def write_steps(path: Path) -> None:
+        sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
+        if not sources:
             steps_frame([]).to_parquet(path, index=False)
             return
+        arrow = pa.unify_schemas(sources)
         names = [n for n in arrow.names if keep is None or keep(n)]
         footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(counts, sort_keys=True).encode()}
-        with pq.ParquetWriter(path, arrow.with_metadata(footer)) as writer:
-            for table, owners in tables_of():  # memory of one batch or row group at a time
-                if not clean:  # wanted, and not held by an earlier batch
-                    mine = [held.get(e) in owners for e in table.column("episode_id").to_pylist()]
-                    table = table.filter(pa.array(mine))
-                for col in arrow.names:
-                    if col not in table.column_names:
-                        table = table.append_column(col, pa.nulls(len(table), arrow.field(col).type))
-                table = table.select(arrow.names).cast(arrow)
-                for start in range(0, len(table), ROW_GROUP):  # bounded row groups for fast reads
-                    writer.write_table(table.slice(start, ROW_GROUP))
-                if chosen is None:
-                    kept.append(table.select(names))
-                elif len(table):
-                    kept.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=sampled))
-                                .select(names))
+        for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP,
+                             None if clean else held):
+            if chosen is None:
+                kept.append(table.select(names))
+            elif len(table):
+                kept.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=sampled))
+                            .select(names))
 
-    write_table(out / RESULTS, results)
-    _atomic(out / STEPS, write)
+    _atomic(out / RESULTS, write_results)
+    _atomic(out / STEPS, write_steps)
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
     write_json(out / META, meta | {"tables": sorted(tables)})
     for name in counts:  # steps.parquet holds them now
         (parts / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
+    results = results_frame(pa.concat_tables(shown).to_pandas()) if shown else results_frame([])
     steps = steps_frame(pa.concat_tables(kept).to_pandas()) if kept else steps_frame([])
+    meta = meta | {"tables": sorted(tables)}
+    if summaries is not None:
+        meta |= {"results_sample": {"episodes": len(results), "of": len(held)}}
     if chosen is not None:
-        meta = meta | {"steps_sample": {"episodes": len(chosen), "of": len(results)}}
-    return Run(results=results, steps=steps, meta=meta | {"tables": sorted(tables)}, tables=tables)
+        meta |= {"steps_sample": {"episodes": len(chosen), "of": len(held)}}
+    return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, set[str] | None]], group: int,
+            held: dict[str, str] | None = None) -> Iterator[Any]:
+    """Write ``sources`` into one parquet file of schema ``arrow``, in row groups of about ``group`` rows.
+
+    Each source is a table and the batches its rows may come from (``held``: episode id ->
+    the batch it counts from; ``None``: every row counts). Yields each table as written, so a
+    caller gathers what it needs on the way; memory holds one source and one row group.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pending: list[Any] = []
+    with pq.ParquetWriter(path, arrow) as writer:
+        for n, (table, owners) in enumerate(sources, 1):
+            if n % RELEASE_EVERY == 0:
+                release()
+            if held is not None and owners is not None:
+                eids = table.column("episode_id").to_pylist()
+                table = table.filter(pa.array([held.get(e) in owners for e in eids]))
+            for col in arrow.names:
+                if col not in table.column_names:
+                    table = table.append_column(col, pa.nulls(len(table), arrow.field(col).type))
+            table = table.select(arrow.names).cast(arrow)
+            yield table
+            pending.append(table)
+            if sum(len(t) for t in pending) >= group:
+                _flush(writer, pending, group)
+        _flush(writer, pending, 0)
+    release()
+
+
+def _flush(writer: Any, pending: list[Any], group: int) -> None:
+    """Write ``pending`` as row groups of ``group`` rows, keeping back the rest (``group`` 0: write it all)."""
+    import pyarrow as pa
+
+    if not pending:
+        return
+    table = pa.concat_tables(pending)
+    pending.clear()
+    size = group or max(1, len(table))
+    whole = len(table) - len(table) % size
+    for start in range(0, whole, size):
+        writer.write_table(table.slice(start, size))
+    if whole < len(table):
+        pending.append(table.slice(whole))
+
+
+def release() -> None:
+    """Give the heap memory freed so far back to the system, where the C library can (glibc's ``malloc_trim``).
+
+    glibc keeps what a streamed table freed in its heap, fragmented among live objects, so a
+    phase that holds one batch at a time would look as if it held them all (100,000 episodes:
+    180 MB given back after consolidation). A few milliseconds; called every few batches.
+    """
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+@functools.cache
+def _malloc_trim() -> Callable[[int], int] | None:
+    import ctypes
+    import ctypes.util
+
+    try:
+        return getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), "malloc_trim", None)
+    except OSError:  # no C library to load (not Linux): nothing to give back this way
+        return None
+
+
+def _read(path: Path) -> Any:
+    """One parquet file as an arrow table.
+
+    Not ``pq.read_table``: it goes through arrow's dataset layer, which keeps about 0.15 MB per
+    file it has read (60 MB over the 400 batches of 100,000 episodes).
+    """
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).read()
+
+
+def iter_results(out: Path) -> Iterator[pd.DataFrame]:
+    """results.parquet row group by row group, each conformed to the schema (memory of one row group)."""
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(out / RESULTS)
+    for i in range(f.num_row_groups):
+        yield results_frame(f.read_row_group(i).to_pandas())
+        release()
 
 
 def clear_run(out: Path) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -191,15 +191,77 @@ STEP_COLUMNS = {"episode_id": "string", "scenario": "string", "variant": "string
                 "step": "int64", "steady": "bool", "solve_time_s": "float64", "solver_ok": "bool"}
 
 
-def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, paper: bool) -> list[str]:
-    """Three lines: what ran, how the episodes ended, and the paper's claims (paper) or the fastest backend."""
+TOTAL_KEYS = ["solver", "status"]
+
+
+def totals(frames: Iterable[pd.DataFrame]) -> pd.DataFrame:
+    """Per backend, over every episode, one chunk of the results at a time: outcome counts and means.
+
+    For a grid too large to hold (its report shows a sample): memory holds one chunk and the
+    per-(backend, status) sums, so it does not grow with the grid. Success and goal reached
+    are counted as the scoreboard counts them.
+    """
+    acc: pd.DataFrame | None = None
+    for df in frames:
+        reached = df.converged & (df.steps >= 0)
+        part = df.assign(goal=df.converged.astype(int), failed=df.failed.astype(int),
+                         goal_steps=df.steps.where(reached, 0), error=df.final_error.fillna(0.0),
+                         errors=df.final_error.notna().astype(int)).groupby(TOTAL_KEYS, sort=False).agg(
+            episodes=("episode_id", "size"), goal=("goal", "sum"), failed=("failed", "sum"),
+            goal_steps=("goal_steps", "sum"), error=("error", "sum"), errors=("errors", "sum"),
+            clearance=("min_clearance", "min"))
+        both = part if acc is None else pd.concat([acc, part])
+        acc = both.groupby(level=TOTAL_KEYS, sort=False).agg(
+            {"episodes": "sum", "goal": "sum", "failed": "sum", "goal_steps": "sum", "error": "sum",
+             "errors": "sum", "clearance": "min"})
+    if acc is None or acc.empty:
+        return pd.DataFrame(columns=["backend", "episodes"])
+    acc = acc.reset_index()
+    counts = acc.pivot_table(index="solver", columns="status", values="episodes", aggfunc="sum", fill_value=0)
+    per = acc.groupby("solver").agg({"episodes": "sum", "goal": "sum", "failed": "sum", "goal_steps": "sum",
+                                      "error": "sum", "errors": "sum", "clearance": "min"})
+    converged = counts["converged"] if "converged" in counts else 0
+    board = pd.DataFrame({
+        "backend": per.index,
+        "episodes": per.episodes.to_numpy(),
+        "success [%]": (100.0 * converged / per.episodes).to_numpy(),
+        "goal reached [%]": (100.0 * per.goal / per.episodes).to_numpy(),
+        **{str(s): counts[s].to_numpy() for s in counts.columns},
+        "failed": per.failed.to_numpy(),
+        "mean steps to goal": (per.goal_steps / per.goal.where(per.goal > 0)).to_numpy(),
+        "mean final error [m]": (per.error / per.errors.where(per.errors > 0)).to_numpy(),
+        "min clearance [m]": per.clearance.to_numpy(),
+    })
+    return board.reset_index(drop=True)
+
+
+TOTAL_COLUMNS = ("backend", "episodes", "success [%]", "goal reached [%]", "failed", "mean steps to goal",
+                 "mean final error [m]", "min clearance [m]")
+TOTAL_FORMATS = {"success [%]": ".1f", "goal reached [%]": ".1f", "mean steps to goal": ".1f",
+                 "mean final error [m]": "sig3", "min clearance [m]": "sig3"}
+
+
+def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, paper: bool,
+            every: pd.DataFrame | None = None) -> list[str]:
+    """Three lines: what ran, how the episodes ended, and the paper's claims (paper) or the fastest backend.
+
+    ``every``: ``totals`` of every episode, when ``results`` holds a sample: the episode count
+    and the outcomes are then counted from it.
+    """
     keys = [k for k in speed.PROBLEM if k in results]
     problems = len(results.drop_duplicates(keys)) if len(results) else 0
     counts = results.status.value_counts()
+    what = (f"{plural(len(results), 'episode')}: {plural(problems, 'problem')} (from "
+            f"{plural(results.scenario.nunique(), 'scenario')}) and "
+            f"{plural(results.solver.nunique(), 'backend')}.")
+    if every is not None and not every.empty:
+        statuses = [c for c in every.columns if c not in TOTAL_COLUMNS]
+        counts = every[statuses].sum().astype(int).sort_values(ascending=False)
+        counts = counts[counts > 0]
+        what = (f"{plural(int(every.episodes.sum()), 'episode')} and {plural(len(every), 'backend')}; "
+                f"the tables and figures below show a fixed sample of {len(results)} of them.")
     ended = ", ".join(f"{k} {v}" for k, v in counts.items())
-    lines = [f"{plural(len(results), 'episode')}: {plural(problems, 'problem')} (from "
-             f"{plural(results.scenario.nunique(), 'scenario')}) and "
-             f"{plural(results.solver.nunique(), 'backend')}.",
+    lines = [what,
              f"Outcomes: {ended}" + (" (collisions explained under Episodes)." if "collision" in counts else ".")]
     if paper and claims is not None and not claims.empty:
         c = claims.verdict.value_counts()
@@ -230,9 +292,19 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
     board, n_common = speed.scoreboard(results, steps)
-    doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common), paper), box=True), Contents())
+    every = tables.get("totals")
+    if every is not None and (every.empty or int(every.episodes.sum()) <= len(results)):
+        every = None  # the report holds every episode: no sample to speak of
+    doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common), paper, every), box=True),
+            Contents())
     sample = meta.get("steps_sample")
-    if isinstance(sample, dict):  # a large grid: step-level figures from a fixed sample of its episodes
+    if every is not None:  # a grid too large to hold: a fixed sample; the totals count all
+        doc.add(Text(f"This grid has {int(every.episodes.sum())} episodes. Every table and figure below uses a "
+                     f"fixed sample of {len(results)} of them (the smallest episode ids, which are hashes), "
+                     "except \"Every episode\", which counts all of them from results.parquet"
+                     + (f"; the step-level ones use the steps of {sample.get('episodes')} of the sample"
+                        if isinstance(sample, dict) else "") + "."))
+    elif isinstance(sample, dict):  # a large grid: step-level figures from a fixed sample of its episodes
         doc.add(Text("Step-level tables and figures (per-step times, distributions, trajectories) use the "
                      f"steps of {sample.get('episodes')} of the {sample.get('of')} episodes, a fixed sample (the "
                      "smallest "
@@ -248,6 +320,13 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                  + (f"It is computed on the {plural(n_common, 'episode')} common to "
                     + ("both backends." if n_back == 2 else f"all {n_back} backends.") if n_back > 1 else "")),
             Table("Scoreboard", board, formats=speed.SCOREBOARD_FORMATS))
+    if every is not None:
+        doc.add(Heading("Every episode"),
+                Text("Counted over all the grid's episodes, not the sample: episodes per status, `failed` "
+                     "(a solver failure, a timeout or a crash), the mean steps of the episodes that reached the "
+                     "goal, the mean final error, and the smallest clearance of any episode (a dash where there "
+                     "is no obstacle)."),
+                Table("Every episode", every, formats=TOTAL_FORMATS))
     doc.add(*reference_section(results, tables.get("attribution"), meta))
     if claims is not None and not claims.empty:
         counts = claims.verdict.value_counts().to_dict()

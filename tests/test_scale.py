@@ -148,7 +148,10 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
         assert main(["run", str(grid), "--out", str(remote), *dask]) == 0
         # the workers store the episodes themselves (here they see the folder at the same path)
         assert main(["run", str(grid), "--out", str(shared), "--shared-dir", str(shared), *dask]) == 0
-    a, b, c_ = (pd.read_parquet(d / "results.parquet") for d in (local, remote, shared))
+    from mpcbench.bench import store
+
+    # results.parquet keeps the order the batches were written in; compare them sorted, as readers do
+    a, b, c_ = (store.results_frame(pd.read_parquet(d / "results.parquet")) for d in (local, remote, shared))
     cols = [c for c in a.columns if c not in TIMING]
     pd.testing.assert_frame_equal(a[cols], b[cols])
     pd.testing.assert_frame_equal(a[cols], c_[cols])
@@ -158,8 +161,6 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
                   .reset_index(drop=True) for d in (local, remote, shared))
     pd.testing.assert_frame_equal(sa, sb)
     pd.testing.assert_frame_equal(sa, sc)
-    from mpcbench.bench import store
-
     assert all("-" in name[2:] for name in store.batch_names(shared))  # every batch a worker's (tagged)
 
 
@@ -344,3 +345,45 @@ def test_one_child_runs_a_batch_and_a_failure_costs_only_its_own_call():
     assert third not in (first, os.getpid())  # a new child took the calls after the dead one
     assert isinstance(hung, ChildFailed) and hung.status == "timeout" and "within 1 s" in str(hung)
     assert fourth not in (first, third)
+
+
+def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from_a_sample(tmp_path, monkeypatch,
+                                                                                          capsys):
+    """Past ``RESULT_SAMPLE`` episodes the end phase holds a fixed sample; the tables and the history keep all."""
+    import sqlite3
+
+    from mpcbench.bench import api
+
+    monkeypatch.setattr(api, "RESULT_SAMPLE", 5)
+    monkeypatch.setattr(api, "STEP_SAMPLE", 2)
+    monkeypatch.setenv("MPCBENCH_BATCH", "3")  # several batches, so results.parquet is written batch by batch
+    out, db = tmp_path / "run", tmp_path / "history.sqlite"
+    assert main(["run", str(_grid(tmp_path, 12, '"null"')), "--out", str(out), "--jobs", "1", "--history",
+                 str(db)]) == 0
+    printed = capsys.readouterr().err
+    stored = pd.read_parquet(out / "results.parquet")
+    assert len(stored) == 12 and stored.episode_id.is_unique
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("SELECT count(*) FROM summaries").fetchone()[0] == 12
+    steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id"])
+    assert set(steps.episode_id) == set(stored.episode_id)
+    # the CLI's summary counts every episode; its median comes from the sample and says so
+    line = next(row for row in printed.splitlines() if row.startswith("null "))
+    assert line.split()[1] == "12" and "5-episode sample" in printed
+    smallest = sorted(stored.episode_id)[:5]
+    for render in ("run", "report"):
+        if render == "report":
+            assert main(["report", str(out)]) == 0
+        text = (out / "report.md").read_text()
+        assert "This grid has 12 episodes" in text and "fixed sample of 5 of them" in text
+        assert "the steps of 2 of the sample" in text
+        every = text[text.index("**Every episode**"):].split("\n\n")[1].splitlines()
+        row = [c.strip() for c in every[2].strip("|").split("|")]
+        assert row[:2] == ["null", "12"]
+        head = [c.strip() for c in every[0].strip("|").split("|")]
+        counts = {h: int(v) for h, v in zip(head, row, strict=True) if h in {"converged", "stuck", "collision"}}
+        assert sum(counts.values()) == 12 and counts == stored.status.value_counts().to_dict()
+        # the episode table shows the sample: the five smallest ids' variants
+        variants = set(stored.set_index("episode_id").loc[smallest, "variant"])
+        shown = text[text.index("**Episode outcomes"):].split("\n\n")[1].splitlines()[2:]
+        assert {r.strip("|").split("|")[1].strip() for r in shown} == variants
