@@ -55,10 +55,10 @@ def _described(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
     """One spec per scenario label, at most ``SCENARIOS_IN_META`` of them (the first in grid order)."""
     seen: dict[str, EpisodeSpec] = {}
     for s in specs:
-        if s.scenario.label not in seen:
+        if s.label not in seen:
             if len(seen) >= SCENARIOS_IN_META:
                 break
-            seen[s.scenario.label] = s
+            seen[s.label] = s
     return list(seen.values())
 
 
@@ -140,7 +140,7 @@ def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: 
     if kind not in RUN_KINDS:
         raise ValueError(f"kind = {kind!r}: expected one of {', '.join(RUN_KINDS)}")
     opts = opts or runner.RunOptions()
-    wanted = [name for s in specs for name in s.scenario.studies] + list(extra_studies)
+    wanted = list(dict.fromkeys(name for s in specs for name in s.studies)) + list(extra_studies)
     studies.check(wanted)
     runner.prepare(out, specs, opts, scan=False)  # raises before anything is written
     grid = runner.grid_id(specs)
@@ -177,12 +177,11 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "command": command,
         "solvers": sorted(solvers),
         "backends": registry.describe(solvers),
-        "scenarios": {s.scenario.label: s.scenario.config() | {
-            "description": s.scenario.description, "figure": s.scenario.figure,
-            "assumptions": list(s.scenario.assumptions), "controls": _controls(s.scenario),
-            **({"reference": s.scenario.reference_outcome} if s.scenario.reference else {})}
-            for s in _described(specs)},
-        **({"scenarios_described": SCENARIOS_IN_META} if len({s.scenario.label for s in specs}) > SCENARIOS_IN_META
+        "scenarios": {label: sc.config() | {
+            "description": sc.description, "figure": sc.figure, "assumptions": list(sc.assumptions),
+            "controls": _controls(sc), **({"reference": sc.reference_outcome} if sc.reference else {})}
+            for label, sc in ((s.label, s.scenario) for s in _described(specs))},
+        **({"scenarios_described": SCENARIOS_IN_META} if len({s.label for s in specs}) > SCENARIOS_IN_META
            else {}),
         **({"certification": [{"name": c.name, "kind": c.kind, "certify": c.certify, "count": c.count,
                                "kept": c.kept, "drawn": c.drawn, "rejected": c.rejected,

@@ -61,14 +61,15 @@ def _out(text: str) -> Path:
 Resolver = Callable[[list[Plan]], list[Scenario]]
 
 
-def _select(args: argparse.Namespace, resolve: Resolver | None = None) -> tuple[list[Scenario], list[str] | None]:
+def _select(args: argparse.Namespace, resolve: Resolver | None = None
+            ) -> tuple[list[gridlib.Source], list[str] | None]:
     """The scenarios and backends the arguments name.
 
     ``resolve`` certifies a grid's pending generators; without it they give their first
     draws, uncertified.
     """
     _out(args.out)
-    scenarios: list[Scenario] = []
+    scenarios: list[gridlib.Source] = []
     solvers = _csv("solvers", args.solvers)
     if args.max_episodes < 1:
         raise UsageError(f"max-episodes = {args.max_episodes}: must be at least 1")
@@ -218,7 +219,7 @@ def cmd_agree(args: argparse.Namespace) -> int:
     scenarios, solvers = _select(args)
     if args.states < 1:
         raise UsageError(f"states = {args.states}: must be at least 1")
-    table = api.agree(scenarios, solvers or ["all"], out, args.states)
+    table = api.agree([gridlib.made(s) for s in scenarios], solvers or ["all"], out, args.states)
     print(f"wrote {out / 'agreement.html'} ({len(table)} answers, {int(table.flagged.sum())} flagged)")
     return 0
 

@@ -301,6 +301,11 @@ class Plan:
         """Draws per sweep value before certification gives up."""
         return int(self.params["max_draws"]) or 10 * self.count + 20
 
+    def variant(self, i: int, value: Any = None) -> str:
+        """The variant of scenario ``i`` (at sweep value ``value``), known without drawing it."""
+        knob, _ = self.sweep
+        return f"{knob}={value},{i:04d}" if knob else f"{i:04d}"
+
     def draw(self, i: int, value: Any = None) -> Scenario:
         """Scenario ``i`` (at sweep value ``value``)."""
         knob, _ = self.sweep
@@ -310,7 +315,7 @@ class Plan:
         nx = self.base.problem.dynamics.nx
         for key in ("start", "goal"):  # poses are (x, y, theta); further states start at rest
             fields[key] = tuple(fields[key]) + (0.0,) * (nx - len(fields[key]))
-        variant = f"{knob}={value},{i:04d}" if knob else f"{i:04d}"
+        variant = self.variant(i, value)
         tag = f", {knob} = {value}" if knob else ""
         if p["formulation"] == "well-posed":  # made here, so that the scenario is built (and checked) once
             base = self.base.problem  # a builder changes only the poses and the obstacles

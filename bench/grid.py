@@ -66,12 +66,12 @@ class Grid:
     repeated ``repeats`` times.
     """
 
-    scenarios: list[Scenario]
+    scenarios: list[Source]
     solvers: list[str] | None = None
     pending: list[Plan] = field(default_factory=list)
     repeats: int = 1
 
-    def with_certified(self, scenarios: list[Scenario]) -> list[Scenario]:
+    def with_certified(self, scenarios: list[Scenario]) -> list[Source]:
         """Every scenario: the ones read from the file and the resolved ``pending`` ones, repeated."""
         combos = [{"_rep": r} for r in range(1, self.repeats + 1)] if self.repeats > 1 else [{}]
         return self.scenarios + [v for sc in scenarios for v in _vary("grid", sc, combos)]
@@ -109,25 +109,127 @@ def _axes(where: str, axes: Any, known: set[str]) -> list[dict[str, Any]]:
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(axes[k] for k in keys))]
 
 
-def _vary(where: str, scenario: Scenario, combos: list[dict[str, Any]]) -> list[Scenario]:
+def _combo_variant(variant: str, combo: dict[str, Any]) -> str:
+    """The variant of a scenario varied by ``combo``: ``variant,key=value,...`` (``_rep`` reads ``rep``)."""
+    label = ",".join(f"{k.lstrip('_')}={v}" for k, v in combo.items())
+    return f"{variant},{label}" if variant else label
+
+
+def _vary_one(where: str, scenario: Scenario, combo: dict[str, Any]) -> Scenario:
+    changes = {k: v for k, v in combo.items() if not k.startswith("_")}
+    try:
+        return scenario.with_(variant=_combo_variant(scenario.variant, combo), **changes)
+    except (ProblemError, TypeError) as exc:
+        raise GridError(f"{where} {scenario.label!r}: {exc}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class Draw:
+    """A generated scenario made only when it is needed: draw ``i`` of ``plan`` at ``value``, then ``combos``.
+
+    A grid of a million generated scenarios holds these (about 150 bytes each, the plan
+    shared) instead of the scenarios (about 1 KB each); ``make`` builds the scenario, the
+    same every time, and its name, label, backends and studies are known without it.
+    ``where`` names the generator in an error; each of ``combos`` is ``(where, combo)`` as
+    ``[grid]`` or the command line varies it.
+    """
+
+    plan: Plan
+    i: int
+    value: Any
+    where: str
+    combos: tuple[tuple[str, dict[str, Any]], ...] = ()
+
+    @property
+    def name(self) -> str:
+        """The generator's name, as the scenario's."""
+        return self.plan.name
+
+    @property
+    def label(self) -> str:
+        """The scenario's label (``name[variant]``)."""
+        variant = self.plan.variant(self.i, self.value)
+        for _, combo in self.combos:
+            variant = _combo_variant(variant, combo)
+        return f"{self.name}[{variant}]"
+
+    def _names(self, key: str) -> tuple[str, ...]:
+        """A list field the combos may set, else the base's (a generator keeps the base's)."""
+        found = getattr(self.plan.base, key)
+        for _, combo in self.combos:
+            found = combo.get(key, found)
+        return tuple(found)
+
+    @property
+    def solvers(self) -> tuple[str, ...]:
+        """The scenario's own backends."""
+        return self._names("solvers")
+
+    @property
+    def studies(self) -> tuple[str, ...]:
+        """The side studies the scenario carries."""
+        return self._names("studies")
+
+    def vary(self, where: str, combo: dict[str, Any], shared: dict[tuple[int, int], Any] | None = None) -> Draw:
+        """The same draw, then varied by ``combo`` (checked when it is made).
+
+        ``shared``: the combinations already made in this pass, so that the many draws varied
+        alike share one tuple of them.
+        """
+        combos = (*self.combos, (where, combo))
+        if shared is not None:
+            combos = shared.setdefault((id(self.combos), id(combo)), combos)
+        return Draw(self.plan, self.i, self.value, self.where, combos)
+
+    def make(self) -> Scenario:
+        """The scenario: drawn, then varied; a draw or a combination that fails names the file and field."""
+        try:
+            scenario = self.plan.draw(self.i, self.value)
+        except GeneratorError as exc:
+            raise GridError(f"{self.where}: {exc}") from None
+        for where, combo in self.combos:
+            scenario = _vary_one(where, scenario, combo)
+        return scenario
+
+
+Source = Scenario | Draw  # what a grid lists: a scenario, or a generated one to be made when needed
+
+
+def made(source: Source) -> Scenario:
+    """The scenario itself (a ``Draw`` is made)."""
+    return source if isinstance(source, Scenario) else source.make()
+
+
+def _vary(where: str, scenario: Source, combos: list[dict[str, Any]],
+          shared: dict[tuple[int, int], Any] | None = None) -> list[Source]:
     if combos == [{}]:
         return [scenario]
-    out = []
-    for combo in combos:
-        label = ",".join(f"{k.lstrip('_')}={v}" for k, v in combo.items())  # _rep -> rep=k
-        variant = f"{scenario.variant},{label}" if scenario.variant else label
-        changes = {k: v for k, v in combo.items() if not k.startswith("_")}
-        try:
-            out.append(scenario.with_(variant=variant, **changes))
-        except (ProblemError, TypeError) as exc:
-            raise GridError(f"{where} {scenario.label!r}: {exc}") from None
-    return out
+    if isinstance(scenario, Draw):
+        return [scenario.vary(where, combo, shared) for combo in combos]
+    return [_vary_one(where, scenario, combo) for combo in combos]
 
 
-def vary(scenarios: list[Scenario], axes: dict[str, list[Any]], where: str = "command line") -> list[Scenario]:
+def _vary_all(where: str, scenarios: list[Source], combos: list[dict[str, Any]]) -> list[Source]:
+    """Every scenario at every combination; a generator's first draws are made (``_first_made``)."""
+    shared: dict[tuple[int, int], Any] = {}
+    return _first_made([v for sc in scenarios for v in _vary(where, sc, combos, shared)])
+
+
+def vary(scenarios: list[Source], axes: dict[str, list[Any]], where: str = "command line") -> list[Source]:
     """Every scenario at every combination of ``axes`` (scenario or problem fields), as variants."""
-    combos = _axes(where, axes, PROBLEM_KEYS | SCENARIO_KEYS)
-    return [v for sc in scenarios for v in _vary(where, sc, combos)]
+    return _vary_all(where, scenarios, _axes(where, axes, PROBLEM_KEYS | SCENARIO_KEYS))
+
+
+def _first_made(sources: list[Source]) -> list[Source]:
+    """``sources``, once every generator's first draw is made at each sweep value and combination.
+
+    So that a wrong parameter or axis value is named when the grid is read, not when its
+    episodes are expanded (the other draws are made then).
+    """
+    for source in sources:
+        if isinstance(source, Draw) and source.i == 0:
+            source.make()
+    return sources
 
 
 def _generator(where: str, entry: Any, max_count: int | None = None) -> Plan:
@@ -157,7 +259,7 @@ def _base(where: str, base: Any, earlier: dict[str, Scenario]) -> Scenario:
                         f"known: {', '.join(known)}") from None
 
 
-def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -> list[Scenario]:
+def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -> list[Source]:
     _unknown(where, set(entry), ENTRY_KEYS)
     name = entry.get("name")
     if not isinstance(name, str) or not name:
@@ -254,7 +356,7 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     _unknown(str(path), set(data), TOP_KEYS)
     _count(path, data, max_episodes)
     solvers = _names(str(path), "solvers", data["solvers"]) if "solvers" in data else None
-    scenarios: list[Scenario] = []
+    scenarios: list[Source] = []
     for name in _names(str(path), "scenarios", data.get("scenarios", [])):
         try:
             scenarios += builtin(name)
@@ -277,10 +379,8 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
         if gen.referenced:
             pending.append(gen)
             continue
-        try:
-            scenarios += gen.scenarios()
-        except GeneratorError as exc:
-            raise GridError(f"{path}: generator[{i}] {shown(gen.name)}: {exc}") from None
+        where = f"{path}: generator[{i}] {shown(gen.name)}"
+        scenarios += [Draw(gen, k, v, where) for v in gen.sweep[1] for k in range(gen.count)]
     axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
@@ -292,7 +392,7 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     combos = _axes(str(path), axes, PROBLEM_KEYS | SCENARIO_KEYS)
     if repeats > 1:
         combos = [c | {"_rep": r} for c in combos for r in range(1, repeats + 1)]
-    scenarios = [v for sc in scenarios for v in _vary(str(path), sc, combos)]
+    scenarios = _vary_all(str(path), scenarios, combos)
     if not scenarios and not pending:
         raise GridError(f"{path}: no scenarios (add scenarios = [...] or [[scenario]] tables)")
     counts = Counter(s.label for s in scenarios)  # linear: a grid may hold a million scenarios

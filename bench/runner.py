@@ -205,7 +205,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
                 run_dask(todo, client, opts.episode_timeout, on_result, shared, bar.finished)
             else:
                 LocalPool(opts.jobs, opts.episode_timeout).run(
-                    todo, on_result, lambda spec: bar.started(f"{spec.scenario.label} {spec.solver}"), parts.tick)
+                    todo, on_result, lambda spec: bar.started(f"{spec.label} {spec.solver}"), parts.tick)
         finally:
             parts.close()  # what finished is stored, however the run ends (but a kill -9)
             bar.close()

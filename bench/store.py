@@ -1,9 +1,11 @@
 """Results on disk: results.parquet (one row per episode), steps.parquet (one per step), run.json.
 
 Every file is written to a temporary name in the same folder and moved into place, so a
-reader never sees a half-written file. results.parquet is sorted before writing, so diffs
-are stable; steps.parquet holds each episode's steps together, episodes in the order they
-finished (readers sort by episode and step: ``steps_frame``).
+reader never sees a half-written file. Both tables are written batch by batch, so that no
+process holds a whole grid: results.parquet holds the batches in the order they were
+written, each sorted (readers sort: ``results_frame``); steps.parquet holds each episode's
+steps together, episodes in the order they finished (readers sort by episode and step:
+``steps_frame``).
 """
 
 from __future__ import annotations

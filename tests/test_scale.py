@@ -387,3 +387,50 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
         variants = set(stored.set_index("episode_id").loc[smallest, "variant"])
         shown = text[text.index("**Episode outcomes"):].split("\n\n")[1].splitlines()[2:]
         assert {r.strip("|").split("|")[1].strip() for r in shown} == variants
+
+
+def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp_path):
+    """Generated scenarios are held as recipes (``grid.Draw``): the same scenarios and ids, less memory."""
+    import gc
+    import pickle
+    import tracemalloc
+
+    from mpcbench.bench.grid import Draw
+    from mpcbench.bench.jobs import expand
+    from mpcbench.bench.meta import version
+    from mpcbench.bench.scenarios import episode_id
+
+    path = _grid(tmp_path, 300, '"null"', extra="[grid]\nhorizon = [15, 25]\n")
+
+    def made():  # the same scenarios, made and held
+        drawn = generate("random-poses", "poses", seed=11, count=300, base="mehrez-free")
+        return [s.with_(variant=f"{s.variant},horizon={n}", horizon=n) for s in drawn for n in (15, 25)]
+
+    def held(make):  # bytes per spec that stay allocated once the specs are made
+        gc.collect()
+        tracemalloc.start()
+        specs = make()
+        gc.collect()
+        size = tracemalloc.get_traced_memory()[0]
+        tracemalloc.stop()
+        return specs, size / len(specs)
+
+    expand(load(path).scenarios[:2], ["null"]), made()  # fill the caches outside the measurement
+    specs, lazy = held(lambda: expand(load(path).scenarios, ["null"]))
+    _, full = held(lambda: expand(made(), ["null"]))
+    eager = made()
+    assert len(specs) == len(eager) == 600 and all(isinstance(s.source, Draw) for s in specs)
+    for spec, sc in zip(specs, eager, strict=True):
+        assert spec.label == sc.label and spec.scenario.config() == sc.config()
+        assert spec.id == episode_id(sc, "null", version())
+    worker = pickle.loads(pickle.dumps(specs[-1]))  # what a worker gets: the recipe, made there
+    assert worker.scenario.config() == eager[-1].config() and worker.id == specs[-1].id
+    assert lazy < full / 2.5, (lazy, full)  # measured here: about 220 against 790 bytes per episode
+
+
+def test_a_wrong_grid_axis_on_a_generator_is_named_when_the_grid_is_read(tmp_path):
+    path = _grid(tmp_path, 3, '"null"', extra="[grid]\nhorizon = [0]\n")
+    with pytest.raises(GridError) as err:
+        load(path)
+    msg = str(err.value)
+    assert str(path) in msg and "horizon = 0" in msg and "poses[0000]" in msg and "\n" not in msg
