@@ -196,7 +196,7 @@ def pq_names(path: Path) -> list[str]:
 # -- incremental results: batches of finished episodes -----------------------------------------
 PARTS = "parts"
 GRID = "grid.json"
-ROW_GROUP = 4_000  # steps per row group of the consolidated steps.parquet
+ROW_GROUP = 32_768  # steps per row group of steps.parquet (a scan reads its footer, which grows with them)
 RESULT_ROWS = 16_384  # episodes per row group of the consolidated results.parquet
 RELEASE_EVERY = 16  # batches streamed between two ``release`` calls
 BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
@@ -286,28 +286,28 @@ class PartWriter:
 BATCH_COLUMNS = ("episode_id", "status", "steps")
 
 
-@dataclass
+@dataclass(frozen=True, slots=True)
 class Batch:
-    """One whole batch on disk: its episodes' ids, statuses and step counts (``BATCH_COLUMNS``).
+    """One whole batch on disk: its episodes' ids, in order, and the steps their summaries announce.
 
     Its rows are ``<name>.results.parquet``, its steps ``<name>.steps.parquet`` or, once
-    consolidated, in steps.parquet.
+    consolidated, in steps.parquet. Plain values, not a table: a grid holds one per batch
+    from the scan to the end (a DataFrame each cost about 120 KB: 46 MB at 100,000 episodes).
     """
 
     name: str
-    results: pd.DataFrame
+    ids: tuple[str, ...]
+    steps: int
 
     @property
     def has_steps(self) -> bool:
         """Whether any of its episodes has a step."""
-        return _step_count(self.results) > 0
+        return self.steps > 0
 
 
-def _step_count(results: pd.DataFrame) -> int:
+def _step_count(steps: Any) -> int:
     """Steps the summaries announce (an episode that produced none, e.g. crashed, counts -1 or NaN: none)."""
-    if "steps" not in results:
-        return 0
-    return int(pd.to_numeric(results.steps, errors="coerce").fillna(0).clip(lower=0).sum())
+    return int(pd.to_numeric(pd.Series(steps), errors="coerce").fillna(0).clip(lower=0).sum())
 
 
 def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> Batch:
@@ -321,12 +321,13 @@ def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> 
     rpath, spath = parts / f"{name}{RESULTS_SUFFIX}", parts / f"{name}{STEPS_SUFFIX}"
     try:  # only what says the batch is whole: the rows themselves are read where they are used
         f = pq.ParquetFile(rpath)
-        results = f.read(columns=[c for c in BATCH_COLUMNS if c in f.schema_arrow.names]).to_pandas()
+        table = f.read(columns=[c for c in BATCH_COLUMNS if c in f.schema_arrow.names])
+        ids = tuple(map(str, table.column("episode_id").to_pylist())) if "episode_id" in table.column_names else ()
+        want = _step_count(table.column("steps").to_numpy()) if "steps" in table.column_names else 0
     except Exception as exc:  # pyarrow raises several types for a garbage file
         raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
-    if "episode_id" not in results or "status" not in results or not results.episode_id.is_unique:
+    if "episode_id" not in table.column_names or "status" not in table.column_names or len(set(ids)) != len(ids):
         raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
-    want = _step_count(results)
     if want:
         if merged is not None and name in merged:
             got = merged[name]
@@ -339,7 +340,7 @@ def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> 
                 raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
         if got != want:
             raise ValueError(f"{PARTS}/{spath.name}: {got} steps where the summaries say {want}")
-    return Batch(name, results)
+    return Batch(name, ids, want)
 
 
 def merged_batches(out: Path) -> dict[str, int]:
@@ -407,7 +408,7 @@ def scan_parts(out: Path, ids: set[str] | None, drop: bool = False) -> tuple[dic
             if drop:
                 drop_batch(out, name)
             continue
-        if ids is None or ids & set(batch.results.episode_id):
+        if ids is None or not ids.isdisjoint(batch.ids):
             whole[name] = batch
     return whole, broken
 
@@ -416,8 +417,8 @@ def done_ids(batches: dict[str, Batch]) -> dict[str, str]:
     """Episode id -> the batch that holds it."""
     held: dict[str, str] = {}
     for name, batch in batches.items():
-        for eid in batch.results.episode_id:
-            held.setdefault(str(eid), name)
+        for eid in batch.ids:
+            held.setdefault(eid, name)
     return held
 
 
@@ -474,15 +475,15 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     merged = merged_batches(out)
     batches, _ = scan_parts(out, wanted)
     held = {e: name for e, name in done_ids(batches).items() if e in wanted}  # the batch each episode counts from
-    counts = {name: _step_count(b.results) for name, b in batches.items()}
-    counts = {name: n for name, n in counts.items() if n}
+    counts = {name: b.steps for name, b in batches.items() if b.steps}
     old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
     files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
     # the usual case: each episode in one batch, and each wanted; then nothing need be filtered
-    clean = sum(len(b.results) for b in batches.values()) == len(held)
+    clean = sum(len(b.ids) for b in batches.values()) == len(held)
     summaries = step_sample(list(held), rows) if rows is not None else None
-    pool = list(summaries if summaries is not None else held)
-    chosen = step_sample(pool, sample) if sample is not None else None
+    chosen = None
+    if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
+        chosen = step_sample(list(summaries if summaries is not None else held), sample) or summaries
     sampled = pa.array(sorted(chosen)) if chosen is not None else None
     picked = pa.array(sorted(summaries)) if summaries is not None else None
     shown: list[Any] = []

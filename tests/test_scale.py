@@ -207,10 +207,10 @@ def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path,
     assert (tmp_path / "killed").is_file()  # the worker was lost once
     assert lost == [] and sorted(r["episode_id"] for r in stored) == sorted(s.id for s in specs)
     batches, broken = store.scan_parts(out, None)
-    ids = [e for b in batches.values() for e in b.results.episode_id]
+    ids = [e for b in batches.values() for e in b.ids]
     assert broken == [] and sorted(ids) == sorted(s.id for s in specs)  # each stored once: none ran twice
     tag = task_tag(specs[:5])  # the task that lost its worker
-    order = [b.results.episode_id.iloc[0] for name, b in sorted(batches.items()) if name.endswith(tag)]
+    order = [b.ids[0] for name, b in sorted(batches.items()) if name.endswith(tag)]
     assert order[:2] == [specs[0].id, specs[1].id]  # stored before the loss, and not run again after it
 
 
@@ -281,7 +281,7 @@ def test_a_finished_episode_is_written_within_the_batch_time_even_if_no_other_fi
     writer.tick()  # what the pool calls at least once a second while episodes run
     [name] = store.batch_names(tmp_path)
     batch = store.read_batch(tmp_path / "parts", name)
-    assert list(batch.results.episode_id) == ["0" * 16]
+    assert batch.ids == ("0" * 16,) and batch.steps == 1
 
 
 def _episode(i: int, steps: int) -> tuple[dict, list[dict]]:
