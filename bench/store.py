@@ -141,6 +141,8 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
             names = pq_names(path / STEPS)
             step_columns = [c for c in step_columns if c in names]
         chosen = step_sample(results.episode_id, step_episodes) if step_episodes is not None else None
+        if chosen is None and total > len(results):  # every step of the episodes sampled, and only theirs
+            chosen = set(results.episode_id)
         steps = steps_frame(_read_steps(path / STEPS, step_columns, chosen)) if has_steps else steps_frame([])
         if chosen is not None:
             meta = meta | {"steps_sample": {"episodes": len(chosen), "of": total}}

@@ -352,7 +352,7 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
     """Past ``RESULT_SAMPLE`` episodes the end phase holds a fixed sample; the tables and the history keep all."""
     import sqlite3
 
-    from mpcbench.bench import api
+    from mpcbench.bench import api, store
 
     monkeypatch.setattr(api, "RESULT_SAMPLE", 5)
     monkeypatch.setattr(api, "STEP_SAMPLE", 2)
@@ -387,6 +387,10 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
         variants = set(stored.set_index("episode_id").loc[smallest, "variant"])
         shown = text[text.index("**Episode outcomes"):].split("\n\n")[1].splitlines()[2:]
         assert {r.strip("|").split("|")[1].strip() for r in shown} == variants
+    # a results sample smaller than the step sample holds the steps of its own episodes only
+    run = store.load_run(out, None, step_episodes=10, result_episodes=3)
+    assert set(run.results.episode_id) == set(smallest[:3]) and run.episodes == 12
+    assert set(run.steps.episode_id) == set(smallest[:3])
 
 
 def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp_path):
