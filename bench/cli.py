@@ -23,7 +23,7 @@ from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
 from mpcbench.bench.generators import GeneratorError, Plan
-from mpcbench.bench.jobs import expand
+from mpcbench.bench.jobs import expand, made
 from mpcbench.bench.pool import LocalPool
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario, builtin
 from mpcbench.bench.status import Status
@@ -219,7 +219,7 @@ def cmd_agree(args: argparse.Namespace) -> int:
     scenarios, solvers = _select(args)
     if args.states < 1:
         raise UsageError(f"states = {args.states}: must be at least 1")
-    table = api.agree([gridlib.made(s) for s in scenarios], solvers or ["all"], out, args.states)
+    table = api.agree([made(s) for s in scenarios], solvers or ["all"], out, args.states)
     print(f"wrote {out / 'agreement.html'} ({len(table)} answers, {int(table.flagged.sum())} flagged)")
     return 0
 

@@ -195,11 +195,6 @@ class Draw:
 Source = Scenario | Draw  # what a grid lists: a scenario, or a generated one to be made when needed
 
 
-def made(source: Source) -> Scenario:
-    """The scenario itself (a ``Draw`` is made)."""
-    return source if isinstance(source, Scenario) else source.make()
-
-
 def _vary(where: str, scenario: Source, combos: list[dict[str, Any]],
           shared: dict[tuple[int, int], Any] | None = None) -> list[Source]:
     if combos == [{}]:

@@ -35,6 +35,11 @@ class Recipe(Protocol):
         """The scenario, the same every time."""
 
 
+def made(source: Scenario | Recipe) -> Scenario:
+    """The scenario itself (a ``Recipe`` is made)."""
+    return source if isinstance(source, Scenario) else source.make()
+
+
 class EpisodeSpec:
     """One (scenario, backend) pair to run, and how much of its plans' quality to measure.
 
@@ -52,7 +57,7 @@ class EpisodeSpec:
     @property
     def scenario(self) -> Scenario:
         """The scenario (made from its recipe each time it is asked for: hold it rather than ask twice)."""
-        return self.source if isinstance(self.source, Scenario) else self.source.make()
+        return made(self.source)
 
     @property
     def label(self) -> str:
@@ -77,8 +82,8 @@ class EpisodeSpec:
     def __eq__(self, other: object) -> bool:
         return isinstance(other, EpisodeSpec) and self._key() == other._key()
 
-    def __hash__(self) -> int:
-        return hash(self._key())
+    def __hash__(self) -> int:  # equal specs have equal ids; a recipe's combinations (dicts) have no hash
+        return hash((self.id, self.quality))
 
     def __repr__(self) -> str:
         return f"EpisodeSpec({self.label!r}, {self.solver!r}, {self.quality!r})"
@@ -94,7 +99,7 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     """
     specs: list[EpisodeSpec] = []
     for source in scenarios:
-        sc = source if isinstance(source, Scenario) else source.make()
+        sc = made(source)
         for solver in solvers if solvers is not None else list(sc.solvers):
             if registry.spec_of(solver) is None:
                 registry.check_name(solver)  # loads plugins; an unknown name is refused in one line

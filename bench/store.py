@@ -392,16 +392,18 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
-def scan_parts(out: Path, ids: set[str] | None, drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
+def scan_parts(out: Path, ids: set[str] | None, drop: bool = False,
+               merged: dict[str, int] | None = None) -> tuple[dict[str, Batch], list[str]]:
     """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not.
 
     ``drop``: remove the broken batches (their episodes run again). An episode held by two
-    batches counts once (the first by name).
+    batches counts once (the first by name). ``merged``: ``merged_batches(out)``, when the
+    caller has read it already.
     """
     parts = out / PARTS
     whole: dict[str, Batch] = {}
     broken: list[str] = []
-    merged = merged_batches(out)
+    merged = merged if merged is not None else merged_batches(out)
     for name in batch_names(out):
         try:
             batch = read_batch(parts, name, merged)
@@ -475,7 +477,7 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     parts = out / PARTS
     wanted = set(ids)
     merged = merged_batches(out)
-    batches, _ = scan_parts(out, wanted)
+    batches, _ = scan_parts(out, wanted, merged=merged)
     held = {e: name for e, name in done_ids(batches).items() if e in wanted}  # the batch each episode counts from
     counts = {name: b.steps for name, b in batches.items() if b.steps}
     old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet

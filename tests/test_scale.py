@@ -427,6 +427,7 @@ def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp
     for spec, sc in zip(specs, eager, strict=True):
         assert spec.label == sc.label and spec.scenario.config() == sc.config()
         assert spec.id == episode_id(sc, "null", version())
+    assert len(set(specs)) == len(specs)  # hashable, though a recipe's [grid] combinations are dicts
     worker = pickle.loads(pickle.dumps(specs[-1]))  # what a worker gets: the recipe, made there
     assert worker.scenario.config() == eager[-1].config() and worker.id == specs[-1].id
     assert lazy < full / 2.5, (lazy, full)  # measured here: about 220 against 790 bytes per episode
