@@ -30,7 +30,7 @@ from mpcbench.bench import certify as certifylib
 from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
-from mpcbench.bench.jobs import EpisodeSpec, expand, run_one
+from mpcbench.bench.jobs import EpisodeSpec, Specs, expand, run_one
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
@@ -51,15 +51,18 @@ RESULT_SAMPLE = 20_000
 SCENARIOS_IN_META = 2_000
 
 
-def _described(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
-    """One spec per scenario label, at most ``SCENARIOS_IN_META`` of them (the first in grid order)."""
+def _described(specs: Sequence[EpisodeSpec]) -> tuple[list[EpisodeSpec], bool]:
+    """One spec per scenario label, at most ``SCENARIOS_IN_META`` of them; and whether there are more.
+
+    The first in grid order; it stops reading the grid at the first label past the limit.
+    """
     seen: dict[str, EpisodeSpec] = {}
     for s in specs:
         if s.label not in seen:
             if len(seen) >= SCENARIOS_IN_META:
-                break
+                return list(seen.values()), True
             seen[s.label] = s
-    return list(seen.values())
+    return list(seen.values()), False
 
 
 @contextlib.contextmanager
@@ -126,7 +129,7 @@ def report(results: pd.DataFrame, steps: pd.DataFrame, out: Path | str, meta: di
     return target / "report.html"
 
 
-def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: str = "",
+def execute(specs: Sequence[EpisodeSpec], out: Path, *, kind: str = "run", command: str = "",
             extra_studies: tuple[str, ...] = (), history: Path | None = None,
             opts: runner.RunOptions | None = None, quiet: bool = False, progress: str | None = None,
             certified: Sequence[certifylib.Certification] = ()) -> store.Run | None:
@@ -140,14 +143,15 @@ def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: 
     if kind not in RUN_KINDS:
         raise ValueError(f"kind = {kind!r}: expected one of {', '.join(RUN_KINDS)}")
     opts = opts or runner.RunOptions()
-    wanted = list(dict.fromkeys(name for s in specs for name in s.studies)) + list(extra_studies)
+    specs = Specs.of(specs)
+    wanted = specs.studies + list(extra_studies)
     studies.check(wanted)
     runner.prepare(out, specs, opts, scan=False)  # raises before anything is written
     grid = runner.grid_id(specs)
     with folder.lock(out):
         todo = runner.prepare(out, specs, opts)  # again: another run may have used the folder meanwhile
         if opts.resume and not todo:
-            if folder.sealed(out, grid, {s.id for s in specs}):
+            if folder.sealed(out, grid, store.id_set(specs.ids)):
                 print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}",
                       file=sys.stderr)
                 return None
@@ -157,12 +161,13 @@ def execute(specs: list[EpisodeSpec], out: Path, *, kind: str = "run", command: 
         return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet, mode, list(certified))
 
 
-def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, kind: str, command: str,
+def _run_locked(specs: Specs, todo: Specs, out: Path, kind: str, command: str,
                 wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool,
                 progress: str, certified: list[certifylib.Certification]) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
-    solvers = list(dict.fromkeys(s.solver for s in specs))
+    solvers = specs.solvers
+    described, more = _described(specs)
     tables: dict[str, pd.DataFrame] = {}
     with build_dir(out / folder.BUILD):  # generated code stays inside the run folder
         try:
@@ -180,9 +185,8 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "scenarios": {label: sc.config() | {
             "description": sc.description, "figure": sc.figure, "assumptions": list(sc.assumptions),
             "controls": _controls(sc), **({"reference": sc.reference_outcome} if sc.reference else {})}
-            for label, sc in ((s.label, s.scenario) for s in _described(specs))},
-        **({"scenarios_described": SCENARIOS_IN_META} if len({s.label for s in specs}) > SCENARIOS_IN_META
-           else {}),
+            for label, sc in ((s.label, s.scenario) for s in described)},
+        **({"scenarios_described": SCENARIOS_IN_META} if more else {}),
         **({"certification": [{"name": c.name, "kind": c.kind, "certify": c.certify, "count": c.count,
                                "kept": c.kept, "drawn": c.drawn, "rejected": c.rejected,
                                "reference": certifylib.REFERENCE_NAME}
@@ -195,7 +199,7 @@ def _run_locked(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, ki
         "wall_time_s": time.perf_counter() - t0,
     }
     folder.unseal(out)
-    result = store.consolidate(out, [s.id for s in specs], meta, tables, keep=_keep_step_column(len(specs)),
+    result = store.consolidate(out, specs.ids, meta, tables, keep=_keep_step_column(len(specs)),
                                sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
     written = (store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables))
     folder.record(out, [out / name for name in written])
@@ -225,7 +229,7 @@ def _count_every_episode(out: Path, run_: store.Run) -> None:
         run_.tables["totals"] = totals(store.iter_results(out))
 
 
-def paper_specs() -> list[EpisodeSpec]:
+def paper_specs() -> Specs:
     """The paper's scenarios and its reference's, each with its own backends."""
     return expand(BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"], None)
 

@@ -62,14 +62,14 @@ Resolver = Callable[[list[Plan]], list[Scenario]]
 
 
 def _select(args: argparse.Namespace, resolve: Resolver | None = None
-            ) -> tuple[list[gridlib.Source], list[str] | None]:
+            ) -> tuple[gridlib.Sources, list[str] | None]:
     """The scenarios and backends the arguments name.
 
     ``resolve`` certifies a grid's pending generators; without it they give their first
     draws, uncertified.
     """
     _out(args.out)
-    scenarios: list[gridlib.Source] = []
+    scenarios = gridlib.Sources()
     solvers = _csv("solvers", args.solvers)
     if args.max_episodes < 1:
         raise UsageError(f"max-episodes = {args.max_episodes}: must be at least 1")
@@ -170,8 +170,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     specs = expand(scenarios, solvers, args.quality)
     if len(specs) > args.max_episodes:
         raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
-    for s in specs:
-        registry.check_name(s.solver)
+    for name in specs.solvers:
+        registry.check_name(name)
     opts = runner.RunOptions(jobs=jobs, executor=args.executor,
                              scheduler=args.scheduler, episode_timeout=args.episode_timeout,
                              resume=args.resume, overwrite=args.overwrite, shared_dir=args.shared_dir,

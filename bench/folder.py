@@ -23,6 +23,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mpcbench.bench import store
 
 MANIFEST = ".mpcbench-manifest.json"
@@ -195,7 +197,7 @@ def seal(out: Path, grid: str) -> None:
     _write(out, data)
 
 
-def sealed(out: Path, grid: str, ids: set[str]) -> bool:
+def sealed(out: Path, grid: str, ids: store.Ids) -> bool:
     """Whether the tables are complete for ``grid``: a matching seal, sizes and episode ids."""
     seal_ = _read(out).get("complete")
     if not isinstance(seal_, dict) or seal_.get("grid") != grid:
@@ -206,9 +208,7 @@ def sealed(out: Path, grid: str, ids: set[str]) -> bool:
         if not path.is_file() or sizes.get(name) != path.stat().st_size:
             return False
     try:
-        import pyarrow.parquet as pq
-
-        held = set(pq.read_table(out / store.RESULTS, columns=["episode_id"]).column(0).to_pylist())
+        held = store.results_ids(out)
     except Exception:  # any unreadable table means: consolidate again
         return False
-    return held == ids
+    return bool(np.array_equal(held, ids))

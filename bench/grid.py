@@ -31,12 +31,14 @@ Schema::
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import tomllib
 from collections import Counter
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 from mpcbench.bench import studies
 from mpcbench.bench.generators import GeneratorError, Plan, plan
@@ -66,12 +68,12 @@ class Grid:
     repeated ``repeats`` times.
     """
 
-    scenarios: list[Source]
+    scenarios: Sources
     solvers: list[str] | None = None
     pending: list[Plan] = field(default_factory=list)
     repeats: int = 1
 
-    def with_certified(self, scenarios: list[Scenario]) -> list[Source]:
+    def with_certified(self, scenarios: list[Scenario]) -> Sources:
         """Every scenario: the ones read from the file and the resolved ``pending`` ones, repeated."""
         combos = [{"_rep": r} for r in range(1, self.repeats + 1)] if self.repeats > 1 else [{}]
         return self.scenarios + [v for sc in scenarios for v in _vary("grid", sc, combos)]
@@ -193,6 +195,113 @@ class Draw:
 
 
 Source = Scenario | Draw  # what a grid lists: a scenario, or a generated one to be made when needed
+Combos = tuple[tuple[str, dict[str, Any]], ...]  # a draw's combinations, each (where, combo)
+
+
+@dataclass(frozen=True)
+class Draws(Sequence[Draw]):
+    """Every draw of a generator: ``count`` per sweep value, each under every one of ``combos``.
+
+    Held as its plan and combinations, not as its draws: a million of them cost nothing until
+    one is asked for (``draws[k]`` makes a ``Draw``, which makes no scenario). Draw ``k`` is
+    the order in which the grid lists them: sweep value, then index, then combination.
+    """
+
+    plan: Plan
+    where: str
+    combos: tuple[Combos, ...] = ((),)
+
+    def __len__(self) -> int:
+        return len(self.plan.sweep[1]) * self.plan.count * len(self.combos)
+
+    @overload
+    def __getitem__(self, k: int) -> Draw: ...
+    @overload
+    def __getitem__(self, k: slice) -> list[Draw]: ...
+    def __getitem__(self, k: int | slice) -> Draw | list[Draw]:
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(len(self)))]
+        if not -len(self) <= k < len(self):
+            raise IndexError(k)
+        k %= len(self)
+        per_value = self.plan.count * len(self.combos)
+        v, rest = divmod(k, per_value)
+        i, c = divmod(rest, len(self.combos))
+        return Draw(self.plan, i, self.plan.sweep[1][v], self.where, self.combos[c])
+
+    def __iter__(self) -> Iterator[Draw]:
+        for value in self.plan.sweep[1]:
+            for i in range(self.plan.count):
+                for combos in self.combos:
+                    yield Draw(self.plan, i, value, self.where, combos)
+
+    def vary(self, where: str, combos: list[dict[str, Any]]) -> Draws:
+        """Every draw at every one of ``combos`` (checked when each is made)."""
+        return Draws(self.plan, self.where, tuple((*c, (where, combo)) for c in self.combos for combo in combos))
+
+    def firsts(self) -> list[Draw]:
+        """Draw 0 at each sweep value and combination: one of each kind (backends, studies, variant's form)."""
+        return [Draw(self.plan, 0, value, self.where, combos)
+                for value in self.plan.sweep[1] for combos in self.combos]
+
+
+class Sources(Sequence[Source]):
+    """What a grid lists, in order: runs of scenarios (lists) and of generated draws (``Draws``).
+
+    A sequence like a list (``len``, index, iterate, ``+``), whose draws are made into ``Draw``
+    recipes only when asked for, so that a grid of a million generated scenarios is held in a
+    few objects.
+    """
+
+    __slots__ = ("_ends", "segments")
+
+    def __init__(self, segments: Sequence[Sequence[Source]] = ()) -> None:
+        self.segments: tuple[Sequence[Source], ...] = tuple(
+            seg if isinstance(seg, Draws) else list(seg) for seg in segments if len(seg))
+        self._ends = list(itertools.accumulate(len(seg) for seg in self.segments))
+
+    @classmethod
+    def of(cls, sources: Sequence[Source]) -> Sources:
+        """``sources`` as ``Sources`` (itself when it is one)."""
+        return sources if isinstance(sources, Sources) else cls([sources])
+
+    def __len__(self) -> int:
+        return self._ends[-1] if self._ends else 0
+
+    @overload
+    def __getitem__(self, k: int) -> Source: ...
+    @overload
+    def __getitem__(self, k: slice) -> list[Source]: ...
+    def __getitem__(self, k: int | slice) -> Source | list[Source]:
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(len(self)))]
+        if not -len(self) <= k < len(self):
+            raise IndexError(k)
+        k %= len(self)
+        at = bisect.bisect_right(self._ends, k)
+        return self.segments[at][k - (self._ends[at - 1] if at else 0)]
+
+    def __iter__(self) -> Iterator[Source]:
+        for seg in self.segments:
+            yield from seg
+
+    def __add__(self, other: Sequence[Source]) -> Sources:
+        return Sources([*self.segments, *Sources.of(other).segments])
+
+    def __radd__(self, other: Sequence[Source]) -> Sources:
+        return Sources([*Sources.of(other).segments, *self.segments])
+
+    def __repr__(self) -> str:
+        return f"Sources({len(self)} scenarios in {len(self.segments)} runs)"
+
+    def representatives(self) -> Iterator[Source]:
+        """One source of each kind: every listed scenario, and each generator's first draws.
+
+        What a source's backends, studies and name depend on is the same for every draw of a
+        generator at one sweep value and combination, so these say them for all.
+        """
+        for seg in self.segments:
+            yield from (seg.firsts() if isinstance(seg, Draws) else seg)
 
 
 def _vary(where: str, scenario: Source, combos: list[dict[str, Any]],
@@ -204,27 +313,52 @@ def _vary(where: str, scenario: Source, combos: list[dict[str, Any]],
     return [_vary_one(where, scenario, combo) for combo in combos]
 
 
-def _vary_all(where: str, scenarios: list[Source], combos: list[dict[str, Any]]) -> list[Source]:
+def _vary_all(where: str, scenarios: Sequence[Source], combos: list[dict[str, Any]]) -> Sources:
     """Every scenario at every combination; a generator's first draws are made (``_first_made``)."""
     shared: dict[tuple[int, int], Any] = {}
-    return _first_made([v for sc in scenarios for v in _vary(where, sc, combos, shared)])
+    segments: list[Sequence[Source]] = []
+    for seg in Sources.of(scenarios).segments:
+        if combos == [{}]:
+            segments.append(seg)
+        elif isinstance(seg, Draws):
+            segments.append(seg.vary(where, combos))
+        else:
+            segments.append([v for sc in seg for v in _vary(where, sc, combos, shared)])
+    return _first_made(Sources(segments))
 
 
-def vary(scenarios: list[Source], axes: dict[str, list[Any]], where: str = "command line") -> list[Source]:
+def vary(scenarios: Sequence[Source], axes: dict[str, list[Any]], where: str = "command line") -> Sources:
     """Every scenario at every combination of ``axes`` (scenario or problem fields), as variants."""
     return _vary_all(where, scenarios, _axes(where, axes, PROBLEM_KEYS | SCENARIO_KEYS))
 
 
-def _first_made(sources: list[Source]) -> list[Source]:
+def _first_made(sources: Sources) -> Sources:
     """``sources``, once every generator's first draw is made at each sweep value and combination.
 
     So that a wrong parameter or axis value is named when the grid is read, not when its
     episodes are expanded (the other draws are made then).
     """
-    for source in sources:
+    for source in sources.representatives():
         if isinstance(source, Draw) and source.i == 0:
             source.make()
     return sources
+
+
+def _twice(sources: Sources) -> str | None:
+    """A label two of ``sources`` share, or ``None``.
+
+    Linear in the listed scenarios, not in the draws: a generator's draws differ by index
+    (``0000``, ``0001``, ...), so its labels repeat only when its first draws' do, or when
+    another source has its name; only then are all its labels counted.
+    """
+    listed = [s for seg in sources.segments if not isinstance(seg, Draws) for s in seg]
+    gens = [seg for seg in sources.segments if isinstance(seg, Draws)]
+    names = Counter([s.name for s in listed] + [g.plan.name for g in gens])
+    labels = Counter(s.label for s in listed)
+    for g in gens:
+        labels.update(d.label for d in (g if names[g.plan.name] > 1 else g.firsts()))
+    dupes = sorted(x for x, n in labels.items() if n > 1)
+    return dupes[0] if dupes else None
 
 
 def _generator(where: str, entry: Any, max_count: int | None = None) -> Plan:
@@ -351,10 +485,10 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     _unknown(str(path), set(data), TOP_KEYS)
     _count(path, data, max_episodes)
     solvers = _names(str(path), "solvers", data["solvers"]) if "solvers" in data else None
-    scenarios: list[Source] = []
+    scenarios: list[Sequence[Source]] = []  # runs of them
     for name in _names(str(path), "scenarios", data.get("scenarios", [])):
         try:
-            scenarios += builtin(name)
+            scenarios.append(builtin(name))
         except ProblemError as exc:
             raise GridError(f"{path}: scenarios: {exc}") from None
     entries = data.get("scenario", [])
@@ -364,7 +498,7 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise GridError(f"{path}: scenario[{i}]: expected a [[scenario]] table")
-        scenarios += _scenario(f"{path}: scenario[{i}]", entry, earlier)
+        scenarios.append(_scenario(f"{path}: scenario[{i}]", entry, earlier))
     gens = data.get("generator", [])
     if not isinstance(gens, list):
         raise GridError(f"{path}: generator = {gens!r}: expected [[generator]] tables")
@@ -375,7 +509,7 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
             pending.append(gen)
             continue
         where = f"{path}: generator[{i}] {shown(gen.name)}"
-        scenarios += [Draw(gen, k, v, where) for v in gen.sweep[1] for k in range(gen.count)]
+        scenarios.append(Draws(gen, where))
     axes = dict(data.get("grid", {})) if isinstance(data.get("grid", {}), dict) else data["grid"]
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
@@ -387,16 +521,15 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     combos = _axes(str(path), axes, PROBLEM_KEYS | SCENARIO_KEYS)
     if repeats > 1:
         combos = [c | {"_rep": r} for c in combos for r in range(1, repeats + 1)]
-    scenarios = _vary_all(str(path), scenarios, combos)
-    if not scenarios and not pending:
+    sources = _vary_all(str(path), Sources(scenarios), combos)
+    if not sources and not pending:
         raise GridError(f"{path}: no scenarios (add scenarios = [...] or [[scenario]] tables)")
-    counts = Counter(s.label for s in scenarios)  # linear: a grid may hold a million scenarios
-    dupes = sorted(x for x, n in counts.items() if n > 1)
-    if dupes:
-        raise GridError(f"{path}: scenario {dupes[0]!r} is defined twice")
-    names = Counter([s.name for s in scenarios] + [g.name for g in pending])
+    again = _twice(sources)
+    if again is not None:
+        raise GridError(f"{path}: scenario {again!r} is defined twice")
+    names = Counter([s.name for s in sources.representatives()] + [g.name for g in pending])
     twice = sorted({g.name for g in pending if names[g.name] > 1})
     if twice:
         raise GridError(f"{path}: scenario {twice[0]!r} is defined twice (a certified generator needs a name "
                         "of its own)")
-    return Grid(scenarios=scenarios, solvers=solvers, pending=pending, repeats=repeats)
+    return Grid(scenarios=sources, solvers=solvers, pending=pending, repeats=repeats)

@@ -17,8 +17,7 @@ import select
 import signal
 import sys
 import time
-from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from multiprocessing.connection import Connection, wait
@@ -141,20 +140,22 @@ class LocalPool:
                 slot = self._spawn()
         raise RuntimeError("worker processes die as soon as they start")
 
-    def run(self, specs: list[EpisodeSpec], on_result: OnResult, on_start: OnStart | None = None,
+    def run(self, specs: Sequence[EpisodeSpec], on_result: OnResult, on_start: OnStart | None = None,
             on_tick: Callable[[], None] | None = None) -> None:
         """Run every spec; ``on_result`` gets each result as it finishes, ``on_start`` each spec as it starts.
 
         ``on_tick`` is called at least once a second while episodes run (the runner writes a
-        batch that is due even when no episode finishes).
+        batch that is due even when no episode finishes). ``specs`` is read in order, one spec
+        at a time, so a ``Specs`` of a million is never made into a million objects.
         """
-        queue = deque(specs)
+        queue = iter(specs)
+        upcoming = next(queue, None)
         slots = [self._spawn() for _ in range(min(self.jobs, len(specs)))]
         try:
-            while queue or any(s.spec for s in slots):
+            while upcoming is not None or any(s.spec for s in slots):
                 for i, slot in enumerate(slots):
-                    if slot.spec is None and queue:
-                        spec = queue.popleft()
+                    if slot.spec is None and upcoming is not None:
+                        spec, upcoming = upcoming, next(queue, None)
                         slots[i] = self._hand(slot, spec)
                         if on_start is not None:
                             on_start(spec)
@@ -351,10 +352,18 @@ def run_batch(specs: list[EpisodeSpec], timeout: float, shared: str | None = Non
     return [(stored[s.id], []) for s in specs]
 
 
-def dask_batches(specs: list[EpisodeSpec], workers: int, size: int = DASK_BATCH) -> list[list[EpisodeSpec]]:
-    """``specs`` in tasks of at most ``size`` episodes, and four tasks per worker or more when there are enough."""
+DASK_AHEAD = 8  # tasks per worker submitted ahead of the results: the client holds these, not the grid
+
+
+def dask_batches(specs: Sequence[EpisodeSpec], workers: int,
+                 size: int = DASK_BATCH) -> Iterator[list[EpisodeSpec]]:
+    """``specs`` in tasks of at most ``size`` episodes, and four tasks per worker or more when there are enough.
+
+    Made one task at a time, as they are submitted.
+    """
     size = max(1, min(size, len(specs) // max(1, 4 * workers)))
-    return [specs[i:i + size] for i in range(0, len(specs), size)]
+    for i in range(0, len(specs), size):
+        yield list(specs[i:i + size])
 
 
 def task_tag(batch: list[EpisodeSpec]) -> str:
@@ -364,7 +373,7 @@ def task_tag(batch: list[EpisodeSpec]) -> str:
     return hashlib.sha256(batch[0].id.encode()).hexdigest()[:8]
 
 
-def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: OnResult,
+def run_dask(specs: Sequence[EpisodeSpec], client: Any, timeout: float, on_result: OnResult,
              shared: tuple[Path, str] | None = None, on_stored: Callable[[dict[str, Any]], None] | None = None,
              size: int | None = None) -> None:
     """Run every spec on the Dask distributed cluster ``client`` is connected to, a batch per task.
@@ -378,19 +387,34 @@ def run_dask(specs: list[EpisodeSpec], client: Any, timeout: float, on_result: O
     store the episodes there as they finish, and only the summaries come back
     (``on_stored``); a task run again after a lost worker runs only the episodes its first
     run had not stored, and a task lost for good is recorded ``crashed`` for those alone.
+
+    At most ``DASK_AHEAD`` tasks per worker are submitted ahead of their results, and one more
+    as each finishes, so that the client's memory does not grow with the grid.
     """
+    import itertools
+
     from distributed import as_completed
 
     workers = max(1, len(client.scheduler_info().get("workers", {})))
-    futures = {}
+    futures: dict[Any, tuple[list[EpisodeSpec], str]] = {}
     size = size or (DASK_SHARED_BATCH if shared is not None else DASK_BATCH)
-    for batch in dask_batches(specs, workers, size):
+    tasks = dask_batches(specs, workers, size)
+    running = as_completed()
+
+    def submit(batch: list[EpisodeSpec]) -> None:
         tag = task_tag(batch)
         fut = client.submit(run_batch, batch, timeout, str(shared[1]) if shared else None, tag,
                             key=f"episodes-{batch[0].id}-{len(batch)}", retries=1, pure=False)
         futures[fut] = (batch, tag)
-    for fut in as_completed(futures):
-        batch, tag = futures[fut]
+        running.add(fut)
+
+    for batch in itertools.islice(tasks, DASK_AHEAD * workers):
+        submit(batch)
+    for fut in running:
+        batch, tag = futures.pop(fut)
+        following = next(tasks, None)
+        if following is not None:  # before this one's results are stored, so that the workers keep busy
+            submit(following)
         try:
             results, lost = fut.result(), []
         except Exception as exc:  # a worker lost for good: the episodes are results, not the end

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench import folder, store
-from mpcbench.bench.jobs import EpisodeSpec, Result
+from mpcbench.bench import folder, ids, store
+from mpcbench.bench.jobs import EpisodeSpec, Result, Specs
 from mpcbench.bench.pool import LocalPool, run_dask
 from mpcbench.bench.progress import Progress
 
@@ -37,9 +37,9 @@ class RunOptions:
     source: str | None = None  # the fingerprint of what made the grid (``grid.json``; ``complete``)
 
 
-def grid_id(specs: list[EpisodeSpec]) -> str:
+def grid_id(specs: Sequence[EpisodeSpec]) -> str:
     """Identity of a grid: the hash of its sorted episode ids."""
-    return hashlib.sha256("\n".join(sorted(s.id for s in specs)).encode()).hexdigest()[:16]
+    return ids.digest(ids.id_set(Specs.of(specs).ids))
 
 
 def _held_grid(out: Path) -> dict[str, Any] | None:
@@ -58,13 +58,13 @@ def complete(out: Path, source: str | None) -> int | None:
     fingerprint of everything the episodes' ids come from (the CLI's ``grid_source``).
     """
     held = _held_grid(out) if source is not None and (out / store.GRID).is_file() else None
-    if held is None or held.get("source") != source or not isinstance(held.get("ids"), list):
+    if held is None or held.get("source") != source:
         return None
-    ids = set(map(str, held["ids"]))
-    return len(ids) if folder.sealed(out, held["grid"], ids) else None
+    grid = ids.unpack(held)
+    return len(grid) if grid is not None and folder.sealed(out, held["grid"], grid) else None
 
 
-def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = True) -> list[EpisodeSpec]:
+def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Specs:
     """Check ``out`` can take this grid and return the episodes still to run. Writes nothing.
 
     Completeness is judged from the parts on disk (a part is done only when it reads whole),
@@ -80,8 +80,8 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
     if opts.shared_dir is not None and (opts.executor != "dask" or not str(opts.shared_dir).strip()):
         raise RunFolderError(f"shared-dir = {opts.shared_dir!r}: expected the run folder's path on the Dask "
                              "workers, with --executor dask")
-    ids = {s.id for s in specs}
-    if len(ids) != len(specs):
+    grid = ids.id_set(specs.ids)
+    if len(grid) != len(specs):
         raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
     if opts.overwrite:
         try:
@@ -92,22 +92,22 @@ def prepare(out: Path, specs: list[EpisodeSpec], opts: RunOptions, scan: bool = 
     if (out / store.GRID).is_file():
         held = _held_grid(out)
         if held is None:
-            strays = set(store.done_ids(store.scan_parts(out, None)[0])) - ids
+            strays = not ids.contains(grid, store.done_ids(store.scan_parts(out, None)[0])).all()
             if not opts.resume or strays:
                 raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
                                      "again" + ("" if opts.resume else ", or --resume if it is this grid"))
-        elif held.get("grid") != grid_id(specs):
+        elif held.get("grid") != ids.digest(grid):
             raise RunFolderError(f"out = '{out}': holds the results of a different grid "
                                  f"({held.get('episodes', '?')} episodes); choose another folder or pass "
                                  "--overwrite")
         if not opts.resume:
-            done = len(store.done_ids(store.scan_parts(out, ids)[0]))
+            done = len(store.done_ids(store.scan_parts(out, grid)[0]))
             raise RunFolderError(f"out = '{out}': already holds this grid ({done} of {len(specs)} episodes "
                                  "done); pass --resume to finish it or --overwrite to start again")
         if not scan:
             return specs
-        held = store.done_ids(store.scan_parts(out, ids)[0])
-        return [s for s in specs if s.id not in held]
+        stored = store.done_ids(store.scan_parts(out, grid)[0])
+        return specs.where(~ids.contains(stored, specs.ids))
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
     try:
@@ -159,7 +159,7 @@ def _sees(path: str) -> bool:
     return Path(path).is_file()
 
 
-def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts: RunOptions,
+def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
              progress: str = "lines", files: dict[str, Any] | None = None) -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
 
@@ -178,7 +178,7 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
             stale.unlink(missing_ok=True)
         for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
             orphan.unlink(missing_ok=True)
-        _, broken = store.scan_parts(out, {s.id for s in todo}, drop=True)
+        _, broken = store.scan_parts(out, todo.ids, drop=True)
         for why in broken[:5]:
             print(f"mpcbench: warning: {why}: its episodes run again", file=sys.stderr)
         if len(broken) > 5:
@@ -188,8 +188,9 @@ def run_grid(specs: list[EpisodeSpec], todo: list[EpisodeSpec], out: Path, opts:
             folder.record(out, [out / name])
         held = _held_grid(out)
         if held is None or held.get("source") != opts.source:  # (prepare checked it is this grid)
-            store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
-                                                "ids": sorted(s.id for s in specs), "source": opts.source})
+            grid = ids.id_set(specs.ids)
+            store.write_json(out / store.GRID, {"grid": ids.digest(grid), "episodes": len(specs),
+                                                **ids.pack(grid), "source": opts.source})
             folder.record(out, [out / store.GRID])
         bar = Progress(len(specs), len(specs) - len(todo), progress)
         parts = store.PartWriter(out)

@@ -11,18 +11,21 @@ steps together, episodes in the order they finished (readers sort by episode and
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from mpcbench.bench import schema
+from mpcbench.bench.ids import Ids, column_ids, contains, id_set, id_strings, id_values
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -288,17 +291,19 @@ class PartWriter:
 BATCH_COLUMNS = ("episode_id", "status", "steps")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class Batch:
-    """One whole batch on disk: its episodes' ids, in order, and the steps their summaries announce.
+    """One whole batch on disk: its episodes' ids and the steps their summaries announce.
 
-    Its rows are ``<name>.results.parquet``, its steps ``<name>.steps.parquet`` or, once
-    consolidated, in steps.parquet. Plain values, not a table: a grid holds one per batch
-    from the scan to the end (a DataFrame each cost about 120 KB: 46 MB at 100,000 episodes).
+    ``ids`` are ``id_values``, in the file's row order. Its rows are ``<name>.results.parquet``,
+    its steps ``<name>.steps.parquet`` or, once consolidated, in steps.parquet. Plain values,
+    not a table: a grid holds one per batch from the scan to the end (a DataFrame each cost
+    about 120 KB: 46 MB at 100,000 episodes; a tuple of strings, 80 bytes an episode; the
+    array, 16).
     """
 
     name: str
-    ids: tuple[str, ...]
+    ids: Ids
     steps: int
 
     @property
@@ -324,11 +329,12 @@ def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> 
     try:  # only what says the batch is whole: the rows themselves are read where they are used
         f = pq.ParquetFile(rpath)
         table = f.read(columns=[c for c in BATCH_COLUMNS if c in f.schema_arrow.names])
-        ids = tuple(map(str, table.column("episode_id").to_pylist())) if "episode_id" in table.column_names else ()
+        ids = column_ids(table) if "episode_id" in table.column_names else id_values([])
         want = _step_count(table.column("steps").to_numpy()) if "steps" in table.column_names else 0
     except Exception as exc:  # pyarrow raises several types for a garbage file
         raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
-    if "episode_id" not in table.column_names or "status" not in table.column_names or len(set(ids)) != len(ids):
+    columns = table.column_names
+    if "episode_id" not in columns or "status" not in columns or len(np.unique(ids)) != len(ids):
         raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
     if want:
         if merged is not None and name in merged:
@@ -392,7 +398,7 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
-def scan_parts(out: Path, ids: set[str] | None, drop: bool = False,
+def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
                merged: dict[str, int] | None = None) -> tuple[dict[str, Batch], list[str]]:
     """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not.
 
@@ -404,6 +410,7 @@ def scan_parts(out: Path, ids: set[str] | None, drop: bool = False,
     whole: dict[str, Batch] = {}
     broken: list[str] = []
     merged = merged if merged is not None else merged_batches(out)
+    ids = id_set(ids) if ids is not None else None
     for name in batch_names(out):
         try:
             batch = read_batch(parts, name, merged)
@@ -412,18 +419,31 @@ def scan_parts(out: Path, ids: set[str] | None, drop: bool = False,
             if drop:
                 drop_batch(out, name)
             continue
-        if ids is None or not ids.isdisjoint(batch.ids):
+        if ids is None or contains(ids, batch.ids).any():
             whole[name] = batch
     return whole, broken
 
 
-def done_ids(batches: dict[str, Batch]) -> dict[str, str]:
-    """Episode id -> the batch that holds it."""
-    held: dict[str, str] = {}
-    for name, batch in batches.items():
-        for eid in batch.ids:
-            held.setdefault(eid, name)
-    return held
+def done_ids(batches: dict[str, Batch]) -> Ids:
+    """The ids the batches hold (an ``id_set``)."""
+    return id_set(np.concatenate([b.ids for b in batches.values()])) if batches else id_values([])
+
+
+def _owners(batches: dict[str, Batch], wanted: Ids) -> tuple[list[np.ndarray], int]:
+    """Which rows of each batch count: a wanted episode's first row, batches in name order.
+
+    Returns a mask per batch (in ``batches``' order) and how many episodes they hold in all.
+    One array of the grid's ids, not a dict of Python strings.
+    """
+    if not batches:
+        return [], 0
+    every = np.concatenate([b.ids for b in batches.values()])
+    _, first = np.unique(every, return_index=True)
+    counts = np.zeros(len(every), dtype=bool)
+    counts[first] = True
+    counts &= contains(wanted, every)
+    bounds = np.cumsum([0, *(len(b.ids) for b in batches.values())])
+    return [counts[a:b] for a, b in itertools.pairwise(bounds)], int(counts.sum())
 
 
 def drop_batch(out: Path, name: str) -> None:
@@ -442,13 +462,13 @@ def orphan_steps(out: Path) -> list[Path]:
             if not p.name.startswith(".") and p.name[: -len(STEPS_SUFFIX)] not in done]
 
 
-def step_sample(ids: list[str] | pd.Series, size: int) -> set[str] | None:
+def step_sample(ids: list[str] | pd.Series | Ids, size: int) -> set[str] | None:
     """A fixed sample of ``size`` episode ids (the smallest, ids being hashes), or ``None`` for all."""
-    ids = sorted(set(map(str, ids)))
-    return None if len(ids) <= size else set(ids[:size])
+    held = id_set(ids if isinstance(ids, np.ndarray) else [str(i) for i in ids])
+    return None if len(held) <= size else set(id_strings(held[:size]))
 
 
-def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
+def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], tables: dict[str, pd.DataFrame],
                 keep: Callable[[str], bool] | None = None, sample: int | None = None,
                 rows: int | None = None) -> Run:
     """results.parquet, steps.parquet and run.json from the batches holding ``ids``, streamed.
@@ -475,22 +495,23 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     # grow with the steps; the system allocator gives it back (20,000 episodes: 358 -> 313 MB peak)
     pa.set_memory_pool(pa.system_memory_pool())
     parts = out / PARTS
-    wanted = set(ids)
     merged = merged_batches(out)
+    wanted = id_set(ids)
     batches, _ = scan_parts(out, wanted, merged=merged)
-    held = {e: name for e, name in done_ids(batches).items() if e in wanted}  # the batch each episode counts from
+    owned, episodes = _owners(batches, wanted)  # the rows each episode counts from
+    clean = all(m.all() for m in owned)  # the usual case: each episode in one batch, and each wanted
     counts = {name: b.steps for name, b in batches.items() if b.steps}
     old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
     files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
-    # the usual case: each episode in one batch, and each wanted; then nothing need be filtered
-    clean = sum(len(b.ids) for b in batches.values()) == len(held)
-    summaries = step_sample(list(held), rows) if rows is not None else None
+    everyone = id_set(np.concatenate([b.ids[m] for b, m in zip(batches.values(), owned, strict=True)])
+                      if batches else [])
+    summaries = everyone[:rows] if rows is not None and len(everyone) > rows else None
     chosen = None
     if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
-        chosen = step_sample(list(summaries if summaries is not None else held), sample) or summaries
-    sampled = pa.array(sorted(chosen)) if chosen is not None else None
-    picked = pa.array(sorted(summaries)) if summaries is not None else None
-    shown: list[Any] = []
+        pool = summaries if summaries is not None else everyone
+        chosen = pool[:sample] if len(pool) > sample else summaries
+    shown = _Gather(summaries)
+    kept = _Gather(chosen)
 
     def write_results(path: Path) -> None:
         if not batches:
@@ -502,21 +523,26 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
         files = [parts / f"{name}{RESULTS_SUFFIX}" for name in batches]
         arrow = pa.unify_schemas([declared, *(pq.read_schema(f).remove_metadata() for f in files)],
                                  promote_options="permissive")
-        for table in _stream(path, arrow, ((_read(f), {n}) for f, n in zip(files, batches, strict=True)),
-                             RESULT_ROWS, None if clean else held):
-            shown.append(table if picked is None
-                         else table.filter(pa.compute.is_in(table.column("episode_id"), value_set=picked)))
+        sources = ((_read(f), None if clean else m) for f, m in zip(files, owned, strict=True))
+        for table in _stream(path, arrow, sources, RESULT_ROWS):
+            shown.add(table)
 
-    kept: list[Any] = []
     previous = pq.ParquetFile(out / STEPS) if old else None
+    # the previous steps.parquet may also hold batches that no longer count (dropped, or another grid's)
+    exact = clean and set(merged) <= old
+    mine = {name: id_set(b.ids[m]) for (name, b), m in zip(batches.items(), owned, strict=True)
+            if name in counts} if not exact else {}  # the episodes each batch's steps count for
 
-    def step_tables() -> Iterator[tuple[Any, set[str] | None]]:
-        """Each source (a row group of the previous steps.parquet, or a batch) and whose rows it keeps."""
+    def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
+        """Each source (a row group of the previous steps.parquet, or a batch) and which of its rows count."""
         if previous is not None:
+            theirs = None if exact else id_set(np.concatenate([mine[n] for n in old]))
             for i in range(previous.num_row_groups):
-                yield previous.read_row_group(i), old
+                table = previous.read_row_group(i)
+                yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
-            yield _read(f), {f.name[: -len(STEPS_SUFFIX)]}
+            table = _read(f)
+            yield table, None if clean else contains(mine[f.name[: -len(STEPS_SUFFIX)]], column_ids(table))
 
     def write_steps(path: Path) -> None:
         sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
@@ -526,13 +552,8 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
         arrow = pa.unify_schemas(sources)
         names = [n for n in arrow.names if keep is None or keep(n)]
         footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(counts, sort_keys=True).encode()}
-        for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP,
-                             None if clean else held):
-            if chosen is None:
-                kept.append(table.select(names))
-            elif len(table):
-                kept.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=sampled))
-                            .select(names))
+        for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP):
+            kept.add(table.select(names))
 
     _atomic(out / RESULTS, write_results)
     _atomic(out / STEPS, write_steps)
@@ -541,35 +562,68 @@ def consolidate(out: Path, ids: list[str], meta: dict[str, Any], tables: dict[st
     write_json(out / META, meta | {"tables": sorted(tables)})
     for name in counts:  # steps.parquet holds them now
         (parts / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
-    results = results_frame(pa.concat_tables(shown).to_pandas()) if shown else results_frame([])
-    steps = steps_frame(pa.concat_tables(kept).to_pandas()) if kept else steps_frame([])
+    results = results_frame(shown.frame()) if shown.tables else results_frame([])
+    steps = steps_frame(kept.frame()) if kept.tables else steps_frame([])
     meta = meta | {"tables": sorted(tables)}
     if summaries is not None:
-        meta |= {"results_sample": {"episodes": len(results), "of": len(held)}}
+        meta |= {"results_sample": {"episodes": len(results), "of": episodes}}
     if chosen is not None:
-        meta |= {"steps_sample": {"episodes": len(chosen), "of": len(held)}}
+        meta |= {"steps_sample": {"episodes": len(chosen), "of": episodes}}
     return Run(results=results, steps=steps, meta=meta, tables=tables)
 
 
-def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, set[str] | None]], group: int,
-            held: dict[str, str] | None = None) -> Iterator[Any]:
+class _Gather:
+    """The rows of the episodes ``ids`` (an ``id_set``; ``None``: every row) of each streamed table.
+
+    Held as a few large tables: thousands of small filtered ones (a few rows of each batch)
+    cost several times their data in buffers and headers, and their number grows with the grid.
+    """
+
+    EVERY = 64  # tables gathered between two merges
+
+    def __init__(self, ids: Ids | None) -> None:
+        import pyarrow as pa
+
+        self.ids = pa.array(id_strings(ids), pa.large_string()) if ids is not None else None
+        self.tables: list[Any] = []
+        self._small = 0
+
+    def add(self, table: Any) -> None:
+        import pyarrow as pa
+
+        if self.ids is not None:
+            table = table.filter(pa.compute.is_in(table.column("episode_id"), value_set=self.ids))
+        if not len(table):
+            return
+        self.tables.append(table)
+        self._small += 1
+        if self._small >= self.EVERY:
+            merged = pa.concat_tables(self.tables).combine_chunks()
+            self.tables, self._small = [merged], 0
+
+    def frame(self) -> pd.DataFrame:
+        import pyarrow as pa
+
+        return pa.concat_tables(self.tables).to_pandas()
+
+
+def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | None]], group: int) -> Iterator[Any]:
     """Write ``sources`` into one parquet file of schema ``arrow``, in row groups of about ``group`` rows.
 
-    Each source is a table and the batches its rows may come from (``held``: episode id ->
-    the batch it counts from; ``None``: every row counts). Yields each table as written, so a
-    caller gathers what it needs on the way; memory holds one source and one row group.
+    Each source is a table and which of its rows count (a boolean mask; ``None``: all). Yields
+    each table as written, so a caller gathers what it needs on the way; memory holds one
+    source and one row group.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     pending: list[Any] = []
     with pq.ParquetWriter(path, arrow) as writer:
-        for n, (table, owners) in enumerate(sources, 1):
+        for n, (table, rows) in enumerate(sources, 1):
             if n % RELEASE_EVERY == 0:
                 release()
-            if held is not None and owners is not None:
-                eids = table.column("episode_id").to_pylist()
-                table = table.filter(pa.array([held.get(e) in owners for e in eids]))
+            if rows is not None:
+                table = table.filter(pa.array(rows))
             for col in arrow.names:
                 if col not in table.column_names:
                     table = table.append_column(col, pa.nulls(len(table), arrow.field(col).type))
@@ -630,6 +684,15 @@ def _read(path: Path) -> Any:
     import pyarrow.parquet as pq
 
     return pq.ParquetFile(path).read()
+
+
+def results_ids(out: Path) -> Ids:
+    """The episode ids results.parquet holds (an ``id_set``), read a row group at a time."""
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(out / RESULTS)
+    groups = [id_set(column_ids(f.read_row_group(i, columns=["episode_id"]))) for i in range(f.num_row_groups)]
+    return id_set(np.concatenate(groups)) if groups else id_values([])
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:

@@ -69,6 +69,11 @@ solvers = ["ipopt-ss"]
         ("colour = 'red'\n", "unknown key 'colour'"),
         ("", "no scenarios"),
         ("[[scenario]]\nname = 'a'\n[[scenario]]\nname = 'a'\n", "defined twice"),
+        # generated scenarios are checked without listing them: their labels repeat only so
+        ("[[generator]]\nkind = 'random-poses'\nname = 'g'\n[[generator]]\nkind = 'random-poses'\nname = 'g'\n",
+         "scenario 'g[0000]' is defined twice"),
+        ("[[generator]]\nkind = 'random-poses'\nname = 'g'\n[grid]\nhorizon = [10, 10]\n",
+         "scenario 'g[0000,horizon=10]' is defined twice"),
     ],
 )
 def test_bad_grids_name_file_field_and_value(tmp_path, text, expect):

@@ -20,6 +20,7 @@ import pytest
 
 from mpcbench.bench import folder, store
 from mpcbench.bench.cli import main
+from mpcbench.bench.ids import id_strings, unpack
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = textwrap.dedent("""\
@@ -408,8 +409,8 @@ def _held(out: Path) -> set[str]:
     """The episodes whose batch is stored whole."""
     if not (out / "grid.json").is_file():
         return set()
-    ids = set(json.loads((out / "grid.json").read_text())["ids"])
-    return set(store.done_ids(store.scan_parts(out, ids)[0]))
+    ids = unpack(json.loads((out / "grid.json").read_text()))
+    return set(id_strings(store.done_ids(store.scan_parts(out, ids)[0])))
 
 
 @pytest.mark.slow

@@ -8,12 +8,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from mpcbench.bench.cli import main
 from mpcbench.bench.generators import GeneratorError, generate, reachable
 from mpcbench.bench.grid import GridError, load
+from mpcbench.bench.ids import id_strings, unpack
 from mpcbench.solvers import registry
 from mpcbench.solvers.registry import BackendSpec
 
@@ -52,7 +54,8 @@ def _held(out: Path) -> set[str]:
 
     if not (out / "grid.json").is_file():
         return set()
-    return set(store.done_ids(store.scan_parts(out, set(json.loads((out / "grid.json").read_text())["ids"]))[0]))
+    ids = unpack(json.loads((out / "grid.json").read_text()))
+    return set(id_strings(store.done_ids(store.scan_parts(out, ids)[0])))
 
 
 def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
@@ -74,7 +77,7 @@ def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
     r = pd.read_parquet(out / "results.parquet")
     assert len(r) == 30 and r.episode_id.is_unique
-    ids = set(json.loads((out / "grid.json").read_text())["ids"])
+    ids = set(id_strings(unpack(json.loads((out / "grid.json").read_text()))))
     assert set(r.episode_id) == ids and done_before <= ids
     steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id", "step"])
     assert not steps.duplicated().any() and set(steps.episode_id) <= ids
@@ -105,6 +108,14 @@ def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path,
         raise AssertionError("the grid was generated again")
 
     monkeypatch.setattr(gridlib, "load", no_load)
+    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+    assert "nothing to do: all 2 episodes" in capsys.readouterr().err
+    # grid.json holds the ids as one string of fixed-width ids (not a list of a million strings) ...
+    held = json.loads((out / "grid.json").read_text())
+    ids = set(pd.read_parquet(out / "results.parquet").episode_id)
+    assert held["id_width"] == 16 and held["ids"] == "".join(sorted(ids)) and set(id_strings(unpack(held))) == ids
+    # ... and a folder whose grid.json lists them, as an older version wrote it, is still complete
+    (out / "grid.json").write_text(json.dumps(held | {"ids": sorted(ids), "id_width": None}))
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
     assert "nothing to do: all 2 episodes" in capsys.readouterr().err
     monkeypatch.setattr(gridlib, "load", real)
@@ -164,6 +175,37 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     assert all("-" in name[2:] for name in store.batch_names(shared))  # every batch a worker's (tagged)
 
 
+def test_dask_submits_a_bounded_window_of_tasks_ahead_of_the_results(tmp_path, monkeypatch):
+    """The client holds a few tasks per worker, not the grid: one more is submitted as each finishes."""
+    distributed = pytest.importorskip("distributed")
+    from mpcbench.bench import pool
+    from mpcbench.bench.jobs import expand
+
+    monkeypatch.setattr(pool, "DASK_AHEAD", 2)
+    specs = expand(load(_grid(tmp_path, 12, '"null"')).scenarios, ["null"])
+    got, ahead = [], []
+
+    class Counting:
+        """The client, counting the tasks submitted and not yet stored."""
+
+        def __init__(self, client):
+            self.client = client
+
+        def __getattr__(self, name):
+            return getattr(self.client, name)
+
+        def submit(self, *args, **kwargs):
+            ahead.append(len(ahead) + 1 - len(got))
+            return self.client.submit(*args, **kwargs)
+
+    with (distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as c,
+          distributed.Client(c) as client):
+        pool.run_dask(specs, Counting(client), 60.0, got.append, size=1)
+    assert sorted(r["episode_id"] for r, _ in got) == sorted(s.id for s in specs)  # each once
+    assert all(r["status"] == "stuck" for r, _ in got) and len(ahead) == 12
+    assert max(ahead) <= 2 + 1, ahead  # the window, and the one submitted before a result is stored
+
+
 def test_shared_dir_the_workers_do_not_see_is_refused_in_one_line(tmp_path, capsys):
     distributed = pytest.importorskip("distributed")
     out = tmp_path / "run"
@@ -207,10 +249,10 @@ def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path,
     assert (tmp_path / "killed").is_file()  # the worker was lost once
     assert lost == [] and sorted(r["episode_id"] for r in stored) == sorted(s.id for s in specs)
     batches, broken = store.scan_parts(out, None)
-    ids = [e for b in batches.values() for e in b.ids]
+    ids = [e for b in batches.values() for e in id_strings(b.ids)]
     assert broken == [] and sorted(ids) == sorted(s.id for s in specs)  # each stored once: none ran twice
     tag = task_tag(specs[:5])  # the task that lost its worker
-    order = [b.ids[0] for name, b in sorted(batches.items()) if name.endswith(tag)]
+    order = [id_strings(b.ids)[0] for name, b in sorted(batches.items()) if name.endswith(tag)]
     assert order[:2] == [specs[0].id, specs[1].id]  # stored before the loss, and not run again after it
 
 
@@ -281,7 +323,7 @@ def test_a_finished_episode_is_written_within_the_batch_time_even_if_no_other_fi
     writer.tick()  # what the pool calls at least once a second while episodes run
     [name] = store.batch_names(tmp_path)
     batch = store.read_batch(tmp_path / "parts", name)
-    assert batch.ids == ("0" * 16,) and batch.steps == 1
+    assert id_strings(batch.ids) == ["0" * 16] and batch.steps == 1
 
 
 def _episode(i: int, steps: int) -> tuple[dict, list[dict]]:
@@ -394,7 +436,8 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
 
 
 def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp_path):
-    """Generated scenarios are held as recipes (``grid.Draw``): the same scenarios and ids, less memory."""
+    """Generated scenarios are held as recipes (``grid.Draw``) in compact specs (``jobs.Specs``):
+    the same scenarios and ids, in the same order, in a few dozen bytes an episode."""
     import gc
     import pickle
     import tracemalloc
@@ -430,7 +473,40 @@ def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp
     assert len(set(specs)) == len(specs)  # hashable, though a recipe's [grid] combinations are dicts
     worker = pickle.loads(pickle.dumps(specs[-1]))  # what a worker gets: the recipe, made there
     assert worker.scenario.config() == eager[-1].config() and worker.id == specs[-1].id
-    assert lazy < full / 2.5, (lazy, full)  # measured here: about 220 against 790 bytes per episode
+    # measured here: about 30 against 790 bytes per episode (EpisodeSpecs with recipes held 220)
+    assert lazy < 64 and lazy < full / 10, (lazy, full)
+    assert [s.id for s in specs[10:20]] == [s.id for s in list(specs)[10:20]]  # a slice is a view
+    keep = np.arange(len(specs)) % 3 == 0
+    assert [s.id for s in specs.where(keep)] == [s.id for s, k in zip(specs, keep, strict=True) if k]
+
+
+def test_a_generated_grid_is_held_as_its_plans_not_its_draws(tmp_path):
+    """A million generated scenarios are a few objects until one is asked for, in the grid's order."""
+    import tracemalloc
+
+    from mpcbench.bench.grid import Draw, Draws
+
+    path = tmp_path / "big.toml"
+    path.write_text('solvers = ["null"]\n[[scenario]]\nname = "own"\nbase = "mehrez-free"\n'
+                    '[[generator]]\nkind = "narrow-gap"\nname = "gaps"\ncount = 250000\nseed = 3\n'
+                    'sweep = {gap = [0.4, 0.5]}\n[grid]\nhorizon = [15, 25]\n')
+    load(path, 10**7)  # fill the caches outside the measurement
+    tracemalloc.start()
+    g = load(path, 10**7)
+    size = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    assert len(g.scenarios) == 2 + 2 * 250_000 * 2 and size < 200_000, size  # not 150 bytes a draw
+    [own, draws] = g.scenarios.segments
+    assert isinstance(draws, Draws) and len(own) == 2
+    # the order a list of the draws had: sweep value, then index, then combination
+    for k in (0, 1, 2, 3, 499_999, 500_000, 999_999):
+        d = g.scenarios[2 + k]
+        value, rest = divmod(k, 500_000)
+        i, combo = divmod(rest, 2)
+        assert isinstance(d, Draw) and (d.i, d.value) == (i, (0.4, 0.5)[value])
+        assert d.label == f"gaps[gap={(0.4, 0.5)[value]},{i:04d},horizon={(15, 25)[combo]}]"
+    assert [d.label for d in g.scenarios[:6]] == [d.label for _, d in zip(range(6), g.scenarios, strict=False)]
+    assert g.scenarios[-1].make().problem.horizon == 25
 
 
 def test_a_wrong_grid_axis_on_a_generator_is_named_when_the_grid_is_read(tmp_path):
