@@ -202,6 +202,10 @@ def pq_names(path: Path) -> list[str]:
 PARTS = "parts"
 GRID = "grid.json"
 ROW_GROUP = 32_768  # steps per row group of steps.parquet (a scan reads its footer, which grows with them)
+# steps read at a time when streaming: decoding a whole row group of 32,768 steps with their
+# predicted horizons took 200 MB at its peak, 4,096 at a time 70 MB
+STEP_READ = 4_096
+RESULT_READ = 4_096  # summaries read at a time (``iter_results``: totals and the history)
 RESULT_ROWS = 16_384  # episodes per row group of the consolidated results.parquet
 RELEASE_EVERY = 16  # batches streamed between two ``release`` calls
 BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
@@ -537,12 +541,11 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
         """Each source (a row group of the previous steps.parquet, or a batch) and which of its rows count."""
         if previous is not None:
             theirs = None if exact else id_set(np.concatenate([mine[n] for n in old]))
-            for i in range(previous.num_row_groups):
-                table = previous.read_row_group(i)
+            for table in _pieces(previous):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
-            table = _read(f)
-            yield table, None if clean else contains(mine[f.name[: -len(STEPS_SUFFIX)]], column_ids(table))
+            for table in _pieces(pq.ParquetFile(f)):
+                yield table, None if clean else contains(mine[f.name[: -len(STEPS_SUFFIX)]], column_ids(table))
 
     def write_steps(path: Path) -> None:
         sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
@@ -675,6 +678,14 @@ def _malloc_trim() -> Callable[[int], int] | None:
         return None
 
 
+def _pieces(f: Any) -> Iterator[Any]:
+    """A parquet file (``pq.ParquetFile``) as tables of ``STEP_READ`` rows, decoded one at a time."""
+    import pyarrow as pa
+
+    for batch in f.iter_batches(batch_size=STEP_READ, use_threads=False):
+        yield pa.Table.from_batches([batch])
+
+
 def _read(path: Path) -> Any:
     """One parquet file as an arrow table.
 
@@ -696,13 +707,14 @@ def results_ids(out: Path) -> Ids:
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:
-    """results.parquet row group by row group, each conformed to the schema (memory of one row group)."""
+    """results.parquet ``RESULT_READ`` rows at a time, each conformed to the schema."""
     import pyarrow.parquet as pq
 
     f = pq.ParquetFile(out / RESULTS)
-    for i in range(f.num_row_groups):
-        yield results_frame(f.read_row_group(i).to_pandas())
-        release()
+    for n, batch in enumerate(f.iter_batches(batch_size=RESULT_READ, use_threads=False)):
+        yield results_frame(batch.to_pandas())
+        if n % 4 == 3:
+            release()
 
 
 def clear_run(out: Path) -> None:
