@@ -38,7 +38,7 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, overload
+from typing import Any, TypeVar, overload
 
 from mpcbench.bench import studies
 from mpcbench.bench.generators import GeneratorError, Plan, plan
@@ -196,10 +196,31 @@ class Draw:
 
 Source = Scenario | Draw  # what a grid lists: a scenario, or a generated one to be made when needed
 Combos = tuple[tuple[str, dict[str, Any]], ...]  # a draw's combinations, each (where, combo)
+T = TypeVar("T")
+
+
+class _Made(Sequence[T]):
+    """A sequence whose items are made when asked for (``_item(k)``, ``0 <= k < len``), like a list's."""
+
+    __slots__ = ()
+
+    def _item(self, k: int) -> T:
+        raise NotImplementedError
+
+    @overload
+    def __getitem__(self, k: int) -> T: ...
+    @overload
+    def __getitem__(self, k: slice) -> list[T]: ...
+    def __getitem__(self, k: int | slice) -> T | list[T]:
+        if isinstance(k, slice):
+            return [self._item(j) for j in range(*k.indices(len(self)))]
+        if not -len(self) <= k < len(self):
+            raise IndexError(k)
+        return self._item(k % len(self))
 
 
 @dataclass(frozen=True)
-class Draws(Sequence[Draw]):
+class Draws(_Made[Draw]):
     """Every draw of a generator: ``count`` per sweep value, each under every one of ``combos``.
 
     Held as its plan and combinations, not as its draws: a million of them cost nothing until
@@ -214,16 +235,7 @@ class Draws(Sequence[Draw]):
     def __len__(self) -> int:
         return len(self.plan.sweep[1]) * self.plan.count * len(self.combos)
 
-    @overload
-    def __getitem__(self, k: int) -> Draw: ...
-    @overload
-    def __getitem__(self, k: slice) -> list[Draw]: ...
-    def __getitem__(self, k: int | slice) -> Draw | list[Draw]:
-        if isinstance(k, slice):
-            return [self[j] for j in range(*k.indices(len(self)))]
-        if not -len(self) <= k < len(self):
-            raise IndexError(k)
-        k %= len(self)
+    def _item(self, k: int) -> Draw:
         per_value = self.plan.count * len(self.combos)
         v, rest = divmod(k, per_value)
         i, c = divmod(rest, len(self.combos))
@@ -245,7 +257,7 @@ class Draws(Sequence[Draw]):
                 for value in self.plan.sweep[1] for combos in self.combos]
 
 
-class Sources(Sequence[Source]):
+class Sources(_Made[Source]):
     """What a grid lists, in order: runs of scenarios (lists) and of generated draws (``Draws``).
 
     A sequence like a list (``len``, index, iterate, ``+``), whose draws are made into ``Draw``
@@ -268,16 +280,7 @@ class Sources(Sequence[Source]):
     def __len__(self) -> int:
         return self._ends[-1] if self._ends else 0
 
-    @overload
-    def __getitem__(self, k: int) -> Source: ...
-    @overload
-    def __getitem__(self, k: slice) -> list[Source]: ...
-    def __getitem__(self, k: int | slice) -> Source | list[Source]:
-        if isinstance(k, slice):
-            return [self[j] for j in range(*k.indices(len(self)))]
-        if not -len(self) <= k < len(self):
-            raise IndexError(k)
-        k %= len(self)
+    def _item(self, k: int) -> Source:
         at = bisect.bisect_right(self._ends, k)
         return self.segments[at][k - (self._ends[at - 1] if at else 0)]
 

@@ -370,6 +370,32 @@ def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode
     assert broken == [] and len(store.done_ids(batches)) == 9
 
 
+def test_a_consolidated_batch_dropped_and_run_again_keeps_its_steps_once(tmp_path):
+    """steps.parquet holds a batch whose summaries were then lost: its episodes ran again in a new
+    batch, and the old copy of their steps does not count (it was kept beside the new one)."""
+    from mpcbench.bench import store
+
+    out = tmp_path / "run"
+    writer = store.PartWriter(out, episodes=3, seconds=60)
+    episodes = [_episode(i, 2 + i % 3) for i in range(6)]
+    ids = [row["episode_id"] for row, _ in episodes]
+    for row, steps in episodes:
+        writer.add(row, steps)
+    store.consolidate(out, ids, {}, {})
+    first = store.batch_names(out)[0]
+    (out / "parts" / f"{first}.results.parquet").write_bytes(b"garbage")  # lost: its 3 episodes run again
+    _, broken = store.scan_parts(out, ids, drop=True)
+    assert len(broken) == 1 and len(store.done_ids(store.scan_parts(out, ids)[0])) == 3
+    for row, steps in episodes[:3]:
+        writer.add(row, steps)
+    writer.close()
+    run = store.consolidate(out, ids, {}, {}, sample=100)
+    want = store.steps_frame([s for _, steps in episodes for s in steps])
+    got = store.steps_frame(pd.read_parquet(out / "steps.parquet"))
+    pd.testing.assert_frame_equal(got[want.columns], want, check_dtype=False)  # each step once
+    assert len(run.results) == 6 and len(run.steps) == len(want)
+
+
 def _die() -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 
