@@ -192,6 +192,9 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
             store.write_json(out / store.GRID, {"grid": ids.digest(grid), "episodes": len(specs),
                                                 **ids.pack(grid), "source": opts.source})
             folder.record(out, [out / store.GRID])
+        # making and hashing the grid's scenarios left freed heap behind (about 45 bytes an episode,
+        # more after grid.json's ids): give it back before the workers fork and the episodes run
+        store.release()
         bar = Progress(len(specs), len(specs) - len(todo), progress)
         parts = store.PartWriter(out)
 
