@@ -500,52 +500,38 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
     pa.set_memory_pool(pa.system_memory_pool())
     parts = out / PARTS
     merged = merged_batches(out)
-    wanted = id_set(ids)
-    batches, _ = scan_parts(out, wanted, merged=merged)
-    owned, episodes = _owners(batches, wanted)  # the rows each episode counts from
-    clean = all(m.all() for m in owned)  # the usual case: each episode in one batch, and each wanted
-    counts = {name: b.steps for name, b in batches.items() if b.steps}
-    old = {name for name in counts if name in merged}  # their steps are in the previous steps.parquet
-    files = [parts / f"{name}{STEPS_SUFFIX}" for name in counts if name not in old]
-    everyone = id_set(np.concatenate([b.ids[m] for b, m in zip(batches.values(), owned, strict=True)])
-                      if batches else [])
-    summaries = everyone[:rows] if rows is not None and len(everyone) > rows else None
-    chosen = None
-    if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
-        pool = summaries if summaries is not None else everyone
-        chosen = pool[:sample] if len(pool) > sample else summaries
-    shown = _Gather(summaries)
-    kept = _Gather(chosen)
+    count = _count(out, ids, merged, rows, sample)
+    old = {name for name in count.steps if name in merged}  # their steps are in the previous steps.parquet
+    files = [parts / f"{name}{STEPS_SUFFIX}" for name in count.steps if name not in old]
+    shown = _Gather(count.summaries)
+    kept = _Gather(count.chosen)
 
     def write_results(path: Path) -> None:
-        if not batches:
+        if not count.names:
             results_frame([]).to_parquet(path, index=False)
             return
         # the schema's columns and types, then any other column a batch has (a plugin's); a batch is
         # written sorted and conformed (``PartWriter``), and readers conform what an older one lacks
         declared = pa.Schema.from_pandas(results_frame([]), preserve_index=False).remove_metadata()
-        files = [parts / f"{name}{RESULTS_SUFFIX}" for name in batches]
+        files = [parts / f"{name}{RESULTS_SUFFIX}" for name in count.names]
         arrow = pa.unify_schemas([declared, *(pq.read_schema(f).remove_metadata() for f in files)],
                                  promote_options="permissive")
-        sources = ((_read(f), None if clean else m) for f, m in zip(files, owned, strict=True))
+        sources = ((_read(f), m) for f, m in zip(files, count.owned, strict=True))
         for table in _stream(path, arrow, sources, RESULT_ROWS):
             shown.add(table)
 
     previous = pq.ParquetFile(out / STEPS) if old else None
-    # the previous steps.parquet may also hold batches that no longer count (dropped, or another grid's)
-    exact = clean and set(merged) <= old
-    mine = {name: id_set(b.ids[m]) for (name, b), m in zip(batches.items(), owned, strict=True)
-            if name in counts} if not exact else {}  # the episodes each batch's steps count for
 
     def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
         """Each source (a row group of the previous steps.parquet, or a batch) and which of its rows count."""
         if previous is not None:
-            theirs = None if exact else id_set(np.concatenate([mine[n] for n in old]))
+            theirs = None if count.exact else id_set(np.concatenate([count.mine[n] for n in old]))
             for table in _pieces(previous):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
+            mine = None if count.clean else count.mine[f.name[: -len(STEPS_SUFFIX)]]
             for table in _pieces(pq.ParquetFile(f)):
-                yield table, None if clean else contains(mine[f.name[: -len(STEPS_SUFFIX)]], column_ids(table))
+                yield table, None if mine is None else contains(mine, column_ids(table))
 
     def write_steps(path: Path) -> None:
         sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
@@ -554,7 +540,7 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
             return
         arrow = pa.unify_schemas(sources)
         names = [n for n in arrow.names if keep is None or keep(n)]
-        footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(counts, sort_keys=True).encode()}
+        footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(count.steps, sort_keys=True).encode()}
         for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP):
             kept.add(table.select(names))
 
@@ -563,16 +549,56 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
     write_json(out / META, meta | {"tables": sorted(tables)})
-    for name in counts:  # steps.parquet holds them now
+    for name in count.steps:  # steps.parquet holds them now
         (parts / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
     results = results_frame(shown.frame()) if shown.tables else results_frame([])
     steps = steps_frame(kept.frame()) if kept.tables else steps_frame([])
     meta = meta | {"tables": sorted(tables)}
-    if summaries is not None:
-        meta |= {"results_sample": {"episodes": len(results), "of": episodes}}
-    if chosen is not None:
-        meta |= {"steps_sample": {"episodes": len(chosen), "of": episodes}}
+    if count.summaries is not None:
+        meta |= {"results_sample": {"episodes": len(results), "of": count.episodes}}
+    if count.chosen is not None:
+        meta |= {"steps_sample": {"episodes": len(count.chosen), "of": count.episodes}}
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+@dataclass(frozen=True)
+class _Counted:
+    """What ``consolidate`` streams: which batches, which of their rows count, which are sampled.
+
+    Made by ``_count``, so that the arrays of every episode's id it needed are gone before
+    the tables are streamed.
+    """
+
+    names: list[str]  # the whole batches holding wanted episodes, in name (write) order
+    owned: list[np.ndarray | None]  # per batch, which of its rows count (``None``: all)
+    steps: dict[str, int]  # the batches with steps, and how many
+    mine: dict[str, Ids]  # per batch with steps, the episodes whose steps count (only when not ``exact``)
+    clean: bool  # each wanted episode in one batch, each batch's rows all wanted
+    exact: bool  # clean, and the previous steps.parquet holds only batches that count
+    episodes: int
+    summaries: Ids | None  # the sample of summaries held (``None``: all)
+    chosen: Ids | None  # the sample of steps held (``None``: all)
+
+
+def _count(out: Path, ids: Iterable[str] | Ids, merged: dict[str, int], rows: int | None,
+           sample: int | None) -> _Counted:
+    wanted = id_set(ids)
+    batches, _ = scan_parts(out, wanted, merged=merged)
+    owned, episodes = _owners(batches, wanted)
+    clean = all(m.all() for m in owned)
+    steps = {name: b.steps for name, b in batches.items() if b.steps}
+    exact = clean and set(merged) <= set(steps)
+    mine = {} if exact else {name: id_set(b.ids[m]) for (name, b), m in zip(batches.items(), owned, strict=True)
+                             if name in steps}
+    everyone = id_set(np.concatenate([b.ids[m] for b, m in zip(batches.values(), owned, strict=True)])
+                      if batches else [])
+    summaries = everyone[:rows].copy() if rows is not None and len(everyone) > rows else None
+    chosen = None
+    if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
+        pool = summaries if summaries is not None else everyone
+        chosen = pool[:sample].copy() if len(pool) > sample else summaries
+    rows_counting: list[np.ndarray | None] = [None if clean else m for m in owned]
+    return _Counted(list(batches), rows_counting, steps, mine, clean, exact, episodes, summaries, chosen)
 
 
 class _Gather:
