@@ -526,11 +526,11 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
         """Each source (a row group of the previous steps.parquet, or a batch) and which of its rows count."""
         if previous is not None:
             theirs = None if count.exact else id_set(np.concatenate([count.mine[n] for n in old]))
-            for table in _pieces(previous):
+            for table in _pieces(out / STEPS):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
             mine = None if count.clean else count.mine[f.name[: -len(STEPS_SUFFIX)]]
-            for table in _pieces(pq.ParquetFile(f)):
+            for table in _pieces(f):
                 yield table, None if mine is None else contains(mine, column_ids(table))
 
     def write_steps(path: Path) -> None:
@@ -704,12 +704,20 @@ def _malloc_trim() -> Callable[[int], int] | None:
         return None
 
 
-def _pieces(f: Any) -> Iterator[Any]:
-    """A parquet file (``pq.ParquetFile``) as tables of ``STEP_READ`` rows, decoded one at a time."""
-    import pyarrow as pa
+def _pieces(path: Path, size: int = STEP_READ) -> Iterator[Any]:
+    """A parquet file as tables of ``size`` rows, decoded one at a time, row group by row group.
 
-    for batch in f.iter_batches(batch_size=STEP_READ, use_threads=False):
-        yield pa.Table.from_batches([batch])
+    Not ``iter_batches`` over the whole file: its read-ahead (``pre_buffer``) kept what it had
+    read until the reader was dropped, 145 MB over 400 row groups of steps (the whole end phase
+    of 10^6 episodes grew to 620 MB by it); read this way, memory is flat.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path, pre_buffer=False)
+    for i in range(f.num_row_groups):
+        for batch in f.iter_batches(batch_size=size, row_groups=[i], use_threads=False):
+            yield pa.Table.from_batches([batch])
 
 
 def _read(path: Path) -> Any:
@@ -734,11 +742,8 @@ def results_ids(out: Path) -> Ids:
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:
     """results.parquet ``RESULT_READ`` rows at a time, each conformed to the schema."""
-    import pyarrow.parquet as pq
-
-    f = pq.ParquetFile(out / RESULTS)
-    for n, batch in enumerate(f.iter_batches(batch_size=RESULT_READ, use_threads=False)):
-        yield results_frame(batch.to_pandas())
+    for n, table in enumerate(_pieces(out / RESULTS, RESULT_READ)):
+        yield results_frame(table.to_pandas())
         if n % 4 == 3:
             release()
 
