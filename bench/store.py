@@ -520,11 +520,10 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
         for table in _stream(path, arrow, sources, RESULT_ROWS):
             shown.add(table)
 
-    previous = pq.ParquetFile(out / STEPS) if old else None
 
     def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
         """Each source (a row group of the previous steps.parquet, or a batch) and which of its rows count."""
-        if previous is not None:
+        if old:
             theirs = None if count.exact else id_set(np.concatenate([count.mine[n] for n in old]))
             for table in _pieces(out / STEPS):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
@@ -534,7 +533,7 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
                 yield table, None if mine is None else contains(mine, column_ids(table))
 
     def write_steps(path: Path) -> None:
-        sources = ([previous.schema_arrow] if previous is not None else []) + [pq.read_schema(f) for f in files]
+        sources = ([pq.read_schema(out / STEPS)] if old else []) + [pq.read_schema(f) for f in files]
         if not sources:
             steps_frame([]).to_parquet(path, index=False)
             return
