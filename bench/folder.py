@@ -83,6 +83,8 @@ def _ours(out: Path, rel: str, files: set[str], legacy: bool) -> bool:
         return True
     if parts[0] == store.PARTS and len(parts) == 2 and PART.fullmatch(parts[1]):
         return True
+    if len(parts) == 1 and store.MORE_STEPS.fullmatch(rel):  # steps past steps.parquet's (``step_files``)
+        return True
     if legacy:
         if rel in LEGACY or (len(parts) == 1 and rel.endswith(".parquet") and rel in _legacy_tables(out)):
             return True
@@ -192,7 +194,8 @@ def unseal(out: Path) -> None:
 def seal(out: Path, grid: str) -> None:
     """Record that the tables and the report now hold the whole grid ``grid``."""
     data = _read(out)
-    data["complete"] = {"grid": grid, "sizes": {n: (out / n).stat().st_size for n in SEALED
+    more = [p.name for p in store.step_files(out)[:-1]]
+    data["complete"] = {"grid": grid, "sizes": {n: (out / n).stat().st_size for n in (*SEALED, *more)
                                                 if (out / n).is_file()}}
     _write(out, data)
 
@@ -203,11 +206,12 @@ def sealed(out: Path, grid: str, ids: store.Ids) -> bool:
     if not isinstance(seal_, dict) or seal_.get("grid") != grid:
         return False
     sizes = seal_.get("sizes", {})
-    for name in ("results.parquet", "steps.parquet", "run.json", "report.html"):
-        path = out / name
-        if not path.is_file() or sizes.get(name) != path.stat().st_size:
-            return False
     try:
+        more = [p.name for p in store.step_files(out)[:-1]]
+        for name in ("results.parquet", "steps.parquet", "run.json", "report.html", *more):
+            path = out / name
+            if not path.is_file() or sizes.get(name) != path.stat().st_size:
+                return False
         held = store.results_ids(out)
     except Exception:  # any unreadable table means: consolidate again
         return False

@@ -5,7 +5,10 @@ reader never sees a half-written file. Both tables are written batch by batch, s
 process holds a whole grid: results.parquet holds the batches in the order they were
 written, each sorted (readers sort: ``results_frame``); steps.parquet holds each episode's
 steps together, episodes in the order they finished (readers sort by episode and step:
-``steps_frame``).
+``steps_frame``). Past ``STEP_FILE_GROUPS`` row groups, the steps go on in further files
+(``steps-<token>-<k>.parquet``) that steps.parquet's footer names, and steps.parquet holds
+the last rows (``step_files``): one parquet writer holds every row group's description until
+it closes, so one file of a grid's steps would grow with the grid.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import itertools
 import json
 import math
 import os
+import re
+import secrets
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -139,14 +144,14 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
         results = results_frame(raw)
         if total > len(results):
             meta = meta | {"results_sample": {"episodes": len(results), "of": total}}
-        has_steps = (path / STEPS).is_file()
-        if has_steps and step_columns is not None:
+        files = step_files(path)
+        if files and step_columns is not None:
             names = pq_names(path / STEPS)
             step_columns = [c for c in step_columns if c in names]
         chosen = step_sample(results.episode_id, step_episodes) if step_episodes is not None else None
         if chosen is None and total > len(results):  # every step of the episodes sampled, and only theirs
             chosen = set(results.episode_id)
-        steps = steps_frame(_read_steps(path / STEPS, step_columns, chosen)) if has_steps else steps_frame([])
+        steps = steps_frame(_read_steps(files, step_columns, chosen)) if files else steps_frame([])
         if chosen is not None:
             meta = meta | {"steps_sample": {"episodes": len(chosen), "of": total}}
         tables = {str(n): pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
@@ -174,20 +179,21 @@ def _read_results(path: Path, size: int | None) -> tuple[pd.DataFrame, int]:
     return pa.concat_tables(parts).to_pandas(), total
 
 
-def _read_steps(path: Path, columns: list[str] | None, chosen: set[str] | None) -> pd.DataFrame:
-    """steps.parquet (``columns`` of it), or only the steps of the episodes ``chosen``, row group by row group."""
-    if chosen is None:
-        return pd.read_parquet(path, columns=columns)
+def _read_steps(files: list[Path], columns: list[str] | None, chosen: set[str] | None) -> pd.DataFrame:
+    """The steps ``files`` hold (``columns`` of them), or those of the episodes ``chosen``, by row group."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    f = pq.ParquetFile(path)
+    if chosen is None:
+        return pa.concat_tables([pq.ParquetFile(f).read(columns=columns) for f in files]).to_pandas()
     names = columns if columns is None or "episode_id" in columns else [*columns, "episode_id"]
     keep = pa.array(sorted(chosen))
     parts = []
-    for i in range(f.num_row_groups):  # memory of one row group at a time, not of the whole table
-        table = f.read_row_group(i, columns=names)
-        parts.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=keep)))
+    for path in files:
+        f = pq.ParquetFile(path)
+        for i in range(f.num_row_groups):  # memory of one row group at a time, not of the whole table
+            table = f.read_row_group(i, columns=names)
+            parts.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=keep)))
     return pa.concat_tables(parts).to_pandas() if parts else pd.DataFrame(columns=names)
 
 
@@ -213,6 +219,13 @@ BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever come
 RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
 # steps.parquet's footer key: the batches whose steps it holds (their own steps files are removed)
 MERGED_KEY = b"mpcbench.batches"
+# Row groups per file of consolidated steps (4.2 million steps). A parquet writer keeps each
+# row group's description (about 850 bytes a column: 38 KB a group of steps) until it closes,
+# and doubles it then: one file for the steps of 10^6 episodes grew the end phase by 80 MB,
+# of 10^7 it would by 750. The further files' names: steps.parquet's footer key.
+STEP_FILE_GROUPS = 128
+MORE_KEY = b"mpcbench.more_steps"
+MORE_STEPS = re.compile(r"steps-[0-9a-f]{8}-[0-9]{4}\.parquet")
 
 
 def batch_policy() -> tuple[int, float]:
@@ -359,7 +372,8 @@ def merged_batches(out: Path) -> dict[str, int]:
     """Batch name -> steps, for the batches whose steps the consolidated steps.parquet holds.
 
     Read from its footer (``MERGED_KEY``); an absent or unreadable steps.parquet holds none,
-    so those batches' episodes run again.
+    so those batches' episodes run again. So does one whose further files (``step_files``) are
+    not all there with a readable footer.
     """
     import pyarrow.parquet as pq
 
@@ -367,9 +381,35 @@ def merged_batches(out: Path) -> dict[str, int]:
         return {}
     try:
         data = json.loads((pq.read_schema(out / STEPS).metadata or {}).get(MERGED_KEY, b"{}"))
+        for more in step_files(out)[:-1]:
+            pq.read_metadata(more)
         return {str(k): int(v) for k, v in data.items()}
     except Exception:  # garbage, or a steps.parquet not written by consolidate: holds no batch
         return {}
+
+
+def step_files(out: Path) -> list[Path]:
+    """The files of the consolidated steps, in row order: those steps.parquet's footer names, then itself.
+
+    Only steps.parquet for a grid of up to ``STEP_FILE_GROUPS`` row groups; none when it is
+    absent. A footer that does not parse names no further file (its reader then says why).
+    """
+    import pyarrow.parquet as pq
+
+    head = out / STEPS
+    if not head.is_file():
+        return []
+    try:
+        names = json.loads((pq.read_metadata(head).metadata or {}).get(MORE_KEY, b"[]"))
+    except Exception:  # garbage: the reader of steps.parquet says what is wrong with it
+        return [head]
+    return [*(out / str(n) for n in names if MORE_STEPS.fullmatch(str(n))), head]
+
+
+def stray_steps(out: Path) -> list[Path]:
+    """Further steps files no steps.parquet names: written by a consolidation a kill cut short, or replaced."""
+    named = {p.name for p in step_files(out)}
+    return [p for p in out.glob("steps-*.parquet") if MORE_STEPS.fullmatch(p.name) and p.name not in named]
 
 
 def tagged_rows(out: Path, tag: str) -> dict[str, dict[str, Any]]:
@@ -501,6 +541,7 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
     parts = out / PARTS
     merged = merged_batches(out)
     count = _count(out, ids, merged, rows, sample)
+    release()  # the id arrays it sorted
     old = {name for name in count.steps if name in merged}  # their steps are in the previous steps.parquet
     files = [parts / f"{name}{STEPS_SUFFIX}" for name in count.steps if name not in old]
     shown = _Gather(count.summaries)
@@ -522,10 +563,10 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
 
 
     def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
-        """Each source (a row group of the previous steps.parquet, or a batch) and which of its rows count."""
+        """Each source (a piece of the previous steps' files, or of a batch) and which of its rows count."""
         if old:
             theirs = None if count.exact else id_set(np.concatenate([count.mine[n] for n in old]))
-            for table in _pieces(out / STEPS):
+            for table in (t for f in step_files(out) for t in _pieces(f)):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
             mine = None if count.clean else count.mine[f.name[: -len(STEPS_SUFFIX)]]
@@ -539,12 +580,19 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
             return
         arrow = pa.unify_schemas(sources)
         names = [n for n in arrow.names if keep is None or keep(n)]
-        footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(count.steps, sort_keys=True).encode()}
-        for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP):
+        footer = {k: v for k, v in (arrow.metadata or {}).items() if k != MORE_KEY}
+        footer[MERGED_KEY] = json.dumps(count.steps, sort_keys=True).encode()
+        token = secrets.token_hex(4)  # not a name the files being read have
+        while any(p.name.startswith(f"steps-{token}-") for p in step_files(out)):
+            token = secrets.token_hex(4)
+        for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP, STEP_FILE_GROUPS,
+                             lambda k: out / f"steps-{token}-{k:04d}.parquet"):
             kept.add(table.select(names))
 
     _atomic(out / RESULTS, write_results)
     _atomic(out / STEPS, write_steps)
+    for stray in stray_steps(out):  # the previous steps' further files, or a cut-short write's
+        stray.unlink(missing_ok=True)
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
     write_json(out / META, meta | {"tables": sorted(tables)})
@@ -635,18 +683,60 @@ class _Gather:
         return pa.concat_tables(self.tables).to_pandas()
 
 
-def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | None]], group: int) -> Iterator[Any]:
-    """Write ``sources`` into one parquet file of schema ``arrow``, in row groups of about ``group`` rows.
+class _Files:
+    """A parquet writer that, every ``per_file`` row groups, moves the file written so far to ``more(k)``.
+
+    It goes on at ``path``, so the file there when it closes holds the last rows, and its
+    footer names the files moved (``MORE_KEY``), in order. ``per_file`` 0: one file. So that a
+    writer holds the descriptions of at most ``per_file`` row groups, whatever the table's size.
+    """
+
+    def __init__(self, path: Path, arrow: Any, per_file: int = 0, more: Callable[[int], Path] | None = None):
+        import pyarrow.parquet as pq
+
+        self.path, self.arrow, self.per_file, self.more = path, arrow, per_file, more
+        self.moved: list[Path] = []
+        self.groups = 0
+        self.writer = pq.ParquetWriter(path, arrow)
+
+    def write_table(self, table: Any) -> None:
+        import pyarrow.parquet as pq
+
+        if self.per_file and self.more is not None and self.groups >= self.per_file:
+            self.writer.close()
+            target = self.more(len(self.moved))
+            os.chmod(self.path, 0o666 & ~_UMASK)
+            os.replace(self.path, target)
+            self.moved.append(target)
+            self.writer, self.groups = pq.ParquetWriter(self.path, self.arrow), 0
+        self.writer.write_table(table)
+        self.groups += 1
+
+    def close(self) -> None:
+        if self.moved:
+            self.writer.add_key_value_metadata({MORE_KEY: json.dumps([p.name for p in self.moved])})
+        self.writer.close()
+
+    def discard(self) -> None:
+        """Remove the files moved (a write that failed: the file at ``path`` is its caller's)."""
+        for p in self.moved:
+            p.unlink(missing_ok=True)
+
+
+def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | None]], group: int,
+            per_file: int = 0, more: Callable[[int], Path] | None = None) -> Iterator[Any]:
+    """Write ``sources`` into a parquet file of schema ``arrow``, in row groups of about ``group`` rows.
 
     Each source is a table and which of its rows count (a boolean mask; ``None``: all). Yields
     each table as written, so a caller gathers what it needs on the way; memory holds one
-    source and one row group.
+    source and one row group. ``per_file``, ``more``: past that many row groups, the rows so far
+    go to further files (``_Files``).
     """
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     pending: list[Any] = []
-    with pq.ParquetWriter(path, arrow) as writer:
+    writer = _Files(path, arrow, per_file, more)
+    try:
         for n, (table, rows) in enumerate(sources, 1):
             if n % RELEASE_EVERY == 0:
                 release()
@@ -661,6 +751,11 @@ def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | No
             if sum(len(t) for t in pending) >= group:
                 _flush(writer, pending, group)
         _flush(writer, pending, 0)
+        writer.close()
+    except BaseException:
+        writer.writer.close()
+        writer.discard()
+        raise
     release()
 
 

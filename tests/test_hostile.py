@@ -184,9 +184,13 @@ def _before_consolidation(unconsolidated: Path, dst: Path) -> Path:
     return dst
 
 
-def _count_replaces(out: Path, grid: str) -> int:
+# consolidated steps spread over several files: a row group of 2 steps, one a file (8 steps: 4 files)
+SPLIT = "import mpcbench.bench.store as s; s.ROW_GROUP = 2; s.STEP_FILE_GROUPS = 1\n"
+
+
+def _count_replaces(out: Path, grid: str, prefix: str = "") -> int:
     """How many atomic file moves a --resume that only consolidates makes (the kill points)."""
-    script = textwrap.dedent(f"""
+    script = prefix + textwrap.dedent(f"""
         import os, sys
         calls = 0
         real = os.replace
@@ -222,26 +226,39 @@ KILL = textwrap.dedent("""
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("prefix", ["", SPLIT], ids=["one steps file", "steps split"])
 def test_a_kill_at_every_point_of_consolidation_is_recovered_by_resume(small_run, unconsolidated, tmp_path,
-                                                                      capsys):
+                                                                      capsys, prefix, monkeypatch):
+    if prefix:  # the resumes here split their steps too, reading what the killed one left as they do
+        monkeypatch.setattr(store, "ROW_GROUP", 2)
+        monkeypatch.setattr(store, "STEP_FILE_GROUPS", 1)
     grid = _grid(tmp_path, SMALL)
-    points = _count_replaces(_before_consolidation(unconsolidated, tmp_path / "count"), grid)
+    points = _count_replaces(_before_consolidation(unconsolidated, tmp_path / "count"), grid, prefix)
     assert points >= 6  # results, steps, run.json, manifest updates ...
+    if prefix:  # and each further steps file (8 steps in 4 files: 3 moved aside as steps.parquet fills)
+        assert points == _count_replaces(_before_consolidation(unconsolidated, tmp_path / "one"), grid) + 3
     want = pd.read_parquet(small_run / "run" / "results.parquet")
     for at in range(1, points + 1):
         out = _before_consolidation(unconsolidated, tmp_path / f"k{at}")
-        res = subprocess.run([sys.executable, "-c", KILL, str(at), "run", grid, "--out", str(out), "--resume",
-                              "--quiet", "--no-history"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        res = subprocess.run([sys.executable, "-c", prefix + KILL, str(at), "run", grid, "--out", str(out),
+                              "--resume", "--quiet", "--no-history"], cwd=ROOT, capture_output=True, text=True,
+                             timeout=120)
         assert res.returncode == -signal.SIGKILL, (at, res.returncode, res.stderr)
         code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--resume", "--quiet", "--no-history")
         assert code == 0, (at, err)
         assert "nothing to do" not in err, at  # the tables were not complete: they are written again
         got = pd.read_parquet(out / "results.parquet")
         assert sorted(got.episode_id) == sorted(want.episode_id), at
-        assert len(pd.read_parquet(out / "steps.parquet")) == want.steps.sum(), at
+        assert len(store.load_run(out).steps) == want.steps.sum(), at
+        assert store.stray_steps(out) == [] and folder.foreign(out) == [], at
+        assert (len(store.step_files(out)) > 1) == bool(prefix), at
         assert (out / "report.html").is_file() and json.loads((out / "run.json").read_text())["episodes"] == 2
         code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--resume", "--quiet", "--no-history")
         assert code == 0 and "nothing to do" in err, at  # now sealed
+    if prefix:  # the seal covers the further steps files: one lost, its batches run again (as steps.parquet)
+        store.step_files(out)[0].unlink()
+        code, _, err = _cli(capsys, "run", grid, "--out", str(out), "--resume", "--quiet", "--no-history")
+        assert code == 0 and "nothing to do" not in err and len(store.load_run(out).steps) == want.steps.sum()
 
 
 @pytest.mark.parametrize("damage", ["truncate-results", "drop-steps", "drop-meta", "short-results"])
