@@ -158,10 +158,11 @@ def execute(specs: Sequence[EpisodeSpec], out: Path, *, kind: str = "run", comma
             print(f"all {len(specs)} episodes are in {out}/parts; writing its tables and report again",
                   file=sys.stderr)
         mode = progress or progresslib.choose(quiet, verbose=False)
-        return _run_locked(specs, todo, out, kind, command, wanted, history, opts, quiet, mode, list(certified))
+        return _run_locked(specs, todo, grid, out, kind, command, wanted, history, opts, quiet, mode,
+                           list(certified))
 
 
-def _run_locked(specs: Specs, todo: Specs, out: Path, kind: str, command: str,
+def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, command: str,
                 wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool,
                 progress: str, certified: list[certifylib.Certification]) -> store.Run:
     t0 = time.perf_counter()
@@ -201,8 +202,8 @@ def _run_locked(specs: Specs, todo: Specs, out: Path, kind: str, command: str,
     folder.unseal(out)
     result = store.consolidate(out, specs.ids, meta, tables, keep=_keep_step_column(len(specs)),
                                sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
-    written = (store.RESULTS, store.STEPS, store.META, *(f"{t}.parquet" for t in tables))
-    folder.record(out, [out / name for name in written])
+    written = (store.RESULTS, store.META, *(f"{t}.parquet" for t in tables))
+    folder.record(out, [*(out / name for name in written), *store.step_files(out)])
     if interrupted:
         print(f"interrupted: {result.episodes} of {len(specs)} episodes are stored in {out}; "
               "finish with --resume", file=sys.stderr)
@@ -217,7 +218,7 @@ def _run_locked(specs: Specs, todo: Specs, out: Path, kind: str, command: str,
             print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
     render(out, result, history)
     if result.episodes == len(specs):
-        folder.seal(out, runner.grid_id(specs))
+        folder.seal(out, grid)
     return result
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import time
 import traceback
-from array import array
 from collections.abc import Iterator, Sequence
 from typing import Any, Protocol, overload
 
@@ -94,20 +93,32 @@ class EpisodeSpec:
 
 
 class Specs(Sequence[EpisodeSpec]):
-    """A grid's episodes, held compactly: its sources once, and per episode three array entries.
+    """A grid's episodes, held compactly: its sources once, runs of them, and per episode its id.
 
-    Episode ``k`` is source ``at[k]`` run by ``pairs[pair[k]]`` (a backend and a quality), with
-    id ``ids[k]``: 28 bytes an episode, against about 220 for an ``EpisodeSpec`` and its
-    recipe, so that the parent of a grid of a million holds 28 MB for it. An ``EpisodeSpec`` is
-    made when one is asked for (indexing, iterating), and dropped when its user drops it.
-    ``sources`` may itself be lazy (``grid.Sources``: a generator's draws are made on demand).
+    A run is consecutive sources run by the same (backend, quality) pairs: episode ``k`` of a
+    run whose sources start at ``s`` with ``P`` pairs is source ``s + k // P`` run by its
+    pair ``k % P``, as ``expand`` lists them. A generator's draws are one run, so the grid costs
+    16 bytes an episode (its id) and nothing else; a subset (what resume finds still to run, a
+    slice) also holds the positions it keeps in the whole grid (8 bytes each). An
+    ``EpisodeSpec`` is made when one is asked for (indexing, iterating), and dropped when its
+    user drops it. ``sources`` may itself be lazy (``grid.Sources``: a generator's draws are
+    made on demand).
     """
 
-    __slots__ = ("_at", "_pair", "ids", "pairs", "sources")
+    __slots__ = ("_first", "_pick", "_rows", "_runs", "ids", "pairs", "sources")
 
-    def __init__(self, sources: Sequence[Scenario | Recipe], at: np.ndarray, pair: np.ndarray,
-                 pairs: tuple[tuple[str, str], ...], ids: Ids) -> None:
-        self.sources, self._at, self._pair, self.pairs, self.ids = sources, at, pair, pairs, ids
+    def __init__(self, sources: Sequence[Scenario | Recipe], runs: Sequence[tuple[int, int, tuple[int, ...]]],
+                 pairs: tuple[tuple[str, str], ...], ids: Ids, pick: np.ndarray | None = None) -> None:
+        """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's."""
+        self.sources, self.pairs, self.ids, self._pick = sources, pairs, ids, pick
+        self._runs = tuple((int(a), int(n), tuple(p)) for a, n, p in runs if n and p)
+        self._first = np.cumsum([0, *(n * len(p) for _, n, p in self._runs)], dtype=np.int64)  # episode of each
+        self._rows = (np.array([a for a, _, _ in self._runs], dtype=np.int64),  # per run: first source,
+                      np.array([len(p) for _, _, p in self._runs], dtype=np.int64),  # pairs a source,
+                      np.cumsum([0, *(len(p) for _, _, p in self._runs)], dtype=np.int64)[:-1],  # where they start
+                      np.array([i for _, _, p in self._runs for i in p], dtype=np.int64))  # in this
+        if pick is None and int(self._first[-1]) != len(ids):
+            raise ValueError(f"runs of {int(self._first[-1])} episodes for {len(ids)} ids")
 
     @classmethod
     def of(cls, specs: Sequence[EpisodeSpec]) -> Specs:
@@ -115,9 +126,21 @@ class Specs(Sequence[EpisodeSpec]):
         if isinstance(specs, Specs):
             return specs
         pairs: dict[tuple[str, str], int] = {}
-        pair = [pairs.setdefault((s.solver, s.quality), len(pairs)) for s in specs]
-        return cls([s.source for s in specs], np.arange(len(specs), dtype=np.int64),
-                   np.array(pair, dtype=np.int32), tuple(pairs), id_values([s.id for s in specs]))
+        runs: list[tuple[int, int, tuple[int, ...]]] = []
+        for k, s in enumerate(specs):
+            _join(runs, k, (pairs.setdefault((s.solver, s.quality), len(pairs)),))
+        return cls([s.source for s in specs], runs, tuple(pairs), id_values([s.id for s in specs]))
+
+    def _locate(self, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The source and the pair of the grid's episodes ``at`` (positions in the whole grid)."""
+        first, width, offset, flat = self._rows
+        run = np.searchsorted(self._first, at, side="right") - 1
+        k = at - self._first[run]
+        return first[run] + k // width[run], flat[offset[run] + k % width[run]]
+
+    def _positions(self, start: int, stop: int) -> np.ndarray:
+        """Where episodes ``start:stop`` of this sequence are in the whole grid."""
+        return self._pick[start:stop] if self._pick is not None else np.arange(start, stop, dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -128,16 +151,20 @@ class Specs(Sequence[EpisodeSpec]):
     def __getitem__(self, k: slice) -> Specs: ...
     def __getitem__(self, k: int | slice) -> EpisodeSpec | Specs:
         if isinstance(k, slice):
-            return Specs(self.sources, self._at[k], self._pair[k], self.pairs, self.ids[k])
-        solver, quality = self.pairs[int(self._pair[k])]
-        return EpisodeSpec(self.sources[int(self._at[k])], solver, quality, self.ids[k].decode())
+            return self._subset(np.arange(len(self), dtype=np.int64)[k])
+        k = int(k) + (len(self) if int(k) < 0 else 0)
+        if not 0 <= k < len(self):
+            raise IndexError(f"episode {k} of {len(self)}")
+        source, pair = self._locate(self._positions(k, k + 1))
+        solver, quality = self.pairs[int(pair[0])]
+        return EpisodeSpec(self.sources[int(source[0])], solver, quality, self.ids[k].decode())
 
     def __iter__(self) -> Iterator[EpisodeSpec]:
         for start in range(0, len(self), CHUNK):  # a chunk of plain values at a time: fast, and small
-            stop = start + CHUNK
-            for at, pair, eid in zip(self._at[start:stop].tolist(), self._pair[start:stop].tolist(),
-                                     self.ids[start:stop].tolist(), strict=True):
-                solver, quality = self.pairs[pair]
+            stop = min(start + CHUNK, len(self))
+            source, pair = self._locate(self._positions(start, stop))
+            for at, p, eid in zip(source.tolist(), pair.tolist(), self.ids[start:stop].tolist(), strict=True):
+                solver, quality = self.pairs[p]
                 yield EpisodeSpec(self.sources[at], solver, quality, eid.decode())
 
     def __add__(self, other: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
@@ -149,9 +176,14 @@ class Specs(Sequence[EpisodeSpec]):
     def __repr__(self) -> str:
         return f"Specs({len(self)} episodes)"
 
+    def _subset(self, keep: np.ndarray) -> Specs:
+        """The episodes at positions ``keep`` of this sequence, in that order."""
+        pick = self._pick[keep] if self._pick is not None else keep
+        return Specs(self.sources, self._runs, self.pairs, self.ids[keep], pick)
+
     def where(self, keep: np.ndarray) -> Specs:
         """The episodes ``keep`` (a boolean mask) selects, in order."""
-        return Specs(self.sources, self._at[keep], self._pair[keep], self.pairs, self.ids[keep])
+        return self._subset(np.flatnonzero(keep))
 
     def representatives(self) -> Iterator[Scenario | Recipe]:
         """One source of each kind (``grid.Sources.representatives``: a generator's first draws), or all."""
@@ -166,8 +198,22 @@ class Specs(Sequence[EpisodeSpec]):
     @property
     def solvers(self) -> list[str]:
         """The backends the episodes use, in the order they first appear."""
-        used, first = np.unique(self._pair, return_index=True)
-        return list(dict.fromkeys(self.pairs[int(i)][0] for i in used[np.argsort(first)]))
+        if self._pick is None:
+            used = [i for _, _, p in self._runs for i in p]
+        else:  # the pairs of the episodes kept, in order of their first episode
+            pair = np.concatenate([self._locate(self._pick[a:a + CHUNK])[1] for a in range(0, len(self), CHUNK)]
+                                  or [np.zeros(0, np.int64)])
+            found, first = np.unique(pair, return_index=True)
+            used = found[np.argsort(first)].tolist()
+        return list(dict.fromkeys(self.pairs[i][0] for i in used))
+
+
+def _join(runs: list[tuple[int, int, tuple[int, ...]]], source: int, pairs: tuple[int, ...]) -> None:
+    """Add ``source``, run by ``pairs``, to ``runs``: to the last run if it ends just before, with those pairs."""
+    if runs and runs[-1][2] == pairs and runs[-1][0] + runs[-1][1] == source:
+        runs[-1] = (runs[-1][0], runs[-1][1] + 1, pairs)
+    elif pairs:
+        runs.append((source, 1, pairs))
 
 
 def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
@@ -180,11 +226,12 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     """
     sources = scenarios if isinstance(scenarios, Sequence) else list(scenarios)
     pairs: dict[tuple[str, str], int] = {}
-    at, pair = array("q"), array("i")
+    runs: list[tuple[int, int, tuple[int, ...]]] = []
     ids: list[Ids] = []
     chunk: list[str] = []
     for k, source in enumerate(sources):
         sc = made(source)
+        mine = []
         for solver in solvers if solvers is not None else list(sc.solvers):
             if registry.spec_of(solver) is None:
                 registry.check_name(solver)  # loads plugins; an unknown name is refused in one line
@@ -192,16 +239,14 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             why = spec.rejects(sc.problem) if spec is not None else None
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
-            at.append(k)
-            pair.append(pairs.setdefault((solver, quality), len(pairs)))
+            mine.append(pairs.setdefault((solver, quality), len(pairs)))
             chunk.append(episode_id(sc, solver, version()))
             if len(chunk) >= CHUNK:
                 ids.append(id_values(chunk))
                 chunk = []
+        _join(runs, k, tuple(mine))
     ids.append(id_values(chunk))
-    return Specs(sources, np.frombuffer(at, dtype=np.int64) if at else np.zeros(0, np.int64),
-                 np.frombuffer(pair, dtype=np.int32) if pair else np.zeros(0, np.int32), tuple(pairs),
-                 np.concatenate(ids) if len(ids) > 1 else ids[0])
+    return Specs(sources, runs, tuple(pairs), np.concatenate(ids) if len(ids) > 1 else ids[0])
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

@@ -159,6 +159,19 @@ def _sees(path: str) -> bool:
     return Path(path).is_file()
 
 
+def _write_grid(out: Path, specs: Specs, source: str | None) -> None:
+    """grid.json, unless the folder's is this grid's from the same source (prepare checked it is this grid).
+
+    A function of its own, so that the sorted ids and grid.json's content are not held while the episodes run.
+    """
+    held = _held_grid(out)
+    if held is None or held.get("source") != source:
+        grid = ids.id_set(specs.ids)
+        store.write_json(out / store.GRID, {"grid": ids.digest(grid), "episodes": len(specs),
+                                            **ids.pack(grid), "source": source})
+        folder.record(out, [out / store.GRID])
+
+
 def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
              progress: str = "lines", files: dict[str, Any] | None = None) -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
@@ -186,12 +199,7 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
         for name, content in (files or {}).items():
             store.write_json(out / name, content)
             folder.record(out, [out / name])
-        held = _held_grid(out)
-        if held is None or held.get("source") != opts.source:  # (prepare checked it is this grid)
-            grid = ids.id_set(specs.ids)
-            store.write_json(out / store.GRID, {"grid": ids.digest(grid), "episodes": len(specs),
-                                                **ids.pack(grid), "source": opts.source})
-            folder.record(out, [out / store.GRID])
+        _write_grid(out, specs, opts.source)
         # making and hashing the grid's scenarios left freed heap behind (about 45 bytes an episode,
         # more after grid.json's ids): give it back before the workers fork and the episodes run
         store.release()

@@ -334,7 +334,28 @@ def _episode(i: int, steps: int) -> tuple[dict, list[dict]]:
                   "x": float(i + k)} for k in range(steps)]
 
 
-def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode_once(tmp_path):
+def _steps_files(out: Path, split: bool) -> pd.DataFrame:
+    """Every consolidated step, from each file that holds them; no file left that none names."""
+    from mpcbench.bench import store
+
+    files = store.step_files(out)
+    assert (len(files) > 1) == split and files[-1] == out / "steps.parquet"
+    assert store.stray_steps(out) == []
+    return store.steps_frame(pd.concat([pd.read_parquet(f) for f in files], ignore_index=True))
+
+
+@pytest.fixture(params=["one file", "split"])
+def split(request, monkeypatch) -> bool:
+    """Consolidated steps in one file, or (small row groups, one per file) spread over several."""
+    from mpcbench.bench import store
+
+    if request.param == "split":
+        monkeypatch.setattr(store, "ROW_GROUP", 4)
+        monkeypatch.setattr(store, "STEP_FILE_GROUPS", 1)
+    return request.param == "split"
+
+
+def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode_once(tmp_path, split):
     """Batches -> steps.parquet, more batches -> steps.parquet again; a kill that left a copy behind."""
     import shutil
 
@@ -349,20 +370,25 @@ def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode
     store.consolidate(out, ids, {}, {})
     assert list((out / "parts").glob("*.steps.parquet")) == []  # steps.parquet holds them now
     assert set(store.merged_batches(out)) == set(store.batch_names(out))
+    before = store.step_files(out)
     for row, steps in episodes[4:6]:
         writer.add(row, steps)
     last = store.batch_names(out)[-1]
     kept = tmp_path / "copy"
     shutil.copy(out / "parts" / f"{last}.steps.parquet", kept)
     store.consolidate(out, ids, {}, {})
+    assert not any(f.exists() for f in before[:-1])  # the first round's further files are replaced
     shutil.copy(kept, out / "parts" / f"{last}.steps.parquet")  # as if killed before the removal
+    if split:  # as if a kill cut a consolidation short after it moved a further file into place
+        shutil.copy(store.step_files(out)[0], out / "steps-0123abcd-0000.parquet")
     for row, steps in episodes[6:]:
         writer.add(row, steps)
     writer.close()
     run = store.consolidate(out, ids, {}, {})
     want = store.steps_frame([s for _, steps in episodes for s in steps])
-    got = store.steps_frame(pd.read_parquet(out / "steps.parquet"))
+    got = _steps_files(out, split)
     pd.testing.assert_frame_equal(got[want.columns], want, check_dtype=False)
+    pd.testing.assert_frame_equal(store.load_run(out).steps[want.columns], want, check_dtype=False)
     assert len(run.results) == 9 and run.results.episode_id.is_unique
     assert list((out / "parts").glob("*.steps.parquet")) == []
     # every batch is whole, the steps of each counted in steps.parquet's footer
@@ -370,7 +396,7 @@ def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode
     assert broken == [] and len(store.done_ids(batches)) == 9
 
 
-def test_a_consolidated_batch_dropped_and_run_again_keeps_its_steps_once(tmp_path):
+def test_a_consolidated_batch_dropped_and_run_again_keeps_its_steps_once(tmp_path, split):
     """steps.parquet holds a batch whose summaries were then lost: its episodes ran again in a new
     batch, and the old copy of their steps does not count (it was kept beside the new one)."""
     from mpcbench.bench import store
@@ -391,7 +417,7 @@ def test_a_consolidated_batch_dropped_and_run_again_keeps_its_steps_once(tmp_pat
     writer.close()
     run = store.consolidate(out, ids, {}, {}, sample=100)
     want = store.steps_frame([s for _, steps in episodes for s in steps])
-    got = store.steps_frame(pd.read_parquet(out / "steps.parquet"))
+    got = _steps_files(out, split)
     pd.testing.assert_frame_equal(got[want.columns], want, check_dtype=False)  # each step once
     assert len(run.results) == 6 and len(run.steps) == len(want)
 
@@ -499,8 +525,9 @@ def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp
     assert len(set(specs)) == len(specs)  # hashable, though a recipe's [grid] combinations are dicts
     worker = pickle.loads(pickle.dumps(specs[-1]))  # what a worker gets: the recipe, made there
     assert worker.scenario.config() == eager[-1].config() and worker.id == specs[-1].id
-    # measured here: about 30 against 790 bytes per episode (EpisodeSpecs with recipes held 220)
-    assert lazy < 64 and lazy < full / 10, (lazy, full)
+    # measured here: about 23 (16 of them the id) against 680 bytes per episode (EpisodeSpecs with
+    # recipes held 220; Specs with a source and a pair index per episode, 30)
+    assert lazy < 28 and lazy < full / 10, (lazy, full)
     assert [s.id for s in specs[10:20]] == [s.id for s in list(specs)[10:20]]  # a slice is a view
     keep = np.arange(len(specs)) % 3 == 0
     assert [s.id for s in specs.where(keep)] == [s.id for s, k in zip(specs, keep, strict=True) if k]
@@ -541,3 +568,34 @@ def test_a_wrong_grid_axis_on_a_generator_is_named_when_the_grid_is_read(tmp_pat
         load(path)
     msg = str(err.value)
     assert str(path) in msg and "horizon = 0" in msg and "poses[0000]" in msg and "\n" not in msg
+
+
+def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
+    """Scenarios with backends of their own (the paper's): runs of sources, a subset of a subset,
+    negative indices and the backends used, against the specs listed one by one."""
+    from mpcbench.bench.api import paper_specs
+    from mpcbench.bench.jobs import EpisodeSpec, Specs
+    from mpcbench.bench.scenarios import BUILTIN_SETS
+
+    specs = paper_specs()
+    listed = [EpisodeSpec(sc, solver, "sample") for sc in BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"]
+              for solver in sc.solvers]
+
+    def key(s: EpisodeSpec) -> tuple[str, str, str, str]:
+        return s.label, s.solver, s.quality, s.id
+
+    want = [key(s) for s in listed]
+    assert len(specs) == len(want) and len({s for _, s, _, _ in want}) > 1
+    assert len(specs._runs) < len(specs)  # sources with the same backends share a run
+    assert [key(s) for s in specs] == want and [key(specs[k]) for k in range(len(specs))] == want
+    assert key(specs[-1]) == want[-1] and key(specs[-len(specs)]) == want[0]
+    with pytest.raises(IndexError):
+        specs[len(specs)]
+    keep = np.arange(len(specs)) % 3 != 1
+    sub = specs.where(keep)[1::2]
+    picked = [w for w, k in zip(want, keep, strict=True) if k][1::2]
+    assert [key(s) for s in sub] == picked and key(sub[-1]) == picked[-1]
+    assert sub.solvers == list(dict.fromkeys(s for _, s, _, _ in picked))
+    assert specs.solvers == list(dict.fromkeys(s for _, s, _, _ in want))
+    again = Specs.of(listed)
+    assert [key(s) for s in again] == want and again.solvers == specs.solvers
