@@ -23,9 +23,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from mpcbench.bench import store
+from mpcbench.bench.ids import same
 
 MANIFEST = ".mpcbench-manifest.json"
 BUILD = ".build"  # code backends generate (acados), reused across episodes of a problem
@@ -215,4 +214,4 @@ def sealed(out: Path, grid: str, ids: store.Ids) -> bool:
         held = store.results_ids(out)
     except Exception:  # any unreadable table means: consolidate again
         return False
-    return bool(np.array_equal(held, ids))
+    return same(held, ids)

@@ -1,29 +1,72 @@
-"""Episode ids held compactly: arrays of fixed-width bytes, not Python strings in sets and dicts.
+"""Episode ids held compactly: arrays of 64-bit numbers, not Python strings in sets and dicts.
 
 A grid's ids live from the scan of its folder to the end of the run. As Python strings in
-sets and dicts they cost about 200 bytes an episode (200 MB at a million); as numpy arrays of
-fixed-width bytes (``S16``: ids are 16 hex digits), 16. An ``id_set`` is sorted and holds each
-id once, so membership is a binary search (``contains``).
+sets and dicts they cost about 200 bytes an episode (200 MB at a million); as fixed-width
+bytes (``S16``) 16; as the numbers they spell (an episode id is 16 hex digits: 64 bits), 8,
+and numbers sort several times faster. Sorted numbers are in the order of the sorted
+strings, so the grid's digest is the same. Ids that are not 16 hex digits (none mpcbench
+makes) are held as fixed-width bytes, and the two forms meet as bytes (``contains``,
+``joined``). An ``id_set`` is sorted and holds each id once, so membership is a binary
+search (``contains``).
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable
+import re
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
 CHUNK = 65_536  # ids converted (or hashed) at a time, so that no list of a grid's strings is built
-Ids = np.ndarray  # of fixed-width bytes (numpy "S"), one episode id each
+Ids = np.ndarray  # one episode id each: uint64 (16 hex digits) or fixed-width bytes (numpy "S")
+WIDTH = 16  # hex digits of an episode id
+_HEX = re.compile(r"[0-9a-f]*")
+
+
+def _numbers(text: str, count: int) -> Ids | None:
+    """``count`` ids of 16 hex digits, joined in ``text``, as numbers; ``None`` if they are not that."""
+    if len(text) != WIDTH * count or not _HEX.fullmatch(text):
+        return None
+    return np.frombuffer(bytes.fromhex(text), dtype=">u8").astype(np.uint64)
 
 
 def id_values(ids: Iterable[str] | Ids) -> Ids:
-    """``ids`` as an array of fixed-width bytes, in their order (ids are ASCII: hex hashes)."""
-    if isinstance(ids, np.ndarray) and ids.dtype.kind == "S":
+    """``ids`` as an array, in their order: numbers when every one is 16 hex digits, else bytes."""
+    if isinstance(ids, np.ndarray) and ids.dtype == np.uint64:
         return ids
-    values = np.array(list(ids) if not isinstance(ids, list) else ids, dtype="S")
-    return values if len(values) else np.array([], dtype="S16")
+    if isinstance(ids, np.ndarray) and ids.dtype.kind == "S":
+        numbers = _numbers(ids.astype(f"S{WIDTH}").tobytes().decode("ascii", "replace"), len(ids)) \
+            if ids.dtype.itemsize <= WIDTH else None
+        return numbers if numbers is not None and (np.char.str_len(ids) == WIDTH).all() else ids
+    strings = ids if isinstance(ids, list) else list(ids)
+    numbers = _numbers("".join(strings), len(strings))
+    if numbers is not None:
+        return numbers
+    values = np.array(strings, dtype="S")
+    return values if len(values) else np.array([], dtype=np.uint64)
+
+
+def _bytes(ids: Ids) -> Ids:
+    """``ids`` as fixed-width bytes (numbers spelled in 16 hex digits)."""
+    if ids.dtype != np.uint64:
+        return ids
+    return np.frombuffer(ids.astype(">u8").tobytes().hex().encode("ascii"), dtype=f"S{WIDTH}")
+
+
+def _alike(a: Ids, b: Ids) -> tuple[Ids, Ids]:
+    """``a`` and ``b`` in one form: as they are, or both as bytes."""
+    return (a, b) if a.dtype == b.dtype or (a.dtype.kind == b.dtype.kind == "S") else (_bytes(a), _bytes(b))
+
+
+def joined(arrays: Sequence[Ids]) -> Ids:
+    """The ids of ``arrays``, one after the other (``np.concatenate``, in one form)."""
+    if not arrays:
+        return id_values([])
+    if all(a.dtype == np.uint64 for a in arrays) or all(a.dtype.kind == "S" for a in arrays):
+        return np.concatenate(arrays)
+    return np.concatenate([_bytes(a) for a in arrays])
 
 
 def id_set(ids: Iterable[str] | Ids) -> Ids:
@@ -35,13 +78,22 @@ def contains(held: Ids, values: Ids) -> np.ndarray:
     """Which of ``values`` are in ``held`` (an ``id_set``): a boolean mask, in ``values``' order."""
     if not len(held) or not len(values):
         return np.zeros(len(values), dtype=bool)
-    at = np.minimum(np.searchsorted(held, values), len(held) - 1)
-    return np.asarray(held[at] == values, dtype=bool)
+    held, values = _alike(held, values)
+    found = np.empty(len(values), dtype=bool)
+    for start in range(0, len(values), CHUNK):  # a chunk at a time: no positions of every value at once
+        part = values[start:start + CHUNK]
+        found[start:start + CHUNK] = held[np.minimum(np.searchsorted(held, part), len(held) - 1)] == part
+    return found
+
+
+def same(a: Ids, b: Ids) -> bool:
+    """Whether two id sets hold the same ids."""
+    return len(a) == len(b) and bool(np.array_equal(*_alike(a, b)))
 
 
 def id_strings(ids: Ids) -> list[str]:
     """The ids as Python strings (for a small set, or one row group)."""
-    return [bytes(i).decode() for i in ids]
+    return [bytes(i).decode() for i in _bytes(ids)]
 
 
 def column_ids(table: Any) -> Ids:
@@ -55,15 +107,14 @@ def digest(ids: Ids) -> str:
     for start in range(0, len(ids), CHUNK):
         if start:
             h.update(b"\n")
-        h.update(b"\n".join(ids[start:start + CHUNK].tolist()))
+        h.update(b"\n".join(_bytes(ids[start:start + CHUNK]).tolist()))
     return h.hexdigest()[:16]
-
 
 
 def pack(ids: Ids) -> dict[str, Any]:
     """Sorted ids for a JSON file: one string of fixed-width ids, not a list of a million strings."""
-    width = ids.dtype.itemsize if len(ids) else 16
-    padded = ids.astype(f"S{width}")
+    padded = _bytes(ids)
+    width = padded.dtype.itemsize if len(padded) else WIDTH
     if len(padded) and (np.char.str_len(padded) != width).any():  # ids of several widths: a list
         return {"ids": id_strings(padded)}
     return {"ids": padded.tobytes().decode("ascii"), "id_width": width}

@@ -15,7 +15,7 @@ import numpy as np
 
 from mpcbench.bench.attribution import attribute
 from mpcbench.bench.episode import run_episode
-from mpcbench.bench.ids import CHUNK, Ids, id_values
+from mpcbench.bench.ids import CHUNK, Ids, id_strings, id_values, joined
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.status import Status
@@ -157,15 +157,15 @@ class Specs(Sequence[EpisodeSpec]):
             raise IndexError(f"episode {k} of {len(self)}")
         source, pair = self._locate(self._positions(k, k + 1))
         solver, quality = self.pairs[int(pair[0])]
-        return EpisodeSpec(self.sources[int(source[0])], solver, quality, self.ids[k].decode())
+        return EpisodeSpec(self.sources[int(source[0])], solver, quality, id_strings(self.ids[k:k + 1])[0])
 
     def __iter__(self) -> Iterator[EpisodeSpec]:
         for start in range(0, len(self), CHUNK):  # a chunk of plain values at a time: fast, and small
             stop = min(start + CHUNK, len(self))
             source, pair = self._locate(self._positions(start, stop))
-            for at, p, eid in zip(source.tolist(), pair.tolist(), self.ids[start:stop].tolist(), strict=True):
+            for at, p, eid in zip(source.tolist(), pair.tolist(), id_strings(self.ids[start:stop]), strict=True):
                 solver, quality = self.pairs[p]
-                yield EpisodeSpec(self.sources[at], solver, quality, eid.decode())
+                yield EpisodeSpec(self.sources[at], solver, quality, eid)
 
     def __add__(self, other: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
         return [*self, *other]
@@ -246,7 +246,7 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
                 chunk = []
         _join(runs, k, tuple(mine))
     ids.append(id_values(chunk))
-    return Specs(sources, runs, tuple(pairs), np.concatenate(ids) if len(ids) > 1 else ids[0])
+    return Specs(sources, runs, tuple(pairs), joined(ids) if len(ids) > 1 else ids[0])
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

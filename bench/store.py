@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench import schema
-from mpcbench.bench.ids import Ids, column_ids, contains, id_set, id_strings, id_values
+from mpcbench.bench.ids import Ids, column_ids, contains, id_set, id_strings, id_values, joined
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -470,24 +470,30 @@ def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
 
 def done_ids(batches: dict[str, Batch]) -> Ids:
     """The ids the batches hold (an ``id_set``)."""
-    return id_set(np.concatenate([b.ids for b in batches.values()])) if batches else id_values([])
+    return id_set(joined([b.ids for b in batches.values()]))
 
 
-def _owners(batches: dict[str, Batch], wanted: Ids) -> tuple[list[np.ndarray], int]:
-    """Which rows of each batch count: a wanted episode's first row, batches in name order.
+def _owners(batches: dict[str, Batch], wanted: Ids) -> tuple[list[np.ndarray | None], Ids]:
+    """Which rows of each batch count (a wanted episode's first row, batches in name order), and their ids.
 
-    Returns a mask per batch (in ``batches``' order) and how many episodes they hold in all.
-    One array of the grid's ids, not a dict of Python strings.
+    A mask per batch, in ``batches``' order (``None``: all its rows), and the ids that count
+    (an ``id_set``). When every row counts (each episode stored once, and wanted: a run no
+    kill or lost worker touched) that is one sort of the batches' ids, which are then the set.
     """
     if not batches:
-        return [], 0
-    every = np.concatenate([b.ids for b in batches.values()])
+        return [], id_values([])
+    every = joined([b.ids for b in batches.values()])
+    order = np.sort(every)
+    if not (order[1:] == order[:-1]).any() and contains(wanted, order).all():
+        return [None] * len(batches), order
+    del order
     _, first = np.unique(every, return_index=True)
     counts = np.zeros(len(every), dtype=bool)
     counts[first] = True
     counts &= contains(wanted, every)
     bounds = np.cumsum([0, *(len(b.ids) for b in batches.values())])
-    return [counts[a:b] for a, b in itertools.pairwise(bounds)], int(counts.sum())
+    masks = [counts[a:b] for a, b in itertools.pairwise(bounds)]
+    return [None if m.all() else m.copy() for m in masks], id_set(every[counts])
 
 
 def drop_batch(out: Path, name: str) -> None:
@@ -565,7 +571,7 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
     def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
         """Each source (a piece of the previous steps' files, or of a batch) and which of its rows count."""
         if old:
-            theirs = None if count.exact else id_set(np.concatenate([count.mine[n] for n in old]))
+            theirs = None if count.exact else id_set(joined([count.mine[n] for n in old]))
             for table in (t for f in step_files(out) for t in _pieces(f)):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
@@ -631,21 +637,19 @@ def _count(out: Path, ids: Iterable[str] | Ids, merged: dict[str, int], rows: in
            sample: int | None) -> _Counted:
     wanted = id_set(ids)
     batches, _ = scan_parts(out, wanted, merged=merged)
-    owned, episodes = _owners(batches, wanted)
-    clean = all(m.all() for m in owned)
+    owned, everyone = _owners(batches, wanted)
+    del wanted
+    clean = all(m is None for m in owned)
     steps = {name: b.steps for name, b in batches.items() if b.steps}
     exact = clean and set(merged) <= set(steps)
-    mine = {} if exact else {name: id_set(b.ids[m]) for (name, b), m in zip(batches.items(), owned, strict=True)
-                             if name in steps}
-    everyone = id_set(np.concatenate([b.ids[m] for b, m in zip(batches.values(), owned, strict=True)])
-                      if batches else [])
+    mine = {} if exact else {name: id_set(b.ids if m is None else b.ids[m])
+                             for (name, b), m in zip(batches.items(), owned, strict=True) if name in steps}
     summaries = everyone[:rows].copy() if rows is not None and len(everyone) > rows else None
     chosen = None
     if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
         pool = summaries if summaries is not None else everyone
         chosen = pool[:sample].copy() if len(pool) > sample else summaries
-    rows_counting: list[np.ndarray | None] = [None if clean else m for m in owned]
-    return _Counted(list(batches), rows_counting, steps, mine, clean, exact, episodes, summaries, chosen)
+    return _Counted(list(batches), owned, steps, mine, clean, exact, len(everyone), summaries, chosen)
 
 
 class _Gather:
@@ -831,7 +835,7 @@ def results_ids(out: Path) -> Ids:
 
     f = pq.ParquetFile(out / RESULTS)
     groups = [id_set(column_ids(f.read_row_group(i, columns=["episode_id"]))) for i in range(f.num_row_groups)]
-    return id_set(np.concatenate(groups)) if groups else id_values([])
+    return id_set(joined(groups))
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:

@@ -599,3 +599,28 @@ def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
     assert specs.solvers == list(dict.fromkeys(s for _, s, _, _ in want))
     again = Specs.of(listed)
     assert [key(s) for s in again] == want and again.solvers == specs.solvers
+
+
+def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings():
+    """Hex ids as 64-bit numbers (8 bytes, not 16), the grid digest as the sorted strings'; other ids as bytes."""
+    import hashlib
+
+    from mpcbench.bench import ids
+
+    strings = [hashlib.sha256(str(i).encode()).hexdigest()[:16] for i in range(1000)]
+    held = ids.id_values(strings)
+    assert held.dtype == np.uint64 and held.nbytes == 8 * len(strings)
+    assert ids.id_strings(held) == strings  # in their order
+    assert ids.id_strings(ids.id_set(held)) == sorted(strings)  # numbers sort as the strings do
+    want = hashlib.sha256("\n".join(sorted(strings)).encode()).hexdigest()[:16]
+    assert ids.digest(ids.id_set(strings)) == want  # the grid id older folders hold
+    assert ids.same(ids.unpack(ids.pack(ids.id_set(held))), ids.id_set(strings))
+    assert ids.id_values(np.array(strings, dtype="S16")).dtype == np.uint64
+    other = ["a", "0123456789ABCDEF", "xyz"]  # not 16 lowercase hex digits: bytes
+    assert ids.id_values(other).dtype.kind == "S" and ids.id_strings(ids.id_values(other)) == other
+    mixed = ids.joined([held[:3], ids.id_values(other)])
+    assert ids.id_strings(mixed) == strings[:3] + other
+    assert ids.contains(ids.id_set(mixed), held[:5]).tolist() == [True] * 3 + [False] * 2
+    assert ids.contains(held[:2], ids.id_values(other)).tolist() == [False] * 3
+    assert ids.same(ids.id_set(strings[:3]), ids.id_set(np.array(strings[:3], dtype="S16")))
+    assert not ids.same(ids.id_set(strings[:3]), ids.id_set(strings[:2]))
