@@ -482,11 +482,11 @@ def _owners(batches: dict[str, Batch], wanted: Ids) -> tuple[list[np.ndarray | N
     """
     if not batches:
         return [], id_values([])
-    every = joined([b.ids for b in batches.values()])
-    order = np.sort(every)
-    if not (order[1:] == order[:-1]).any() and contains(wanted, order).all():
-        return [None] * len(batches), order
-    del order
+    every = joined([b.ids for b in batches.values()])  # a copy: sorted in place
+    every.sort()
+    if not (every[1:] == every[:-1]).any() and contains(wanted, every).all():
+        return [None] * len(batches), every
+    every = joined([b.ids for b in batches.values()])  # in the batches' order
     _, first = np.unique(every, return_index=True)
     counts = np.zeros(len(every), dtype=bool)
     counts[first] = True
