@@ -98,8 +98,8 @@ class Specs(Sequence[EpisodeSpec]):
     A run is consecutive sources run by the same (backend, quality) pairs: episode ``k`` of a
     run whose sources start at ``s`` with ``P`` pairs is source ``s + k // P`` run by its
     pair ``k % P``, as ``expand`` lists them. A generator's draws are one run, so the grid costs
-    16 bytes an episode (its id) and nothing else; a subset (what resume finds still to run, a
-    slice) also holds the positions it keeps in the whole grid (8 bytes each). An
+    8 bytes an episode (its id, ``bench/ids.py``) and nothing else; a subset (what resume finds
+    still to run, a slice) also holds the positions it keeps in the whole grid (8 bytes each). An
     ``EpisodeSpec`` is made when one is asked for (indexing, iterating), and dropped when its
     user drops it. ``sources`` may itself be lazy (``grid.Sources``: a generator's draws are
     made on demand).
@@ -151,7 +151,8 @@ class Specs(Sequence[EpisodeSpec]):
     def __getitem__(self, k: slice) -> Specs: ...
     def __getitem__(self, k: int | slice) -> EpisodeSpec | Specs:
         if isinstance(k, slice):
-            return self._subset(np.arange(len(self), dtype=np.int64)[k])
+            picked = range(len(self))[k]  # the positions, without an array of every position
+            return self._subset(np.arange(picked.start, picked.stop, picked.step, dtype=np.int64))
         k = int(k) + (len(self) if int(k) < 0 else 0)
         if not 0 <= k < len(self):
             raise IndexError(f"episode {k} of {len(self)}")

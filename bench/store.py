@@ -316,7 +316,7 @@ class Batch:
     its steps ``<name>.steps.parquet`` or, once consolidated, in steps.parquet. Plain values,
     not a table: a grid holds one per batch from the scan to the end (a DataFrame each cost
     about 120 KB: 46 MB at 100,000 episodes; a tuple of strings, 80 bytes an episode; the
-    array, 16).
+    array, 8).
     """
 
     name: str

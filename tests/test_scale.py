@@ -589,6 +589,7 @@ def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
     assert len(specs._runs) < len(specs)  # sources with the same backends share a run
     assert [key(s) for s in specs] == want and [key(specs[k]) for k in range(len(specs))] == want
     assert key(specs[-1]) == want[-1] and key(specs[-len(specs)]) == want[0]
+    assert [key(s) for s in specs[::-3]] == want[::-3] and [key(s) for s in specs[-5:]] == want[-5:]
     with pytest.raises(IndexError):
         specs[len(specs)]
     keep = np.arange(len(specs)) % 3 != 1
