@@ -37,9 +37,10 @@ def id_values(ids: Iterable[str] | Ids) -> Ids:
     if isinstance(ids, np.ndarray) and ids.dtype == np.uint64:
         return ids
     if isinstance(ids, np.ndarray) and ids.dtype.kind == "S":
+        # shorter ids are padded with NUL, which is not a hex digit: they stay bytes
         numbers = _numbers(ids.astype(f"S{WIDTH}").tobytes().decode("ascii", "replace"), len(ids)) \
             if ids.dtype.itemsize <= WIDTH else None
-        return numbers if numbers is not None and (np.char.str_len(ids) == WIDTH).all() else ids
+        return numbers if numbers is not None else ids
     strings = ids if isinstance(ids, list) else list(ids)
     numbers = _numbers("".join(strings), len(strings))
     if numbers is not None:

@@ -586,10 +586,10 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
             return
         arrow = pa.unify_schemas(sources)
         names = [n for n in arrow.names if keep is None or keep(n)]
-        footer = {k: v for k, v in (arrow.metadata or {}).items() if k != MORE_KEY}
-        footer[MERGED_KEY] = json.dumps(count.steps, sort_keys=True).encode()
-        token = secrets.token_hex(4)  # not a name the files being read have
-        while any(p.name.startswith(f"steps-{token}-") for p in step_files(out)):
+        footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(count.steps, sort_keys=True).encode()}
+        taken = {p.name[:14] for p in step_files(out)}  # "steps-<token>": not a token the files read have
+        token = secrets.token_hex(4)
+        while f"steps-{token}" in taken:
             token = secrets.token_hex(4)
         for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP, STEP_FILE_GROUPS,
                              lambda k: out / f"steps-{token}-{k:04d}.parquet"):
@@ -721,8 +721,9 @@ class _Files:
             self.writer.add_key_value_metadata({MORE_KEY: json.dumps([p.name for p in self.moved])})
         self.writer.close()
 
-    def discard(self) -> None:
-        """Remove the files moved (a write that failed: the file at ``path`` is its caller's)."""
+    def abort(self) -> None:
+        """Close, and remove the files moved (a write that failed: the file at ``path`` is its caller's)."""
+        self.writer.close()
         for p in self.moved:
             p.unlink(missing_ok=True)
 
@@ -757,8 +758,7 @@ def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | No
         _flush(writer, pending, 0)
         writer.close()
     except BaseException:
-        writer.writer.close()
-        writer.discard()
+        writer.abort()
         raise
     release()
 
