@@ -71,8 +71,23 @@ def joined(arrays: Sequence[Ids]) -> Ids:
 
 
 def id_set(ids: Iterable[str] | Ids) -> Ids:
-    """``ids`` sorted, each once: what ``contains`` and ``np.array_equal`` take."""
-    return np.unique(id_values(ids))
+    """``ids`` sorted, each once: what ``contains`` and ``np.array_equal`` take.
+
+    One sorted copy and a byte an id to find repeats (``np.unique`` holds two copies).
+    """
+    values = np.sort(id_values(ids))
+    if len(values) < 2:
+        return values
+    new = np.empty(len(values), dtype=bool)
+    new[0] = True
+    np.not_equal(values[1:], values[:-1], out=new[1:])
+    return values if new.all() else values[new]
+
+
+def _found(held: Ids, values: Ids) -> tuple[np.ndarray, np.ndarray]:
+    """Where each of ``values`` is or would be in ``held`` (a non-empty ``id_set``), and whether it is."""
+    at = np.minimum(np.searchsorted(held, values), len(held) - 1)
+    return at, held[at] == values
 
 
 def contains(held: Ids, values: Ids) -> np.ndarray:
@@ -82,9 +97,20 @@ def contains(held: Ids, values: Ids) -> np.ndarray:
     held, values = _alike(held, values)
     found = np.empty(len(values), dtype=bool)
     for start in range(0, len(values), CHUNK):  # a chunk at a time: no positions of every value at once
-        part = values[start:start + CHUNK]
-        found[start:start + CHUNK] = held[np.minimum(np.searchsorted(held, part), len(held) - 1)] == part
+        found[start:start + CHUNK] = _found(held, values[start:start + CHUNK])[1]
     return found
+
+
+def positions(held: Ids, values: Ids) -> np.ndarray:
+    """Where each of ``values`` is in ``held`` (an ``id_set``), -1 for those it lacks (8 bytes a value)."""
+    at = np.full(len(values), -1, dtype=np.int64)
+    if not len(held) or not len(values):
+        return at
+    held, values = _alike(held, values)
+    for start in range(0, len(values), CHUNK):
+        where, found = _found(held, values[start:start + CHUNK])
+        at[start:start + CHUNK][found] = where[found]
+    return at
 
 
 def same(a: Ids, b: Ids) -> bool:
@@ -112,17 +138,8 @@ def digest(ids: Ids) -> str:
     return h.hexdigest()[:16]
 
 
-def pack(ids: Ids) -> dict[str, Any]:
-    """Sorted ids for a JSON file: one string of fixed-width ids, not a list of a million strings."""
-    padded = _bytes(ids)
-    width = padded.dtype.itemsize if len(padded) else WIDTH
-    if len(padded) and (np.char.str_len(padded) != width).any():  # ids of several widths: a list
-        return {"ids": id_strings(padded)}
-    return {"ids": padded.tobytes().decode("ascii"), "id_width": width}
-
-
 def unpack(data: dict[str, Any]) -> Ids | None:
-    """What ``pack`` wrote (or a list, as older folders hold), as an ``id_set``; ``None`` if neither."""
+    """The ids an older grid.json holds (a string of fixed-width ids, or a list) as an ``id_set``, or ``None``."""
     ids, width = data.get("ids"), data.get("id_width")
     if isinstance(ids, list):
         return id_set(map(str, ids))

@@ -51,6 +51,22 @@ def _held_grid(out: Path) -> dict[str, Any] | None:
     return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
 
 
+def grid_ids(out: Path, held: dict[str, Any] | None = None, mapped: bool = False) -> ids.Ids | None:
+    """The folder's grid's episode ids (an ``id_set``), or ``None`` when they cannot be read.
+
+    ``held``: grid.json, when the caller has read it. The ids are in grid-ids.npy when
+    grid.json names it, else in grid.json (as older versions wrote them). ``mapped``: see
+    ``store.read_ids``.
+    """
+    held = held if held is not None else _held_grid(out)
+    if held is None:
+        return None
+    if held.get("ids_file") != store.GRID_IDS:
+        return ids.unpack(held)
+    grid = store.read_ids(out / store.GRID_IDS, mapped)
+    return grid if grid is not None and len(grid) == held.get("episodes") else None
+
+
 def complete(out: Path, source: str | None) -> int | None:
     """The number of episodes, when ``out`` holds its whole grid, sealed, made from the same ``source``.
 
@@ -58,9 +74,9 @@ def complete(out: Path, source: str | None) -> int | None:
     fingerprint of everything the episodes' ids come from (the CLI's ``grid_source``).
     """
     held = _held_grid(out) if source is not None and (out / store.GRID).is_file() else None
-    if held is None or held.get("source") != source:
+    if held is None or held.get("source") != source or grid_ids(out, held, mapped=True) is None:
         return None
-    grid = ids.unpack(held)
+    grid = grid_ids(out, held)
     return len(grid) if grid is not None and folder.sealed(out, held["grid"], grid) else None
 
 
@@ -101,12 +117,13 @@ def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Spe
                                  f"({held.get('episodes', '?')} episodes); choose another folder or pass "
                                  "--overwrite")
         if not opts.resume:
-            done = len(store.done_ids(store.scan_parts(out, grid)[0]))
+            done = int(store.stored(out, grid).sum())
             raise RunFolderError(f"out = '{out}': already holds this grid ({done} of {len(specs)} episodes "
                                  "done); pass --resume to finish it or --overwrite to start again")
         if not scan:
             return specs
-        stored = store.done_ids(store.scan_parts(out, grid)[0])
+        stored = grid[store.stored(out, grid)]
+        del grid
         return specs.where(~ids.contains(stored, specs.ids))
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
@@ -160,16 +177,18 @@ def _sees(path: str) -> bool:
 
 
 def _write_grid(out: Path, specs: Specs, source: str | None) -> None:
-    """grid.json, unless the folder's is this grid's from the same source (prepare checked it is this grid).
+    """grid.json and its ids, unless the folder holds them whole, from the same source.
 
-    A function of its own, so that the sorted ids and grid.json's content are not held while the episodes run.
+    prepare checked that the folder's grid.json, if any, is this grid's. A function of its own,
+    so that the sorted ids are not held while the episodes run.
     """
     held = _held_grid(out)
-    if held is None or held.get("source") != source:
+    if held is None or held.get("source") != source or grid_ids(out, held, mapped=True) is None:
         grid = ids.id_set(specs.ids)
+        folder.record(out, [out / store.GRID_IDS, out / store.GRID])  # first: a kill leaves nothing unowned
+        store.write_ids(out / store.GRID_IDS, grid)
         store.write_json(out / store.GRID, {"grid": ids.digest(grid), "episodes": len(specs),
-                                            **ids.pack(grid), "source": source})
-        folder.record(out, [out / store.GRID])
+                                            "ids_file": store.GRID_IDS, "source": source})
 
 
 def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,

@@ -14,7 +14,6 @@ it closes, so one file of a grid's steps would grow with the grid.
 from __future__ import annotations
 
 import functools
-import itertools
 import json
 import math
 import os
@@ -30,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench import schema
-from mpcbench.bench.ids import Ids, column_ids, contains, id_set, id_strings, id_values, joined
+from mpcbench.bench.ids import Ids, column_ids, contains, id_set, id_strings, id_values, joined, positions
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -109,6 +108,28 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write ``data`` as indented JSON, atomically."""
     text = json.dumps(_jsonable(data), indent=2, sort_keys=True, default=str) + "\n"
     _atomic(path, lambda p: p.write_text(text))
+
+
+def write_ids(path: Path, values: Ids) -> None:
+    """Write an array of ids in numpy's format (no pickle), atomically."""
+    def save(p: Path) -> None:
+        with p.open("wb") as f:  # a file, not a name: ``np.save`` would add ".npy" to the temporary's
+            np.save(f, values, allow_pickle=False)
+
+    _atomic(path, save)
+
+
+def read_ids(path: Path, mapped: bool = False) -> Ids | None:
+    """What ``write_ids`` wrote, or ``None`` when the file is missing or is not an array of ids.
+
+    ``mapped``: map the file rather than read it (to check it is whole, reading only its header).
+    """
+    try:
+        values = np.load(path, allow_pickle=False, mmap_mode="r" if mapped else None)
+    except (OSError, ValueError, EOFError):
+        return None
+    ids = isinstance(values, np.ndarray) and values.ndim == 1
+    return values if ids and (values.dtype == np.uint64 or values.dtype.kind == "S") else None
 
 
 def write_table(path: Path, df: pd.DataFrame) -> None:
@@ -207,6 +228,9 @@ def pq_names(path: Path) -> list[str]:
 # -- incremental results: batches of finished episodes -----------------------------------------
 PARTS = "parts"
 GRID = "grid.json"
+# the grid's sorted episode ids (an ``id_set``), in numpy's binary format: as a string in
+# grid.json they took some 50 bytes an episode to write and as many to read again
+GRID_IDS = "grid-ids.npy"
 ROW_GROUP = 32_768  # steps per row group of steps.parquet (a scan reads its footer, which grows with them)
 # steps read at a time when streaming: decoding a whole row group of 32,768 steps with their
 # predicted horizons took 200 MB at its peak, 4,096 at a time 70 MB
@@ -442,6 +466,21 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
+def _scan(out: Path, ids: Ids | None, drop: bool, merged: dict[str, int]) -> Iterator[Batch | str]:
+    """Each whole batch holding any of ``ids`` (an ``id_set``; ``None``: any), or why a batch is broken."""
+    parts = out / PARTS
+    for name in batch_names(out):
+        try:
+            batch = read_batch(parts, name, merged)
+        except ValueError as exc:
+            if drop:
+                drop_batch(out, name)
+            yield str(exc)
+            continue
+        if ids is None or contains(ids, batch.ids).any():
+            yield batch
+
+
 def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
                merged: dict[str, int] | None = None) -> tuple[dict[str, Batch], list[str]]:
     """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not.
@@ -450,22 +489,25 @@ def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
     batches counts once (the first by name). ``merged``: ``merged_batches(out)``, when the
     caller has read it already.
     """
-    parts = out / PARTS
     whole: dict[str, Batch] = {}
     broken: list[str] = []
     merged = merged if merged is not None else merged_batches(out)
-    ids = id_set(ids) if ids is not None else None
-    for name in batch_names(out):
-        try:
-            batch = read_batch(parts, name, merged)
-        except ValueError as exc:
-            broken.append(str(exc))
-            if drop:
-                drop_batch(out, name)
-            continue
-        if ids is None or contains(ids, batch.ids).any():
-            whole[name] = batch
+    for found in _scan(out, id_set(ids) if ids is not None else None, drop, merged):
+        if isinstance(found, str):
+            broken.append(found)
+        else:
+            whole[found.name] = found
     return whole, broken
+
+
+def stored(out: Path, grid: Ids) -> np.ndarray:
+    """Which of ``grid`` (an ``id_set``) whole batches hold: a byte per id, the batches read one at a time."""
+    held = np.zeros(len(grid), dtype=bool)
+    for batch in _scan(out, grid, False, merged_batches(out)):
+        if not isinstance(batch, str):
+            at = positions(grid, batch.ids)
+            held[at[at >= 0]] = True
+    return held
 
 
 def done_ids(batches: dict[str, Batch]) -> Ids:
@@ -473,27 +515,16 @@ def done_ids(batches: dict[str, Batch]) -> Ids:
     return id_set(joined([b.ids for b in batches.values()]))
 
 
-def _owners(batches: dict[str, Batch], wanted: Ids) -> tuple[list[np.ndarray | None], Ids]:
-    """Which rows of each batch count (a wanted episode's first row, batches in name order), and their ids.
+def _owned(wanted: Ids, counted: np.ndarray, ids: Ids) -> np.ndarray | None:
+    """Which of a batch's rows (``ids``, each once: ``read_batch``) count: wanted, and not ``counted`` yet.
 
-    A mask per batch, in ``batches``' order (``None``: all its rows), and the ids that count
-    (an ``id_set``). When every row counts (each episode stored once, and wanted: a run no
-    kill or lost worker touched) that is one sort of the batches' ids, which are then the set.
+    Marks them in ``counted`` (a byte per id of ``wanted``). ``None``: all of them.
     """
-    if not batches:
-        return [], id_values([])
-    every = joined([b.ids for b in batches.values()])  # a copy: sorted in place
-    every.sort()
-    if not (every[1:] == every[:-1]).any() and contains(wanted, every).all():
-        return [None] * len(batches), every
-    every = joined([b.ids for b in batches.values()])  # in the batches' order
-    _, first = np.unique(every, return_index=True)
-    counts = np.zeros(len(every), dtype=bool)
-    counts[first] = True
-    counts &= contains(wanted, every)
-    bounds = np.cumsum([0, *(len(b.ids) for b in batches.values())])
-    masks = [counts[a:b] for a, b in itertools.pairwise(bounds)]
-    return [None if m.all() else m.copy() for m in masks], id_set(every[counts])
+    at = positions(wanted, ids)
+    counts = at >= 0
+    counts[counts] = ~counted[at[counts]]  # not stored by an earlier batch
+    counted[at[counts]] = True
+    return None if counts.all() else counts
 
 
 def drop_batch(out: Path, name: str) -> None:
@@ -570,12 +601,13 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
 
     def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
         """Each source (a piece of the previous steps' files, or of a batch) and which of its rows count."""
+        owned = {} if count.exact else dict(zip(count.names, count.owned, strict=True))
         if old:
-            theirs = None if count.exact else id_set(joined([count.mine[n] for n in old]))
+            theirs = None if count.exact else _mine(out, owned, sorted(old), merged)
             for table in (t for f in step_files(out) for t in _pieces(f)):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
         for f in files:
-            mine = None if count.clean else count.mine[f.name[: -len(STEPS_SUFFIX)]]
+            mine = None if count.clean else _mine(out, owned, [f.name[: -len(STEPS_SUFFIX)]], merged)
             for table in _pieces(f):
                 yield table, None if mine is None else contains(mine, column_ids(table))
 
@@ -625,7 +657,6 @@ class _Counted:
     names: list[str]  # the whole batches holding wanted episodes, in name (write) order
     owned: list[np.ndarray | None]  # per batch, which of its rows count (``None``: all)
     steps: dict[str, int]  # the batches with steps, and how many
-    mine: dict[str, Ids]  # per batch with steps, the episodes whose steps count (only when not ``exact``)
     clean: bool  # each wanted episode in one batch, each batch's rows all wanted
     exact: bool  # clean, and the previous steps.parquet holds only batches that count
     episodes: int
@@ -635,21 +666,44 @@ class _Counted:
 
 def _count(out: Path, ids: Iterable[str] | Ids, merged: dict[str, int], rows: int | None,
            sample: int | None) -> _Counted:
+    """Which rows of which batches count: each wanted episode's first (batches in name order).
+
+    The batches are read one at a time and only what counts is kept of each (a mask, or
+    ``None`` for all its rows), so memory holds the wanted ids and a byte for each, not every
+    batch's ids too.
+    """
     wanted = id_set(ids)
-    batches, _ = scan_parts(out, wanted, merged=merged)
-    owned, everyone = _owners(batches, wanted)
-    del wanted
+    counted = np.zeros(len(wanted), dtype=bool)
+    names: list[str] = []
+    owned: list[np.ndarray | None] = []
+    steps: dict[str, int] = {}
+    for batch in _scan(out, wanted, False, merged):
+        if isinstance(batch, str):
+            continue  # broken: the run dropped it and ran its episodes again, or it ends as not stored
+        names.append(batch.name)
+        owned.append(_owned(wanted, counted, batch.ids))
+        if batch.steps:
+            steps[batch.name] = batch.steps
+    everyone = wanted if counted.all() else wanted[counted]
+    del wanted, counted
     clean = all(m is None for m in owned)
-    steps = {name: b.steps for name, b in batches.items() if b.steps}
-    exact = clean and set(merged) <= set(steps)
-    mine = {} if exact else {name: id_set(b.ids if m is None else b.ids[m])
-                             for (name, b), m in zip(batches.items(), owned, strict=True) if name in steps}
     summaries = everyone[:rows].copy() if rows is not None and len(everyone) > rows else None
     chosen = None
     if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
         pool = summaries if summaries is not None else everyone
         chosen = pool[:sample].copy() if len(pool) > sample else summaries
-    return _Counted(list(batches), owned, steps, mine, clean, exact, len(everyone), summaries, chosen)
+    return _Counted(names, owned, steps, clean, clean and set(merged) <= set(steps), len(everyone),
+                    summaries, chosen)
+
+
+def _mine(out: Path, owned: dict[str, np.ndarray | None], names: Iterable[str], merged: dict[str, int]) -> Ids:
+    """The episodes whose steps count of batches ``names`` (an ``id_set``): their ids, read again.
+
+    ``owned``: ``_Counted.owned`` by name. Only a run that is not ``clean`` needs them, so a
+    clean one does not hold every batch's ids.
+    """
+    ids = [read_batch(out / PARTS, name, merged).ids for name in names]
+    return id_set(joined([i if owned[n] is None else i[owned[n]] for n, i in zip(names, ids, strict=True)]))
 
 
 class _Gather:
@@ -844,15 +898,3 @@ def iter_results(out: Path) -> Iterator[pd.DataFrame]:
         yield results_frame(table.to_pandas())
         if n % 4 == 3:
             release()
-
-
-def clear_run(out: Path) -> None:
-    """Remove what a run wrote into ``out`` (and nothing else)."""
-    import shutil
-
-    for name in (RESULTS, STEPS, META, GRID, "report.md", "report.html"):
-        (out / name).unlink(missing_ok=True)
-    for folder in (PARTS, "figures"):
-        shutil.rmtree(out / folder, ignore_errors=True)
-    for table in out.glob("*.parquet"):
-        table.unlink()

@@ -20,7 +20,8 @@ import pytest
 
 from mpcbench.bench import folder, store
 from mpcbench.bench.cli import main
-from mpcbench.bench.ids import id_strings, unpack
+from mpcbench.bench.ids import id_strings
+from mpcbench.bench.runner import grid_ids
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = textwrap.dedent("""\
@@ -426,8 +427,7 @@ def _held(out: Path) -> set[str]:
     """The episodes whose batch is stored whole."""
     if not (out / "grid.json").is_file():
         return set()
-    ids = unpack(json.loads((out / "grid.json").read_text()))
-    return set(id_strings(store.done_ids(store.scan_parts(out, ids)[0])))
+    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out))[0])))
 
 
 @pytest.mark.slow

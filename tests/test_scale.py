@@ -15,7 +15,8 @@ import pytest
 from mpcbench.bench.cli import main
 from mpcbench.bench.generators import GeneratorError, generate, reachable
 from mpcbench.bench.grid import GridError, load
-from mpcbench.bench.ids import id_strings, unpack
+from mpcbench.bench.ids import id_strings
+from mpcbench.bench.runner import grid_ids
 from mpcbench.solvers import registry
 from mpcbench.solvers.registry import BackendSpec
 
@@ -54,8 +55,7 @@ def _held(out: Path) -> set[str]:
 
     if not (out / "grid.json").is_file():
         return set()
-    ids = unpack(json.loads((out / "grid.json").read_text()))
-    return set(id_strings(store.done_ids(store.scan_parts(out, ids)[0])))
+    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out))[0])))
 
 
 def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
@@ -77,7 +77,7 @@ def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
     r = pd.read_parquet(out / "results.parquet")
     assert len(r) == 30 and r.episode_id.is_unique
-    ids = set(id_strings(unpack(json.loads((out / "grid.json").read_text()))))
+    ids = set(id_strings(grid_ids(out)))
     assert set(r.episode_id) == ids and done_before <= ids
     steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id", "step"])
     assert not steps.duplicated().any() and set(steps.episode_id) <= ids
@@ -110,14 +110,25 @@ def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path,
     monkeypatch.setattr(gridlib, "load", no_load)
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
     assert "nothing to do: all 2 episodes" in capsys.readouterr().err
-    # grid.json holds the ids as one string of fixed-width ids (not a list of a million strings) ...
+    # grid.json names the ids' file, which holds them sorted as 64-bit numbers (no string of them) ...
     held = json.loads((out / "grid.json").read_text())
     ids = set(pd.read_parquet(out / "results.parquet").episode_id)
-    assert held["id_width"] == 16 and held["ids"] == "".join(sorted(ids)) and set(id_strings(unpack(held))) == ids
-    # ... and a folder whose grid.json lists them, as an older version wrote it, is still complete
-    (out / "grid.json").write_text(json.dumps(held | {"ids": sorted(ids), "id_width": None}))
-    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
-    assert "nothing to do: all 2 episodes" in capsys.readouterr().err
+    values = np.load(out / "grid-ids.npy", allow_pickle=False)
+    assert held["ids_file"] == "grid-ids.npy" and "ids" not in held and held["episodes"] == 2
+    assert values.dtype == np.uint64 and id_strings(values) == sorted(ids)
+    # ... a folder whose grid.json holds them, as older versions wrote them (one string of
+    # fixed-width ids, or a list), is still complete ...
+    for older in ({"ids": "".join(sorted(ids)), "id_width": 16}, {"ids": sorted(ids), "id_width": None}):
+        (out / "grid.json").write_text(json.dumps({k: v for k, v in held.items() if k != "ids_file"} | older))
+        assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+        assert "nothing to do: all 2 episodes" in capsys.readouterr().err
+    # ... and one whose ids' file is damaged or lost is found complete the long way (and left as it is)
+    (out / "grid.json").write_text(json.dumps(held))
+    monkeypatch.setattr(gridlib, "load", real)
+    for damage in (lambda p: p.write_bytes(b"not an array"), lambda p: p.write_bytes(b""), Path.unlink):
+        damage(out / "grid-ids.npy")
+        assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+        assert "nothing to do: all 2 episodes" in capsys.readouterr().err
     monkeypatch.setattr(gridlib, "load", real)
     grid.write_text(grid.read_text() + "# the same grid, another file\n")
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
@@ -615,7 +626,8 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     assert ids.id_strings(ids.id_set(held)) == sorted(strings)  # numbers sort as the strings do
     want = hashlib.sha256("\n".join(sorted(strings)).encode()).hexdigest()[:16]
     assert ids.digest(ids.id_set(strings)) == want  # the grid id older folders hold
-    assert ids.same(ids.unpack(ids.pack(ids.id_set(held))), ids.id_set(strings))
+    assert ids.same(ids.unpack({"ids": "".join(sorted(strings)), "id_width": 16}), ids.id_set(strings))
+    assert ids.same(ids.unpack({"ids": strings}), ids.id_set(strings))  # a list, as the first versions wrote
     assert ids.id_values(np.array(strings, dtype="S16")).dtype == np.uint64
     other = ["a", "0123456789ABCDEF", "xyz"]  # not 16 lowercase hex digits: bytes
     assert ids.id_values(other).dtype.kind == "S" and ids.id_strings(ids.id_values(other)) == other
