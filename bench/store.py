@@ -14,6 +14,7 @@ it closes, so one file of a grid's steps would grow with the grid.
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import os
@@ -592,8 +593,8 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
         # written sorted and conformed (``PartWriter``), and readers conform what an older one lacks
         declared = pa.Schema.from_pandas(results_frame([]), preserve_index=False).remove_metadata()
         files = [parts / f"{name}{RESULTS_SUFFIX}" for name in count.names]
-        arrow = pa.unify_schemas([declared, *(pq.read_schema(f).remove_metadata() for f in files)],
-                                 promote_options="permissive")
+        arrow = _unified(itertools.chain([declared], (pq.read_schema(f).remove_metadata() for f in files)),
+                         "permissive")
         sources = ((_read(f), m) for f, m in zip(files, count.owned, strict=True))
         for table in _stream(path, arrow, sources, RESULT_ROWS):
             shown.add(table)
@@ -612,11 +613,11 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
                 yield table, None if mine is None else contains(mine, column_ids(table))
 
     def write_steps(path: Path) -> None:
-        sources = ([pq.read_schema(out / STEPS)] if old else []) + [pq.read_schema(f) for f in files]
-        if not sources:
+        if not old and not files:
             steps_frame([]).to_parquet(path, index=False)
             return
-        arrow = pa.unify_schemas(sources)
+        arrow = _unified(itertools.chain([pq.read_schema(out / STEPS)] if old else [],
+                                         (pq.read_schema(f) for f in files)), "default")
         names = [n for n in arrow.names if keep is None or keep(n)]
         footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(count.steps, sort_keys=True).encode()}
         taken = {p.name[:14] for p in step_files(out)}  # "steps-<token>": not a token the files read have
@@ -644,6 +645,22 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
     if count.chosen is not None:
         meta |= {"steps_sample": {"episodes": len(count.chosen), "of": count.episodes}}
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+def _unified(schemas: Iterable[Any], promote: str) -> Any:
+    """``pa.unify_schemas`` of ``schemas`` (the first's metadata kept), each new one merged as it comes.
+
+    Not a list of them all: a batch's schema takes some 16 KB, so the schemas of 10^6
+    episodes' batches took 63 MB, and nearly all of them are the same.
+    """
+    import pyarrow as pa
+
+    arrow, seen = None, set()
+    for one in schemas:
+        if one not in seen:
+            seen.add(one)
+            arrow = one if arrow is None else pa.unify_schemas([arrow, one], promote_options=promote)
+    return arrow
 
 
 @dataclass(frozen=True)

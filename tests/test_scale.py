@@ -433,6 +433,30 @@ def test_a_consolidated_batch_dropped_and_run_again_keeps_its_steps_once(tmp_pat
     assert len(run.results) == 6 and len(run.steps) == len(want)
 
 
+def test_batches_of_different_columns_are_consolidated_into_the_union_of_their_columns(tmp_path):
+    """A plugin's column in some batches only: the tables hold it, empty where a batch lacks it."""
+    from mpcbench.bench import store
+
+    out = tmp_path / "run"
+    writer = store.PartWriter(out, episodes=1, seconds=60)
+    episodes = [_episode(i, 2) for i in range(4)]
+    episodes[1][0]["plugin_score"] = 1.5  # in the second batch's summaries only ...
+    for s in episodes[2][1]:
+        s["plugin_residual"] = 0.25  # ... and in the third batch's steps only
+    for row, steps in episodes:
+        writer.add(row, steps)
+    writer.close()
+    assert len(store.batch_names(out)) == 4
+    run = store.consolidate(out, [row["episode_id"] for row, _ in episodes], {}, {})
+    results = pd.read_parquet(out / "results.parquet").set_index("variant")
+    assert results.loc["1", "plugin_score"] == 1.5 and results.drop(index="1").plugin_score.isna().all()
+    steps = pd.read_parquet(out / "steps.parquet")
+    assert len(steps) == 8 and (steps.variant == "2").sum() == 2
+    assert (steps[steps.variant == "2"].plugin_residual == 0.25).all()
+    assert steps[steps.variant != "2"].plugin_residual.isna().all()
+    assert "plugin_score" in run.results.columns and "plugin_residual" in run.steps.columns
+
+
 def _die() -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 
