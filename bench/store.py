@@ -581,7 +581,7 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
     count = _count(out, ids, merged, rows, sample)
     release()  # the id arrays it sorted
     old = {name for name in count.steps if name in merged}  # their steps are in the previous steps.parquet
-    files = [parts / f"{name}{STEPS_SUFFIX}" for name in count.steps if name not in old]
+    fresh = [name for name in count.steps if name not in old]  # names, not paths: 75 bytes each, not 325
     shown = _Gather(count.summaries)
     kept = _Gather(count.chosen)
 
@@ -592,10 +592,12 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
         # the schema's columns and types, then any other column a batch has (a plugin's); a batch is
         # written sorted and conformed (``PartWriter``), and readers conform what an older one lacks
         declared = pa.Schema.from_pandas(results_frame([]), preserve_index=False).remove_metadata()
-        files = [parts / f"{name}{RESULTS_SUFFIX}" for name in count.names]
-        arrow = _unified(itertools.chain([declared], (pq.read_schema(f).remove_metadata() for f in files)),
-                         "permissive")
-        sources = ((_read(f), m) for f, m in zip(files, count.owned, strict=True))
+        def results_of(name: str) -> Path:
+            return parts / f"{name}{RESULTS_SUFFIX}"
+
+        schemas = (pq.read_schema(results_of(name)).remove_metadata() for name in count.names)
+        arrow = _unified(itertools.chain([declared], schemas), "permissive")
+        sources = ((_read(results_of(name)), m) for name, m in zip(count.names, count.owned, strict=True))
         for table in _stream(path, arrow, sources, RESULT_ROWS):
             shown.add(table)
 
@@ -607,17 +609,17 @@ def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], table
             theirs = None if count.exact else _mine(out, owned, sorted(old), merged)
             for table in (t for f in step_files(out) for t in _pieces(f)):
                 yield table, None if theirs is None else contains(theirs, column_ids(table))
-        for f in files:
-            mine = None if count.clean else _mine(out, owned, [f.name[: -len(STEPS_SUFFIX)]], merged)
-            for table in _pieces(f):
+        for name in fresh:
+            mine = None if count.clean else _mine(out, owned, [name], merged)
+            for table in _pieces(parts / f"{name}{STEPS_SUFFIX}"):
                 yield table, None if mine is None else contains(mine, column_ids(table))
 
     def write_steps(path: Path) -> None:
-        if not old and not files:
+        if not old and not fresh:
             steps_frame([]).to_parquet(path, index=False)
             return
         arrow = _unified(itertools.chain([pq.read_schema(out / STEPS)] if old else [],
-                                         (pq.read_schema(f) for f in files)), "default")
+                                         (pq.read_schema(parts / f"{n}{STEPS_SUFFIX}") for n in fresh)), "default")
         names = [n for n in arrow.names if keep is None or keep(n)]
         footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(count.steps, sort_keys=True).encode()}
         taken = {p.name[:14] for p in step_files(out)}  # "steps-<token>": not a token the files read have
