@@ -210,7 +210,7 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
             stale.unlink(missing_ok=True)
         for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
             orphan.unlink(missing_ok=True)
-        _, broken = store.scan_parts(out, todo.ids, drop=True)
+        broken = store.drop_broken(out, todo.ids)
         for why in broken[:5]:
             print(f"mpcbench: warning: {why}: its episodes run again", file=sys.stderr)
         if len(broken) > 5:

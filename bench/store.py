@@ -501,6 +501,11 @@ def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
     return whole, broken
 
 
+def drop_broken(out: Path, ids: Iterable[str] | Ids) -> list[str]:
+    """Remove the broken batches holding any of ``ids`` (their episodes run again) and say why each is."""
+    return [why for why in _scan(out, id_set(ids), True, merged_batches(out)) if isinstance(why, str)]
+
+
 def stored(out: Path, grid: Ids) -> np.ndarray:
     """Which of ``grid`` (an ``id_set``) whole batches hold: a byte per id, the batches read one at a time."""
     held = np.zeros(len(grid), dtype=bool)
