@@ -70,6 +70,36 @@ def joined(arrays: Sequence[Ids]) -> Ids:
     return np.concatenate([_bytes(a) for a in arrays])
 
 
+class Gathered:
+    """Ids added a chunk at a time, written into one array when their number is known.
+
+    So that the chunks and their concatenation are not held at once at the end (80 MB more
+    at 10^7 episodes). Chunks of another form (bytes), or past ``size``, are joined instead.
+    """
+
+    def __init__(self, size: int | None = None) -> None:
+        self._into = np.empty(size, dtype=np.uint64) if size else None
+        self._count = 0
+        self._parts: list[Ids] = []
+
+    def add(self, values: Ids) -> None:
+        """Append ``values`` (``id_values``)."""
+        into, n = self._into, self._count
+        if into is not None and values.dtype == np.uint64 and n + len(values) <= len(into):
+            into[n:n + len(values)] = values
+            self._count += len(values)
+            return
+        if into is not None:  # not what was expected: the rest is joined
+            self._parts, self._into = [into[:n]], None
+        self._parts.append(values)
+
+    def ids(self) -> Ids:
+        """Every id added, in order."""
+        if self._into is not None:
+            return self._into[:self._count]
+        return joined(self._parts) if len(self._parts) != 1 else self._parts[0]
+
+
 def id_set(ids: Iterable[str] | Ids) -> Ids:
     """``ids`` sorted, each once: what ``contains`` and ``np.array_equal`` take.
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from mpcbench.bench.attribution import attribute
 from mpcbench.bench.episode import run_episode
-from mpcbench.bench.ids import CHUNK, Ids, id_strings, id_values, joined
+from mpcbench.bench.ids import CHUNK, Gathered, Ids, id_strings, id_values
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.status import Status
@@ -228,7 +228,7 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     sources = scenarios if isinstance(scenarios, Sequence) else list(scenarios)
     pairs: dict[tuple[str, str], int] = {}
     runs: list[tuple[int, int, tuple[int, ...]]] = []
-    ids: list[Ids] = []
+    ids = Gathered(len(sources) * len(solvers) if solvers is not None else None)
     chunk: list[str] = []
     for k, source in enumerate(sources):
         sc = made(source)
@@ -243,11 +243,11 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             mine.append(pairs.setdefault((solver, quality), len(pairs)))
             chunk.append(episode_id(sc, solver, version()))
             if len(chunk) >= CHUNK:
-                ids.append(id_values(chunk))
+                ids.add(id_values(chunk))
                 chunk = []
         _join(runs, k, tuple(mine))
-    ids.append(id_values(chunk))
-    return Specs(sources, runs, tuple(pairs), joined(ids) if len(ids) > 1 else ids[0])
+    ids.add(id_values(chunk))
+    return Specs(sources, runs, tuple(pairs), ids.ids())
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

@@ -661,3 +661,19 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     assert ids.contains(held[:2], ids.id_values(other)).tolist() == [False] * 3
     assert ids.same(ids.id_set(strings[:3]), ids.id_set(np.array(strings[:3], dtype="S16")))
     assert not ids.same(ids.id_set(strings[:3]), ids.id_set(strings[:2]))
+    # an id set holds each id once, sorted; positions finds them (-1: not there)
+    twice = ids.id_set(strings[:4] + strings[:2])
+    assert ids.id_strings(twice) == sorted(strings[:4])
+    assert ids.positions(twice, ids.id_values(strings[:5])).tolist() == [
+        sorted(strings[:4]).index(s) for s in strings[:4]] + [-1]
+    # chunks gathered into one array (their number known), or joined (not known, or not numbers)
+    chunks = [held[:400], held[400:1000]]
+    for size in (1000, None, 999, 2000):
+        gathered = ids.Gathered(size)
+        for c in chunks:
+            gathered.add(c)
+        assert ids.id_strings(gathered.ids()) == strings
+    gathered = ids.Gathered(1003)
+    for c in (held[:500], ids.id_values(other), held[500:]):
+        gathered.add(c)
+    assert ids.id_strings(gathered.ids()) == strings[:500] + other + strings[500:]
