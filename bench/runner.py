@@ -74,7 +74,7 @@ def complete(out: Path, source: str | None) -> int | None:
     fingerprint of everything the episodes' ids come from (the CLI's ``grid_source``).
     """
     held = _held_grid(out) if source is not None and (out / store.GRID).is_file() else None
-    if held is None or held.get("source") != source or grid_ids(out, held, mapped=True) is None:
+    if held is None or held.get("source") != source:
         return None
     grid = grid_ids(out, held)
     return len(grid) if grid is not None and folder.sealed(out, held["grid"], grid) else None
@@ -210,7 +210,7 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
             stale.unlink(missing_ok=True)
         for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
             orphan.unlink(missing_ok=True)
-        broken = store.drop_broken(out, todo.ids)
+        broken = store.drop_broken(out)
         for why in broken[:5]:
             print(f"mpcbench: warning: {why}: its episodes run again", file=sys.stderr)
         if len(broken) > 5:

@@ -467,8 +467,8 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
-def _scan(out: Path, ids: Ids | None, drop: bool, merged: dict[str, int]) -> Iterator[Batch | str]:
-    """Each whole batch holding any of ``ids`` (an ``id_set``; ``None``: any), or why a batch is broken."""
+def _scan(out: Path, drop: bool, merged: dict[str, int]) -> Iterator[Batch | str]:
+    """Each whole batch, or why a batch is broken (``drop``: and remove it), in name order."""
     parts = out / PARTS
     for name in batch_names(out):
         try:
@@ -478,8 +478,7 @@ def _scan(out: Path, ids: Ids | None, drop: bool, merged: dict[str, int]) -> Ite
                 drop_batch(out, name)
             yield str(exc)
             continue
-        if ids is None or contains(ids, batch.ids).any():
-            yield batch
+        yield batch
 
 
 def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
@@ -493,23 +492,24 @@ def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
     whole: dict[str, Batch] = {}
     broken: list[str] = []
     merged = merged if merged is not None else merged_batches(out)
-    for found in _scan(out, id_set(ids) if ids is not None else None, drop, merged):
+    wanted = id_set(ids) if ids is not None else None
+    for found in _scan(out, drop, merged):
         if isinstance(found, str):
             broken.append(found)
-        else:
+        elif wanted is None or contains(wanted, found.ids).any():
             whole[found.name] = found
     return whole, broken
 
 
-def drop_broken(out: Path, ids: Iterable[str] | Ids) -> list[str]:
-    """Remove the broken batches holding any of ``ids`` (their episodes run again) and say why each is."""
-    return [why for why in _scan(out, id_set(ids), True, merged_batches(out)) if isinstance(why, str)]
+def drop_broken(out: Path) -> list[str]:
+    """Remove the broken batches (their episodes run again) and say why each is."""
+    return [why for why in _scan(out, True, merged_batches(out)) if isinstance(why, str)]
 
 
 def stored(out: Path, grid: Ids) -> np.ndarray:
     """Which of ``grid`` (an ``id_set``) whole batches hold: a byte per id, the batches read one at a time."""
     held = np.zeros(len(grid), dtype=bool)
-    for batch in _scan(out, grid, False, merged_batches(out)):
+    for batch in _scan(out, False, merged_batches(out)):
         if not isinstance(batch, str):
             at = positions(grid, batch.ids)
             held[at[at >= 0]] = True
@@ -521,12 +521,12 @@ def done_ids(batches: dict[str, Batch]) -> Ids:
     return id_set(joined([b.ids for b in batches.values()]))
 
 
-def _owned(wanted: Ids, counted: np.ndarray, ids: Ids) -> np.ndarray | None:
-    """Which of a batch's rows (``ids``, each once: ``read_batch``) count: wanted, and not ``counted`` yet.
+def _owned(at: np.ndarray, counted: np.ndarray) -> np.ndarray | None:
+    """Which of a batch's rows count: wanted, and not ``counted`` yet. ``None``: all of them.
 
-    Marks them in ``counted`` (a byte per id of ``wanted``). ``None``: all of them.
+    ``at``: its ids' positions among the wanted ids (``positions``; -1: not wanted), each once
+    (``read_batch``). Marks them in ``counted`` (a byte per wanted id).
     """
-    at = positions(wanted, ids)
     counts = at >= 0
     counts[counts] = ~counted[at[counts]]  # not stored by an earlier batch
     counted[at[counts]] = True
@@ -701,11 +701,14 @@ def _count(out: Path, ids: Iterable[str] | Ids, merged: dict[str, int], rows: in
     names: list[str] = []
     owned: list[np.ndarray | None] = []
     steps: dict[str, int] = {}
-    for batch in _scan(out, wanted, False, merged):
+    for batch in _scan(out, False, merged):
         if isinstance(batch, str):
             continue  # broken: the run dropped it and ran its episodes again, or it ends as not stored
+        at = positions(wanted, batch.ids)
+        if not (at >= 0).any():
+            continue  # none of this grid's episodes
         names.append(batch.name)
-        owned.append(_owned(wanted, counted, batch.ids))
+        owned.append(_owned(at, counted))
         if batch.steps:
             steps[batch.name] = batch.steps
     everyone = wanted if counted.all() else wanted[counted]
