@@ -841,6 +841,9 @@ def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | No
     except BaseException:
         writer.abort()
         raise
+    # a closed writer still holds the file's description (about 60 KB a row group of summaries)
+    # until it is freed: free it before giving the heap back
+    del writer, pending
     release()
 
 
