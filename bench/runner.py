@@ -219,8 +219,8 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
             store.write_json(out / name, content)
             folder.record(out, [out / name])
         _write_grid(out, specs, opts.source)
-        # making and hashing the grid's scenarios left freed heap behind (about 45 bytes an episode,
-        # more after grid.json's ids): give it back before the workers fork and the episodes run
+        # making and hashing the grid's scenarios, and sorting their ids, left freed heap behind:
+        # give it back before the workers fork and the episodes run
         store.release()
         bar = Progress(len(specs), len(specs) - len(todo), progress)
         parts = store.PartWriter(out)
