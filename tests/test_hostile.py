@@ -62,11 +62,18 @@ def _snapshot(path: Path) -> dict[str, str]:
             for p in sorted(path.rglob("*")) if p.is_file()}
 
 
+# SMALL's episodes in one batch however slowly they run (a loaded machine took over the 2 s after
+# which a batch is written, and the tests that damage "the" batch found two)
+ONE_BATCH = "256,600"
+
+
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("small")
     grid = _grid(base, SMALL)
-    assert main(["run", grid, "--out", str(base / "run"), "--quiet", "--no-history", "--jobs", "1"]) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MPCBENCH_BATCH", ONE_BATCH)
+        assert main(["run", grid, "--out", str(base / "run"), "--quiet", "--no-history", "--jobs", "1"]) == 0
     return base
 
 
@@ -171,7 +178,8 @@ def unconsolidated(tmp_path_factory) -> Path:
         sys.exit(main(sys.argv[1:]))
     """)
     res = subprocess.run([sys.executable, "-c", script, "run", grid, "--out", str(base / "run"), "--quiet",
-                          "--no-history", "--jobs", "1"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                          "--no-history", "--jobs", "1"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env=os.environ | {"MPCBENCH_BATCH": ONE_BATCH})
     assert res.returncode == -signal.SIGKILL, res.stderr
     assert len(list((base / "run" / "parts").glob("*.steps.parquet"))) == 1
     return base / "run"
