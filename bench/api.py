@@ -30,6 +30,7 @@ from mpcbench.bench import certify as certifylib
 from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
+from mpcbench.bench.ids import Ids
 from mpcbench.bench.jobs import EpisodeSpec, Specs, expand, run_one
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
 from mpcbench.bench.status import Status
@@ -200,7 +201,15 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
         "wall_time_s": time.perf_counter() - t0,
     }
     folder.unseal(out)
-    result = store.consolidate(out, specs.ids, meta, tables, keep=_keep_step_column(len(specs)),
+
+    def episode_ids() -> Ids:  # given to consolidate to load, so that it holds them while it counts only
+        held = specs.held_ids()
+        if held is not None:
+            return held
+        found = runner.grid_set(out, grid)  # dropped while the episodes ran: grid-ids.npy holds them
+        return found if found is not None else specs.ids  # else they are worked out again
+
+    result = store.consolidate(out, episode_ids, meta, tables, keep=_keep_step_column(len(specs)),
                                sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
     written = (store.RESULTS, store.META, *(f"{t}.parquet" for t in tables))
     folder.record(out, [*(out / name for name in written), *store.step_files(out)])

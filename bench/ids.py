@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -103,15 +103,55 @@ class Gathered:
 def id_set(ids: Iterable[str] | Ids) -> Ids:
     """``ids`` sorted, each once: what ``contains`` and ``np.array_equal`` take.
 
-    One sorted copy and a byte an id to find repeats (``np.unique`` holds two copies).
+    One sorted copy and a byte an id to find repeats (``np.unique`` holds two copies); an
+    array that is one already (grid-ids.npy) is returned as it is, not copied.
     """
-    values = np.sort(id_values(ids))
+    values = id_values(ids)
+    if _is_set(values):
+        return values
+    values = np.sort(values)
     if len(values) < 2:
         return values
     new = np.empty(len(values), dtype=bool)
     new[0] = True
     np.not_equal(values[1:], values[:-1], out=new[1:])
     return values if new.all() else values[new]
+
+
+TOP_BITS = 4  # an id set made a piece at a time (``set_pieces``) is split by its ids' top bits
+PIECES = 1 << TOP_BITS
+
+
+def set_pieces(ids: Iterable[str] | Ids) -> Iterator[Ids]:
+    """``id_set(ids)`` a piece at a time, in order: each piece sorted, each id once, after the last piece's.
+
+    Numeric ids are split by their top 4 bits, so that a 16th of them (hashes spread evenly)
+    is held sorted at a time, not a sorted copy of them all (80 MB at 10^7 episodes). Ids
+    held as bytes, and a small set, come in one piece.
+    """
+    values = id_values(ids)
+    if values.dtype != np.uint64 or len(values) <= PIECES * CHUNK or _is_set(values):
+        yield id_set(values)
+        return
+    shift = np.uint64(64 - TOP_BITS)
+    for top in range(PIECES):
+        piece = np.concatenate([c[(c >> shift) == top] for c in
+                                (values[a:a + CHUNK] for a in range(0, len(values), CHUNK))])
+        yield id_set(piece)
+
+
+def distinct(ids: Iterable[str] | Ids) -> int:
+    """How many different ids ``ids`` holds (``len(id_set(ids))``, a piece at a time)."""
+    return sum(len(piece) for piece in set_pieces(ids))
+
+
+def _is_set(values: Ids) -> bool:
+    """Whether ``values`` is sorted with no repeats, looked at a chunk at a time (no mask of them all)."""
+    for start in range(0, len(values) - 1, CHUNK):
+        piece = values[start:start + CHUNK + 1]
+        if not (piece[1:] > piece[:-1]).all():
+            return False
+    return True
 
 
 def _found(held: Ids, values: Ids) -> tuple[np.ndarray, np.ndarray]:
@@ -158,13 +198,19 @@ def column_ids(table: Any) -> Ids:
     return id_values(table.column("episode_id").to_pylist())
 
 
-def digest(ids: Ids) -> str:
-    """The hash of sorted ids joined by newlines (a grid's identity), without joining them all at once."""
+def digest(ids: Ids | Iterable[Ids]) -> str:
+    """The hash of sorted ids joined by newlines (a grid's identity), without joining them all at once.
+
+    ``ids``: an ``id_set``, or its pieces in order (``set_pieces``).
+    """
     h = hashlib.sha256()
-    for start in range(0, len(ids), CHUNK):
-        if start:
-            h.update(b"\n")
-        h.update(b"\n".join(_bytes(ids[start:start + CHUNK]).tolist()))
+    first = True
+    for piece in [ids] if isinstance(ids, np.ndarray) else ids:
+        for start in range(0, len(piece), CHUNK):
+            if not first:
+                h.update(b"\n")
+            h.update(b"\n".join(_bytes(piece[start:start + CHUNK]).tolist()))
+            first = False
     return h.hexdigest()[:16]
 
 

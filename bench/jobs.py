@@ -75,8 +75,12 @@ class EpisodeSpec:
     @property
     def id(self) -> str:
         """Stable episode id (hash of the configuration and mpcbench version), computed once."""
+        return self._id if self._id is not None else self.id_of(self.scenario)
+
+    def id_of(self, sc: Scenario) -> str:
+        """The id, worked out from ``sc`` (this spec's scenario, made) when not known: not made again."""
         if self._id is None:
-            self._id = episode_id(self.scenario, self.solver, version())
+            self._id = episode_id(sc, self.solver, version())
         return self._id
 
     def _key(self) -> tuple[Any, ...]:
@@ -103,14 +107,25 @@ class Specs(Sequence[EpisodeSpec]):
     ``EpisodeSpec`` is made when one is asked for (indexing, iterating), and dropped when its
     user drops it. ``sources`` may itself be lazy (``grid.Sources``: a generator's draws are
     made on demand).
+
+    The ids of specs that ``expand`` made can be let go (``drop_ids``): they are worked out
+    again from the sources when asked for (``ids``), and the episodes handed out meanwhile
+    carry none, so each works its own out where it runs (``EpisodeSpec.id_of``).
     """
 
-    __slots__ = ("_first", "_pick", "_rows", "_runs", "ids", "pairs", "sources")
+    __slots__ = ("_first", "_ids", "_pick", "_rows", "_runs", "_size", "derived", "pairs", "sources")
 
     def __init__(self, sources: Sequence[Scenario | Recipe], runs: Sequence[tuple[int, int, tuple[int, ...]]],
-                 pairs: tuple[tuple[str, str], ...], ids: Ids, pick: np.ndarray | None = None) -> None:
-        """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's."""
-        self.sources, self.pairs, self.ids, self._pick = sources, pairs, ids, pick
+                 pairs: tuple[tuple[str, str], ...], ids: Ids, pick: np.ndarray | None = None,
+                 derived: bool = False) -> None:
+        """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's.
+
+        ``derived``: every id is ``episode_id`` of its scenario and backend (``expand``'s), so
+        the ids may be dropped and worked out again.
+        """
+        self.sources, self.pairs, self._pick, self.derived = sources, pairs, pick, derived
+        self._ids: Ids | None = ids
+        self._size = len(ids)
         self._runs = tuple((int(a), int(n), tuple(p)) for a, n, p in runs if n and p)
         self._first = np.cumsum([0, *(n * len(p) for _, n, p in self._runs)], dtype=np.int64)  # episode of each
         self._rows = (np.array([a for a, _, _ in self._runs], dtype=np.int64),  # per run: first source,
@@ -119,6 +134,42 @@ class Specs(Sequence[EpisodeSpec]):
                       np.array([i for _, _, p in self._runs for i in p], dtype=np.int64))  # in this
         if pick is None and int(self._first[-1]) != len(ids):
             raise ValueError(f"runs of {int(self._first[-1])} episodes for {len(ids)} ids")
+
+    @property
+    def ids(self) -> Ids:
+        """Each episode's id (``bench/ids.py``), in order: worked out again from the sources if dropped."""
+        if self._ids is None:
+            self._ids = self._work_out()
+        return self._ids
+
+    def held_ids(self) -> Ids | None:
+        """The ids, or ``None`` when they were dropped (and are not worked out for this)."""
+        return self._ids
+
+    def drop_ids(self) -> None:
+        """Let the ids go when they can be worked out again (``derived``): 8 bytes an episode freed."""
+        if self.derived:
+            self._ids = None
+
+    def _work_out(self) -> Ids:
+        """Every episode's id, from its scenario (each scenario made once)."""
+        gathered = Gathered(len(self))
+        for a in range(0, len(self), CHUNK):
+            source, pair = self._locate(self._positions(a, min(a + CHUNK, len(self))))
+            chunk: list[str] = []
+            made_at = -1
+            for at, p in zip(source.tolist(), pair.tolist(), strict=True):
+                if at != made_at:
+                    made_at, sc = at, made(self.sources[at])
+                chunk.append(episode_id(sc, self.pairs[p][0], version()))
+            gathered.add(id_values(chunk))
+        return gathered.ids()
+
+    def _id_strings(self, start: int, stop: int) -> list[str | None]:
+        """The ids of episodes ``start:stop`` as strings, or ``None`` each when they were dropped."""
+        if self._ids is None:
+            return [None] * (stop - start)
+        return list(id_strings(self._ids[start:stop]))
 
     @classmethod
     def of(cls, specs: Sequence[EpisodeSpec]) -> Specs:
@@ -143,7 +194,7 @@ class Specs(Sequence[EpisodeSpec]):
         return self._pick[start:stop] if self._pick is not None else np.arange(start, stop, dtype=np.int64)
 
     def __len__(self) -> int:
-        return len(self.ids)
+        return self._size
 
     @overload
     def __getitem__(self, k: int) -> EpisodeSpec: ...
@@ -158,13 +209,13 @@ class Specs(Sequence[EpisodeSpec]):
             raise IndexError(f"episode {k} of {len(self)}")
         source, pair = self._locate(self._positions(k, k + 1))
         solver, quality = self.pairs[int(pair[0])]
-        return EpisodeSpec(self.sources[int(source[0])], solver, quality, id_strings(self.ids[k:k + 1])[0])
+        return EpisodeSpec(self.sources[int(source[0])], solver, quality, self._id_strings(k, k + 1)[0])
 
     def __iter__(self) -> Iterator[EpisodeSpec]:
         for start in range(0, len(self), CHUNK):  # a chunk of plain values at a time: fast, and small
             stop = min(start + CHUNK, len(self))
             source, pair = self._locate(self._positions(start, stop))
-            for at, p, eid in zip(source.tolist(), pair.tolist(), id_strings(self.ids[start:stop]), strict=True):
+            for at, p, eid in zip(source.tolist(), pair.tolist(), self._id_strings(start, stop), strict=True):
                 solver, quality = self.pairs[p]
                 yield EpisodeSpec(self.sources[at], solver, quality, eid)
 
@@ -180,7 +231,7 @@ class Specs(Sequence[EpisodeSpec]):
     def _subset(self, keep: np.ndarray) -> Specs:
         """The episodes at positions ``keep`` of this sequence, in that order."""
         pick = self._pick[keep] if self._pick is not None else keep
-        return Specs(self.sources, self._runs, self.pairs, self.ids[keep], pick)
+        return Specs(self.sources, self._runs, self.pairs, self.ids[keep], pick, self.derived)
 
     def where(self, keep: np.ndarray) -> Specs:
         """The episodes ``keep`` (a boolean mask) selects, in order."""
@@ -247,13 +298,13 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
                 chunk = []
         _join(runs, k, tuple(mine))
     ids.add(id_values(chunk))
-    return Specs(sources, runs, tuple(pairs), ids.ids())
+    return Specs(sources, runs, tuple(pairs), ids.ids(), derived=True)
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:
     p = sc.problem
     return {
-        "episode_id": spec.id,
+        "episode_id": spec.id_of(sc),
         "config_key": episode_id(sc, spec.solver, None),
         "scenario": sc.name,
         "variant": sc.variant,

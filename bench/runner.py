@@ -39,7 +39,7 @@ class RunOptions:
 
 def grid_id(specs: Sequence[EpisodeSpec]) -> str:
     """Identity of a grid: the hash of its sorted episode ids."""
-    return ids.digest(ids.id_set(Specs.of(specs).ids))
+    return ids.digest(ids.set_pieces(Specs.of(specs).ids))
 
 
 def _held_grid(out: Path) -> dict[str, Any] | None:
@@ -65,6 +65,13 @@ def grid_ids(out: Path, held: dict[str, Any] | None = None, mapped: bool = False
         return ids.unpack(held)
     grid = store.read_ids(out / store.GRID_IDS, mapped)
     return grid if grid is not None and len(grid) == held.get("episodes") else None
+
+
+def grid_set(out: Path, grid: str) -> ids.Ids | None:
+    """The folder's grid's ids (grid-ids.npy, read whole), or ``None`` unless they hash to ``grid``."""
+    held = _held_grid(out)
+    values = grid_ids(out, held) if held is not None and held.get("grid") == grid else None
+    return values if values is not None and ids.digest(values) == grid else None
 
 
 def complete(out: Path, source: str | None) -> int | None:
@@ -96,8 +103,7 @@ def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Spe
     if opts.shared_dir is not None and (opts.executor != "dask" or not str(opts.shared_dir).strip()):
         raise RunFolderError(f"shared-dir = {opts.shared_dir!r}: expected the run folder's path on the Dask "
                              "workers, with --executor dask")
-    grid = ids.id_set(specs.ids)
-    if len(grid) != len(specs):
+    if ids.distinct(specs.ids) != len(specs):  # a piece at a time: no sorted copy of every id
         raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
     if opts.overwrite:
         try:
@@ -106,6 +112,7 @@ def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Spe
             raise RunFolderError(f"{exc}; --overwrite removes only mpcbench's own files") from None
         return specs
     if (out / store.GRID).is_file():
+        grid = ids.id_set(specs.ids)  # the whole set: which of them the folder holds
         held = _held_grid(out)
         if held is None:
             strays = not ids.contains(grid, store.done_ids(store.scan_parts(out, None)[0])).all()
@@ -179,15 +186,15 @@ def _sees(path: str) -> bool:
 def _write_grid(out: Path, specs: Specs, source: str | None) -> None:
     """grid.json and its ids, unless the folder holds them whole, from the same source.
 
-    prepare checked that the folder's grid.json, if any, is this grid's. A function of its own,
-    so that the sorted ids are not held while the episodes run.
+    prepare checked that the folder's grid.json, if any, is this grid's; its ids file is read
+    whole and hashed, so that what the end of the run reads there (``grid_set``) is this grid.
+    The ids are sorted and written a piece at a time (``ids.set_pieces``).
     """
     held = _held_grid(out)
-    if held is None or held.get("source") != source or grid_ids(out, held, mapped=True) is None:
-        grid = ids.id_set(specs.ids)
+    if held is None or held.get("source") != source or grid_set(out, held["grid"]) is None:
         folder.record(out, [out / store.GRID_IDS, out / store.GRID])  # first: a kill leaves nothing unowned
-        store.write_ids(out / store.GRID_IDS, grid)
-        store.write_json(out / store.GRID, {"grid": ids.digest(grid), "episodes": len(specs),
+        store.write_ids(out / store.GRID_IDS, ids.set_pieces(specs.ids), len(specs))  # unique: prepare saw
+        store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
                                             "ids_file": store.GRID_IDS, "source": source})
 
 
@@ -198,6 +205,11 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
     The caller holds the folder's lock. Broken parts of ``todo``'s episodes are named and
     removed before they run again. ``files``: JSON files (name -> content) written first, once
     the folder is known to take the run (``certified.json``).
+
+    With the local pool, ``specs`` and ``todo`` let their ids go once grid-ids.npy holds them
+    (``Specs.drop_ids``): each episode works its id out in the worker that runs it, so the
+    parent holds nothing per episode while they run (a resume: the positions of those to run).
+    Dask's client keeps them: it names its tasks and finds their lost episodes by id.
     """
     client = _connect(opts)
     try:
@@ -219,6 +231,9 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
             store.write_json(out / name, content)
             folder.record(out, [out / name])
         _write_grid(out, specs, opts.source)
+        if client is None:
+            specs.drop_ids()
+            todo.drop_ids()
         # making and hashing the grid's scenarios, and sorting their ids, left freed heap behind:
         # give it back before the workers fork and the episodes run
         store.release()

@@ -111,11 +111,29 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     _atomic(path, lambda p: p.write_text(text))
 
 
-def write_ids(path: Path, values: Ids) -> None:
-    """Write an array of ids in numpy's format (no pickle), atomically."""
+def write_ids(path: Path, values: Ids | Iterable[Ids], count: int | None = None) -> None:
+    """Write an array of ids in numpy's format (no pickle), atomically.
+
+    ``values``: the array, or its pieces in order (``ids.set_pieces``), written one after the
+    other under a header that says ``count`` ids (checked: else nothing is written).
+    """
     def save(p: Path) -> None:
         with p.open("wb") as f:  # a file, not a name: ``np.save`` would add ".npy" to the temporary's
-            np.save(f, values, allow_pickle=False)
+            if isinstance(values, np.ndarray):
+                np.save(f, values, allow_pickle=False)
+                return
+            if count is None:
+                raise TypeError("write_ids: pieces need their count")
+            pieces = iter(values)
+            first = next(pieces, np.zeros(0, dtype=np.uint64))
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(first.dtype),
+                                                     "fortran_order": False, "shape": (count,)})
+            written = 0
+            for piece in itertools.chain([first], pieces):
+                f.write(np.ascontiguousarray(piece, dtype=first.dtype).tobytes())
+                written += len(piece)
+            if written != count:
+                raise ValueError(f"{path.name}: {written} ids where {count} were announced")
 
     _atomic(path, save)
 
@@ -555,10 +573,14 @@ def step_sample(ids: list[str] | pd.Series | Ids, size: int) -> set[str] | None:
     return None if len(held) <= size else set(id_strings(held[:size]))
 
 
-def consolidate(out: Path, ids: Iterable[str] | Ids, meta: dict[str, Any], tables: dict[str, pd.DataFrame],
+def consolidate(out: Path, ids: Iterable[str] | Ids | Callable[[], Ids], meta: dict[str, Any],
+                tables: dict[str, pd.DataFrame],
                 keep: Callable[[str], bool] | None = None, sample: int | None = None,
                 rows: int | None = None) -> Run:
     """results.parquet, steps.parquet and run.json from the batches holding ``ids``, streamed.
+
+    ``ids`` may be a function that gives them (grid-ids.npy read): they are then held while
+    the batches are counted only, not while the tables are streamed (80 MB at 10^7 episodes).
 
     Both tables are written batch by batch, so memory holds one batch (or row group) at a
     time, not the grid. results.parquet holds the episodes in the order their batches were
@@ -688,7 +710,7 @@ class _Counted:
     chosen: Ids | None  # the sample of steps held (``None``: all)
 
 
-def _count(out: Path, ids: Iterable[str] | Ids, merged: dict[str, int], rows: int | None,
+def _count(out: Path, ids: Iterable[str] | Ids | Callable[[], Ids], merged: dict[str, int], rows: int | None,
            sample: int | None) -> _Counted:
     """Which rows of which batches count: each wanted episode's first (batches in name order).
 
@@ -696,7 +718,7 @@ def _count(out: Path, ids: Iterable[str] | Ids, merged: dict[str, int], rows: in
     ``None`` for all its rows), so memory holds the wanted ids and a byte for each, not every
     batch's ids too.
     """
-    wanted = id_set(ids)
+    wanted = id_set(ids() if callable(ids) else ids)
     counted = np.zeros(len(wanted), dtype=bool)
     names: list[str] = []
     owned: list[np.ndarray | None] = []

@@ -140,6 +140,47 @@ def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path,
                  "--quiet", "--no-history"]) == 2  # other options: the long way, and refused
 
 
+def test_the_parent_lets_the_ids_go_while_the_episodes_run_and_finds_them_again_at_the_end(tmp_path,
+                                                                                          monkeypatch):
+    """The local pool's episodes work their ids out where they run; the end reads grid-ids.npy, checked
+    against the grid's digest, or works them out again; a resume rewrites an ids file that is not the grid's."""
+    from mpcbench.bench import api, runner, store
+    from mpcbench.bench.jobs import expand
+
+    specs = expand(load(_grid(tmp_path, 6, '"null"')).scenarios, ["null"])
+    want = sorted(id_strings(specs.ids))
+    handed = []
+    real = runner.LocalPool.run
+
+    def watched(self, todo, *args, **kwargs):
+        handed.append((specs.held_ids(), [s._id for s in todo]))
+        return real(self, todo, *args, **kwargs)
+
+    monkeypatch.setattr(runner.LocalPool, "run", watched)
+    out = tmp_path / "run"
+    api.execute(specs, out, opts=runner.RunOptions(jobs=1), quiet=True)
+    assert handed == [(None, [None] * 6)] and specs.held_ids() is None
+    assert sorted(pd.read_parquet(out / "results.parquet").episode_id) == want
+    grid = runner.grid_id(specs)  # worked out again
+    assert id_strings(runner.grid_set(out, grid)) == want
+    # written a piece at a time under a header that says how many; a wrong count writes nothing
+    store.write_ids(tmp_path / "pieces.npy", iter([np.array([1, 2], np.uint64), np.array([5], np.uint64)]), 3)
+    assert np.load(tmp_path / "pieces.npy").tolist() == [1, 2, 5]
+    with pytest.raises(ValueError, match="2 ids where 3"):
+        store.write_ids(tmp_path / "short.npy", iter([np.array([1, 2], np.uint64)]), 3)
+    assert not list(tmp_path.glob("*short*"))
+    # an ids file of the right length that is not this grid's is no grid set, and the run writes it again
+    store.write_ids(out / "grid-ids.npy", np.arange(6, dtype=np.uint64))
+    assert runner.grid_ids(out) is not None and runner.grid_set(out, grid) is None
+    runner._write_grid(out, specs, None)
+    assert id_strings(runner.grid_set(out, grid)) == want
+    # grid-ids.npy unreadable at the end: the ids are worked out again, and every episode counts
+    again = expand(load(_grid(tmp_path, 6, '"null"')).scenarios, ["null"])
+    monkeypatch.setattr(runner, "grid_set", lambda out, grid: None)
+    api.execute(again, tmp_path / "again", opts=runner.RunOptions(jobs=1), quiet=True)
+    assert sorted(pd.read_parquet(tmp_path / "again" / "results.parquet").episode_id) == want
+
+
 def test_a_grid_read_from_a_pipe_is_read_once(tmp_path):
     """``mpcbench run <(...)``: the fingerprint does not consume the pipe the grid loader reads."""
     import threading
@@ -566,6 +607,16 @@ def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp
     assert [s.id for s in specs[10:20]] == [s.id for s in list(specs)[10:20]]  # a slice is a view
     keep = np.arange(len(specs)) % 3 == 0
     assert [s.id for s in specs.where(keep)] == [s.id for s, k in zip(specs, keep, strict=True) if k]
+    # the ids let go: the episodes handed out carry none and each works its own out; asked for, the
+    # ids are worked out again, the same in the same order
+    want = specs.ids.copy()
+    specs.drop_ids()
+    assert specs.held_ids() is None and len(specs) == 600 and specs[5]._id is None
+    assert [s.id for s in specs] == id_strings(want)
+    assert np.array_equal(specs.ids, want) and specs.held_ids() is not None
+    sub = specs.where(keep)
+    sub.drop_ids()
+    assert id_strings(sub.ids) == id_strings(want[keep])
 
 
 def test_a_generated_grid_is_held_as_its_plans_not_its_draws(tmp_path):
@@ -635,6 +686,9 @@ def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
     assert specs.solvers == list(dict.fromkeys(s for _, s, _, _ in want))
     again = Specs.of(listed)
     assert [key(s) for s in again] == want and again.solvers == specs.solvers
+    named = Specs.of([EpisodeSpec(s.source, s.solver, s.quality, f"{k:016x}") for k, s in enumerate(listed)])
+    named.drop_ids()  # ids given, not worked out from the scenarios: kept
+    assert named.held_ids() is not None and named[3].id == f"{3:016x}"
 
 
 def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings():
@@ -661,7 +715,21 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     assert ids.contains(held[:2], ids.id_values(other)).tolist() == [False] * 3
     assert ids.same(ids.id_set(strings[:3]), ids.id_set(np.array(strings[:3], dtype="S16")))
     assert not ids.same(ids.id_set(strings[:3]), ids.id_set(strings[:2]))
-    # an id set holds each id once, sorted; positions finds them (-1: not there)
+    # an id set holds each id once, sorted (one that is so already is not copied); positions finds them
+    # (-1: not there)
+    ordered = ids.id_set(held)
+    assert ids.id_set(ordered) is ordered and ids.id_set(held) is not held
+    assert ids.id_set(ordered[::-1]) is not ordered and ids.same(ids.id_set(ordered[::-1]), ordered)
+    # ... and a piece at a time (by the ids' top bits): the same set, the same digest, no copy of it all
+    rng = np.random.default_rng(5)
+    many = rng.integers(0, 2**64, size=ids.PIECES * ids.CHUNK + 1000, dtype=np.uint64)
+    many[-10:] = many[:10]  # repeats
+    whole = ids.id_set(many)
+    pieces = list(ids.set_pieces(many))
+    assert len(pieces) == ids.PIECES and max(len(p) for p in pieces) < len(many) / 8
+    assert np.array_equal(np.concatenate(pieces), whole) and ids.distinct(many) == len(whole) == len(many) - 10
+    assert ids.digest(ids.set_pieces(many)) == ids.digest(whole)
+    assert [len(p) for p in ids.set_pieces(held)] == [len(held)]  # a small set: one piece
     twice = ids.id_set(strings[:4] + strings[:2])
     assert ids.id_strings(twice) == sorted(strings[:4])
     assert ids.positions(twice, ids.id_values(strings[:5])).tolist() == [
