@@ -51,19 +51,18 @@ def _held_grid(out: Path) -> dict[str, Any] | None:
     return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
 
 
-def grid_ids(out: Path, held: dict[str, Any] | None = None, mapped: bool = False) -> ids.Ids | None:
+def grid_ids(out: Path, held: dict[str, Any] | None = None) -> ids.Ids | None:
     """The folder's grid's episode ids (an ``id_set``), or ``None`` when they cannot be read.
 
     ``held``: grid.json, when the caller has read it. The ids are in grid-ids.npy when
-    grid.json names it, else in grid.json (as older versions wrote them). ``mapped``: see
-    ``store.read_ids``.
+    grid.json names it, else in grid.json (as older versions wrote them).
     """
     held = held if held is not None else _held_grid(out)
     if held is None:
         return None
     if held.get("ids_file") != store.GRID_IDS:
         return ids.unpack(held)
-    grid = store.read_ids(out / store.GRID_IDS, mapped)
+    grid = store.read_ids(out / store.GRID_IDS)
     return grid if grid is not None and len(grid) == held.get("episodes") else None
 
 

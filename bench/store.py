@@ -138,13 +138,10 @@ def write_ids(path: Path, values: Ids | Iterable[Ids], count: int | None = None)
     _atomic(path, save)
 
 
-def read_ids(path: Path, mapped: bool = False) -> Ids | None:
-    """What ``write_ids`` wrote, or ``None`` when the file is missing or is not an array of ids.
-
-    ``mapped``: map the file rather than read it (to check it is whole, reading only its header).
-    """
+def read_ids(path: Path) -> Ids | None:
+    """What ``write_ids`` wrote, or ``None`` when the file is missing or is not an array of ids."""
     try:
-        values = np.load(path, allow_pickle=False, mmap_mode="r" if mapped else None)
+        values = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError):
         return None
     ids = isinstance(values, np.ndarray) and values.ndim == 1
@@ -250,7 +247,10 @@ GRID = "grid.json"
 # the grid's sorted episode ids (an ``id_set``), in numpy's binary format: as a string in
 # grid.json they took some 50 bytes an episode to write and as many to read again
 GRID_IDS = "grid-ids.npy"
-ROW_GROUP = 32_768  # steps per row group of steps.parquet (a scan reads its footer, which grows with them)
+# Steps per row group of the consolidated steps. The end phase holds about two row groups
+# of them as it streams (the rows pending and the writer's pages): on 200,000 synthetic
+# 30-step episodes its peak was 388 MB with 32,768, 365 with 16,384, 352 with 8,192.
+ROW_GROUP = 8_192
 # steps read at a time when streaming: decoding a whole row group of 32,768 steps with their
 # predicted horizons took 200 MB at its peak, 4,096 at a time 70 MB
 STEP_READ = 4_096
@@ -262,7 +262,7 @@ BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever come
 RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
 # steps.parquet's footer key: the batches whose steps it holds (their own steps files are removed)
 MERGED_KEY = b"mpcbench.batches"
-# Row groups per file of consolidated steps (4.2 million steps). A parquet writer keeps each
+# Row groups per file of consolidated steps (a million steps). A parquet writer keeps each
 # row group's description (about 850 bytes a column: 38 KB a group of steps) until it closes,
 # and doubles it then: one file for the steps of 10^6 episodes grew the end phase by 80 MB,
 # of 10^7 it would by 750. The further files' names: steps.parquet's footer key.
