@@ -147,12 +147,12 @@ def execute(specs: Sequence[EpisodeSpec], out: Path, *, kind: str = "run", comma
     specs = Specs.of(specs)
     wanted = specs.studies + list(extra_studies)
     studies.check(wanted)
-    runner.prepare(out, specs, opts, scan=False)  # raises before anything is written
-    grid = runner.grid_id(specs)
+    grid = runner.grid_id(specs)  # refuses an episode listed twice
+    runner.prepare(out, specs, grid, opts, scan=False)  # raises before anything is written
     with folder.lock(out):
-        todo = runner.prepare(out, specs, opts)  # again: another run may have used the folder meanwhile
+        todo = runner.prepare(out, specs, grid, opts)  # again: another run may have used the folder meanwhile
         if opts.resume and not todo:
-            if folder.sealed(out, grid, store.id_set(specs.ids)):
+            if folder.sealed(out, grid, specs.ids):
                 print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}",
                       file=sys.stderr)
                 return None
@@ -173,7 +173,7 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
     tables: dict[str, pd.DataFrame] = {}
     with build_dir(out / folder.BUILD):  # generated code stays inside the run folder
         try:
-            runner.run_grid(specs, todo, out, opts, progress,
+            runner.run_grid(specs, todo, grid, out, opts, progress,
                             {certifylib.FILE: certifylib.as_json(certified)} if certified else None)
         except KeyboardInterrupt:
             interrupted = True
@@ -202,7 +202,7 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
     }
     folder.unseal(out)
 
-    def episode_ids() -> Ids:  # given to consolidate to load, so that it holds them while it counts only
+    def episode_ids() -> Ids | store.HeldIds:  # given to consolidate to load: held while it counts only
         held = specs.held_ids()
         if held is not None:
             return held

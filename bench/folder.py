@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 from mpcbench.bench import store
-from mpcbench.bench.ids import same
 
 MANIFEST = ".mpcbench-manifest.json"
 BUILD = ".build"  # code backends generate (acados), reused across episodes of a problem
@@ -199,8 +198,8 @@ def seal(out: Path, grid: str) -> None:
     _write(out, data)
 
 
-def sealed(out: Path, grid: str, ids: store.Ids) -> bool:
-    """Whether the tables are complete for ``grid``: a matching seal, sizes and episode ids."""
+def sealed(out: Path, grid: str, ids: store.Ids | store.HeldIds) -> bool:
+    """Whether the tables are complete for ``grid``: a matching seal, sizes and episode ids (any order)."""
     seal_ = _read(out).get("complete")
     if not isinstance(seal_, dict) or seal_.get("grid") != grid:
         return False
@@ -211,7 +210,6 @@ def sealed(out: Path, grid: str, ids: store.Ids) -> bool:
             path = out / name
             if not path.is_file() or sizes.get(name) != path.stat().st_size:
                 return False
-        held = store.results_ids(out)
+        return store.holds_exactly(out, ids)
     except Exception:  # any unreadable table means: consolidate again
         return False
-    return same(held, ids)

@@ -140,11 +140,6 @@ def set_pieces(ids: Iterable[str] | Ids) -> Iterator[Ids]:
         yield id_set(piece)
 
 
-def distinct(ids: Iterable[str] | Ids) -> int:
-    """How many different ids ``ids`` holds (``len(id_set(ids))``, a piece at a time)."""
-    return sum(len(piece) for piece in set_pieces(ids))
-
-
 def _is_set(values: Ids) -> bool:
     """Whether ``values`` is sorted with no repeats, looked at a chunk at a time (no mask of them all)."""
     for start in range(0, len(values) - 1, CHUNK):
@@ -181,6 +176,86 @@ def positions(held: Ids, values: Ids) -> np.ndarray:
         where, found = _found(held, values[start:start + CHUNK])
         at[start:start + CHUNK][found] = where[found]
     return at
+
+
+class Marks:
+    """A bit for each id of a set, by its position (``positions``): which have been seen.
+
+    A grid's ids are 8 bytes each; their marks are an eighth of a byte each (1.25 MB at 10^7
+    episodes), so that what is counted against a set does not hold a byte an id.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.count = 0  # how many are marked
+        self._bits = np.zeros((size + 7) // 8, dtype=np.uint8)
+
+    def first(self, at: np.ndarray) -> np.ndarray:
+        """Mark positions ``at`` (each ``>= 0``); which of them were not marked before (a repeat: its first)."""
+        at = np.asarray(at, dtype=np.int64)
+        byte, bit = at >> 3, np.left_shift(1, at & 7).astype(np.uint8)
+        new = (self._bits[byte] & bit) == 0
+        if len(at) > 1:  # a position twice in ``at``: only its first counts as new
+            order = np.argsort(at, kind="stable")
+            again = np.zeros(len(at), dtype=bool)
+            again[order[1:]] = at[order[1:]] == at[order[:-1]]
+            new &= ~again
+        np.bitwise_or.at(self._bits, byte[new], bit[new])
+        self.count += int(new.sum())
+        return new
+
+    def all(self) -> bool:
+        """Whether every position is marked."""
+        return self.count == self.size
+
+    def marked(self, start: int, stop: int) -> np.ndarray:
+        """Which of positions ``start:stop`` are marked (``start`` a multiple of 8)."""
+        bits = np.unpackbits(self._bits[start // 8:(stop + 7) // 8], bitorder="little")
+        return bits[:stop - start].astype(bool)
+
+
+_MIXERS = ((0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB),  # splitmix64's finalizer, and one
+           (0xD6E8FEB86659FD93, 0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53))  # with MurmurHash3's constants
+
+
+class Tally:
+    """A fingerprint of a multiset of ids, added in any order: their count, two sums of two mixes of each.
+
+    Each sum is mod 2^64, of a different 64-bit mix of the ids. Two multisets with the same
+    tally differ with a chance of about 2^-128, so a set too large to hold sorted (16 bytes
+    an id, 160 MB at 10^7) is compared with another a row group at a time: each id once, and
+    no other, is the same tally as the set's.
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.sums = [0, 0]
+
+    def add(self, values: Ids) -> None:
+        """Count ``values`` (``id_values``) in."""
+        numbers = values if values.dtype == np.uint64 else _as_numbers(values)
+        with np.errstate(over="ignore"):
+            for k, (add, m1, m2) in enumerate(_MIXERS):
+                z = numbers + np.uint64(add)
+                z = (z ^ (z >> np.uint64(30))) * np.uint64(m1)
+                z = (z ^ (z >> np.uint64(27))) * np.uint64(m2)
+                self.sums[k] = (self.sums[k] + int(np.sum(z ^ (z >> np.uint64(31)), dtype=np.uint64))) % 2**64
+        self.count += len(values)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Tally) and (self.count, self.sums) == (other.count, other.sums)
+
+    __hash__ = None  # type: ignore[assignment]  # it changes as ids are added
+
+
+def _as_numbers(values: Ids) -> Ids:
+    """Ids held as bytes as numbers: those of 16 hex digits the number they spell, others a hash of them."""
+    out = np.empty(len(values), dtype=np.uint64)
+    for k, v in enumerate(values.tolist()):
+        text = v.decode("ascii", "replace")
+        out[k] = int(text, 16) if len(text) == WIDTH and _HEX.fullmatch(text) else \
+            int.from_bytes(hashlib.blake2b(v, digest_size=8).digest(), "big")
+    return out
 
 
 def same(a: Ids, b: Ids) -> bool:

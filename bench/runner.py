@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,8 +38,23 @@ class RunOptions:
 
 
 def grid_id(specs: Sequence[EpisodeSpec]) -> str:
-    """Identity of a grid: the hash of its sorted episode ids."""
-    return ids.digest(ids.set_pieces(Specs.of(specs).ids))
+    """Identity of a grid: the hash of its sorted episode ids. Refuses a grid that holds an episode twice.
+
+    The ids are sorted and hashed a piece at a time (``ids.set_pieces``), and counted on the way.
+    """
+    values = Specs.of(specs).ids
+    distinct = 0
+
+    def counted() -> Iterator[ids.Ids]:
+        nonlocal distinct
+        for piece in ids.set_pieces(values):
+            distinct += len(piece)
+            yield piece
+
+    grid = ids.digest(counted())
+    if distinct != len(values):
+        raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
+    return grid
 
 
 def _held_grid(out: Path) -> dict[str, Any] | None:
@@ -51,26 +66,31 @@ def _held_grid(out: Path) -> dict[str, Any] | None:
     return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
 
 
-def grid_ids(out: Path, held: dict[str, Any] | None = None) -> ids.Ids | None:
+def grid_ids(out: Path, held: dict[str, Any] | None = None) -> store.HeldIds | None:
     """The folder's grid's episode ids (an ``id_set``), or ``None`` when they cannot be read.
 
     ``held``: grid.json, when the caller has read it. The ids are in grid-ids.npy when
-    grid.json names it, else in grid.json (as older versions wrote them).
+    grid.json names it, left there (``store.file_ids``), else in grid.json (as
+    older versions wrote them).
     """
     held = held if held is not None else _held_grid(out)
     if held is None:
         return None
     if held.get("ids_file") != store.GRID_IDS:
-        return ids.unpack(held)
-    grid = store.read_ids(out / store.GRID_IDS)
+        values = ids.unpack(held)
+        return store.HeldIds(values) if values is not None else None
+    grid = store.file_ids(out / store.GRID_IDS)
     return grid if grid is not None and len(grid) == held.get("episodes") else None
 
 
-def grid_set(out: Path, grid: str) -> ids.Ids | None:
-    """The folder's grid's ids (grid-ids.npy, read whole), or ``None`` unless they hash to ``grid``."""
+def grid_set(out: Path, grid: str) -> store.HeldIds | None:
+    """The folder's grid's ids (grid-ids.npy, left there), or ``None`` unless they hash to ``grid``."""
     held = _held_grid(out)
     values = grid_ids(out, held) if held is not None and held.get("grid") == grid else None
-    return values if values is not None and ids.digest(values) == grid else None
+    try:
+        return values if values is not None and ids.digest(values.chunks()) == grid else None
+    except (OSError, ValueError):  # changed since it was opened
+        return None
 
 
 def complete(out: Path, source: str | None) -> int | None:
@@ -86,12 +106,12 @@ def complete(out: Path, source: str | None) -> int | None:
     return len(grid) if grid is not None and folder.sealed(out, held["grid"], grid) else None
 
 
-def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Specs:
-    """Check ``out`` can take this grid and return the episodes still to run. Writes nothing.
+def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = True) -> Specs:
+    """Check ``out`` can take the grid ``grid`` (``grid_id(specs)``) and return the episodes still to run.
 
-    Completeness is judged from the parts on disk (a part is done only when it reads whole),
-    never from the consolidated tables. ``scan=False`` checks everything but reads no part
-    (the caller will ask again, under the folder's lock) and returns every episode.
+    Writes nothing. Completeness is judged from the parts on disk (a part is done only when it
+    reads whole), never from the consolidated tables. ``scan=False`` checks everything but
+    reads no part (the caller will ask again, under the folder's lock) and returns every episode.
     """
     if str(out).strip() == "":
         raise RunFolderError("out = '': expected a folder")
@@ -102,8 +122,6 @@ def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Spe
     if opts.shared_dir is not None and (opts.executor != "dask" or not str(opts.shared_dir).strip()):
         raise RunFolderError(f"shared-dir = {opts.shared_dir!r}: expected the run folder's path on the Dask "
                              "workers, with --executor dask")
-    if ids.distinct(specs.ids) != len(specs):  # a piece at a time: no sorted copy of every id
-        raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
     if opts.overwrite:
         try:
             folder.check_writable(out)
@@ -111,25 +129,27 @@ def prepare(out: Path, specs: Specs, opts: RunOptions, scan: bool = True) -> Spe
             raise RunFolderError(f"{exc}; --overwrite removes only mpcbench's own files") from None
         return specs
     if (out / store.GRID).is_file():
-        grid = ids.id_set(specs.ids)  # the whole set: which of them the folder holds
         held = _held_grid(out)
-        if held is None:
-            strays = not ids.contains(grid, store.done_ids(store.scan_parts(out, None)[0])).all()
-            if not opts.resume or strays:
-                raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
-                                     "again" + ("" if opts.resume else ", or --resume if it is this grid"))
-        elif held.get("grid") != ids.digest(grid):
+        if held is not None and held.get("grid") != grid:
             raise RunFolderError(f"out = '{out}': holds the results of a different grid "
                                  f"({held.get('episodes', '?')} episodes); choose another folder or pass "
                                  "--overwrite")
+        if held is not None and opts.resume and not scan:
+            return specs
+        values = ids.id_set(specs.ids)  # the whole set: which of them the folder holds
+        if held is None:
+            strays = not ids.contains(values, store.done_ids(store.scan_parts(out, None)[0])).all()
+            if not opts.resume or strays:
+                raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
+                                     "again" + ("" if opts.resume else ", or --resume if it is this grid"))
         if not opts.resume:
-            done = int(store.stored(out, grid).sum())
+            done = int(store.stored(out, values).sum())
             raise RunFolderError(f"out = '{out}': already holds this grid ({done} of {len(specs)} episodes "
                                  "done); pass --resume to finish it or --overwrite to start again")
         if not scan:
             return specs
-        stored = grid[store.stored(out, grid)]
-        del grid
+        stored = values[store.stored(out, values)]
+        del values
         return specs.where(~ids.contains(stored, specs.ids))
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
@@ -182,7 +202,7 @@ def _sees(path: str) -> bool:
     return Path(path).is_file()
 
 
-def _write_grid(out: Path, specs: Specs, source: str | None) -> None:
+def _write_grid(out: Path, specs: Specs, grid: str, source: str | None) -> None:
     """grid.json and its ids, unless the folder holds them whole, from the same source.
 
     prepare checked that the folder's grid.json, if any, is this grid's; its ids file is read
@@ -193,16 +213,17 @@ def _write_grid(out: Path, specs: Specs, source: str | None) -> None:
     if held is None or held.get("source") != source or grid_set(out, held["grid"]) is None:
         folder.record(out, [out / store.GRID_IDS, out / store.GRID])  # first: a kill leaves nothing unowned
         store.write_ids(out / store.GRID_IDS, ids.set_pieces(specs.ids), len(specs))  # unique: prepare saw
-        store.write_json(out / store.GRID, {"grid": grid_id(specs), "episodes": len(specs),
+        store.write_json(out / store.GRID, {"grid": grid, "episodes": len(specs),
                                             "ids_file": store.GRID_IDS, "source": source})
 
 
-def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
+def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
              progress: str = "lines", files: dict[str, Any] | None = None) -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
 
-    The caller holds the folder's lock. Broken parts of ``todo``'s episodes are named and
-    removed before they run again. ``files``: JSON files (name -> content) written first, once
+    ``grid``: the grid's identity (``grid_id(specs)``), worked out once by the caller. The
+    caller holds the folder's lock. Broken parts of ``todo``'s episodes are named and removed
+    before they run again. ``files``: JSON files (name -> content) written first, once
     the folder is known to take the run (``certified.json``).
 
     With the local pool, ``specs`` and ``todo`` let their ids go once grid-ids.npy holds them
@@ -229,7 +250,7 @@ def run_grid(specs: Specs, todo: Specs, out: Path, opts: RunOptions,
         for name, content in (files or {}).items():
             store.write_json(out / name, content)
             folder.record(out, [out / name])
-        _write_grid(out, specs, opts.source)
+        _write_grid(out, specs, grid, opts.source)
         if client is None:
             specs.drop_ids()
             todo.drop_ids()

@@ -30,7 +30,19 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench import schema
-from mpcbench.bench.ids import Ids, column_ids, contains, id_set, id_strings, id_values, joined, positions
+from mpcbench.bench.ids import (
+    CHUNK,
+    Ids,
+    Marks,
+    Tally,
+    column_ids,
+    contains,
+    id_set,
+    id_strings,
+    id_values,
+    joined,
+    positions,
+)
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -138,14 +150,119 @@ def write_ids(path: Path, values: Ids | Iterable[Ids], count: int | None = None)
     _atomic(path, save)
 
 
-def read_ids(path: Path) -> Ids | None:
-    """What ``write_ids`` wrote, or ``None`` when the file is missing or is not an array of ids."""
+BLOCK = 512  # ids an ids file is searched by (4 KB): ``FileIds`` holds every 512th, and reads the blocks it needs
+QUERY = 2_048  # values looked up in an ids file at a time: at most as many blocks read together (8 MB)
+
+
+class HeldIds:
+    """An id set searched batch after batch (``positions``) and read in order (``chunks``).
+
+    Made of an array (an ``id_set``), it is that array; a ``FileIds`` stays in its file.
+    """
+
+    def __init__(self, values: Ids) -> None:
+        self._values = values
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def positions(self, values: Ids) -> np.ndarray:
+        """Where each of ``values`` is in the set, -1 for those it lacks (``ids.positions``)."""
+        return positions(self._values, values)
+
+    def chunks(self) -> Iterator[Ids]:
+        """The set ``CHUNK`` ids at a time, in order."""
+        for start in range(0, len(self), CHUNK):
+            yield self._values[start:start + CHUNK]
+
+    def read(self) -> Ids:
+        """The whole set as one array."""
+        return self._values
+
+
+class FileIds(HeldIds):
+    """A set of numeric ids left in its file (``write_ids``): memory holds every ``BLOCK``th id.
+
+    A search reads only the blocks its values fall in, so a grid's ids (80 MB at 10^7
+    episodes) are not held while each batch is looked up in them: 160 KB of them are. (The
+    file mapped instead is no lighter: on this machine a touch maps a megabyte of it.)
+    """
+
+    def __init__(self, path: Path, size: int, offset: int) -> None:
+        self._path, self._size, self._offset = path, size, offset
+        self._fence: Ids | None = None
+
+    def __len__(self) -> int:
+        return self._size
+
+    def chunks(self) -> Iterator[Ids]:
+        """The set ``CHUNK`` ids at a time, in order, read from the file."""
+        with self._path.open("rb") as f:
+            f.seek(self._offset)
+            for start in range(0, self._size, CHUNK):
+                want = min(CHUNK, self._size - start)
+                piece = np.fromfile(f, dtype=np.uint64, count=want)
+                if len(piece) != want:
+                    raise ValueError(f"{self._path.name}: shorter than its header says")
+                yield piece
+
+    def read(self) -> Ids:
+        """The whole set, read from the file."""
+        return joined(list(self.chunks()))
+
+    def positions(self, values: Ids) -> np.ndarray:
+        """Where each of ``values`` is in the set, -1 for those it lacks: the blocks they fall in read."""
+        if values.dtype != np.uint64:  # ids that are not all 16 hex digits (none mpcbench makes): the whole set
+            return positions(self.read(), values)
+        if self._fence is None:  # the first id of each block (``CHUNK`` is a multiple of ``BLOCK``)
+            self._fence = joined([piece[::BLOCK].copy() for piece in self.chunks()])
+        at = np.full(len(values), -1, dtype=np.int64)
+        with self._path.open("rb") as f:
+            for start in range(0, len(values) if self._size else 0, QUERY):
+                query = values[start:start + QUERY]
+                block = np.searchsorted(self._fence, query, side="right") - 1
+                need = np.unique(block[block >= 0])
+                first = need * BLOCK
+                size = np.minimum(BLOCK, self._size - first)
+                read = np.frombuffer(b"".join(os.pread(f.fileno(), int(n) * 8, self._offset + int(a) * 8)
+                                              for a, n in zip(first, size, strict=True)), dtype=np.uint64)
+                if len(read) != int(size.sum()):
+                    raise ValueError(f"{self._path.name}: shorter than its header says")
+                where = positions(read, query)  # the blocks read, in order, are a sorted run of the set
+                found = where >= 0
+                begins = np.cumsum(size) - size  # where each block starts in ``read``
+                row = np.searchsorted(begins, where[found], side="right") - 1
+                at[start:start + QUERY][found] = first[row] + where[found] - begins[row]
+        return at
+
+
+def held_ids(values: Iterable[str] | Ids | HeldIds) -> HeldIds:
+    """``values`` as a ``HeldIds``: itself, or their ``id_set``."""
+    return values if isinstance(values, HeldIds) else HeldIds(id_set(values))
+
+
+def file_ids(path: Path) -> HeldIds | None:
+    """What ``write_ids`` wrote, left in the file (``FileIds``), or ``None`` unless it is a whole array of ids.
+
+    Ids held as bytes (none mpcbench makes) are read whole.
+    """
+    readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
     try:
-        values = np.load(path, allow_pickle=False)
+        with path.open("rb") as f:
+            read = readers.get(np.lib.format.read_magic(f))
+            if read is None:
+                return None
+            shape, fortran, dtype = read(f)
+            offset, length = f.tell(), os.fstat(f.fileno()).st_size
+            if len(shape) != 1 or fortran or not (dtype == np.uint64 or dtype.kind == "S"):
+                return None
+            if length != offset + shape[0] * dtype.itemsize:  # cut short, or more than it says
+                return None
+            if dtype != np.uint64:
+                return HeldIds(np.fromfile(f, dtype=dtype, count=shape[0]))
     except (OSError, ValueError, EOFError):
         return None
-    ids = isinstance(values, np.ndarray) and values.ndim == 1
-    return values if ids and (values.dtype == np.uint64 or values.dtype.kind == "S") else None
+    return FileIds(path, shape[0], offset)
 
 
 def write_table(path: Path, df: pd.DataFrame) -> None:
@@ -539,15 +656,14 @@ def done_ids(batches: dict[str, Batch]) -> Ids:
     return id_set(joined([b.ids for b in batches.values()]))
 
 
-def _owned(at: np.ndarray, counted: np.ndarray) -> np.ndarray | None:
+def _owned(at: np.ndarray, counted: Marks) -> np.ndarray | None:
     """Which of a batch's rows count: wanted, and not ``counted`` yet. ``None``: all of them.
 
-    ``at``: its ids' positions among the wanted ids (``positions``; -1: not wanted), each once
-    (``read_batch``). Marks them in ``counted`` (a byte per wanted id).
+    ``at``: its ids' positions among the wanted ids (``positions``; -1: not wanted). Marks
+    them in ``counted`` (a bit per wanted id); an id the batch holds twice counts once.
     """
     counts = at >= 0
-    counts[counts] = ~counted[at[counts]]  # not stored by an earlier batch
-    counted[at[counts]] = True
+    counts[counts] = counted.first(at[counts])  # not stored by an earlier batch
     return None if counts.all() else counts
 
 
@@ -573,14 +689,14 @@ def step_sample(ids: list[str] | pd.Series | Ids, size: int) -> set[str] | None:
     return None if len(held) <= size else set(id_strings(held[:size]))
 
 
-def consolidate(out: Path, ids: Iterable[str] | Ids | Callable[[], Ids], meta: dict[str, Any],
+def consolidate(out: Path, ids: Iterable[str] | Ids | HeldIds | Callable[[], Ids | HeldIds], meta: dict[str, Any],
                 tables: dict[str, pd.DataFrame],
                 keep: Callable[[str], bool] | None = None, sample: int | None = None,
                 rows: int | None = None) -> Run:
     """results.parquet, steps.parquet and run.json from the batches holding ``ids``, streamed.
 
-    ``ids`` may be a function that gives them (grid-ids.npy read): they are then held while
-    the batches are counted only, not while the tables are streamed (80 MB at 10^7 episodes).
+    ``ids`` may be a function that gives them (grid-ids.npy, ``file_ids``): they are then
+    held while the batches are counted only, not while the tables are streamed.
 
     Both tables are written batch by batch, so memory holds one batch (or row group) at a
     time, not the grid. results.parquet holds the episodes in the order their batches were
@@ -710,39 +826,51 @@ class _Counted:
     chosen: Ids | None  # the sample of steps held (``None``: all)
 
 
-def _count(out: Path, ids: Iterable[str] | Ids | Callable[[], Ids], merged: dict[str, int], rows: int | None,
-           sample: int | None) -> _Counted:
+def _count(out: Path, ids: Iterable[str] | Ids | HeldIds | Callable[[], Ids | HeldIds], merged: dict[str, int],
+           rows: int | None, sample: int | None) -> _Counted:
     """Which rows of which batches count: each wanted episode's first (batches in name order).
 
     The batches are read one at a time and only what counts is kept of each (a mask, or
-    ``None`` for all its rows), so memory holds the wanted ids and a byte for each, not every
-    batch's ids too.
+    ``None`` for all its rows), so memory holds the wanted ids and a bit for each, not every
+    batch's ids too; wanted ids left in grid-ids.npy (``FileIds``) are a 512th of that.
     """
-    wanted = id_set(ids() if callable(ids) else ids)
-    counted = np.zeros(len(wanted), dtype=bool)
+    wanted = held_ids(ids() if callable(ids) else ids)
+    counted = Marks(len(wanted))
     names: list[str] = []
     owned: list[np.ndarray | None] = []
     steps: dict[str, int] = {}
     for batch in _scan(out, False, merged):
         if isinstance(batch, str):
             continue  # broken: the run dropped it and ran its episodes again, or it ends as not stored
-        at = positions(wanted, batch.ids)
+        at = wanted.positions(batch.ids)
         if not (at >= 0).any():
             continue  # none of this grid's episodes
         names.append(batch.name)
         owned.append(_owned(at, counted))
         if batch.steps:
             steps[batch.name] = batch.steps
-    everyone = wanted if counted.all() else wanted[counted]
-    del wanted, counted
     clean = all(m is None for m in owned)
-    summaries = everyone[:rows].copy() if rows is not None and len(everyone) > rows else None
+    summaries = _first(wanted, counted, rows) if rows is not None and counted.count > rows else None
     chosen = None
     if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
-        pool = summaries if summaries is not None else everyone
-        chosen = pool[:sample].copy() if len(pool) > sample else summaries
-    return _Counted(names, owned, steps, clean, clean and set(merged) <= set(steps), len(everyone),
+        if summaries is not None:
+            chosen = summaries[:sample].copy() if len(summaries) > sample else summaries
+        elif counted.count > sample:
+            chosen = _first(wanted, counted, sample)
+    return _Counted(names, owned, steps, clean, clean and set(merged) <= set(steps), counted.count,
                     summaries, chosen)
+
+
+def _first(wanted: HeldIds, counted: Marks, k: int) -> Ids:
+    """The ``k`` smallest of ``wanted``'s ids that are ``counted``."""
+    found: list[Ids] = []
+    n = 0
+    for start, piece in zip(itertools.count(0, CHUNK), wanted.chunks(), strict=False):
+        found.append(piece[counted.marked(start, start + len(piece))][:k - n])
+        n += len(found[-1])
+        if n >= k:
+            break
+    return joined(found)
 
 
 def _mine(out: Path, owned: dict[str, np.ndarray | None], names: Iterable[str], merged: dict[str, int]) -> Ids:
@@ -935,13 +1063,24 @@ def _read(path: Path) -> Any:
     return pq.ParquetFile(path).read()
 
 
-def results_ids(out: Path) -> Ids:
-    """The episode ids results.parquet holds (an ``id_set``), read a row group at a time."""
+def holds_exactly(out: Path, grid: HeldIds | Ids) -> bool:
+    """Whether results.parquet holds each of ``grid``'s ids once and no other: the same ``Tally``.
+
+    Read a row group at a time, and ``grid`` (a ``HeldIds``, or an array of distinct ids in any
+    order) a chunk at a time: not a sorted set of either (results.parquet's took 16 bytes an
+    episode, and its read 24 more).
+    """
     import pyarrow.parquet as pq
 
     f = pq.ParquetFile(out / RESULTS)
-    groups = [id_set(column_ids(f.read_row_group(i, columns=["episode_id"]))) for i in range(f.num_row_groups)]
-    return id_set(joined(groups))
+    if f.metadata.num_rows != len(grid):
+        return False
+    theirs, ours = Tally(), Tally()
+    for i in range(f.num_row_groups):
+        theirs.add(column_ids(f.read_row_group(i, columns=["episode_id"])))
+    for piece in grid.chunks() if isinstance(grid, HeldIds) else HeldIds(grid).chunks():
+        ours.add(piece)
+    return theirs == ours
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:

@@ -435,7 +435,7 @@ def _held(out: Path) -> set[str]:
     """The episodes whose batch is stored whole."""
     if not (out / "grid.json").is_file():
         return set()
-    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out))[0])))
+    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out).read())[0])))
 
 
 @pytest.mark.slow

@@ -55,7 +55,7 @@ def _held(out: Path) -> set[str]:
 
     if not (out / "grid.json").is_file():
         return set()
-    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out))[0])))
+    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out).read())[0])))
 
 
 def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
@@ -77,7 +77,7 @@ def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
     assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
     r = pd.read_parquet(out / "results.parquet")
     assert len(r) == 30 and r.episode_id.is_unique
-    ids = set(id_strings(grid_ids(out)))
+    ids = set(id_strings(grid_ids(out).read()))
     assert set(r.episode_id) == ids and done_before <= ids
     steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id", "step"])
     assert not steps.duplicated().any() and set(steps.episode_id) <= ids
@@ -162,7 +162,7 @@ def test_the_parent_lets_the_ids_go_while_the_episodes_run_and_finds_them_again_
     assert handed == [(None, [None] * 6)] and specs.held_ids() is None
     assert sorted(pd.read_parquet(out / "results.parquet").episode_id) == want
     grid = runner.grid_id(specs)  # worked out again
-    assert id_strings(runner.grid_set(out, grid)) == want
+    assert id_strings(runner.grid_set(out, grid).read()) == want
     # written a piece at a time under a header that says how many; a wrong count writes nothing
     store.write_ids(tmp_path / "pieces.npy", iter([np.array([1, 2], np.uint64), np.array([5], np.uint64)]), 3)
     assert np.load(tmp_path / "pieces.npy").tolist() == [1, 2, 5]
@@ -172,8 +172,8 @@ def test_the_parent_lets_the_ids_go_while_the_episodes_run_and_finds_them_again_
     # an ids file of the right length that is not this grid's is no grid set, and the run writes it again
     store.write_ids(out / "grid-ids.npy", np.arange(6, dtype=np.uint64))
     assert runner.grid_ids(out) is not None and runner.grid_set(out, grid) is None
-    runner._write_grid(out, specs, None)
-    assert id_strings(runner.grid_set(out, grid)) == want
+    runner._write_grid(out, specs, grid, None)
+    assert id_strings(runner.grid_set(out, grid).read()) == want
     # grid-ids.npy unreadable at the end: the ids are worked out again, and every episode counts
     again = expand(load(_grid(tmp_path, 6, '"null"')).scenarios, ["null"])
     monkeypatch.setattr(runner, "grid_set", lambda out, grid: None)
@@ -727,7 +727,7 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     whole = ids.id_set(many)
     pieces = list(ids.set_pieces(many))
     assert len(pieces) == ids.PIECES and max(len(p) for p in pieces) < len(many) / 8
-    assert np.array_equal(np.concatenate(pieces), whole) and ids.distinct(many) == len(whole) == len(many) - 10
+    assert np.array_equal(np.concatenate(pieces), whole) and sum(map(len, pieces)) == len(whole) == len(many) - 10
     assert ids.digest(ids.set_pieces(many)) == ids.digest(whole)
     assert [len(p) for p in ids.set_pieces(held)] == [len(held)]  # a small set: one piece
     twice = ids.id_set(strings[:4] + strings[:2])
@@ -745,3 +745,62 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     for c in (held[:500], ids.id_values(other), held[500:]):
         gathered.add(c)
     assert ids.id_strings(gathered.ids()) == strings[:500] + other + strings[500:]
+
+
+def test_a_grids_ids_are_searched_in_their_file_and_counted_a_bit_each(tmp_path):
+    """grid-ids.npy searched in its file, a block at a time (the same positions as the array; a damaged file
+    is none); marks of a bit an id, a repeat marked once; and a complete run's results.parquet holds the grid
+    only if each id is there once."""
+    from mpcbench.bench import ids, store
+
+    rng = np.random.default_rng(3)
+    grid = ids.id_set(rng.integers(0, 2**64, size=3 * ids.CHUNK + 5, dtype=np.uint64))
+    store.write_ids(tmp_path / "whole.npy", grid)
+    store.write_ids(tmp_path / "pieces.npy", ids.set_pieces(grid), len(grid))
+    queries = np.r_[grid[rng.integers(0, len(grid), 5000)], grid[:1], grid[-1:],  # some there, some not
+                    rng.integers(0, 2**64, 3000, dtype=np.uint64), np.array([0, 2**64 - 1], dtype=np.uint64)]
+    for name in ("whole.npy", "pieces.npy"):
+        held = store.file_ids(tmp_path / name)
+        assert isinstance(held, store.FileIds) and len(held) == len(grid)
+        assert np.array_equal(held.read(), grid) and ids.digest(held.chunks()) == ids.digest(grid)
+        assert np.array_equal(held.positions(queries), ids.positions(grid, queries))
+        assert held.positions(queries[:0]).tolist() == []
+    few = ids.id_set(grid[:3])
+    store.write_ids(tmp_path / "few.npy", few)
+    assert store.file_ids(tmp_path / "few.npy").positions(np.r_[grid[:4]]).tolist() == [0, 1, 2, -1]
+    whole = (tmp_path / "whole.npy").read_bytes()
+    (tmp_path / "short.npy").write_bytes(whole[:-8])  # one id short of what its header says
+    (tmp_path / "long.npy").write_bytes(whole + b"\0" * 8)
+    np.save(tmp_path / "floats.npy", np.zeros(3))
+    np.save(tmp_path / "square.npy", np.zeros((2, 2), dtype=np.uint64))
+    (tmp_path / "empty.npy").write_bytes(b"")
+    for name in ("short.npy", "long.npy", "floats.npy", "square.npy", "empty.npy", "missing.npy"):
+        assert store.file_ids(tmp_path / name) is None, name
+    np.save(tmp_path / "none.npy", np.zeros(0, dtype=np.uint64))
+    assert len(store.file_ids(tmp_path / "none.npy")) == 0
+    assert store.file_ids(tmp_path / "none.npy").positions(grid[:2]).tolist() == [-1, -1]
+    np.save(tmp_path / "bytes.npy", ids.id_set(np.array([b"a", b"b"])))
+    assert store.file_ids(tmp_path / "bytes.npy").positions(np.array([b"b", b"c"])).tolist() == [1, -1]
+    # marks: which positions are new, a repeat counting once, whether all are marked, which are
+    marks = ids.Marks(20)
+    assert marks.first(np.array([3, 17, 3, 4])).tolist() == [True, True, False, True]
+    assert marks.first(np.array([4, 5])).tolist() == [False, True] and marks.count == 4
+    assert np.flatnonzero(marks.marked(0, 20)).tolist() == [3, 4, 5, 17]
+    assert np.flatnonzero(marks.marked(16, 20)).tolist() == [1]
+    assert not marks.all() and ids.Marks(0).all()
+    marks.first(np.arange(20))
+    assert marks.all() and marks.count == 20
+    # results.parquet against the grid: exactly its ids, each once
+    small = store.HeldIds(grid[:50])
+    for held, expect in ((grid[:50][::-1], True), (grid[:49], False), (np.r_[grid[:50], grid[:1]], False),
+                         (np.r_[grid[:49], grid[60:61]], False), (np.r_[grid[:49], grid[:1]], False)):
+        pd.DataFrame({"episode_id": ids.id_strings(held)}).to_parquet(tmp_path / store.RESULTS, row_group_size=7)
+        assert store.holds_exactly(tmp_path, small) is expect
+    # a tally counts an id alike in either form it is held in; the order does not count, a repeat does
+    first, second = ids.Tally(), ids.Tally()
+    first.add(grid[:3])
+    first.add(ids.id_values(["not hex"]))
+    second.add(np.array([b"not hex", *(s.encode() for s in ids.id_strings(grid[:3][::-1]))]))
+    assert first == second and first.count == 4
+    second.add(grid[:1])
+    assert first != second
