@@ -71,7 +71,7 @@ def joined(arrays: Sequence[Ids]) -> Ids:
 
 
 class Gathered:
-    """Ids added a chunk at a time, written into one array when their number is known.
+    """Ids added a chunk (or an id) at a time, written into one array when their number is known.
 
     So that the chunks and their concatenation are not held at once at the end (80 MB more
     at 10^7 episodes). Chunks of another form (bytes), or past ``size``, are joined instead.
@@ -81,6 +81,14 @@ class Gathered:
         self._into = np.empty(size, dtype=np.uint64) if size else None
         self._count = 0
         self._parts: list[Ids] = []
+        self._strings: list[str] = []
+
+    def append(self, eid: str) -> None:
+        """Append one id, as a string: they are converted ``CHUNK`` at a time."""
+        self._strings.append(eid)
+        if len(self._strings) >= CHUNK:
+            self.add(id_values(self._strings))
+            self._strings = []
 
     def add(self, values: Ids) -> None:
         """Append ``values`` (``id_values``)."""
@@ -95,6 +103,9 @@ class Gathered:
 
     def ids(self) -> Ids:
         """Every id added, in order."""
+        if self._strings:
+            self.add(id_values(self._strings))
+            self._strings = []
         if self._into is not None:
             return self._into[:self._count]
         return joined(self._parts) if len(self._parts) != 1 else self._parts[0]

@@ -154,15 +154,13 @@ class Specs(Sequence[EpisodeSpec]):
     def _work_out(self) -> Ids:
         """Every episode's id, from its scenario (each scenario made once)."""
         gathered = Gathered(len(self))
+        made_at = -1
         for a in range(0, len(self), CHUNK):
             source, pair = self._locate(self._positions(a, min(a + CHUNK, len(self))))
-            chunk: list[str] = []
-            made_at = -1
             for at, p in zip(source.tolist(), pair.tolist(), strict=True):
                 if at != made_at:
                     made_at, sc = at, made(self.sources[at])
-                chunk.append(episode_id(sc, self.pairs[p][0], version()))
-            gathered.add(id_values(chunk))
+                gathered.append(episode_id(sc, self.pairs[p][0], version()))
         return gathered.ids()
 
     def _id_strings(self, start: int, stop: int) -> list[str | None]:
@@ -280,7 +278,6 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     pairs: dict[tuple[str, str], int] = {}
     runs: list[tuple[int, int, tuple[int, ...]]] = []
     ids = Gathered(len(sources) * len(solvers) if solvers is not None else None)
-    chunk: list[str] = []
     for k, source in enumerate(sources):
         sc = made(source)
         mine = []
@@ -292,12 +289,8 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
             mine.append(pairs.setdefault((solver, quality), len(pairs)))
-            chunk.append(episode_id(sc, solver, version()))
-            if len(chunk) >= CHUNK:
-                ids.add(id_values(chunk))
-                chunk = []
+            ids.append(episode_id(sc, solver, version()))
         _join(runs, k, tuple(mine))
-    ids.add(id_values(chunk))
     return Specs(sources, runs, tuple(pairs), ids.ids(), derived=True)
 
 
