@@ -372,7 +372,12 @@ ROW_GROUP = 8_192
 # predicted horizons took 200 MB at its peak, 4,096 at a time 70 MB
 STEP_READ = 4_096
 RESULT_READ = 4_096  # summaries read at a time (``iter_results``: totals and the history)
-RESULT_ROWS = 16_384  # episodes per row group of the consolidated results.parquet
+# episodes per row group of the consolidated results.parquet: RESULT_ROWS, or more for a grid of
+# over RESULT_GROUPS of them, up to RESULT_ROWS_MAX. Its writer holds every row group's
+# description until it closes (84 KB each: 51 MB at 10^7 episodes in groups of 16,384, 510 at
+# 10^8) and a row group while it writes it (17 MB at 16,384 summaries, 48 at 65,536, 84 at
+# 131,072): so fewer, larger row groups for a larger grid, the two bounded until 1.3 x 10^8
+RESULT_ROWS, RESULT_GROUPS, RESULT_ROWS_MAX = 16_384, 1_024, 131_072
 RELEASE_EVERY = 16  # batches streamed between two ``release`` calls
 BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
 BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever comes first
@@ -741,7 +746,7 @@ def consolidate(out: Path, ids: Iterable[str] | Ids | HeldIds | Callable[[], Ids
         schemas = (pq.read_schema(results_of(name)).remove_metadata() for name in count.names)
         arrow = _unified(itertools.chain([declared], schemas), "permissive")
         sources = ((_read(results_of(name)), m) for name, m in zip(count.names, count.owned, strict=True))
-        for table in _stream(path, arrow, sources, RESULT_ROWS):
+        for table in _stream(path, arrow, sources, result_rows(count.episodes)):
             shown.add(table)
 
 
@@ -790,6 +795,14 @@ def consolidate(out: Path, ids: Iterable[str] | Ids | HeldIds | Callable[[], Ids
     if count.chosen is not None:
         meta |= {"steps_sample": {"episodes": len(count.chosen), "of": count.episodes}}
     return Run(results=results, steps=steps, meta=meta, tables=tables)
+
+
+def result_rows(episodes: int) -> int:
+    """Summaries a row group of results.parquet holds for ``episodes``: in ``RESULT_GROUPS`` row groups at most.
+
+    Each holds ``RESULT_ROWS`` to ``RESULT_ROWS_MAX`` of them.
+    """
+    return min(max(RESULT_ROWS, -(-episodes // RESULT_GROUPS)), RESULT_ROWS_MAX)
 
 
 def _unified(schemas: Iterable[Any], promote: str) -> Any:

@@ -522,8 +522,14 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
     """Past ``RESULT_SAMPLE`` episodes the end phase holds a fixed sample; the tables and the history keep all."""
     import sqlite3
 
+    import pyarrow.parquet as pq
+
     from mpcbench.bench import api, store
 
+    # results.parquet in at most RESULT_GROUPS row groups, of RESULT_ROWS to RESULT_ROWS_MAX summaries
+    assert [store.result_rows(n) for n in (1, 10**7, 10**8, 10**9)] == [16_384, 16_384, 97_657, 131_072]
+    monkeypatch.setattr(store, "RESULT_ROWS", 2)
+    monkeypatch.setattr(store, "RESULT_GROUPS", 3)
     monkeypatch.setattr(api, "RESULT_SAMPLE", 5)
     monkeypatch.setattr(api, "STEP_SAMPLE", 2)
     monkeypatch.setenv("MPCBENCH_BATCH", "3")  # several batches, so results.parquet is written batch by batch
@@ -533,6 +539,7 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
     printed = capsys.readouterr().err
     stored = pd.read_parquet(out / "results.parquet")
     assert len(stored) == 12 and stored.episode_id.is_unique
+    assert pq.ParquetFile(out / "results.parquet").metadata.num_row_groups == 3  # of 4 = 12 / 3
     with sqlite3.connect(db) as conn:
         assert conn.execute("SELECT count(*) FROM summaries").fetchone()[0] == 12
     steps = pd.read_parquet(out / "steps.parquet", columns=["episode_id"])
@@ -691,7 +698,7 @@ def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
     assert named.held_ids() is not None and named[3].id == f"{3:016x}"
 
 
-def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings():
+def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(monkeypatch):
     """Hex ids as 64-bit numbers (8 bytes, not 16), the grid digest as the sorted strings'; other ids as bytes."""
     import hashlib
 
@@ -745,6 +752,12 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     for c in (held[:500], ids.id_values(other), held[500:]):
         gathered.add(c)
     assert ids.id_strings(gathered.ids()) == strings[:500] + other + strings[500:]
+    monkeypatch.setattr(ids, "CHUNK", 64)
+    for size in (1000, None):  # an id at a time, converted a chunk (of 64 here) at a time
+        gathered = ids.Gathered(size)
+        for s in strings:
+            gathered.append(s)
+        assert ids.id_strings(gathered.ids()) == strings
 
 
 def test_a_grids_ids_are_searched_in_their_file_and_counted_a_bit_each(tmp_path):
@@ -804,3 +817,15 @@ def test_a_grids_ids_are_searched_in_their_file_and_counted_a_bit_each(tmp_path)
     assert first == second and first.count == 4
     second.add(grid[:1])
     assert first != second
+
+
+def test_an_episode_listed_twice_is_refused_before_anything_is_written(tmp_path):
+    """The grid's hash is worked out once, and the walk that works it out finds an episode listed twice."""
+    from mpcbench.bench import api, runner
+    from mpcbench.bench.jobs import expand
+
+    specs = list(expand(load(_grid(tmp_path, 3, '"null"')).scenarios, ["null"]))
+    with pytest.raises(runner.RunFolderError, match="the same episode appears twice"):
+        api.execute([*specs, specs[1]], tmp_path / "run", opts=runner.RunOptions(jobs=1), quiet=True)
+    assert not (tmp_path / "run").exists()
+    assert runner.grid_id(specs) == runner.grid_id(specs[::-1])  # the sorted ids: not their order
