@@ -375,7 +375,7 @@ RESULT_READ = 4_096  # summaries read at a time (``iter_results``: totals and th
 # episodes per row group of the consolidated results.parquet: RESULT_ROWS, or more for a grid of
 # over RESULT_GROUPS of them, up to RESULT_ROWS_MAX. Its writer holds every row group's
 # description until it closes (84 KB each: 51 MB at 10^7 episodes in groups of 16,384, 510 at
-# 10^8) and a row group while it writes it (17 MB at 16,384 summaries, 48 at 65,536, 84 at
+# 10^8) and a row group while it writes it (17 MiB at 16,384 summaries, 48 at 65,536, 84 at
 # 131,072): so fewer, larger row groups for a larger grid, the two bounded until 1.3 x 10^8
 RESULT_ROWS, RESULT_GROUPS, RESULT_ROWS_MAX = 16_384, 1_024, 131_072
 RELEASE_EVERY = 16  # batches streamed between two ``release`` calls
