@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from mpcbench.bench import attribution, folder, paper, runner, schema, store, studies
@@ -30,7 +31,7 @@ from mpcbench.bench import certify as certifylib
 from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
-from mpcbench.bench.ids import Ids
+from mpcbench.bench.ids import Ids, id_set
 from mpcbench.bench.jobs import EpisodeSpec, Specs, expand, run_one
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
 from mpcbench.bench.status import Status
@@ -204,10 +205,13 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
 
     def episode_ids() -> Ids | store.HeldIds:  # given to consolidate to load: held while it counts only
         held = specs.held_ids()
-        if held is not None:
+        if isinstance(held, np.ndarray):
             return held
-        found = runner.grid_set(out, grid)  # dropped while the episodes ran: grid-ids.npy holds them
-        return found if found is not None else specs.ids  # else they are worked out again
+        found = runner.grid_set(out, grid)  # dropped while the episodes ran, or spilled: grid-ids.npy holds them
+        if found is not None:
+            return found
+        again = specs.ids  # else they are worked out again
+        return again if isinstance(again, np.ndarray) else store.HeldIds(id_set(again[0:len(again)]))
 
     result = store.consolidate(out, episode_ids, meta, tables, keep=_keep_step_column(len(specs)),
                                sample=STEP_SAMPLE, rows=RESULT_SAMPLE)

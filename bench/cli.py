@@ -167,20 +167,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     if len(scenarios) * (len(solvers) if solvers is not None else 1) > args.max_episodes:
         raise UsageError(f"grid: {len(scenarios)} scenarios x {len(solvers or [1])} backends, more than "
                          f"--max-episodes {args.max_episodes}")
-    specs = expand(scenarios, solvers, args.quality)
-    if len(specs) > args.max_episodes:
-        raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
-    for name in specs.solvers:
-        registry.check_name(name)
-    opts = runner.RunOptions(jobs=jobs, executor=args.executor,
-                             scheduler=args.scheduler, episode_timeout=args.episode_timeout,
-                             resume=args.resume, overwrite=args.overwrite, shared_dir=args.shared_dir,
-                             source=source)
     out = Path(args.out)
-    history = history_path(args, out)
-    result = api.execute(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
-                         history=history, opts=opts, quiet=args.quiet, progress=_progress(args),
-                         certified=records)
+    with folder.made_for(out):  # a large grid's ids wait in a scratch file there (``expand``'s spill)
+        specs = expand(scenarios, solvers, args.quality, spill=out if args.out.strip() else None)
+        if len(specs) > args.max_episodes:
+            raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
+        for name in specs.solvers:
+            registry.check_name(name)
+        opts = runner.RunOptions(jobs=jobs, executor=args.executor,
+                                 scheduler=args.scheduler, episode_timeout=args.episode_timeout,
+                                 resume=args.resume, overwrite=args.overwrite, shared_dir=args.shared_dir,
+                                 source=source)
+        history = history_path(args, out)
+        result = api.execute(specs, out, command=_command(), extra_studies=("scaling",) if args.scaling else (),
+                             history=history, opts=opts, quiet=args.quiet, progress=_progress(args),
+                             certified=records)
     if result is not None:
         _finish(args, result, out, history)
     return 0

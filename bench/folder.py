@@ -162,6 +162,25 @@ def clear(out: Path) -> None:
 
 
 @contextmanager
+def made_for(out: Path) -> Iterator[None]:
+    """Undo the making of ``out`` (and of its missing parents) if the block raises and leaves them empty.
+
+    A large grid's start-up keeps its ids in a scratch file in the run folder before the run
+    is checked (``ids.Spilled``), so the folder may be made before a refusal: it goes again.
+    """
+    absent = [p for p in [out, *out.parents] if not os.path.lexists(p)]  # the deepest first
+    try:
+        yield
+    except BaseException:
+        for path in absent:
+            try:
+                path.rmdir()
+            except OSError:  # not empty, or never made: what is left is not ours to remove
+                break
+        raise
+
+
+@contextmanager
 def lock(out: Path) -> Iterator[None]:
     """Hold the folder's lock for one run; another run on the same folder is refused at once."""
     out.mkdir(parents=True, exist_ok=True)
@@ -198,7 +217,7 @@ def seal(out: Path, grid: str) -> None:
     _write(out, data)
 
 
-def sealed(out: Path, grid: str, ids: store.Ids | store.HeldIds) -> bool:
+def sealed(out: Path, grid: str, ids: store.Ids | store.HeldIds | store.Spilled) -> bool:
     """Whether the tables are complete for ``grid``: a matching seal, sizes and episode ids (any order)."""
     seal_ = _read(out).get("complete")
     if not isinstance(seal_, dict) or seal_.get("grid") != grid:

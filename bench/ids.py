@@ -13,8 +13,11 @@ search (``contains``).
 from __future__ import annotations
 
 import hashlib
+import os
 import re
+import tempfile
 from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -70,16 +73,94 @@ def joined(arrays: Sequence[Ids]) -> Ids:
     return np.concatenate([_bytes(a) for a in arrays])
 
 
+SPILL_AT = 1 << 21  # numeric ids a grid holds in memory (16 MB) before they go to a scratch file
+
+
+def spill_at() -> int:
+    """How many ids ``Gathered`` holds before it spills: ``$MPCBENCH_SPILL`` (a count), else ``SPILL_AT``."""
+    raw = os.environ.get("MPCBENCH_SPILL", "").strip()
+    return int(raw) if raw.isdigit() and int(raw) > 0 else SPILL_AT
+
+
+class Spilled:
+    """Numeric ids in their order, in an unnamed scratch file in the run folder: memory holds none of them.
+
+    A grid of 10^8 episodes has 800 MB of ids, which the start-up needs until grid-ids.npy
+    holds them sorted. The file (``tempfile.TemporaryFile``: no name on Linux, or unlinked
+    as soon as made) is gone when it is closed or its process ends, however the run ends,
+    and nothing that lists or clears the folder sees it. Read a range at a time (``pread``);
+    a slice or positions give an array (``__getitem__``).
+    """
+
+    dtype = np.dtype(np.uint64)
+
+    def __init__(self, where: Path) -> None:
+        self._file = tempfile.TemporaryFile(dir=where, prefix=".mpcbench-ids-", suffix=".tmp")
+        self._size = 0
+
+    def add(self, values: Ids) -> None:
+        """Append ``values`` (numbers)."""
+        self._file.write(np.ascontiguousarray(values, dtype=np.uint64).tobytes())
+        self._size += len(values)
+
+    def __len__(self) -> int:
+        return self._size
+
+    def _read(self, start: int, stop: int) -> Ids:
+        self._file.flush()
+        out = np.empty(max(stop - start, 0), dtype=np.uint64)
+        view, offset = out.data.cast("B"), start * 8
+        while len(view):
+            n = os.preadv(self._file.fileno(), [view[:1 << 28]], offset)
+            if n <= 0:
+                raise OSError(f"scratch ids: {len(view)} bytes missing at {offset}")
+            view, offset = view[n:], offset + n
+        return out
+
+    def __getitem__(self, k: slice | np.ndarray) -> Ids:
+        if isinstance(k, slice):
+            start, stop, step = k.indices(self._size)
+            return self._read(start, stop) if step == 1 else self._read(0, self._size)[k]
+        at = np.asarray(k, dtype=np.int64)
+        got = np.empty(len(at), dtype=np.uint64)
+        if not len(at):
+            return got
+        order = np.argsort(at, kind="stable")
+        window = at[order] // CHUNK  # read each CHUNK of the file that holds one of them, once
+        bounds = np.flatnonzero(np.diff(window)) + 1
+        for lo, hi in zip([0, *bounds.tolist()], [*bounds.tolist(), len(at)], strict=True):
+            w = int(window[lo])
+            piece = self._read(w * CHUNK, min((w + 1) * CHUNK, self._size))
+            got[order[lo:hi]] = piece[at[order[lo:hi]] - w * CHUNK]
+        return got
+
+    def chunks(self) -> Iterator[Ids]:
+        """The ids ``CHUNK`` at a time, in order."""
+        for start in range(0, self._size, CHUNK):
+            yield self._read(start, min(start + CHUNK, self._size))
+
+    def close(self) -> None:
+        """Let the file go (its space is freed)."""
+        self._file.close()
+
+
 class Gathered:
     """Ids added a chunk (or an id) at a time, written into one array when their number is known.
 
     So that the chunks and their concatenation are not held at once at the end (80 MB more
     at 10^7 episodes). Chunks of another form (bytes), or past ``size``, are joined instead.
+    ``spill``: the run folder, where numeric ids past ``spill_at()`` go (``Spilled``), so that a
+    grid's ids are not held at all; if no file can be made there, they are held.
     """
 
-    def __init__(self, size: int | None = None) -> None:
-        self._into = np.empty(size, dtype=np.uint64) if size else None
-        self._count = 0
+    def __init__(self, size: int | None = None, spill: Path | None = None) -> None:
+        self._limit = spill_at() if spill is not None else None
+        self._spill_to = spill
+        self._spilled: Spilled | None = None
+        start = min(size, self._limit) if size and self._limit else size
+        self._into = np.empty(start, dtype=np.uint64) if start else None
+        self._count = 0  # how many ``_into`` holds
+        self._held_n = 0  # how many are held, in ``_into`` or ``_parts``
         self._parts: list[Ids] = []
         self._strings: list[str] = []
 
@@ -92,6 +173,16 @@ class Gathered:
 
     def add(self, values: Ids) -> None:
         """Append ``values`` (``id_values``)."""
+        if self._spilled is not None:
+            if values.dtype == np.uint64:
+                self._spilled.add(values)
+                return
+            self._parts, self._spilled = [self._spilled[0:len(self._spilled)]], None  # bytes: all held, joined
+            self._limit = None
+        if self._limit is not None and self._held_n + len(values) > self._limit and values.dtype == np.uint64:
+            self._spill(values)
+            return
+        self._held_n += len(values)
         into, n = self._into, self._count
         if into is not None and values.dtype == np.uint64 and n + len(values) <= len(into):
             into[n:n + len(values)] = values
@@ -101,14 +192,35 @@ class Gathered:
             self._parts, self._into = [into[:n]], None
         self._parts.append(values)
 
-    def ids(self) -> Ids:
-        """Every id added, in order."""
-        if self._strings:
-            self.add(id_values(self._strings))
-            self._strings = []
+    def _spill(self, values: Ids) -> None:
+        """Move what is held, and ``values``, to a scratch file in the run folder (held if none can be made)."""
+        held = self._held()
+        if held.dtype == np.uint64:
+            try:
+                assert self._spill_to is not None
+                self._spill_to.mkdir(parents=True, exist_ok=True)
+                spilled = Spilled(self._spill_to)
+            except OSError:  # not a folder mpcbench can write: it is refused later, in one line
+                self._limit = None
+            else:
+                spilled.add(held)
+                spilled.add(values)
+                self._spilled, self._into, self._parts, self._count, self._held_n = spilled, None, [], 0, 0
+                return
+        self._limit = None  # held as bytes, or nowhere to spill: held, and joined
+        self.add(values)
+
+    def _held(self) -> Ids:
         if self._into is not None:
             return self._into[:self._count]
         return joined(self._parts) if len(self._parts) != 1 else self._parts[0]
+
+    def ids(self) -> Ids | Spilled:
+        """Every id added, in order (a ``Spilled`` once they went to the run folder)."""
+        if self._strings:
+            self.add(id_values(self._strings))
+            self._strings = []
+        return self._spilled if self._spilled is not None else self._held()
 
 
 def id_set(ids: Iterable[str] | Ids) -> Ids:
@@ -129,29 +241,38 @@ def id_set(ids: Iterable[str] | Ids) -> Ids:
     return values if new.all() else values[new]
 
 
-TOP_BITS = 4  # an id set made a piece at a time (``set_pieces``) is split by its ids' top bits
+TOP_BITS = 4  # an id set made a piece at a time (``set_pieces``) is split by its ids' top bits, at least 4
 PIECES = 1 << TOP_BITS
+PIECE_IDS = 1 << 20  # ids a piece holds at most, about (8 MB): a larger grid is split by more top bits
 
 
-def set_pieces(ids: Iterable[str] | Ids) -> Iterator[Ids]:
+def _top_bits(count: int) -> int:
+    """How many top bits split ``count`` ids into pieces of about ``PIECE_IDS`` at most (4 to 16)."""
+    return min(16, max(TOP_BITS, (max(count - 1, 0) // PIECE_IDS).bit_length()))
+
+
+def set_pieces(ids: Iterable[str] | Ids | Spilled) -> Iterator[Ids]:
     """``id_set(ids)`` a piece at a time, in order: each piece sorted, each id once, after the last piece's.
 
-    Numeric ids are split by their top 4 bits, so that a 16th of them (hashes spread evenly)
-    is held sorted at a time, not a sorted copy of them all (80 MB at 10^7 episodes). Ids
+    Numeric ids are split by their top bits (4, or more for more than 16 pieces of
+    ``PIECE_IDS``), so that a piece of them (hashes spread evenly) is held sorted at a
+    time, not a sorted copy of them all (80 MB at 10^7 episodes). Each piece is one pass
+    over the ids, a chunk at a time: over a ``Spilled`` grid's file, none of them held. Ids
     held as bytes, and a small set, come in one piece.
     """
-    values = id_values(ids)
+    values = ids if isinstance(ids, Spilled) else id_values(ids)
     if values.dtype != np.uint64 or len(values) <= PIECES * CHUNK or _is_set(values):
-        yield id_set(values)
+        yield id_set(values if isinstance(values, np.ndarray) else values[0:len(values)])
         return
-    shift = np.uint64(64 - TOP_BITS)
-    for top in range(PIECES):
+    bits = _top_bits(len(values))
+    shift = np.uint64(64 - bits)
+    for top in range(1 << bits):
         piece = np.concatenate([c[(c >> shift) == top] for c in
                                 (values[a:a + CHUNK] for a in range(0, len(values), CHUNK))])
         yield id_set(piece)
 
 
-def _is_set(values: Ids) -> bool:
+def _is_set(values: Ids | Spilled) -> bool:
     """Whether ``values`` is sorted with no repeats, looked at a chunk at a time (no mask of them all)."""
     for start in range(0, len(values) - 1, CHUNK):
         piece = values[start:start + CHUNK + 1]
@@ -214,6 +335,11 @@ class Marks:
         np.bitwise_or.at(self._bits, byte[new], bit[new])
         self.count += int(new.sum())
         return new
+
+    def has(self, at: np.ndarray) -> np.ndarray:
+        """Which of positions ``at`` (each ``>= 0``) are marked."""
+        at = np.asarray(at, dtype=np.int64)
+        return (self._bits[at >> 3] & np.left_shift(1, at & 7).astype(np.uint8)) != 0
 
     def all(self) -> bool:
         """Whether every position is marked."""

@@ -9,13 +9,14 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any, Protocol, overload
 
 import numpy as np
 
 from mpcbench.bench.attribution import attribute
 from mpcbench.bench.episode import run_episode
-from mpcbench.bench.ids import CHUNK, Gathered, Ids, id_strings, id_values
+from mpcbench.bench.ids import CHUNK, Gathered, Ids, Spilled, id_strings, id_values
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.status import Status
@@ -116,7 +117,7 @@ class Specs(Sequence[EpisodeSpec]):
     __slots__ = ("_first", "_ids", "_pick", "_rows", "_runs", "_size", "derived", "pairs", "sources")
 
     def __init__(self, sources: Sequence[Scenario | Recipe], runs: Sequence[tuple[int, int, tuple[int, ...]]],
-                 pairs: tuple[tuple[str, str], ...], ids: Ids, pick: np.ndarray | None = None,
+                 pairs: tuple[tuple[str, str], ...], ids: Ids | Spilled, pick: np.ndarray | None = None,
                  derived: bool = False) -> None:
         """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's.
 
@@ -124,7 +125,7 @@ class Specs(Sequence[EpisodeSpec]):
         the ids may be dropped and worked out again.
         """
         self.sources, self.pairs, self._pick, self.derived = sources, pairs, pick, derived
-        self._ids: Ids | None = ids
+        self._ids: Ids | Spilled | None = ids
         self._size = len(ids)
         self._runs = tuple((int(a), int(n), tuple(p)) for a, n, p in runs if n and p)
         self._first = np.cumsum([0, *(n * len(p) for _, n, p in self._runs)], dtype=np.int64)  # episode of each
@@ -136,13 +137,17 @@ class Specs(Sequence[EpisodeSpec]):
             raise ValueError(f"runs of {int(self._first[-1])} episodes for {len(ids)} ids")
 
     @property
-    def ids(self) -> Ids:
-        """Each episode's id (``bench/ids.py``), in order: worked out again from the sources if dropped."""
+    def ids(self) -> Ids | Spilled:
+        """Each episode's id (``bench/ids.py``), in order: worked out again from the sources if dropped.
+
+        A large grid's are in a scratch file in its run folder (``Spilled``, see ``expand``):
+        read a slice at a time.
+        """
         if self._ids is None:
             self._ids = self._work_out()
         return self._ids
 
-    def held_ids(self) -> Ids | None:
+    def held_ids(self) -> Ids | Spilled | None:
         """The ids, or ``None`` when they were dropped (and are not worked out for this)."""
         return self._ids
 
@@ -151,7 +156,7 @@ class Specs(Sequence[EpisodeSpec]):
         if self.derived:
             self._ids = None
 
-    def _work_out(self) -> Ids:
+    def _work_out(self) -> Ids | Spilled:
         """Every episode's id, from its scenario (each scenario made once)."""
         gathered = Gathered(len(self))
         made_at = -1
@@ -226,6 +231,10 @@ class Specs(Sequence[EpisodeSpec]):
     def __repr__(self) -> str:
         return f"Specs({len(self)} episodes)"
 
+    def at(self, keep: np.ndarray) -> Specs:
+        """The episodes at positions ``keep`` of this sequence, in that order (their ids held: 8 bytes each)."""
+        return self._subset(np.asarray(keep, dtype=np.int64))
+
     def _subset(self, keep: np.ndarray) -> Specs:
         """The episodes at positions ``keep`` of this sequence, in that order."""
         pick = self._pick[keep] if self._pick is not None else keep
@@ -267,17 +276,19 @@ def _join(runs: list[tuple[int, int, tuple[int, ...]]], source: int, pairs: tupl
 
 
 def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
-           quality: str = "sample") -> Specs:
+           quality: str = "sample", spill: Path | None = None) -> Specs:
     """Cartesian product of scenarios and backends (each scenario's own list when ``None``).
 
     A pair whose backend lacks a feature the scenario uses is refused here, in one line,
     before anything runs. A ``Recipe`` (a generated scenario) is made once here, to check it
     and to give each of its episodes its id; the specs keep only the sources (``Specs``).
+    ``spill``: the run folder: past ``ids.spill_at()`` episodes (2^21), their ids go to an
+    unnamed scratch file there (``ids.Spilled``), so that the start-up does not hold them.
     """
     sources = scenarios if isinstance(scenarios, Sequence) else list(scenarios)
     pairs: dict[tuple[str, str], int] = {}
     runs: list[tuple[int, int, tuple[int, ...]]] = []
-    ids = Gathered(len(sources) * len(solvers) if solvers is not None else None)
+    ids = Gathered(len(sources) * len(solvers) if solvers is not None else None, spill)
     for k, source in enumerate(sources):
         sc = made(source)
         mine = []

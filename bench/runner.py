@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mpcbench.bench import folder, ids, store
 from mpcbench.bench.jobs import EpisodeSpec, Result, Specs
 from mpcbench.bench.pool import LocalPool, run_dask
@@ -136,21 +138,21 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
                                  "--overwrite")
         if held is not None and opts.resume and not scan:
             return specs
-        values = ids.id_set(specs.ids)  # the whole set: which of them the folder holds
+        known = grid_set(out, grid) if held is not None else None  # the folder's grid-ids.npy, this grid's
+        if known is None:  # unreadable (grid.json, or its ids): the specs' ids, held sorted
+            known = store.HeldIds(ids.id_set(ids.id_values(specs.ids[0:len(specs)])))
         if held is None:
-            strays = not ids.contains(values, store.done_ids(store.scan_parts(out, None)[0])).all()
+            strays = (known.positions(store.done_ids(store.scan_parts(out, None)[0])) < 0).any()
             if not opts.resume or strays:
                 raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
                                      "again" + ("" if opts.resume else ", or --resume if it is this grid"))
+        stored = store.stored(out, known)
         if not opts.resume:
-            done = int(store.stored(out, values).sum())
-            raise RunFolderError(f"out = '{out}': already holds this grid ({done} of {len(specs)} episodes "
-                                 "done); pass --resume to finish it or --overwrite to start again")
+            raise RunFolderError(f"out = '{out}': already holds this grid ({stored.count} of {len(specs)} "
+                                 "episodes done); pass --resume to finish it or --overwrite to start again")
         if not scan:
             return specs
-        stored = values[store.stored(out, values)]
-        del values
-        return specs.where(~ids.contains(stored, specs.ids))
+        return specs.at(_still_to_run(specs, known, stored))
     if (out / store.RESULTS).exists():
         raise RunFolderError(f"out = '{out}': already holds a run; choose another folder or pass --overwrite")
     try:
@@ -158,6 +160,20 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
     except folder.FolderError as exc:
         raise RunFolderError(str(exc)) from None
     return specs
+
+
+def _still_to_run(specs: Specs, known: store.HeldIds, stored: ids.Marks) -> ids.Ids:
+    """The positions of the episodes of ``specs`` that ``stored`` (marks over ``known``, the grid's set) lacks.
+
+    The specs' ids are looked up ``CHUNK`` at a time, in their order: not sorted, not all held.
+    """
+    keep = []
+    for start in range(0, len(specs), ids.CHUNK):
+        at = known.positions(ids.id_values(specs.ids[start:start + ids.CHUNK]))
+        done = np.zeros(len(at), dtype=bool)
+        done[at >= 0] = stored.has(at[at >= 0])
+        keep.append(np.flatnonzero(~done) + start)
+    return np.concatenate(keep) if keep else np.zeros(0, dtype=np.int64)
 
 
 def _connect(opts: RunOptions) -> Any:

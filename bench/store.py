@@ -34,6 +34,7 @@ from mpcbench.bench.ids import (
     CHUNK,
     Ids,
     Marks,
+    Spilled,
     Tally,
     column_ids,
     contains,
@@ -646,13 +647,13 @@ def drop_broken(out: Path) -> list[str]:
     return [why for why in _scan(out, True, merged_batches(out)) if isinstance(why, str)]
 
 
-def stored(out: Path, grid: Ids) -> np.ndarray:
-    """Which of ``grid`` (an ``id_set``) whole batches hold: a byte per id, the batches read one at a time."""
-    held = np.zeros(len(grid), dtype=bool)
+def stored(out: Path, grid: HeldIds) -> Marks:
+    """Which of ``grid``'s ids whole batches hold: a bit an id (``Marks``), the batches read one at a time."""
+    held = Marks(len(grid))
     for batch in _scan(out, False, merged_batches(out)):
         if not isinstance(batch, str):
-            at = positions(grid, batch.ids)
-            held[at[at >= 0]] = True
+            at = grid.positions(batch.ids)
+            held.first(at[at >= 0])
     return held
 
 
@@ -1076,7 +1077,7 @@ def _read(path: Path) -> Any:
     return pq.ParquetFile(path).read()
 
 
-def holds_exactly(out: Path, grid: HeldIds | Ids) -> bool:
+def holds_exactly(out: Path, grid: HeldIds | Spilled | Ids) -> bool:
     """Whether results.parquet holds each of ``grid``'s ids once and no other: the same ``Tally``.
 
     Read a row group at a time, and ``grid`` (a ``HeldIds``, or an array of distinct ids in any
@@ -1091,7 +1092,7 @@ def holds_exactly(out: Path, grid: HeldIds | Ids) -> bool:
     theirs, ours = Tally(), Tally()
     for i in range(f.num_row_groups):
         theirs.add(column_ids(f.read_row_group(i, columns=["episode_id"])))
-    for piece in grid.chunks() if isinstance(grid, HeldIds) else HeldIds(grid).chunks():
+    for piece in grid.chunks() if isinstance(grid, HeldIds | Spilled) else HeldIds(grid).chunks():
         ours.add(piece)
     return theirs == ours
 

@@ -58,7 +58,12 @@ def _held(out: Path) -> set[str]:
     return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out).read())[0])))
 
 
-def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path):
+@pytest.mark.parametrize("spill", [None, "4"], ids=["ids held", "ids spilled"])
+def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path, monkeypatch, spill):
+    """Also with the grid's ids in a scratch file (``MPCBENCH_SPILL``): the resume finds what is left
+    by looking the ids up in grid-ids.npy a chunk at a time."""
+    if spill is not None:
+        monkeypatch.setenv("MPCBENCH_SPILL", spill)
     grid = _grid(tmp_path, 30)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "mpcbench.bench.cli", "run", str(grid), "--out", str(out), "--jobs", "2",
@@ -829,3 +834,65 @@ def test_an_episode_listed_twice_is_refused_before_anything_is_written(tmp_path)
         api.execute([*specs, specs[1]], tmp_path / "run", opts=runner.RunOptions(jobs=1), quiet=True)
     assert not (tmp_path / "run").exists()
     assert runner.grid_id(specs) == runner.grid_id(specs[::-1])  # the sorted ids: not their order
+
+
+def test_a_large_grids_ids_wait_in_an_unnamed_scratch_file_in_its_run_folder(tmp_path, monkeypatch):
+    """Past ``spill_at()`` ids, ``expand`` writes them to a file with no name in the run folder: the same
+    ids, slices, positions, pieces and digest as held ones; the run leaves nothing of it behind."""
+    from mpcbench.bench import api, ids, runner
+    from mpcbench.bench.jobs import expand
+
+    monkeypatch.setenv("MPCBENCH_SPILL", "5")
+    scenarios = load(_grid(tmp_path, 40, '"null"')).scenarios
+    plain = expand(scenarios, ["null"])
+    out = tmp_path / "a" / "run"
+    specs = expand(scenarios, ["null"], spill=out)
+    assert isinstance(specs.ids, ids.Spilled) and isinstance(plain.ids, np.ndarray)
+    assert out.is_dir() and not list(out.iterdir())  # made, and nothing in it has a name
+    held, spilled = plain.ids, specs.ids
+    assert np.array_equal(spilled[0:40], held) and np.array_equal(spilled[7:9], held[7:9])
+    at = np.array([39, 0, 5, 5, 21])
+    assert np.array_equal(spilled[at], held[at]) and len(spilled[np.zeros(0, np.int64)]) == 0
+    assert np.array_equal(np.concatenate(list(spilled.chunks())), held)
+    # its pieces are read from the file, one pass each: more top bits for more ids
+    monkeypatch.setattr(ids, "CHUNK", 2)
+    monkeypatch.setattr(ids, "PIECE_IDS", 1)
+    pieces = list(ids.set_pieces(spilled))
+    assert len(pieces) == 64 and np.array_equal(np.concatenate(pieces), np.sort(held))
+    monkeypatch.undo()
+    assert [ids._top_bits(n) for n in (10, 10**7, 16 << 20, (16 << 20) + 1, 10**8, 10**12)] == [4, 4, 4, 5, 7, 16]
+    assert runner.grid_id(specs) == runner.grid_id(plain)
+    monkeypatch.setenv("MPCBENCH_SPILL", "5")
+    api.execute(specs, out, opts=runner.RunOptions(jobs=1), quiet=True)
+    assert sorted(pd.read_parquet(out / "results.parquet").episode_id) == sorted(id_strings(held))
+    assert json.loads((out / "grid.json").read_text())["grid"] == runner.grid_id(plain)
+    assert not [p for p in out.rglob("*") if "mpcbench-ids" in p.name]
+    # ids that are not numbers after the spill are all held, as bytes, in their order
+    gathered = ids.Gathered(None, spill=tmp_path / "g")
+    gathered.add(np.arange(8, dtype=np.uint64))
+    gathered.add(np.array([b"x", b"y"]))
+    assert ids.id_strings(gathered.ids()) == [f"{k:016x}" for k in range(8)] + ["x", "y"]
+    # nowhere to spill (a file where the folder would be): held
+    (tmp_path / "file").write_text("not a folder")
+    gathered = ids.Gathered(20, spill=tmp_path / "file")
+    gathered.add(np.arange(12, dtype=np.uint64))
+    assert isinstance(gathered.ids(), np.ndarray) and gathered.ids().tolist() == list(range(12))
+
+
+def test_a_refused_run_removes_the_run_folder_its_ids_were_spilled_into(tmp_path, monkeypatch, capsys):
+    """The scratch file needs the folder before the run is checked: a refusal removes what was made for it
+    (and only that: a folder that was there stays)."""
+    monkeypatch.setenv("MPCBENCH_SPILL", "3")
+    grid = _grid(tmp_path, 6, '"null"')
+    out = tmp_path / "a" / "b" / "run"
+    assert main(["run", str(grid), "--out", str(out), "--executor", "dask", "--quiet", "--no-history"]) == 2
+    assert "--executor dask needs --scheduler" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    there = tmp_path / "there"
+    there.mkdir()
+    assert main(["run", str(grid), "--out", str(there), "--executor", "dask", "--quiet", "--no-history"]) == 2
+    assert there.is_dir() and not list(there.iterdir())
+    assert main(["run", str(grid), "--out", str(out), "--jobs", "1", "--quiet", "--no-history"]) == 0
+    assert len(pd.read_parquet(out / "results.parquet")) == 6
+    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2
+    assert "already holds this grid (6 of 6 episodes done)" in capsys.readouterr().err
