@@ -97,14 +97,24 @@ class Spilled:
     def __init__(self, where: Path) -> None:
         self._file = tempfile.TemporaryFile(dir=where, prefix=".mpcbench-ids-", suffix=".tmp")
         self._size = 0
+        self._pick: Picked | None = None
 
     def add(self, values: Ids) -> None:
         """Append ``values`` (numbers)."""
+        if self._pick is not None:
+            raise TypeError("a view of spilled ids takes none")
         self._file.write(np.ascontiguousarray(values, dtype=np.uint64).tobytes())
         self._size += len(values)
 
+    def view(self, pick: Picked) -> Spilled:
+        """The ids at positions ``pick``, in that order, read from the same file when asked for."""
+        seen = Spilled.__new__(Spilled)
+        seen._file, seen._size = self._file, self._size
+        seen._pick = pick if self._pick is None else Picked.listing(self._pick[pick[0:len(pick)]], self._size)
+        return seen
+
     def __len__(self) -> int:
-        return self._size
+        return len(self._pick) if self._pick is not None else self._size
 
     def _read(self, start: int, stop: int) -> Ids:
         self._file.flush()
@@ -118,9 +128,14 @@ class Spilled:
         return out
 
     def __getitem__(self, k: slice | np.ndarray) -> Ids:
+        if self._pick is not None:
+            return self._take(self._pick[k])
         if isinstance(k, slice):
             start, stop, step = k.indices(self._size)
             return self._read(start, stop) if step == 1 else self._read(0, self._size)[k]
+        return self._take(k)
+
+    def _take(self, k: np.ndarray) -> Ids:
         at = np.asarray(k, dtype=np.int64)
         got = np.empty(len(at), dtype=np.uint64)
         if not len(at):
@@ -136,8 +151,8 @@ class Spilled:
 
     def chunks(self) -> Iterator[Ids]:
         """The ids ``CHUNK`` at a time, in order."""
-        for start in range(0, self._size, CHUNK):
-            yield self._read(start, min(start + CHUNK, self._size))
+        for start in range(0, len(self), CHUNK):
+            yield self[start:start + CHUNK]
 
     def close(self) -> None:
         """Let the file go (its space is freed)."""
@@ -349,6 +364,61 @@ class Marks:
         """Which of positions ``start:stop`` are marked (``start`` a multiple of 8)."""
         bits = np.unpackbits(self._bits[start // 8:(stop + 7) // 8], bitorder="little")
         return bits[:stop - start].astype(bool)
+
+
+PICK_BLOCK = 1 << 16  # positions a ``Picked`` counts its marks by
+_ONES = np.array([bin(b).count("1") for b in range(256)], dtype=np.int64)  # set bits in each byte
+
+
+class Picked:
+    """Ascending positions in a grid, held as a bit each (``Marks``), read by index like an array of them.
+
+    What a resume still has to run is a subset of the grid's positions: 8 bytes each as a
+    list, an eighth of a byte an episode of the grid as marks. ``[a:b]`` and ``[indices]``
+    give positions, found through the number of marks in each ``PICK_BLOCK`` positions.
+    """
+
+    def __init__(self, marks: Marks) -> None:
+        self._bits, self._grid = marks._bits, marks.size
+        per = PICK_BLOCK // 8
+        counts = [int(_ONES[self._bits[a:a + per]].sum()) for a in range(0, len(self._bits), per)]
+        self._rank = np.cumsum([0, *counts], dtype=np.int64)  # marks before each block
+
+    @classmethod
+    def listing(cls, at: np.ndarray, size: int) -> Picked:
+        """``at`` (ascending positions below ``size``) as a ``Picked``."""
+        marks = Marks(size)
+        marks.first(np.asarray(at, dtype=np.int64))
+        return cls(marks)
+
+    def __len__(self) -> int:
+        return int(self._rank[-1])
+
+    def _block(self, b: int) -> np.ndarray:
+        per = PICK_BLOCK // 8
+        return np.flatnonzero(np.unpackbits(self._bits[b * per:(b + 1) * per], bitorder="little")) + b * PICK_BLOCK
+
+    def __getitem__(self, k: slice | np.ndarray) -> np.ndarray:
+        if isinstance(k, slice):
+            start, stop, step = k.indices(len(self))
+            if step != 1:
+                return self[np.arange(start, stop, step, dtype=np.int64)]
+            if stop <= start:
+                return np.zeros(0, dtype=np.int64)
+            first, last = (np.searchsorted(self._rank, [start, stop - 1], side="right") - 1).tolist()
+            blocks = np.flatnonzero(np.diff(self._rank[first:last + 2])) + first  # those holding any
+            got = np.concatenate([self._block(int(b)) for b in blocks])
+            return got[start - int(self._rank[first]):stop - int(self._rank[first])]
+        at = np.asarray(k, dtype=np.int64)
+        at = np.where(at < 0, at + len(self), at)
+        if len(at) and (at.min() < 0 or at.max() >= len(self)):
+            raise IndexError(f"position {int(at.max())} of {len(self)}")
+        got = np.empty(len(at), dtype=np.int64)
+        block = np.searchsorted(self._rank, at, side="right") - 1
+        for b in np.unique(block).tolist():
+            mine = block == b
+            got[mine] = self._block(b)[at[mine] - self._rank[b]]
+        return got
 
 
 _MIXERS = ((0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB),  # splitmix64's finalizer, and one

@@ -16,7 +16,7 @@ import numpy as np
 
 from mpcbench.bench.attribution import attribute
 from mpcbench.bench.episode import run_episode
-from mpcbench.bench.ids import CHUNK, Gathered, Ids, Spilled, id_strings, id_values
+from mpcbench.bench.ids import CHUNK, Gathered, Ids, Picked, Spilled, id_strings, id_values
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.status import Status
@@ -117,7 +117,7 @@ class Specs(Sequence[EpisodeSpec]):
     __slots__ = ("_first", "_ids", "_pick", "_rows", "_runs", "_size", "derived", "pairs", "sources")
 
     def __init__(self, sources: Sequence[Scenario | Recipe], runs: Sequence[tuple[int, int, tuple[int, ...]]],
-                 pairs: tuple[tuple[str, str], ...], ids: Ids | Spilled, pick: np.ndarray | None = None,
+                 pairs: tuple[tuple[str, str], ...], ids: Ids | Spilled, pick: np.ndarray | Picked | None = None,
                  derived: bool = False) -> None:
         """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's.
 
@@ -231,9 +231,18 @@ class Specs(Sequence[EpisodeSpec]):
     def __repr__(self) -> str:
         return f"Specs({len(self)} episodes)"
 
-    def at(self, keep: np.ndarray) -> Specs:
-        """The episodes at positions ``keep`` of this sequence, in that order (their ids held: 8 bytes each)."""
-        return self._subset(np.asarray(keep, dtype=np.int64))
+    def at(self, keep: np.ndarray | Picked) -> Specs:
+        """The episodes at positions ``keep`` of this sequence, in that order.
+
+        ``keep`` as a ``Picked`` (ascending, a bit an episode of this sequence) is held as it is
+        when this is a whole grid, and so are the ids, when they are ``Spilled`` (a view of them):
+        the subset then holds nothing an episode.
+        """
+        if isinstance(keep, Picked) and self._pick is None:
+            ids = self.ids
+            kept = ids.view(keep) if isinstance(ids, Spilled) else ids[keep[0:len(keep)]]
+            return Specs(self.sources, self._runs, self.pairs, kept, keep, self.derived)
+        return self._subset(np.asarray(keep[0:len(keep)] if isinstance(keep, Picked) else keep, dtype=np.int64))
 
     def _subset(self, keep: np.ndarray) -> Specs:
         """The episodes at positions ``keep`` of this sequence, in that order."""

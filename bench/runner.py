@@ -162,18 +162,19 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
     return specs
 
 
-def _still_to_run(specs: Specs, known: store.HeldIds, stored: ids.Marks) -> ids.Ids:
+def _still_to_run(specs: Specs, known: store.HeldIds, stored: ids.Marks) -> ids.Picked:
     """The positions of the episodes of ``specs`` that ``stored`` (marks over ``known``, the grid's set) lacks.
 
-    The specs' ids are looked up ``CHUNK`` at a time, in their order: not sorted, not all held.
+    The specs' ids are looked up ``CHUNK`` at a time, in their order: not sorted, not all held;
+    what is left is a bit an episode (``Picked``), not a list of positions.
     """
-    keep = []
+    left = ids.Marks(len(specs))
     for start in range(0, len(specs), ids.CHUNK):
         at = known.positions(ids.id_values(specs.ids[start:start + ids.CHUNK]))
         done = np.zeros(len(at), dtype=bool)
         done[at >= 0] = stored.has(at[at >= 0])
-        keep.append(np.flatnonzero(~done) + start)
-    return np.concatenate(keep) if keep else np.zeros(0, dtype=np.int64)
+        left.first(np.flatnonzero(~done) + start)
+    return ids.Picked(left)
 
 
 def _connect(opts: RunOptions) -> Any:

@@ -203,6 +203,7 @@ def test_a_grid_read_from_a_pipe_is_read_once(tmp_path):
     assert len(pd.read_parquet(tmp_path / "run" / "results.parquet")) == 2
 
 
+@pytest.mark.slow  # starts a local Dask cluster: 14 s
 def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
     distributed = pytest.importorskip("distributed")
     grid = _grid(tmp_path, 3, '"rti-osqp", "fatrop-ms"')
@@ -843,22 +844,22 @@ def test_a_large_grids_ids_wait_in_an_unnamed_scratch_file_in_its_run_folder(tmp
     from mpcbench.bench.jobs import expand
 
     monkeypatch.setenv("MPCBENCH_SPILL", "5")
-    scenarios = load(_grid(tmp_path, 40, '"null"')).scenarios
+    scenarios = load(_grid(tmp_path, 24, '"null"')).scenarios
     plain = expand(scenarios, ["null"])
     out = tmp_path / "a" / "run"
     specs = expand(scenarios, ["null"], spill=out)
     assert isinstance(specs.ids, ids.Spilled) and isinstance(plain.ids, np.ndarray)
     assert out.is_dir() and not list(out.iterdir())  # made, and nothing in it has a name
     held, spilled = plain.ids, specs.ids
-    assert np.array_equal(spilled[0:40], held) and np.array_equal(spilled[7:9], held[7:9])
-    at = np.array([39, 0, 5, 5, 21])
+    assert np.array_equal(spilled[0:24], held) and np.array_equal(spilled[7:9], held[7:9])
+    at = np.array([23, 0, 5, 5, 21])
     assert np.array_equal(spilled[at], held[at]) and len(spilled[np.zeros(0, np.int64)]) == 0
     assert np.array_equal(np.concatenate(list(spilled.chunks())), held)
     # its pieces are read from the file, one pass each: more top bits for more ids
-    monkeypatch.setattr(ids, "CHUNK", 2)
+    monkeypatch.setattr(ids, "CHUNK", 1)
     monkeypatch.setattr(ids, "PIECE_IDS", 1)
     pieces = list(ids.set_pieces(spilled))
-    assert len(pieces) == 64 and np.array_equal(np.concatenate(pieces), np.sort(held))
+    assert len(pieces) == 32 and np.array_equal(np.concatenate(pieces), np.sort(held))
     monkeypatch.undo()
     assert [ids._top_bits(n) for n in (10, 10**7, 16 << 20, (16 << 20) + 1, 10**8, 10**12)] == [4, 4, 4, 5, 7, 16]
     assert runner.grid_id(specs) == runner.grid_id(plain)
@@ -896,3 +897,36 @@ def test_a_refused_run_removes_the_run_folder_its_ids_were_spilled_into(tmp_path
     assert len(pd.read_parquet(out / "results.parquet")) == 6
     assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2
     assert "already holds this grid (6 of 6 episodes done)" in capsys.readouterr().err
+
+
+def test_what_a_resume_has_left_is_a_bit_an_episode_read_like_the_positions_it_stands_for(tmp_path, monkeypatch):
+    """``Picked``: marks read by index as the ascending positions they stand for; a whole grid's subset holds
+    it as it is, and its spilled ids as a view of the same file."""
+    from mpcbench.bench import ids
+    from mpcbench.bench.jobs import expand
+
+    monkeypatch.setattr(ids, "PICK_BLOCK", 16)
+    rng = np.random.default_rng(3)
+    for size, share in ((0, 0.5), (1, 1.0), (300, 0.02), (300, 0.5), (301, 1.0), (1000, 0.0)):
+        want = np.flatnonzero(rng.random(size) < share)
+        picked = ids.Picked.listing(want, size)
+        assert len(picked) == len(want) and np.array_equal(picked[0:len(picked)], want)
+        for a, b in ((0, 1), (3, 40), (15, 17), (len(want) - 5, len(want) + 9), (7, 3)):
+            assert np.array_equal(picked[a:b], want[a:b]), (size, share, a, b)
+        assert np.array_equal(picked[::7], want[::7])
+        some = rng.integers(0, max(len(want), 1), size=min(len(want), 50))
+        assert np.array_equal(picked[some], want[some])
+    with pytest.raises(IndexError):
+        ids.Picked.listing(np.array([1, 2]), 5)[np.array([2])]
+    monkeypatch.setenv("MPCBENCH_SPILL", "5")
+    scenarios = load(_grid(tmp_path, 24, '"null"')).scenarios
+    plain, specs = expand(scenarios, ["null"]), expand(scenarios, ["null"], spill=tmp_path / "run")
+    keep = np.flatnonzero(rng.random(24) < 0.4)
+    for whole in (plain, specs):
+        left = whole.at(ids.Picked.listing(keep, 24))
+        assert [s.id for s in left] == [s.id for s in plain.at(keep)] == [plain[int(k)].id for k in keep]
+        assert [s.id for s in left[2:5]] == [plain[int(k)].id for k in keep[2:5]]
+        assert isinstance(left.ids, ids.Spilled) == (whole is specs)
+    view = specs.at(ids.Picked.listing(keep, 24)).ids
+    inner = ids.Picked.listing(np.array([0, 2, 3]), len(keep))
+    assert np.array_equal(view.view(inner)[0:3], plain.ids[keep[[0, 2, 3]]])
