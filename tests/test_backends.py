@@ -61,7 +61,8 @@ def test_sqp_first_plan_matches_ipopt(name, scenario):
     assert got.cost == pytest.approx(want.cost, rel=1e-6)
 
 
-@pytest.mark.parametrize("name", LINEARIZED)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n.endswith("-highs") else n
+                                  for n in LINEARIZED])  # HiGHS takes 7 s here: `make test-slow`
 def test_linearized_obstacle_keeps_the_robot_out(name):
     _require(name)
     sc = builtin("fig8-9")[0]

@@ -119,6 +119,7 @@ def test_certification_gives_up_in_one_line_after_max_draws():
     assert sum(calls) == 12
 
 
+@pytest.mark.slow  # certifies with the real reference: 7 s
 def test_the_real_reference_rejects_a_draw_it_cannot_solve():
     p = plan("obstacle-field", "cf", count=4, seed=7, obstacles=5, certify=True)
     kept, record = certify.certify(p, _in_process, jobs=1)
@@ -127,6 +128,7 @@ def test_the_real_reference_rejects_a_draw_it_cannot_solve():
     assert all(r["status"] == "converged" and r["min_clearance"] > 0 and r["final_error"] <= 0.01 for r in refs)
 
 
+@pytest.mark.slow  # certifies with the real reference: 7 s
 def test_a_certified_grid_runs_resumes_without_certifying_again_and_reports_it(tmp_path, capsys):
     grid = tmp_path / "grid.toml"
     grid.write_text('solvers = ["ipopt-ms", "rti-osqp"]\n[[generator]]\nkind = "random-poses"\nname = "cp"\n'

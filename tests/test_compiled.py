@@ -23,7 +23,12 @@ def _problems():
 
 
 @pytest.mark.parametrize("with_bounds", [True, pytest.param(False, marks=pytest.mark.slow)])
-@pytest.mark.parametrize("label,problem", list(_problems()), ids=lambda v: v if isinstance(v, str) else "")
+def _cases():  # one problem in `make test`; the others (10 s and 5 s of C compilation) in `make test-slow`
+    for label, problem in _problems():
+        yield pytest.param(label, problem, id=label, marks=() if label.startswith("fig7") else pytest.mark.slow)
+
+
+@pytest.mark.parametrize("label,problem", list(_cases()))
 def test_generated_data_is_the_numpy_forms(label, problem, with_bounds, tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
     layout = Layout.from_problem(problem)
@@ -60,6 +65,7 @@ def test_compiled_backends_drive_the_same_closed_loop(name, scenario, tmp_path, 
         assert a["plan_cost"] == pytest.approx(b["plan_cost"], rel=1e-6)
 
 
+@pytest.mark.slow  # compiles C: 10 s
 def test_the_library_is_built_once_per_structure(tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
     sc = builtin("fig8-9")[0]

@@ -30,6 +30,7 @@ def _cli(site: Path, *args: str, cwd: Path | None = None) -> subprocess.Complete
                           cwd=cwd or ROOT)
 
 
+@pytest.mark.slow  # installs the example plugin: 8 s
 def test_the_example_plugin_appears_and_runs(site, tmp_path):
     solvers = _cli(site, "solvers")
     assert solvers.returncode == 0 and solvers.stderr == ""
