@@ -165,12 +165,12 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
 def _still_to_run(specs: Specs, known: store.HeldIds, stored: ids.Marks) -> ids.Picked:
     """The positions of the episodes of ``specs`` that ``stored`` (marks over ``known``, the grid's set) lacks.
 
-    The specs' ids are looked up ``CHUNK`` at a time, in their order: not sorted, not all held;
+    The specs' ids are looked up ``PIECE_IDS`` (2^20) at a time, in their order: not all held;
     what is left is a bit an episode (``Picked``), not a list of positions.
     """
     left = ids.Marks(len(specs))
-    for start in range(0, len(specs), ids.CHUNK):
-        at = known.positions(ids.id_values(specs.ids[start:start + ids.CHUNK]))
+    for start in range(0, len(specs), ids.PIECE_IDS):  # many at a time: the file is read about once each
+        at = known.positions(ids.id_values(specs.ids[start:start + ids.PIECE_IDS]))
         done = np.zeros(len(at), dtype=bool)
         done[at >= 0] = stored.has(at[at >= 0])
         left.first(np.flatnonzero(~done) + start)

@@ -212,28 +212,41 @@ class FileIds(HeldIds):
         return joined(list(self.chunks()))
 
     def positions(self, values: Ids) -> np.ndarray:
-        """Where each of ``values`` is in the set, -1 for those it lacks: the blocks they fall in read."""
+        """Where each of ``values`` is in the set, -1 for those it lacks: the blocks they fall in read.
+
+        Many values are looked up in their sorted order, ``QUERY`` at a time, so that each
+        group's blocks lie together, and consecutive blocks are read in one call: looking up
+        a whole grid's ids, a chunk of 2^20 at a time, reads the file about once a chunk.
+        """
         if values.dtype != np.uint64:  # ids that are not all 16 hex digits (none mpcbench makes): the whole set
             return positions(self.read(), values)
         if self._fence is None:  # the first id of each block (``CHUNK`` is a multiple of ``BLOCK``)
             self._fence = joined([piece[::BLOCK].copy() for piece in self.chunks()])
+        order = np.argsort(values, kind="stable") if len(values) > QUERY else None
+        ordered = values[order] if order is not None else values
         at = np.full(len(values), -1, dtype=np.int64)
         with self._path.open("rb") as f:
             for start in range(0, len(values) if self._size else 0, QUERY):
-                query = values[start:start + QUERY]
+                query = ordered[start:start + QUERY]
                 block = np.searchsorted(self._fence, query, side="right") - 1
                 need = np.unique(block[block >= 0])
                 first = need * BLOCK
                 size = np.minimum(BLOCK, self._size - first)
-                read = np.frombuffer(b"".join(os.pread(f.fileno(), int(n) * 8, self._offset + int(a) * 8)
-                                              for a, n in zip(first, size, strict=True)), dtype=np.uint64)
+                cuts = (np.flatnonzero(np.diff(need) != 1) + 1).tolist()  # consecutive blocks: one read a run
+                spans = [(int(first[b]), int(first[e - 1] + size[e - 1])) for b, e in
+                         zip([0, *cuts], [*cuts, len(need)], strict=True) if e > b]
+                read = np.frombuffer(b"".join(os.pread(f.fileno(), (stop - a) * 8, self._offset + a * 8)
+                                              for a, stop in spans), dtype=np.uint64)
                 if len(read) != int(size.sum()):
                     raise ValueError(f"{self._path.name}: shorter than its header says")
                 where = positions(read, query)  # the blocks read, in order, are a sorted run of the set
                 found = where >= 0
                 begins = np.cumsum(size) - size  # where each block starts in ``read``
                 row = np.searchsorted(begins, where[found], side="right") - 1
-                at[start:start + QUERY][found] = first[row] + where[found] - begins[row]
+                got = at[start:start + QUERY] if order is None else np.full(len(query), -1, dtype=np.int64)
+                got[found] = first[row] + where[found] - begins[row]
+                if order is not None:
+                    at[order[start:start + QUERY]] = got
         return at
 
 

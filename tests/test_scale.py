@@ -782,7 +782,9 @@ def test_a_grids_ids_are_searched_in_their_file_and_counted_a_bit_each(tmp_path)
         held = store.file_ids(tmp_path / name)
         assert isinstance(held, store.FileIds) and len(held) == len(grid)
         assert np.array_equal(held.read(), grid) and ids.digest(held.chunks()) == ids.digest(grid)
-        assert np.array_equal(held.positions(queries), ids.positions(grid, queries))
+        assert np.array_equal(held.positions(queries), ids.positions(grid, queries))  # sorted, in groups
+        assert np.array_equal(held.positions(queries[:100]), ids.positions(grid, queries[:100]))  # one group
+        assert np.array_equal(held.positions(grid[::-1]), np.arange(len(grid))[::-1])  # every block, read in runs
         assert held.positions(queries[:0]).tolist() == []
     few = ids.id_set(grid[:3])
     store.write_ids(tmp_path / "few.npy", few)
@@ -806,6 +808,7 @@ def test_a_grids_ids_are_searched_in_their_file_and_counted_a_bit_each(tmp_path)
     assert marks.first(np.array([4, 5])).tolist() == [False, True] and marks.count == 4
     assert np.flatnonzero(marks.marked(0, 20)).tolist() == [3, 4, 5, 17]
     assert np.flatnonzero(marks.marked(16, 20)).tolist() == [1]
+    assert marks.has(np.array([3, 0, 17, 5, 19])).tolist() == [True, False, True, True, False]
     assert not marks.all() and ids.Marks(0).all()
     marks.first(np.arange(20))
     assert marks.all() and marks.count == 20
