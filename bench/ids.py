@@ -103,7 +103,7 @@ class Spilled:
         """Append ``values`` (numbers)."""
         if self._pick is not None:
             raise TypeError("a view of spilled ids takes none")
-        self._file.write(np.ascontiguousarray(values, dtype=np.uint64).tobytes())
+        self._file.write(np.ascontiguousarray(values, dtype=np.uint64).data)  # no copy of them as bytes
         self._size += len(values)
 
     def view(self, pick: Picked) -> Spilled:

@@ -22,12 +22,12 @@ def _problems():
     yield "bicycle", builtin("bicycle-park")[0].problem
 
 
-@pytest.mark.parametrize("with_bounds", [True, pytest.param(False, marks=pytest.mark.slow)])
 def _cases():  # one problem in `make test`; the others (10 s and 5 s of C compilation) in `make test-slow`
     for label, problem in _problems():
         yield pytest.param(label, problem, id=label, marks=() if label.startswith("fig7") else pytest.mark.slow)
 
 
+@pytest.mark.parametrize("with_bounds", [True, pytest.param(False, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("label,problem", list(_cases()))
 def test_generated_data_is_the_numpy_forms(label, problem, with_bounds, tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
