@@ -32,6 +32,7 @@ def _grid(tmp_path: Path, count: int, solvers: str = '"rti-osqp"', extra: str = 
     return path
 
 
+@pytest.mark.slow  # waits out a 4 s timeout: 7 s
 def test_hanging_and_segfaulting_backends_end_as_timeout_and_crashed(tmp_path):
     registry.register("test-hang", BackendSpec("tests.helpers:HangingBackend"))
     registry.register("test-segv", BackendSpec("tests.helpers:SegfaultBackend"))
@@ -523,6 +524,7 @@ def test_one_child_runs_a_batch_and_a_failure_costs_only_its_own_call():
     assert fourth not in (first, third)
 
 
+@pytest.mark.slow  # runs and reports a grid: 6 s
 def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from_a_sample(tmp_path, monkeypatch,
                                                                                           capsys):
     """Past ``RESULT_SAMPLE`` episodes the end phase holds a fixed sample; the tables and the history keep all."""
