@@ -132,7 +132,7 @@ class Spilled:
             return self._take(self._pick[k])
         if isinstance(k, slice):
             start, stop, step = k.indices(self._size)
-            return self._read(start, stop) if step == 1 else self._read(0, self._size)[k]
+            return self._read(start, stop) if step == 1 else self._take(np.arange(start, stop, step))
         return self._take(k)
 
     def _take(self, k: np.ndarray) -> Ids:
@@ -153,10 +153,6 @@ class Spilled:
         """The ids ``CHUNK`` at a time, in order."""
         for start in range(0, len(self), CHUNK):
             yield self[start:start + CHUNK]
-
-    def close(self) -> None:
-        """Let the file go (its space is freed)."""
-        self._file.close()
 
 
 class Gathered:
@@ -379,7 +375,7 @@ class Picked:
     """
 
     def __init__(self, marks: Marks) -> None:
-        self._bits, self._grid = marks._bits, marks.size
+        self._bits = marks._bits
         per = PICK_BLOCK // 8
         counts = [int(_ONES[self._bits[a:a + per]].sum()) for a in range(0, len(self._bits), per)]
         self._rank = np.cumsum([0, *counts], dtype=np.int64)  # marks before each block

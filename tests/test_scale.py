@@ -857,6 +857,7 @@ def test_a_large_grids_ids_wait_in_an_unnamed_scratch_file_in_its_run_folder(tmp
     assert out.is_dir() and not list(out.iterdir())  # made, and nothing in it has a name
     held, spilled = plain.ids, specs.ids
     assert np.array_equal(spilled[0:24], held) and np.array_equal(spilled[7:9], held[7:9])
+    assert np.array_equal(spilled[::-3], held[::-3]) and np.array_equal(spilled[2:20:5], held[2:20:5])
     at = np.array([23, 0, 5, 5, 21])
     assert np.array_equal(spilled[at], held[at]) and len(spilled[np.zeros(0, np.int64)]) == 0
     assert np.array_equal(np.concatenate(list(spilled.chunks())), held)
