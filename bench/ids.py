@@ -96,20 +96,26 @@ class Spilled:
 
     def __init__(self, where: Path) -> None:
         self._file = tempfile.TemporaryFile(dir=where, prefix=".mpcbench-ids-", suffix=".tmp")
+        self._where = where
         self._size = 0
         self._pick: Picked | None = None
 
     def add(self, values: Ids) -> None:
-        """Append ``values`` (numbers)."""
+        """Append ``values`` (numbers). A full disk names the folder (an ``OSError``, one line from the CLI)."""
         if self._pick is not None:
             raise TypeError("a view of spilled ids takes none")
-        self._file.write(np.ascontiguousarray(values, dtype=np.uint64).data)  # no copy of them as bytes
+        try:
+            self._file.write(np.ascontiguousarray(values, dtype=np.uint64).data)  # no copy of them as bytes
+            self._file.flush()
+        except OSError as exc:
+            raise OSError(exc.errno, f"out = '{self._where}': no room for the grid's episode ids there "
+                                     f"({exc.strerror})") from None
         self._size += len(values)
 
     def view(self, pick: Picked) -> Spilled:
         """The ids at positions ``pick``, in that order, read from the same file when asked for."""
         seen = Spilled.__new__(Spilled)
-        seen._file, seen._size = self._file, self._size
+        seen._file, seen._where, seen._size = self._file, self._where, self._size
         seen._pick = pick if self._pick is None else Picked.listing(self._pick[pick[0:len(pick)]], self._size)
         return seen
 
@@ -117,7 +123,6 @@ class Spilled:
         return len(self._pick) if self._pick is not None else self._size
 
     def _read(self, start: int, stop: int) -> Ids:
-        self._file.flush()
         out = np.empty(max(stop - start, 0), dtype=np.uint64)
         view, offset = out.data.cast("B"), start * 8
         while len(view):

@@ -899,6 +899,25 @@ def test_a_refused_run_removes_the_run_folder_its_ids_were_spilled_into(tmp_path
     there.mkdir()
     assert main(["run", str(grid), "--out", str(there), "--executor", "dask", "--quiet", "--no-history"]) == 2
     assert there.is_dir() and not list(there.iterdir())
+    # a full disk while the ids are written there: one line naming the folder, and the folder goes
+    import errno
+    import tempfile
+
+    from mpcbench.bench import ids
+
+    class Full:
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        flush = fileno = write
+
+    real = tempfile.TemporaryFile
+    monkeypatch.setattr(ids.tempfile, "TemporaryFile", lambda **kw: Full())
+    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2
+    assert f"out = '{out}': no room for the grid's episode ids there (No space left on device)" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    monkeypatch.setattr(ids.tempfile, "TemporaryFile", real)
     assert main(["run", str(grid), "--out", str(out), "--jobs", "1", "--quiet", "--no-history"]) == 0
     assert len(pd.read_parquet(out / "results.parquet")) == 6
     assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2
