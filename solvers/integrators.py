@@ -70,6 +70,7 @@ class Plant:
         self.dt = dt
         self._F = discretize(model, method) if method in INTEGRATORS else None
         self._cvodes: dict[tuple[float, ...], ca.Function] = {}
+        self._cvodes_any: dict[str, ca.Function] = {}
         if self._F is not None:  # one sample period through the buffer API (no DM conversion per step)
             xu = ca.SX.sym("xu", model.nx + model.nu)
             self._step = Buffered(ca.Function("plant_step", [xu], [self._F(xu[: model.nx], xu[model.nx:], dt)]))
@@ -83,6 +84,15 @@ class Plant:
                                                {"abstol": CVODES_TOL, "reltol": CVODES_TOL})
         return self._cvodes[taus]
 
+    def _scaled(self) -> ca.Function:
+        """CVODES over s in [0, 1] of ``tau * rhs``, tau a parameter: one integrator for any time."""
+        if "scaled" not in self._cvodes_any:
+            x, u, tau = ca.SX.sym("x", self.model.nx), ca.SX.sym("u", self.model.nu), ca.SX.sym("tau")
+            dae = {"x": x, "p": ca.vertcat(u, tau), "ode": tau * self.model.rhs(x, u)}
+            self._cvodes_any["scaled"] = ca.integrator("plant_tau", "cvodes", dae, 0.0, 1.0,
+                                                       {"abstol": CVODES_TOL, "reltol": CVODES_TOL})
+        return self._cvodes_any["scaled"]
+
     def flow(self, x: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
         """State after holding ``u`` for ``tau`` seconds from ``x`` (0 <= tau <= dt)."""
         if self.method == "exact":
@@ -91,7 +101,7 @@ class Plant:
         if self.method == "cvodes":
             if tau <= 0:
                 return np.array(x, dtype=float)
-            return np.asarray(self._integrator((float(tau),))(x0=x, p=u)["xf"]).ravel()
+            return np.asarray(self._scaled()(x0=x, p=np.concatenate([u, [tau]]))["xf"]).ravel()
         assert self._F is not None
         return np.asarray(self._F(x, u, tau)).ravel()
 

@@ -49,6 +49,9 @@ class Model:
     units: tuple[str, ...] = ()
     description: str = ""
     family: Callable[..., Model] | None = None  # builds the model for other parameter values
+    # (speed, turn rate) of the planar position under a held control, where it moves on a circular
+    # arc or a line at heading ``x[heading]``: the collision check is then closed form
+    arc: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
 
     def bind(self, values: dict[str, float]) -> Model:
         """The model with its parameters set to ``values`` (unknown names raise ``KeyError``)."""
@@ -109,6 +112,7 @@ UNICYCLE = Model(
     controls=("v", "omega"),
     rhs=_unicycle_rhs,
     exact_flow=_unicycle_exact,
+    arc=lambda x, u: (np.asarray(u)[..., 0], np.asarray(u)[..., 1]),
     units=("m", "m", "rad", "m/s", "rad/s"),
     description="differential drive (the paper's): controls v and omega",
 )
@@ -130,8 +134,12 @@ def bicycle(wheelbase: float = 0.3) -> Model:
         omega = u[..., 0] * np.tan(u[..., 1]) / length
         return _unicycle_exact(x, np.stack([u[..., 0], omega], axis=-1), tau)
 
+    def arc(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u = np.asarray(u, dtype=float)
+        return u[..., 0], u[..., 0] * np.tan(u[..., 1]) / length
+
     return Model(name="bicycle", states=("x", "y", "theta"), controls=("v", "delta"), rhs=rhs,
-                 exact_flow=exact, params=(("wheelbase", length),), units=("m", "m", "rad", "m/s", "rad"),
+                 exact_flow=exact, arc=arc, params=(("wheelbase", length),), units=("m", "m", "rad", "m/s", "rad"),
                  description="kinematic car, rear-axle reference: controls v and the steering angle delta",
                  family=bicycle)
 

@@ -107,19 +107,22 @@ def _slow(names):
 
 
 @pytest.mark.parametrize("name", SUBSTEP_BACKENDS + _slow(SUBSTEP_SLOW))
-def test_substeps_keep_the_path_clear_between_samples(name):
+def test_substeps_shrink_the_cut_between_samples_to_micrometres(name):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
     sc = builtin("fig8-9")[0]
     cut = run_episode(sc, name, quality="off").summary
     clear = run_episode(sc.with_(obstacle_substeps=2), name, quality="off").summary
     assert cut["collided"] and cut["collision_at"] == "between samples" and cut["collision_depth"] > 5e-3
-    assert not clear["collided"] and clear["min_clearance"] >= -1e-6, clear["min_clearance"]
+    # two substeps shrink the cut 700-fold, but the path between the constrained points still cuts
+    # 9.5 um into the grown obstacle (the exact check; 16 samples a period did not see it)
+    assert clear["collided"] and clear["collision_at"] == "between samples"
+    assert 9e-6 < clear["collision_depth"] < 1e-5, clear["collision_depth"]
     assert clear["final_error"] == pytest.approx(0.0376, abs=1e-3)  # where ipopt-ms stops with k = 2
 
 
 @pytest.mark.parametrize("name", ["acados-sqp", "acados-rti"])
-def test_substeps_keep_the_path_clear_in_acados(name, tmp_path, monkeypatch):
+def test_substeps_shrink_the_cut_in_acados(name, tmp_path, monkeypatch):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
@@ -127,7 +130,8 @@ def test_substeps_keep_the_path_clear_in_acados(name, tmp_path, monkeypatch):
     cut = in_child(_summary, sc, name, timeout=600)
     clear = in_child(_summary, sc.with_(obstacle_substeps=2), name, timeout=600)
     assert cut["collided"] and cut["collision_depth"] > 5e-3
-    assert not clear["collided"] and clear["solver_failures"] == 0  # h(x, u) at the substeps, as ipopt-ms
+    # h(x, u) at the substeps, as ipopt-ms: the cut shrinks from millimetres to micrometres
+    assert clear["collision_depth"] < 2e-5 and clear["solver_failures"] == 0
 
 
 def test_a_terminal_cost_reaches_every_nlp_backend():
