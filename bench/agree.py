@@ -76,9 +76,11 @@ def agreement(scenarios: list[Scenario], solvers: list[str], per_scenario: int =
             ref = judge.reference(x, goal, starts)
             for solver, mode, res, seconds in answers:
                 m = judge.measure(x, goal, res.x_plan, res.u_plan)
-                sub = judge.suboptimality(m.objective, ref[0]) if ref is not None else math.nan
-                dev = float(np.max(np.abs(np.asarray(res.u_plan)[0] - ref[2][0]))) if ref is not None else math.nan
+                sub = judge.suboptimality(m.objective, ref.objective) if ref.ok else math.nan
+                dev = float(np.max(np.abs(np.asarray(res.u_plan)[0] - ref.us[0]))) \
+                    if ref.ok and ref.us is not None else math.nan
                 rows.append({"scenario": sc.label, "state": i, "solver": solver, "start": mode,
+                             "ref_status": ref.status,
                              "status": str(res.status), "solve_time_s": seconds, "suboptimality": sub,
                              "violation": m.violation, "u0_deviation": dev,
                              "flagged": bool(res.success and m.violation > tol_v),

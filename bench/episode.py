@@ -12,14 +12,15 @@ import pandas as pd
 
 from mpcbench.bench import metrics
 from mpcbench.bench import quality as quality_
-from mpcbench.bench.scenarios import Scenario
+from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import Backend, StepResult
+from mpcbench.solvers.clearance import interval_clearance
 from mpcbench.solvers.integrators import Plant
 from mpcbench.solvers.problem import OcpProblem
 
-CLEARANCE_SAMPLES = 16  # plant states checked per sample period, between the samples too
+PATH_SAMPLES = 16  # plant states per sample period in the drawn path and its length
 COLLISION_TOL = 1e-6  # [m] clearance below -COLLISION_TOL is a collision (solver tolerances)
 
 
@@ -45,7 +46,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     when no progress is made over ``stuck_window`` steps (``stuck``), or when the backend
     returns a non-finite control (``solver_failed``). Steps where the solver reports failure
     but a finite plan are applied, and counted in ``solver_failures``. A collision (the
-    plant path entering an obstacle, checked between samples) does not stop the run: it
+    plant path entering an obstacle anywhere in an interval: ``solvers/clearance.py``) does not stop the run: it
     sets ``status`` to ``collision`` while ``termination`` keeps why the loop ended and
     ``converged`` whether the goal was met.
 
@@ -97,7 +98,8 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     solve_times = np.array(times, dtype=float) * 1e-9
     summary, rows = _summarize(scenario, plant, states, results, solve_times, errors, status, build_time,
                                loop_time)
-    q_rows, q_summary = quality_.assess(problem, scenario.profile, states, results, quality, loop_time)
+    q_rows, q_summary = quality_.assess(problem, scenario.profile, states, results, quality,
+                                        episode_id(scenario, solver, None))
     for row, extra in zip(rows, q_rows, strict=True):
         row |= extra
     return Episode(summary | q_summary, rows)
@@ -115,10 +117,9 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
     clear = np.zeros(0)
     positions = xs[:, list(model.position)]
     if applied:
-        path = plant.paths(xs[:-1], us, CLEARANCE_SAMPLES)
+        path = plant.paths(xs[:-1], us, PATH_SAMPLES)
         positions = np.vstack([path[0, :1], path[:, 1:].reshape(-1, model.nx)])[:, list(model.position)]
-        ix, iy = model.position
-        clear = problem.clearance(path[..., ix], path[..., iy]).min(axis=1)
+        clear = interval_clearance(problem, plant, xs[:-1], us)  # exact over each interval
     collided = bool(clear.size and np.min(clear) < -COLLISION_TOL)
     # a sampled state inside the grown obstacle, or only the path between two samples
     at_node = collided and float(np.min(problem.clearance(xs[:, model.position[0]], xs[:, model.position[1]]))) \

@@ -171,7 +171,7 @@ class NlpBackend:
         g, lbg, ubg = [], [], []
         lo, hi = problem.state_min, problem.state_max
         for k, x in enumerate(xs):
-            rows = obstacle_rows(problem, x)
+            rows = obstacle_rows(problem, x) if k > 0 else []  # node 0 is the measured state: no rows on it
             if k < n:
                 rows += [r for xi in substep_states(problem, self._Fh, x, us[k])
                          for r in obstacle_rows(problem, xi)]
@@ -179,7 +179,7 @@ class NlpBackend:
             lbg += [0.0] * len(rows)
             ubg += [np.inf] * len(rows)
             box_lo, box_hi = problem.terminal_bounds(lo, hi) if k == n else (lo, hi)
-            if box_lo is not None and box_hi is not None:  # state bounds become constraint rows here
+            if k > 0 and box_lo is not None and box_hi is not None:  # state bounds become constraint rows here
                 for i, (a, b) in enumerate(zip(box_lo, box_hi, strict=True)):
                     if np.isfinite(a) or np.isfinite(b):
                         g.append(x[i])
@@ -206,7 +206,9 @@ class NlpBackend:
                 g.append(xs[0] - x0)
                 lbg += [0.0] * nx
                 ubg += [0.0] * nx
-            rows = obstacle_rows(problem, xs[k])
+            # node 0 is fixed to the measured state: a row on it alone is a constant, which makes the
+            # NLP infeasible when the state grazes an obstacle (interval 0's substeps depend on u0)
+            rows = obstacle_rows(problem, xs[k]) if k > 0 else []
             if k < n:  # a stage constraint of (x_k, u_k): fatrop's structure still holds
                 rows += [r for xi in substep_states(problem, self._Fh, xs[k], us[k])
                          for r in obstacle_rows(problem, xi)]
@@ -224,6 +226,8 @@ class NlpBackend:
         elo, ehi = problem.terminal_bounds(xlo, xhi)
         lo = np.concatenate([np.tile(np.concatenate([xlo, ulo]), n), np.asarray(elo)])
         hi = np.concatenate([np.tile(np.concatenate([xhi, uhi]), n), np.asarray(ehi)])
+        nx = len(xlo)
+        lo[:nx], hi[:nx] = -np.inf, np.inf  # x0 is fixed by its equality: no bound on the measured state
         return lo, hi
 
     # -- solve -------------------------------------------------------------------------------

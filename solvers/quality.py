@@ -5,13 +5,15 @@ solved (its linearization, its half-planes): the largest dynamics gap under the 
 integrator, the largest control-bound, state-bound and obstacle violations (the exact
 distance, at nodes 1..N), and the objective. Its **suboptimality** is the relative gap to a
 reference solve of the same NLP from the same state: IPOPT on the multiple-shooting NLP at
-``tol = 1e-10``, started from the plan itself and from any further guesses given (the
-previous reference solution, shifted), of which the lowest feasible objective counts.
+``tol = 1e-10`` (no constraint on node 0, the measured state), started from the plan itself
+and from any further guesses given (the previous reference solution, shifted), of which the
+lowest feasible objective of a converged solve counts; when none converged, from a cold start;
+when that fails too, the reference is ``failed`` and nothing is measured against it.
 """
 
 from __future__ import annotations
 
-import time
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +30,26 @@ REFERENCE_SETTINGS: dict[str, Any] = {
 }
 FEASIBLE = 1e-7  # a reference solution counts only with violations below this
 SCALE_FLOOR = 1e-2  # suboptimality = (J - J_ref) / max(|J_ref|, SCALE_FLOOR)
+
+
+SOLVED, SOLVED_COLD, FAILED = "solved", "solved-cold", "failed"  # reference_status of a step
+REFERENCE_STATUSES = ("", SOLVED, SOLVED_COLD, FAILED)  # "": no reference solve at that step
+
+
+@dataclass
+class Reference:
+    """One reference solve: its status (``solved``, ``solved-cold``: only from the cold start, ``failed``)."""
+
+    status: str
+    objective: float
+    xs: np.ndarray | None
+    us: np.ndarray | None
+    native_status: str
+
+    @property
+    def ok(self) -> bool:
+        """Whether the reference solved: only then is anything measured against it."""
+        return self.status != FAILED
 
 
 @dataclass
@@ -60,7 +82,6 @@ class Judge:
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
         self._radii = problem.keep_out()
         self._reference: NlpBackend | None = None
-        self.ref_seconds: list[float] = []  # what each reference solve cost (it prices the sampling)
 
     def objective(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
         """The problem's objective of a plan."""
@@ -85,25 +106,35 @@ class Judge:
         return Measure(gap, max(u_viol, 0.0), max(x_viol, 0.0), max(obs, 0.0), self.objective(xs, us, goal))
 
     def reference(self, x0: np.ndarray, goal: np.ndarray,
-                  starts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[float, np.ndarray, np.ndarray] | None:
-        """The lowest feasible objective over reference solves from ``starts``, with its plan."""
-        ref = self.build_reference()
-        best: tuple[float, np.ndarray, np.ndarray] | None = None
-        t0 = time.perf_counter()
-        for xs, us in starts:
-            if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
-                continue
-            res = ref.solve(x0, goal, plan=(np.clip(xs, -1e3, 1e3), np.clip(us, self._ulo, self._uhi)))
-            m = self.measure(x0, goal, res.x_plan, res.u_plan)
-            if m.violation <= FEASIBLE and (best is None or m.objective < best[0]):
-                best = (m.objective, res.x_plan, res.u_plan)
-        self.ref_seconds = [*self.ref_seconds[-49:], time.perf_counter() - t0]
-        return best
+                  starts: list[tuple[np.ndarray, np.ndarray]]) -> Reference:
+        """The reference solve from ``x0``: a ladder of starts, then ``failed``.
 
-    @property
-    def ref_cost(self) -> float | None:
-        """The mean cost of a reference solve so far (``None`` before the first)."""
-        return float(np.mean(self.ref_seconds)) if self.ref_seconds else None
+        ``starts`` (the plan judged, the previous reference shifted) are tried first; only a
+        solve IPOPT reports converged (``Solve_Succeeded`` or ``Solved_To_Acceptable_Level``)
+        whose plan is feasible on the exact NLP counts, the lowest objective of them. When
+        none counts, a cold start (the state repeated, zero controls) is tried last.
+        """
+        ref = self.build_reference()
+        best: Reference | None = None
+        natives: list[str] = []
+        cold = (np.tile(x0, (self.problem.horizon + 1, 1)), np.zeros((self.problem.horizon, len(self._ulo))))
+        for rung, group in enumerate(([*starts], [cold])):
+            for xs, us in group:
+                if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+                    continue
+                res = ref.solve(x0, goal, plan=(np.clip(xs, -1e3, 1e3), np.clip(us, self._ulo, self._uhi)))
+                natives.append(res.native_status)
+                if not res.success:
+                    continue
+                m = self.measure(x0, goal, res.x_plan, res.u_plan)
+                if m.violation <= FEASIBLE and (best is None or m.objective < best.objective):
+                    best = Reference(SOLVED if rung == 0 else SOLVED_COLD, m.objective, res.x_plan, res.u_plan,
+                                     res.native_status)
+            if best is not None:
+                break
+        if best is None:
+            return Reference(FAILED, math.nan, None, None, ", ".join(dict.fromkeys(natives)) or "no finite start")
+        return best
 
     def build_reference(self) -> NlpBackend:
         """The reference solver (built once per judge)."""

@@ -29,7 +29,7 @@ def test_a_converged_plan_is_feasible_and_optimal(optimum):
     assert m.violation < 1e-9
     assert m.objective == pytest.approx(plan.cost, rel=1e-9)
     best = judge.reference(x0, goal, [(plan.x_plan, plan.u_plan)])
-    assert best is not None and abs(judge.suboptimality(m.objective, best[0])) < 1e-8
+    assert best.ok and best.status == "solved" and abs(judge.suboptimality(m.objective, best.objective)) < 1e-8
 
 
 def test_an_infeasible_plan_is_measured_as_such(optimum):
@@ -50,7 +50,7 @@ def test_an_infeasible_plan_is_measured_as_such(optimum):
         xs.append(predict.step(xs[-1], u))
     m = judge.measure(x0, goal, np.array(xs), worse)  # feasible, not optimal
     best = judge.reference(x0, goal, [(plan.x_plan, plan.u_plan)])
-    assert m.violation < 1e-9 and judge.suboptimality(m.objective, best[0]) > 1e-3
+    assert m.violation < 1e-9 and judge.suboptimality(m.objective, best.objective) > 1e-3
 
 
 class Overshooting:
@@ -129,36 +129,131 @@ def test_profiles_change_what_the_solver_is_told():
     assert ipopt.settings_for("high-accuracy")["ipopt.tol"] == 1e-10
 
 
-def test_quality_sampling_follows_the_price_of_a_reference_solve():
+def test_quality_sampling_is_seeded_by_the_episode_not_by_timing():
     from mpcbench.bench import quality
 
     sc = builtin("fig7")[0]
     full = run_episode(sc, "rti-osqp", quality="all").summary
     assert full["quality_steps"] == full["steps"] == 32
-    judge = quality.judge(sc.problem)
-    judge.ref_seconds = [10.0]  # priced far above any episode's own time: no reference solve
-    assert run_episode(sc, "rti-osqp", quality="sample").summary["quality_steps"] == 0
-    judge.ref_seconds = [1e-12]  # priced at nothing: every step
-    cheap = run_episode(sc, "rti-osqp", quality="sample").summary
-    assert cheap["quality_steps"] == 32 and cheap["success_rate"] == full["success_rate"]
+    picked = quality.sampled_steps(32, "sample", "some episode")
+    assert picked[0] == 0 and picked == quality.sampled_steps(32, "sample", "some episode")
+    assert [k for k in picked if k < 5] == quality.sampled_steps(5, "sample", "some episode")  # by step alone
+    assert picked != quality.sampled_steps(32, "sample", "another episode")
+    a = run_episode(sc, "rti-osqp", quality="sample")
+    b = run_episode(sc, "rti-osqp", quality="sample")
+    assert 1 <= a.summary["quality_steps"] < 32
+    for name in ("success_rate", "suboptimality_max", "u0_deviation", "quality_steps"):
+        assert a.summary[name] == b.summary[name] or (np.isnan(a.summary[name]) and np.isnan(b.summary[name]))
+    assert [r["quality_sampled"] for r in a.steps] == [r["quality_sampled"] for r in b.steps]
     off = run_episode(sc, "rti-osqp", quality="off").summary
     assert "success_rate" not in off
+
+
+def test_the_reference_solves_where_the_state_grazes_the_obstacle():
+    """fig8-9: after step 8 the exact backends' state lies 9e-9 m inside the grown obstacle; a row on
+    node 0 (a constant) made the reference NLP infeasible, and u0 deviations were taken against it."""
+    sc = builtin("fig8-9")[0]
+    for solver in ("ipopt-ms", "fatrop-ms"):
+        ep = run_episode(sc, solver, quality="all")
+        assert ep.summary["ref_failures"] == 0
+        assert ep.summary["u0_deviation"] < 1e-5
+        statuses = {r["ref_status"] for r in ep.steps}
+        assert statuses <= {"solved", "solved-cold"} and "solved" in statuses
+        grazing = min(ep.steps[:12], key=lambda r: abs(r["clearance"]))
+        assert grazing["ref_status"] == "solved" and abs(grazing["suboptimality"]) < 1e-6
+
+
+def test_a_failed_reference_is_recorded_and_nothing_is_measured_against_it(monkeypatch):
+    from mpcbench.bench import quality
+    from mpcbench.solvers import quality as judge_lib
+
+    sc = builtin("fig7")[0]
+    judge = quality.judge(sc.problem)
+    ref = judge.build_reference()
+    real = ref.solve
+
+    def failing(state, goal, plan=None):
+        res = real(state, goal, plan)
+        res.status, res.native_status = StepStatus.INFEASIBLE, "Infeasible_Problem_Detected"
+        return res
+
+    monkeypatch.setattr(ref, "solve", failing)
+    ep = run_episode(sc, "rti-osqp", quality="all")
+    assert ep.summary["ref_failures"] == ep.summary["steps"]
+    assert all(r["ref_status"] == judge_lib.FAILED and np.isnan(r["suboptimality"]) and np.isnan(r["u0_deviation"])
+               for r in ep.steps)
+    assert np.isnan(ep.summary["u0_deviation"]) and np.isnan(ep.summary["suboptimality_max"])
+
+
+class Violating(Overshooting):
+    """Reports solved a plan whose controls are 1 % beyond their bounds: the study must flag it."""
+
+    def solve(self, state, goal):
+        r = self._inner.solve(state, goal)
+        us = r.u_plan * 1.01
+        return StepResult(us[0], us, r.x_plan, StepStatus.SOLVED, "", r.iterations, r.cost)
 
 
 def test_the_agreement_study_flags_solved_but_violating(tmp_path, capsys):
     from mpcbench.bench.cli import main
 
     out = tmp_path / "agree"
-    assert main(["agree", "--scenarios", "fig7", "--solvers", "ipopt-ms,rti-osqp", "--states", "3",
-                 "--out", str(out)]) == 0
+    registry.register("test-violating", registry.BackendSpec("tests.test_quality:Violating"))
+    try:
+        assert main(["agree", "--scenarios", "fig7", "--solvers", "ipopt-ms,rti-osqp,test-violating", "--states",
+                     "3", "--out", str(out)]) == 0
+    finally:
+        registry.unregister("test-violating")
     import pandas as pd
 
     table = pd.read_parquet(out / "agreement.parquet")
-    assert set(table.start) == {"cold", "warm"} and len(table) == 2 * (1 + 2 * 2)
+    assert set(table.start) == {"cold", "warm"} and len(table) == 3 * (1 + 2 * 2)
     ipopt = table[table.solver == "ipopt-ms"]
     assert ipopt.agrees.all() and (ipopt.suboptimality.abs() < 1e-6).all()
     rti = table[table.solver == "rti-osqp"]
     assert (rti.flagged == (rti.status.isin(["solved", "acceptable"]) & (rti.violation > 1e-6))).all()
-    assert rti.violation.max() > 1e-6  # OSQP at eps 1e-5 overshoots the bounds: the study says so
+    bad = table[table.solver == "test-violating"]
+    assert bad.flagged.all() and not bad.agrees.any() and (bad.violation > 1e-6).all()
     html = (out / "agreement.html").read_text()
     assert "Agreement per backend and start" in html and "data:image/png;base64," in html
+
+
+@pytest.mark.slow  # two runs of a 12-episode grid, one killed and resumed: about 40 s
+def test_a_killed_and_resumed_sampled_grid_equals_an_uninterrupted_one(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import pandas as pd
+
+    from mpcbench.bench import schema
+    from mpcbench.bench.cli import main
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text('solvers = ["rti-osqp", "ipopt-ms"]\n[[generator]]\nkind = "random-poses"\nname = "poses"\n'
+                    'count = 6\nseed = 5\nbase = "mehrez-free"\n')
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main(["run", str(grid), "--out", str(whole), "--quality", "sample", "--quiet", "--no-history"]) == 0
+    cmd = [sys.executable, "-m", "mpcbench.bench.cli", "run", str(grid), "--out", str(killed), "--jobs", "2",
+           "--quality", "sample", "--quiet", "--no-history"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=os.environ | {"MPCBENCH_BATCH": "1"})
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list((killed / "parts").glob("*.results.parquet"))) < 4:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "results.parquet").exists()
+    assert main(["run", str(grid), "--out", str(killed), "--quality", "sample", "--resume", "--quiet",
+                 "--no-history"]) == 0
+    timing = {c.name for c in schema.COLUMNS if c.unit == "s"} | {"deadline_misses"}
+    for table, key in (("results", ["episode_id"]), ("steps", ["episode_id", "step"])):
+        a = pd.read_parquet(whole / f"{table}.parquet").sort_values(key).reset_index(drop=True)
+        b = pd.read_parquet(killed / f"{table}.parquet").sort_values(key).reset_index(drop=True)
+        keep = [c for c in a.columns if c not in timing and not c.endswith("_time_s")]
+        assert len(a) == len(b) == (12 if table == "results" else len(a))
+        pd.testing.assert_frame_equal(a[keep], b[keep], check_exact=True)
+    r = pd.read_parquet(whole / "results.parquet")
+    assert (r.quality_steps >= 1).all() and (r.quality_steps < r.steps).any()
