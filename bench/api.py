@@ -31,6 +31,7 @@ from mpcbench.bench import certify as certifylib
 from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
+from mpcbench.bench import quality as qualitylib
 from mpcbench.bench.ids import Ids, id_set
 from mpcbench.bench.jobs import EpisodeSpec, Specs, expand, run_one
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
@@ -192,9 +193,13 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
         **({"scenarios_described": SCENARIOS_IN_META} if more else {}),
         **({"certification": [{"name": c.name, "kind": c.kind, "certify": c.certify, "count": c.count,
                                "kept": c.kept, "drawn": c.drawn, "rejected": c.rejected,
-                               "reference": certifylib.REFERENCE_NAME}
+                               "reference": attribution.REFERENCE_NAME}
                               for c in certified]}
            if certified else {}),
+        "verdict": {"reference": attribution.REFERENCE_NAME,
+                    "rules": {name: rule.text() for name, rule in attribution.RULES.items()},
+                    "tolerances": {name: {"violation": v, "suboptimality": sub}
+                                   for name, (v, sub) in qualitylib.TOLERANCES.items()}},
         "studies": list(dict.fromkeys(wanted)),
         "episodes": len(specs),
         "executor": opts.executor,
@@ -365,12 +370,14 @@ def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario
 
     folder.check_writable(out)
     names = registry.resolve(solvers)
+    t0 = time.perf_counter()
     with build_dir(out / folder.BUILD):
         table = agreelib.agreement(scenarios, names, per_scenario)
     out.mkdir(parents=True, exist_ok=True)
     store.write_table(out / f"{agreelib.TABLE}.parquet", table)
     doc = Document("mpcbench: agreement with the reference")
-    meta = metalib.collect() | {"command": "mpcbench agree", "backends": registry.describe(names)}
+    meta = metalib.collect() | {"command": "mpcbench agree", "backends": registry.describe(names),
+                                "wall_time_s": time.perf_counter() - t0}
     doc.add(Table("Run metadata", header_table(meta)), *accuracy.agreement_section(agreelib.summary(table), table))
     written = [out / f"{agreelib.TABLE}.parquet", *markdown.write(doc, out / "agreement.md"),
                *html.write(doc, out / "agreement.html")]

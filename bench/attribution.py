@@ -1,19 +1,102 @@
-"""Outcomes attributed: each episode of a referenced scenario beside the reference's outcome.
+"""Outcomes attributed and judged: each episode beside its scenario's reference closed loop.
 
-A certified (or referenced) scenario carries the outcome of the reference controller
-(``bench/certify.py``). An episode that did not succeed is a **solver** failure when the
-reference solved the scenario and a **formulation** failure when it did not either; the
-report's scoreboard and ``mpcbench compare`` count them apart.
+The reference controller is ``REFERENCE_SOLVER`` under ``REFERENCE_PROFILE`` on the scenario's
+own problem. A certified generator carries its outcome (``bench/certify.py``); every other
+scenario gets it in the worker, off the clock, once per scenario and worker (``bench/jobs.py``).
+
+An episode **succeeds** (``succeeded``) when the loop reached the goal with no collision beyond
+tolerance (``status`` is ``converged``) and its closed loop is as good as the reference's: its
+closed-loop cost within ``Rule.cost_ratio`` of the reference's and its control variation
+within ``Rule.variation_ratio`` of it (plus ``Rule.variation_floor``: chattering shows here),
+where the reference's loop reached the goal, and at least ``Rule.accurate_share`` of its steps
+accurate (the quality checks' ``success_rate``). The
+thresholds are declared once per tolerance profile (``RULES``) and printed in the report.
+``lacks`` says, for an episode that did not succeed, the first thing it lacks.
+
+An episode that did not succeed is a **solver** failure when the reference succeeded on the
+scenario and a **formulation** failure when it did not either (an outcome the reference shares).
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from mpcbench.bench.status import Status
+
 STEPS_SLACK_ABS, STEPS_SLACK_REL = 2, 0.1  # "more steps" than the reference: beyond max(2, 10 %)
+REFERENCE_SOLVER = "ipopt-ms"
+REFERENCE_PROFILE = "high-accuracy"
+REFERENCE_NAME = f"{REFERENCE_SOLVER}, {REFERENCE_PROFILE} profile"
+OUTCOME = ("status", "termination", "steps", "final_error", "min_clearance", "closed_loop_cost",
+           "control_variation")
+
+
+@dataclass(frozen=True)
+class Rule:
+    """What an episode's closed loop must be, beside the reference's, to succeed (per profile)."""
+
+    cost_ratio: float  # closed-loop cost at most this times the reference's
+    variation_ratio: float  # control variation at most this times the reference's ...
+    variation_floor: float  # ... plus this (the reference's may be near zero)
+    accurate_share: float  # at least this share of its steps accurate (measured steps only)
+
+    def text(self) -> str:
+        """The rule in words, for the report."""
+        return (f"closed-loop cost <= {self.cost_ratio:g} x the reference's, control variation <= "
+                f"{self.variation_ratio:g} x the reference's + {self.variation_floor:g}, accurate steps >= "
+                f"{100 * self.accurate_share:.0f} %")
+
+
+RULES = {"high-accuracy": Rule(1.01, 1.25, 0.05, 0.95), "default": Rule(1.05, 1.5, 0.1, 0.8),
+         "low-accuracy": Rule(1.2, 2.0, 0.2, 0.5)}
+
+
+def outcome(row: dict[str, Any]) -> dict[str, Any]:
+    """The part of a reference episode's row a scenario keeps as its reference outcome."""
+    out = {k: row.get(k) for k in OUTCOME}
+    return {k: (float(v) if isinstance(v, float) else v) for k, v in out.items()}
+
+
+def _num(value: Any) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _reached(reference: dict[str, Any]) -> bool:
+    """Whether the reference's loop reached the goal: its cost and control variation are then the yardstick.
+
+    A millimetre corner cut (``status`` collision) does not change that.
+    """
+    return reference.get("termination", reference.get("status")) == Status.CONVERGED
+
+
+def judge(reference: dict[str, Any], row: dict[str, Any]) -> tuple[bool, str]:
+    """Whether the episode ``row`` succeeded beside ``reference`` (its outcome, or empty), and what it lacks."""
+    status = str(row.get("status", ""))
+    if status == Status.COLLISION:
+        return False, f"a collision, {1e3 * _num(row.get('collision_depth')):.3g} mm cut"
+    if status != Status.CONVERGED:
+        return False, status or "no result"
+    rule = RULES.get(str(row.get("profile", "")), RULES["default"])
+    share = _num(row.get("success_rate"))
+    if share < rule.accurate_share:  # NaN (not measured) passes: the report says accuracy was not judged
+        return False, f"{100 * share:.0f} % of its steps are accurate"
+    if not _reached(reference):
+        return True, ""  # no closed loop to compare with: the reference's loop did not reach the goal
+    cost, ref_cost = _num(row.get("closed_loop_cost")), _num(reference.get("closed_loop_cost"))
+    if cost > rule.cost_ratio * ref_cost:
+        return False, f"closed-loop cost {cost / ref_cost:.2f} x the reference's"
+    var, ref_var = _num(row.get("control_variation")), _num(reference.get("control_variation"))
+    if var > rule.variation_ratio * ref_var + rule.variation_floor:
+        return False, f"control variation {var:.2g} against the reference's {ref_var:.2g}"
+    return True, ""
 
 
 def attribute(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
@@ -23,11 +106,16 @@ def attribute(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
     max(2, 10 %) more steps), ``better`` (converged where the reference did not, or in that
     many fewer steps) or ``same``; ``steps_vs_reference``: steps minus the reference's (both
     converged); ``failure_kind``: for an episode that did not succeed, ``solver`` when the
-    reference solved the scenario, ``formulation`` when it did not either.
+    reference solved the scenario, ``formulation`` when it did not either, empty when the
+    reference gave no outcome (killed at its deadline, or crashed); ``succeeded`` and
+    ``lacks`` from ``judge``.
     """
+    succeeded, lacks = judge(reference, row)
+    judged = {"succeeded": succeeded, "lacks": lacks}
     if not reference:
-        return {"vs_reference": "", "reference_status": "", "steps_vs_reference": float("nan"), "failure_kind": ""}
-    ok, ref_ok = row.get("status") == "converged", reference.get("status") == "converged"
+        return {"vs_reference": "", "reference_status": "", "reference_solved": False,
+                "steps_vs_reference": math.nan, "cost_vs_reference": math.nan, "failure_kind": "", **judged}
+    ok, ref_ok = row.get("status") == Status.CONVERGED, reference.get("status") == Status.CONVERGED
     delta = float(row["steps"] - reference["steps"]) if ok and ref_ok else float("nan")
     slack = max(STEPS_SLACK_ABS, STEPS_SLACK_REL * float(reference.get("steps") or 0))
     if ok != ref_ok:
@@ -36,9 +124,13 @@ def attribute(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
         verdict = "worse" if delta > 0 else "better"
     else:
         verdict = "same"
-    kind = "" if ok else ("solver" if ref_ok else "formulation")
+    lost = Status.rank(str(reference.get("status", ""))) >= Status.TIMEOUT.severity  # gave no outcome
+    kind = "" if succeeded or lost else ("solver" if ref_ok else "formulation")
+    reached = row.get("termination", row.get("status")) == Status.CONVERGED and _reached(reference)
+    ratio = _num(row.get("closed_loop_cost")) / _num(reference.get("closed_loop_cost")) if reached else math.nan
     return {"vs_reference": verdict, "reference_status": str(reference.get("status", "")),
-            "steps_vs_reference": delta, "failure_kind": kind}
+            "reference_solved": ref_ok, "steps_vs_reference": delta, "cost_vs_reference": ratio,
+            "failure_kind": kind, **judged}
 
 
 def summary(results: pd.DataFrame) -> pd.DataFrame:
@@ -51,7 +143,7 @@ def summary(results: pd.DataFrame) -> pd.DataFrame:
     ref = results[results.vs_reference.fillna("") != ""]
     rows = []
     for solver, eps in ref.groupby("solver", sort=False):
-        solved = eps.reference_status == "converged"
+        solved = eps.reference_status == Status.CONVERGED
         n_solved = int(solved.sum())
         delta = eps.steps_vs_reference.dropna()
         rows.append({

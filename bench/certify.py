@@ -27,16 +27,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mpcbench.bench.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, outcome
 from mpcbench.bench.generators import GeneratorError, Plan
 from mpcbench.bench.jobs import EpisodeSpec, Result
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario
+from mpcbench.bench.status import Status
 
-REFERENCE_SOLVER = "ipopt-ms"
-REFERENCE_PROFILE = "high-accuracy"
-REFERENCE_NAME = f"{REFERENCE_SOLVER}, {REFERENCE_PROFILE} profile"
 FILE = "certified.json"
-OUTCOME = ("status", "termination", "steps", "final_error", "min_clearance", "closed_loop_cost")
 RunBatch = Callable[[list[EpisodeSpec], Callable[[Result], None]], None]
 
 
@@ -79,12 +77,6 @@ def reference_spec(sc: Scenario) -> EpisodeSpec:
     return EpisodeSpec(sc.with_(profile=REFERENCE_PROFILE, warm_start="shifted"), REFERENCE_SOLVER, "off")
 
 
-def outcome(row: dict[str, Any]) -> dict[str, Any]:
-    """The part of a reference episode's row a certified scenario keeps."""
-    out = {k: row.get(k) for k in OUTCOME}
-    return {k: (float(v) if isinstance(v, float) else v) for k, v in out.items()}
-
-
 def attach(sc: Scenario, ref: dict[str, Any]) -> Scenario:
     """``sc`` carrying its reference outcome."""
     return sc.with_(reference=tuple(sorted(ref.items())))
@@ -124,7 +116,7 @@ class _Lines:
 
     def __call__(self, ref: dict[str, Any]) -> None:
         self.drawn += 1
-        self.solved += ref["status"] == "converged"
+        self.solved += ref["status"] == Status.CONVERGED
         now = time.monotonic()
         if self.say is not None and (self.drawn >= self._next or now - self._last >= 30.0
                                      or self.drawn == self.total):
@@ -160,7 +152,7 @@ def certify(plan: Plan, run_batch: RunBatch, jobs: int = 1, say: Callable[[str],
             lines.batch(size)
             found |= _references([(i, plan.draw(i, value)) for i in range(nxt, nxt + size)], run_batch, lines)
             nxt += size
-            good = sorted(i for i, ref in found.items() if ref["status"] == "converged" or not plan.certify)
+            good = sorted(i for i, ref in found.items() if ref["status"] == Status.CONVERGED or not plan.certify)
         if len(good) < plan.count:
             raise GeneratorError(f"certify: {plan.name}{at}: only {len(good)} of {plan.count} scenarios solved by "
                                  f"the reference in {nxt} draws; raise max_draws or make the generator easier")

@@ -377,8 +377,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--warm-start", help="warm-start policies as a grid axis, comma separated: "
                                           f"{', '.join(WARM_STARTS)} (default: each scenario's, 'shifted')")
     run.add_argument("--quality", choices=quality.MODES, default="sample",
-                     help="measure each plan on the exact NLP against a reference solve: every step, a sample "
-                          "costing at most the episode's own time, or not at all (off the clock either way)")
+                     help="measure each plan on the exact NLP against a reference solve: every step, step 0 "
+                          "and an eighth of the others (picked by the episode's configuration and step), or "
+                          "not at all (off the clock either way)")
     run.add_argument("--scaling", action="store_true",
                      help="also measure per-step time against N (10..200) for every backend")
     _progress_flags(run)

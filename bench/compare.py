@@ -291,6 +291,7 @@ def verdict_lines(c: Comparison) -> list[str]:
         lines.append(f"REGRESSION {r.episode}: {r.kind} ({r.base} -> {r.new})")
     for _, r in c.speed_regressions.iterrows():
         tag = "SLOWER" if c.fail_on_speed else "slower (not failing)"
-        lines.append(f"{tag} {r.scenario} {r.solver}: x{r.ratio:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]")
+        where = f"{r.scenario}[{r.variant}]" if r.variant else str(r.scenario)
+        lines.append(f"{tag} {where} {r.solver}: x{r.ratio:.2f} [{r.ci_low:.2f}, {r.ci_high:.2f}]")
     lines.append("verdict: " + ("REGRESSED" if c.failed else "no regression"))
     return lines

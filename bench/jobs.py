@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import time
 import traceback
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol, overload
 
 import numpy as np
 
-from mpcbench.bench.attribution import attribute
+from mpcbench.bench.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, attribute, outcome
 from mpcbench.bench.episode import run_episode
 from mpcbench.bench.ids import CHUNK, Gathered, Ids, Picked, Spilled, id_strings, id_values
 from mpcbench.bench.meta import version
@@ -346,20 +347,86 @@ def failed_row(spec: EpisodeSpec, status: Status, message: str, sc: Scenario | N
     return row | attribute(sc.reference_outcome, row), []
 
 
-def run_one(spec: EpisodeSpec) -> Result:
-    """Run one episode; any exception becomes a ``crashed`` row with its message."""
+def run_stages(spec: EpisodeSpec) -> Iterator[Any]:
+    """One episode in two stages: its result, not yet judged, then its reference's outcome.
+
+    The pool gives each stage a deadline of its own, so that the reference closed loop (run
+    here, off the episode's clock) never costs the episode its result: a reference that is
+    killed at its deadline, or dies, is recorded as such (``reference_lost``) and the episode
+    keeps its row. ``judged`` makes the two into the episode's result. Any exception in the
+    episode becomes a ``crashed`` row with its message.
+    """
     sc = spec.scenario  # made once (a generated scenario is made here, in the worker)
     ident = _identity(spec, sc)
     t0 = time.perf_counter()
     try:
         backend = registry.create(spec.solver, sc.profile, sc.warm_start)
-        episode = run_episode(sc, spec.solver, backend, spec.quality)
+        instrument = spec.solver in registry.INSTRUMENTS  # it solves nothing: no plan quality to measure
+        episode = run_episode(sc, spec.solver, backend, "off" if instrument else spec.quality)
     except Exception as exc:  # a crashing backend is a result, not the end of the run
         last = traceback.extract_tb(exc.__traceback__)[-1:]
         where = f" at {last[0].filename}:{last[0].lineno}" if last else ""
-        return failed_row(spec, Status.CRASHED, f"{type(exc).__name__}: {exc}{where}", sc)
+        row = ident | {"status": str(Status.CRASHED), "failed": True, "termination": str(Status.CRASHED),
+                       "message": f"{type(exc).__name__}: {exc}{where}"}
+        yield row, []
+        yield reference_of(spec, sc, row)
+        return
     steps = [ident_step | row for row in episode.steps
              for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
     wall = {"wall_time_s": time.perf_counter() - t0}
     row = ident | episode.summary | wall | {"message": ""}
-    return row | attribute(sc.reference_outcome, row), steps
+    yield row, steps
+    yield reference_of(spec, sc, row)
+
+
+def judged(result: Result, reference: dict[str, Any]) -> Result:
+    """An episode's result (``run_stages``' first stage) judged beside its reference's outcome."""
+    row, steps = result
+    why = str(reference.get("message") or "")  # a reference that gave no outcome says why
+    if why and not row.get("message"):
+        row = row | {"message": why}
+    return row | attribute(reference, row), steps
+
+
+def reference_lost(status: Status, why: str) -> dict[str, Any]:
+    """The outcome recorded for a reference closed loop that gave none (killed at its deadline, or dead)."""
+    return {"status": str(status), "termination": str(status), "message": f"reference: {why}"}
+
+
+def run_one(spec: EpisodeSpec) -> Result:
+    """Run one episode and judge it, in this process (``run_stages`` without deadlines)."""
+    first, reference = run_stages(spec)
+    return judged(first, reference)
+
+
+_REFERENCES: OrderedDict[str, dict[str, Any]] = OrderedDict()  # per worker: reference outcomes by scenario
+
+
+def reference_of(spec: EpisodeSpec, sc: Scenario, row: dict[str, Any]) -> dict[str, Any]:
+    """The reference closed loop's outcome on ``sc``: carried (certified), the episode itself, or run now.
+
+    Run in the worker after the episode, off its clock, once per scenario and worker; none under
+    ``--quality off`` (nothing is judged then) or for an instrument (``null``: it solves nothing).
+    A reference that raises is recorded as ``crashed``.
+    """
+    if sc.reference:
+        return sc.reference_outcome
+    if spec.quality == "off" or spec.solver in registry.INSTRUMENTS:  # nothing is judged, or nothing solved
+        return {}
+    ref = sc.with_(profile=REFERENCE_PROFILE, warm_start="shifted")
+    if spec.solver == REFERENCE_SOLVER and ref == sc:
+        return outcome(row)
+    key = episode_id(ref, REFERENCE_SOLVER, None)
+    if key in _REFERENCES:
+        _REFERENCES.move_to_end(key)
+        return _REFERENCES[key]
+    try:
+        backend = registry.create(REFERENCE_SOLVER, ref.profile, ref.warm_start)
+        found = outcome(run_episode(ref, REFERENCE_SOLVER, backend, "off").summary)
+    except Exception as exc:  # the reference failing is a result too
+        found = {"status": str(Status.CRASHED), "termination": str(Status.CRASHED),
+                 "message": f"reference: {type(exc).__name__}: {exc}"}
+    _REFERENCES[key] = found
+    while len(_REFERENCES) > 256:
+        _REFERENCES.popitem(last=False)
+    return found

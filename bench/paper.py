@@ -203,11 +203,12 @@ CLAIMS: tuple[Claim, ...] = (
 
 # -- the paper's open questions (fig8-9 varied; scenarios.open_questions) -----------------------
 SS_STUCK_MS_CONVERGES = "SS held back, MS gets past"
+BOTH_CONVERGE, BOTH_PASS_STALL = "both converge", "both pass the obstacle, then stall near the goal"
 NEAR_GOAL = 0.1  # [m]: an episode that ends this close got past the obstacle (the goal stall is another matter)
 
 
 def _past(ep: pd.Series) -> bool:
-    return ep.termination == "converged" or float(ep.final_error) < NEAR_GOAL
+    return ep.termination == Status.CONVERGED or float(ep.final_error) < NEAR_GOAL
 
 
 def _outcome(ss: pd.Series, ms: pd.Series) -> str:
@@ -219,8 +220,10 @@ def _outcome(ss: pd.Series, ms: pd.Series) -> str:
     ends within NEAR_GOAL of the goal.
     """
     a, b = _past(ss), _past(ms)
-    return ("both get past" if a and b else SS_STUCK_MS_CONVERGES if b else
-            "MS held back, SS gets past" if a else "both held back")
+    if a and b:  # worded from how the loops ended: beside a table of `stuck`, "get past" alone misleads
+        both = ss.termination == Status.CONVERGED and ms.termination == Status.CONVERGED
+        return BOTH_CONVERGE if both else BOTH_PASS_STALL
+    return SS_STUCK_MS_CONVERGES if b else "MS held back, SS gets past" if a else "both held back"
 
 
 def placement_table(results: pd.DataFrame) -> pd.DataFrame:
@@ -259,7 +262,7 @@ def placement_answer(table: pd.DataFrame) -> str:
     if table.empty:
         return ""
     hits = table[table.outcome == SS_STUCK_MS_CONVERGES]
-    counts = ", ".join(f"{k} {v}" for k, v in table.outcome.value_counts().items())
+    counts = ", ".join(f"{k}: {v}" for k, v in table.outcome.value_counts().items())
     if hits.empty:
         return (f"Over {len(table)} obstacle positions ({counts}; getting past: converging or ending within "
                 f"{NEAR_GOAL:g} m of the goal), single shooting is never held back where multiple shooting gets "
@@ -290,7 +293,7 @@ def terminal_answer(table: pd.DataFrame) -> str:
     without = table[table["terminal weight"] == "none"]
     if with_p.empty or without.empty:
         return ""
-    gone = (with_p.termination == "converged").all()
+    gone = bool((with_p.termination == Status.CONVERGED).all())
     same = len(with_p) == 2 and abs(with_p["final x [m]"].diff().iloc[-1]) + abs(
         with_p["final y [m]"].diff().iloc[-1]) < 1e-3
     return (f"With the terminal cost the stall {'disappears' if gone else 'remains'}: final error "
@@ -323,11 +326,13 @@ def substeps_answer(table: pd.DataFrame) -> str:
         return ""
     clear = table[~table.collision & (table.k > 0)]
     if clear.empty:
-        return f"No k up to {int(table.k.max())} keeps the path clear between samples."
+        cuts = ", ".join(f"k = {int(r.k)} by {r['cut [mm]']:.3g} mm" for _, r in table.iterrows() if r.collision)
+        return (f"No k up to {int(table.k.max())} keeps the path clear between samples (the exact continuous "
+                f"check: {cuts}).")
     k = clear.iloc[0]
     later = table[(table.k > k.k) & table.collision]
     again = ", ".join(str(int(v)) for v in later.k)
-    tail = (f" (k = {again} cut again, by at most {later['cut [mm]'].max():.1f} mm: a different path, and "
+    tail = (f" (k = {again} cut again, by at most {later['cut [mm]'].max():.3g} mm: a different path, and "
             "points between the substeps)" if not later.empty else "")
     return (f"The smallest k with no collision is {int(k.k)}: its median step takes "
             f"{k['median step [ms]']:.2f} ms, {k['times k = 0']:.1f} times the paper's formulation{tail}.")

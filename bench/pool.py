@@ -10,6 +10,7 @@ holds there; a task whose worker is lost is run again before it is recorded as `
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing as mp
 import os
 import pickle
@@ -17,7 +18,7 @@ import select
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from multiprocessing.connection import Connection, wait
@@ -25,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from mpcbench.bench import store
-from mpcbench.bench.jobs import EpisodeSpec, Result, failed_row, run_one
+from mpcbench.bench.jobs import EpisodeSpec, Result, failed_row, judged, reference_lost, run_stages
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 
@@ -88,7 +89,8 @@ def _worker(conn: Connection, parent: int) -> None:
             return
         if spec is None:
             return
-        conn.send(run_one(spec))
+        for stage in run_stages(spec):  # each stage is sent as soon as it is done
+            conn.send(stage)
 
 
 @dataclass
@@ -96,7 +98,8 @@ class _Slot:
     process: Any
     conn: Connection
     spec: EpisodeSpec | None = None
-    started: float = 0.0
+    started: float = 0.0  # when its current stage started
+    ran: Result | None = None  # the episode's result while its reference runs (``run_stages``)
     used: bool = False  # has run an episode
     exclusive: bool = False  # ran a backend that needs its own process: retire after it
 
@@ -132,7 +135,7 @@ class LocalPool:
         for _ in range(3):
             try:
                 slot.conn.send(spec)
-                slot.spec, slot.started, slot.used = spec, time.monotonic(), True
+                slot.spec, slot.started, slot.used, slot.ran = spec, time.monotonic(), True, None
                 slot.exclusive = own_process(spec.solver)
                 return slot
             except OSError:  # BrokenPipeError: it died between episodes
@@ -175,22 +178,28 @@ class LocalPool:
                             result = slot.conn.recv()
                         except (EOFError, OSError):
                             result = None
-                        if result is not None:
+                        ran = slot.ran
+                        if result is not None and ran is None:  # the episode: now its reference
+                            slot.ran, slot.started = result, time.monotonic()
+                            continue
+                        if result is not None and ran is not None:
                             slot.spec = None
-                            on_result(result)
+                            on_result(judged(ran, result))
                             if slot.exclusive:
                                 self._retire(slot, kill=True)
                                 slots[i] = self._spawn()
                             continue
                     if slot.process.sentinel in ready or not slot.process.is_alive():
                         slot.process.join(timeout=1)
-                        why = f"worker {_signal_name(slot.process.exitcode)}"
-                        on_result(failed_row(spec, Status.CRASHED, why))
+                        status, why = Status.CRASHED, f"worker {_signal_name(slot.process.exitcode)}"
                     elif time.monotonic() - slot.started >= self.timeout:
-                        why = f"no result within {self.timeout:g} s; worker killed"
-                        on_result(failed_row(spec, Status.TIMEOUT, why))
+                        status, why = Status.TIMEOUT, f"no result within {self.timeout:g} s; worker killed"
                     else:
                         continue
+                    if slot.ran is None:
+                        on_result(failed_row(spec, status, why))
+                    else:  # the episode is done: its reference is what was lost
+                        on_result(judged(slot.ran, reference_lost(status, why)))
                     self._retire(slot, kill=True)
                     slots[i] = self._spawn()
         finally:
@@ -206,9 +215,10 @@ class LocalPool:
 class ChildFailed(RuntimeError):
     """A forked child that gave no result: killed at its deadline, or dead."""
 
-    def __init__(self, status: Status, why: str) -> None:
+    def __init__(self, status: Status, why: str, done: list[Any] | None = None) -> None:
         super().__init__(why)
         self.status = status
+        self.done = done or []  # the stages the call had finished (``_children``)
 
 
 def _read(f: Any, n: int, deadline: float) -> bytes | None:
@@ -225,13 +235,14 @@ def _read(f: Any, n: int, deadline: float) -> bytes | None:
     return bytes(buf)
 
 
-def _children(calls: list[Callable[[], Any]], timeout: float) -> Iterator[Any]:
-    """``call()`` of each of ``calls``, in order, in forked children, each within ``timeout`` seconds.
+def _children(calls: list[Callable[[], Iterable[Any]]], timeout: float) -> Iterator[list[Any] | ChildFailed]:
+    """The stages of each of ``calls``, in order, made in forked children, each stage within ``timeout`` seconds.
 
-    One child makes the calls one after the other and sends each result back (pickled) once
-    it has it, so a batch pays for one fork, not one per call. A call past its limit (its
-    child is killed) or whose child dies gives a ``ChildFailed`` in its place, and a new child
-    takes the calls after it.
+    A call yields its stages (``run_stages``: the episode, then its reference); each gets its
+    own deadline. One child makes the calls one after the other and sends each stage back
+    (pickled) once it has it, so a batch pays for one fork, not one per call. A call past a
+    stage's limit (its child is killed) or whose child dies gives a ``ChildFailed`` in its
+    place, holding the stages it had finished, and a new child takes the calls after it.
     """
     i = 0
     while i < len(calls):
@@ -245,9 +256,10 @@ def _children(calls: list[Callable[[], Any]], timeout: float) -> Iterator[Any]:
             try:
                 with os.fdopen(write_fd, "wb") as f:
                     for call in calls[i:]:
-                        blob = pickle.dumps(call())
-                        f.write(len(blob).to_bytes(8, "little") + blob)
-                        f.flush()
+                        for stage in itertools.chain(((True, x) for x in call()), [(False, None)]):
+                            blob = pickle.dumps(stage)
+                            f.write(len(blob).to_bytes(8, "little") + blob)
+                            f.flush()
             finally:
                 os._exit(0)
         os.close(write_fd)
@@ -255,26 +267,34 @@ def _children(calls: list[Callable[[], Any]], timeout: float) -> Iterator[Any]:
         try:
             with os.fdopen(read_fd, "rb", buffering=0) as f:
                 while i < len(calls):
-                    deadline = time.monotonic() + timeout
-                    try:
-                        head = _read(f, 8, deadline)
-                        data = _read(f, int.from_bytes(head, "little"), deadline) if head is not None else None
-                    except TimeoutError:
-                        os.kill(pid, signal.SIGKILL)
-                        os.waitpid(pid, 0)
-                        alive = False
-                        i += 1
-                        yield ChildFailed(Status.TIMEOUT, f"no result within {timeout:g} s; child killed")
-                        break
-                    if data is None:  # the child died before this call's result
-                        _, status = os.waitpid(pid, 0)
-                        alive = False
-                        code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-                        i += 1
-                        yield ChildFailed(Status.CRASHED, f"child {_signal_name(code)}")
-                        break
+                    done: list[Any] = []
+                    while True:
+                        deadline = time.monotonic() + timeout
+                        try:
+                            head = _read(f, 8, deadline)
+                            data = _read(f, int.from_bytes(head, "little"), deadline) if head is not None else None
+                        except TimeoutError:
+                            os.kill(pid, signal.SIGKILL)
+                            os.waitpid(pid, 0)
+                            alive = False
+                            why = f"no result within {timeout:g} s; child killed"
+                            failed = ChildFailed(Status.TIMEOUT, why, done)
+                            break
+                        if data is None:  # the child died before this call's next stage
+                            _, status = os.waitpid(pid, 0)
+                            alive = False
+                            code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+                            failed = ChildFailed(Status.CRASHED, f"child {_signal_name(code)}", done)
+                            break
+                        more, stage = pickle.loads(data)
+                        if not more:
+                            break
+                        done.append(stage)
                     i += 1
-                    yield pickle.loads(data)
+                    if not alive:
+                        yield failed
+                        break
+                    yield done
         finally:
             if alive:  # done (it exits), or the caller stopped asking (it is killed)
                 if i < len(calls):
@@ -289,10 +309,10 @@ def in_child(fn: Callable[..., Any], *args: Any, timeout: float = 3600.0) -> Any
     copies of one native library) and for executors without a timeout of their own. Raises
     ``ChildFailed`` when the child is killed at its deadline or dies.
     """
-    [out] = _children([lambda: fn(*args)], timeout)
+    [out] = _children([lambda: [fn(*args)]], timeout)
     if isinstance(out, ChildFailed):
         raise out
-    return out
+    return out[0]
 
 
 def forked_results(specs: list[EpisodeSpec], timeout: float) -> Iterator[Result]:
@@ -308,8 +328,13 @@ def forked_results(specs: list[EpisodeSpec], timeout: float) -> Iterator[Result]
         else:
             runs[-1].append(spec)
     for run in runs:
-        for spec, out in zip(run, _children([partial(run_one, s) for s in run], timeout), strict=True):
-            yield failed_row(spec, out.status, str(out)) if isinstance(out, ChildFailed) else out
+        for spec, out in zip(run, _children([partial(run_stages, s) for s in run], timeout), strict=True):
+            if not isinstance(out, ChildFailed):
+                yield judged(*out)
+            elif out.done:  # the episode is done: its reference is what was lost
+                yield judged(out.done[0], reference_lost(out.status, str(out)))
+            else:
+                yield failed_row(spec, out.status, str(out))
 
 
 def run_forked(spec: EpisodeSpec, timeout: float) -> Result:
@@ -391,8 +416,6 @@ def run_dask(specs: Sequence[EpisodeSpec], client: Any, timeout: float, on_resul
     At most ``DASK_AHEAD`` tasks per worker are submitted ahead of their results, and one more
     as each finishes, so that the client's memory does not grow with the grid.
     """
-    import itertools
-
     from distributed import as_completed
 
     workers = max(1, len(client.scheduler_info().get("workers", {})))

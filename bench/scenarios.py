@@ -122,11 +122,10 @@ class Scenario:
         if self.plant == "exact" and self.problem.dynamics.exact_flow is None:
             # no closed form (unicycle-dyn): the most accurate plant there is, recorded as such
             object.__setattr__(self, "plant", "cvodes")
-        for name in ("max_steps", "stuck_window"):
+        for name, least, what in (("max_steps", 1, "a positive"), ("stuck_window", 0, "a non-negative")):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < (name == "max_steps"):
-                raise ProblemError(name, value, "must be a positive integer" if name == "max_steps"
-                                   else "must be a non-negative integer")
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ProblemError(name, value, f"must be {what} integer")
         for name in ("tol", "stuck_tol"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:

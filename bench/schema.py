@@ -185,8 +185,16 @@ COLUMNS: tuple[Column, ...] = (
     _e("reference_status", "string", description="how the reference's episode ended"),
     _e("steps_vs_reference", "float64", "", "steps minus the reference's (both converged)",
        report="steps vs reference", fmt="+.0f"),
+    _e("cost_vs_reference", "float64", "", "closed-loop cost over the reference's (both converged)",
+       report="cost vs reference", fmt=".3f"),
+    _e("reference_solved", "bool", description="the reference's closed loop converged on this scenario"),
     _e("failure_kind", "string", description="solver (the reference solved it) or formulation (it did not "
                                              "either), for an episode that did not succeed"),
+    _e("succeeded", "bool", description="converged, and a closed loop as good as the reference's (cost, control "
+                                        "variation, accurate steps: bench/attribution.py RULES)",
+       rule=Flip(False, "no longer succeeds", "now succeeds"), history=True, report="succeeded"),
+    _e("lacks", "string", description="what an episode that did not succeed lacks (empty when it succeeded)",
+       report="lacks"),
     # the plans' quality on the exact NLP (bench/quality.py), measured off the clock
     *(c for name, unit, what in (("dyn_gap", "", "largest dynamics gap under the problem's integrator"),
                                  ("u_violation", "", "largest control-bound violation of a plan"),
@@ -196,10 +204,10 @@ COLUMNS: tuple[Column, ...] = (
       for c in (_e(f"{name}_max", "float64", unit, f"{what}, over the episode", history=name == "suboptimality"),
                 _e(f"{name}_p95", "float64", unit, f"{what}, 95th percentile over the steps"))),
     _e("u0_deviation", "float64", "", "largest |u0 - u0_ref| over the episode (sampled steps)"),
-    # no regression rule: under --quality sample, which steps a reference judges depends on the clock
     _e("success_rate", "float64", "", "steps solved, within the profile's violation and suboptimality",
        history=True, report="accurate steps", fmt=".2f"),
     _e("quality_steps", "int64", description="steps with a reference solve"),
+    _e("ref_failures", "int64", description="steps whose reference solve failed (nothing measured against it)"),
     _e("quality_time_s", "float64", "s", "the quality checks' own time (off the clock)"),
     # time
     _e("build_time_s", "float64", "s", "Backend.setup", report="build"),
@@ -248,7 +256,9 @@ COLUMNS: tuple[Column, ...] = (
     _s("suboptimality", "float64", "", "(objective - ref) / max(|ref|, 0.01)"),
     _s("u0_deviation", "float64", "", "|u0 - u0_ref|_inf"),
     _s("success", "bool", description="solved, within the profile's tolerances"),
-    _s("quality_sampled", "bool", description="a reference solve judged this step"),
+    _s("quality_sampled", "bool", description="a reference solve was made at this step"),
+    _s("ref_status", "string", description="the step's reference solve: solved, solved-cold (from the cold start "
+                                           "only), failed, or empty (none made)"),
 )
 
 # Step columns renamed since version 0.1.0 (runs made before are read under the new names).
@@ -301,6 +311,10 @@ def conform(df: pd.DataFrame, level: str) -> pd.DataFrame:
     df = df.rename(columns={k: v for k, v in RENAMED.items() if k in df and v not in df})
     if level == EPISODE and "failed" not in df and "status" in df:
         df["failed"] = df.status.isin([str(s) for s in FAILURES])
+    if level == EPISODE and "succeeded" not in df and "status" in df:  # a run judged before the verdict rules
+        df["succeeded"] = df.status == Status.CONVERGED
+    if level == EPISODE and "reference_solved" not in df and "reference_status" in df:
+        df["reference_solved"] = df.reference_status == Status.CONVERGED
     if level == STEP and "steady" not in df and "step" in df:
         df["steady"] = df.step > 0
     if level == STEP and "solver_ok" not in df and "solver_status" in df:

@@ -77,7 +77,7 @@ def plain(v: float) -> str:
     """A tick label without an exponent where one is not needed: 1000, 12.5, 0.002, 1e-08."""
     if v == 0 or 1e-3 <= abs(v) < 1e6:
         return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
-    return f"{v:.0e}"
+    return f"{v:.2g}"  # 1.5e-08 and 2e-08 stay apart
 
 
 # Line style and marker per drawn backend, so that paths that coincide stay visible.
@@ -110,6 +110,14 @@ def _scene(ax: Any, config: dict[str, Any]) -> None:
 
 def _xy(steps: pd.DataFrame, final: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.append(steps.x.to_numpy(), final[0]), np.append(steps.y.to_numpy(), final[1])
+
+
+def _counted(episodes: list[tuple[str, pd.DataFrame, np.ndarray]]) -> str:
+    """What the overlaid paths are: "3 backends", "1 backend in 8 variants", "2 backends in 5 variants"."""
+    backends = list(dict.fromkeys(label.split(" [")[0] for label, *_ in episodes))
+    variants = list(dict.fromkeys(label.split(" [", 1)[1] for label, *_ in episodes if " [" in label))
+    head = f"{len(backends)} backend{'s' if len(backends) != 1 else ''}"
+    return f"{head} in {len(variants)} variants" if len(variants) > 1 else head
 
 
 def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, np.ndarray]],
@@ -162,7 +170,7 @@ def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, n
     overlay.set_ylabel("y [m]")
     overlay.legend(loc="best")
     fig.tight_layout()
-    parts = ([f"{n} backends overlaid (a line style and marker each), then one panel per backend"]
+    parts = ([f"{_counted(episodes)} overlaid (a line style and marker each), then one panel per path"]
              if n > 1 else [])
     if drew_pred:
         parts.append(f"thin black lines with dots: the predicted horizon (its nodes) every {every_k} steps")
@@ -286,7 +294,8 @@ def trend(history: pd.DataFrame) -> Image:
     return png(fig)
 
 
-OUTCOME_COLORS = {"both get past": "#4c9a5b", "SS held back, MS gets past": "#e3a21a",
+OUTCOME_COLORS = {"both converge": "#2f7d3f", "both pass the obstacle, then stall near the goal": "#6fae7b",
+                  "SS held back, MS gets past": "#e3a21a",
                   "MS held back, SS gets past": "#5b7bd6", "both held back": "#b84a4a"}
 
 
@@ -306,11 +315,12 @@ def placement_map(table: pd.DataFrame) -> tuple[Image, str]:
     ax.set_ylabel("across the segment [m] (+: left)")
     present = [k for k in OUTCOME_COLORS if k in set(table.outcome)]
     handles = [plt.Rectangle((0, 0), 1, 1, color=OUTCOME_COLORS[k]) for k in present]
-    ax.legend(handles, present, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=4, fontsize=7.5)
+    ax.legend(handles, present, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=min(3, len(present)) or 1,
+              fontsize=7.5)
     fig.tight_layout()
     caption = ("one cell per obstacle position of fig8-9 (same start, goal and radius), coloured by whether "
-               "single (SS) and multiple shooting (MS) got past the obstacle; the numbers are their final "
-               "errors [m]")
+               "single (SS) and multiple shooting (MS) got past the obstacle (converged, or stalled near the "
+               "goal: the table's termination says which); the numbers are their final errors [m]")
     return png(fig), caption
 
 
@@ -324,9 +334,9 @@ def sweep_table(results: pd.DataFrame) -> pd.DataFrame:
     swept = results[results.knob.fillna("") != ""]
     if swept.empty:
         return pd.DataFrame()
-    refd = swept.assign(ref_ok=(swept.reference_status == "converged").where(swept.reference_status != ""))
+    refd = swept.assign(ref_ok=swept.reference_solved.where(swept.reference_status != ""))
     table = refd.groupby(["scenario", "knob", "knob_value", "solver"], sort=True).agg(
-        episodes=("status", "size"), success=("status", lambda s: 100.0 * float((s == "converged").mean())),
+        episodes=("status", "size"), success=("succeeded", lambda s: 100.0 * float(s.mean())),
         reference=("ref_ok", lambda s: 100.0 * float(s.mean()) if s.notna().any() else np.nan)).reset_index()
     return table.rename(columns={"success": "success [%]", "reference": "reference [%]"})
 

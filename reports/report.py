@@ -39,8 +39,9 @@ def header_table(meta: dict[str, Any]) -> pd.DataFrame:
         ("platform", machine.get("platform", "?")),
         ("Python", machine.get("python", "?")),
         ("command", meta.get("command", "")),
-        ("run wall time [s]", f"{meta.get('wall_time_s', float('nan')):.1f}"),
     ]
+    if isinstance(meta.get("wall_time_s"), (int, float)):  # what was not measured is left out, not shown as nan
+        rows.append(("run wall time [s]", f"{meta['wall_time_s']:.1f}"))
     return pd.DataFrame(rows, columns=["field", "value"])
 
 
@@ -98,7 +99,7 @@ def episode_tables(results: pd.DataFrame, columns: dict[str, tuple[str, str, str
 
 def collision_text(results: pd.DataFrame) -> tuple[str, pd.DataFrame]:
     """Collisions in one sentence (how deep, where) and a table of the colliding episodes."""
-    hit = results[results.status == "collision"]
+    hit = results[results.collided]
     if hit.empty:
         return "", pd.DataFrame()
     depth = hit.collision_depth if "collision_depth" in hit else pd.Series(np.nan, index=hit.index)
@@ -108,12 +109,13 @@ def collision_text(results: pd.DataFrame) -> tuple[str, pd.DataFrame]:
     nodes = int((where == "node").sum())
     place = (f"between samples in {between} and at a node in {nodes}" if between or nodes
              else "(this run does not record where)")
-    converged = int(hit.termination.eq("converged").sum()) if "termination" in hit else 0
+    converged = int(hit.converged.sum())
     n = len(hit)
     text = (f"{n} episode{'s' if n != 1 else ''} end{'s' if n == 1 else ''} `collision`: the robot's path cut at "
-            f"most {depth.max():.1f} mm (median {depth.median():.1f} mm) into the obstacle grown by the robot "
-            f"radius, {place}. Obstacle constraints hold at the nodes (and, with `obstacle_substeps`, at points "
-            "inside each interval), so the continuous path can cut a corner between two constrained points; "
+            f"most {depth.max():.3g} mm (median {depth.median():.3g} mm) into the obstacle grown by the robot "
+            f"radius, {place}, by the exact minimum distance over each sampling interval. Obstacle constraints "
+            "hold at the nodes (and, with `obstacle_substeps`, at points inside each interval), so the continuous "
+            "path can cut a corner between two constrained points; "
             f"`termination` says how the loop itself ended ({converged} of them reached the goal).")
     table = pd.DataFrame({"scenario": hit.scenario, "variant": hit.variant, "backend": hit.solver,
                           "cut [mm]": depth, "where": where, "termination": hit.termination})
@@ -124,12 +126,15 @@ def collision_text(results: pd.DataFrame) -> tuple[str, pd.DataFrame]:
 def settings_table(meta: dict[str, Any], profiles: list[str] | None = None) -> pd.DataFrame:
     """Every backend's route and effective solver settings per profile run, as run.json records them."""
     rows = []
+    judged = (meta.get("verdict") or {}).get("tolerances") or {}
     for name, b in sorted(meta.get("backends", {}).items()):
         options = ", ".join(f"{k}={v}" for k, v in sorted(b.get("options", {}).items()))
         by_profile = b.get("profiles", {"default": b.get("settings", {})})
         for profile in profiles or ["default"]:
             settings = ", ".join(f"{k}={v}" for k, v in sorted(by_profile.get(profile, {}).items()))
-            rows.append({"backend": name, "profile": profile, "route": b.get("route", ""),
+            tol = judged.get(profile)
+            at = f"violation <= {tol['violation']:g}, suboptimality <= {tol['suboptimality']:g}" if tol else ""
+            rows.append({"backend": name, "profile": profile, "judged at": at, "route": b.get("route", ""),
                          "qp_form": b.get("qp_form", ""), "options": options, "settings": settings,
                          "quirks": ", ".join(b.get("quirks", []))})
     return pd.DataFrame(rows)
@@ -204,27 +209,26 @@ def totals(frames: Iterable[pd.DataFrame]) -> pd.DataFrame:
     acc: pd.DataFrame | None = None
     for df in frames:
         reached = df.converged & (df.steps >= 0)
-        part = df.assign(goal=df.converged.astype(int), failed=df.failed.astype(int),
+        part = df.assign(goal=df.converged.astype(int), failed=df.failed.astype(int), won=df.succeeded.astype(int),
                          goal_steps=df.steps.where(reached, 0), error=df.final_error.fillna(0.0),
                          errors=df.final_error.notna().astype(int)).groupby(TOTAL_KEYS, sort=False).agg(
-            episodes=("episode_id", "size"), goal=("goal", "sum"), failed=("failed", "sum"),
+            episodes=("episode_id", "size"), goal=("goal", "sum"), failed=("failed", "sum"), won=("won", "sum"),
             goal_steps=("goal_steps", "sum"), error=("error", "sum"), errors=("errors", "sum"),
             clearance=("min_clearance", "min"))
         both = part if acc is None else pd.concat([acc, part])
         acc = both.groupby(level=TOTAL_KEYS, sort=False).agg(
-            {"episodes": "sum", "goal": "sum", "failed": "sum", "goal_steps": "sum", "error": "sum",
+            {"episodes": "sum", "goal": "sum", "failed": "sum", "won": "sum", "goal_steps": "sum", "error": "sum",
              "errors": "sum", "clearance": "min"})
     if acc is None or acc.empty:
         return pd.DataFrame(columns=["backend", "episodes"])
     acc = acc.reset_index()
     counts = acc.pivot_table(index="solver", columns="status", values="episodes", aggfunc="sum", fill_value=0)
-    per = acc.groupby("solver").agg({"episodes": "sum", "goal": "sum", "failed": "sum", "goal_steps": "sum",
-                                      "error": "sum", "errors": "sum", "clearance": "min"})
-    converged = counts["converged"] if "converged" in counts else 0
+    per = acc.groupby("solver").agg({"episodes": "sum", "goal": "sum", "failed": "sum", "won": "sum",
+                                      "goal_steps": "sum", "error": "sum", "errors": "sum", "clearance": "min"})
     board = pd.DataFrame({
         "backend": per.index,
         "episodes": per.episodes.to_numpy(),
-        "success [%]": (100.0 * converged / per.episodes).to_numpy(),
+        "success [%]": (100.0 * per.won / per.episodes).to_numpy(),
         "goal reached [%]": (100.0 * per.goal / per.episodes).to_numpy(),
         **{str(s): counts[s].to_numpy() for s in counts.columns},
         "failed": per.failed.to_numpy(),
@@ -239,6 +243,31 @@ TOTAL_COLUMNS = ("backend", "episodes", "success [%]", "goal reached [%]", "fail
                  "mean final error [m]", "min clearance [m]")
 TOTAL_FORMATS = {"success [%]": ".1f", "goal reached [%]": ".1f", "mean steps to goal": ".1f",
                  "mean final error [m]": "sig3", "min clearance [m]": "sig3"}
+
+
+def success_text(meta: dict[str, Any], profiles: list[str]) -> str:
+    """What `success` means in this run, with the thresholds of the profiles it ran."""
+    rules = (meta.get("verdict") or {}).get("rules") or {}
+    ref = (meta.get("verdict") or {}).get("reference", "the reference")
+    if not rules:
+        return "`success`: episodes that reached the goal without a collision or a solver failure."
+    shown = "; ".join(f"{p}: {rules[p]}" for p in profiles if p in rules) or "; ".join(
+        f"{p}: {r}" for p, r in rules.items())
+    return ("`success`: the loop reached the goal without a collision beyond tolerance, and its closed loop is as "
+            f"good as the reference's ({ref}, the scenario's own closed loop, off the clock) — {shown}. Without "
+            "quality checks (`--quality off`) neither the reference nor accuracy is judged.")
+
+
+def _attributed(results: pd.DataFrame) -> str:
+    """" Of the N that did not succeed, F are shared with the reference ..." (empty without references)."""
+    if "failure_kind" not in results or not (results.failure_kind.fillna("") != "").any():
+        return ""
+    short = results[~results.succeeded]
+    kinds = short.failure_kind.value_counts()
+    form, solver = int(kinds.get("formulation", 0)), int(kinds.get("solver", 0))
+    return (f" Of the {plural(len(short), 'episode')} that did not succeed, {form} "
+            f"{'are' if form != 1 else 'is'} the formulation's (the reference's own closed loop did not succeed "
+            f"there either) and {solver} the backends' (see Against the reference).")
 
 
 def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, paper: bool,
@@ -262,7 +291,8 @@ def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, pa
                 f"the tables and figures below show a fixed sample of {len(results)} of them.")
     ended = ", ".join(f"{k} {v}" for k, v in counts.items())
     lines = [what,
-             f"Outcomes: {ended}" + (" (collisions explained under Episodes)." if "collision" in counts else ".")]
+             f"Outcomes: {ended}" + (" (collisions explained under Episodes)." if results.collided.any() else ".")
+             + _attributed(results)]
     if paper and claims is not None and not claims.empty:
         c = claims.verdict.value_counts()
         lines.append(f"Paper claims: {c.get('reproduced', 0)} reproduced, {c.get('differs', 0)} differ, "
@@ -295,8 +325,8 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     every = tables.get("totals")
     if every is not None and (every.empty or int(every.episodes.sum()) <= len(results)):
         every = None  # the report holds every episode: no sample to speak of
-    doc.add(Bullets(verdict(results, claims, speed.fastest_line(board, n_common), paper, every), box=True),
-            Contents())
+    fastest = speed.fastest_line(board, n_common, results)
+    doc.add(Bullets(verdict(results, claims, fastest, paper, every), box=True), Contents())
     sample = meta.get("steps_sample")
     if every is not None:  # a grid too large to hold: a fixed sample; the totals count all
         doc.add(Text(f"This grid has {int(every.episodes.sum())} episodes. Every table and figure below uses a "
@@ -311,8 +341,10 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                      "episode ids); every episode-level table uses every episode."))
     n_back = results.solver.nunique()
     doc.add(Heading("Scoreboard"),
-            Text("`success`: episodes that reached the goal without a collision or a solver failure; "
-                 "`goal reached`: the loop converged, collision or not; median and p95 over every steady step "
+            Text(success_text(meta, sorted(set(results.profile)) if "profile" in results else [])
+                 + " `goal reached`: the loop converged, collision or not; `accurate steps`: the mean share of "
+                 "an episode's steps within the profile's violation and suboptimality tolerances; median and p95 "
+                 "over every steady step "
                  "(each episode's first solve is reported apart). `times the fastest`: the shifted geometric "
                  f"mean (shift {speed.SHIFT_S * 1e3:.1f} ms) of each episode's median step time, divided by the "
                  "fastest backend's, so 2.00 reads \"twice as slow as the fastest\"; an episode whose solver "
@@ -348,7 +380,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                  + (f" Every episode: {shared}." if shared else "")))
     collided, hit = collision_text(results)
     if collided:
-        doc.add(Text(collided), Table("Collisions", hit, formats={"cut [mm]": ".1f"}))
+        doc.add(Text(collided), Table("Collisions", hit, formats={"cut [mm]": "sig3"}))
     doc.add(*episode_tabs)
     for name in dict.fromkeys(results.scenario):
         figs = _scenario_figures(str(name), results, steps, meta)
@@ -384,7 +416,8 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     settings = settings_table(meta, profiles)
     run_blocks: list[Block] = [Table("Run metadata", header_table(meta))]
     if not settings.empty:
-        run_blocks.append(Table("Backend settings (effective, as passed to each solver)", settings))
+        run_blocks.append(Table("Backend settings (effective, as passed to each solver, beside the tolerances "
+                                "its steps are judged at)", settings))
     run_blocks.append(Table("Package versions", package_table(meta)))
     doc.add(Heading("Run"), Details("Run metadata, backend settings and package versions", run_blocks))
     return doc
@@ -449,7 +482,7 @@ def open_questions(tables: Mapping[str, pd.DataFrame | None], notes: Mapping[str
     if substeps is not None and not substeps.empty:
         blocks += [Heading("With obstacle substeps", 3), Text(notes.get("open_substeps", "")),
                    Table("fig8-9 with ipopt-ms, obstacles kept out at k points inside each interval", substeps,
-                         formats={"cut [mm]": ".2f", "median step [ms]": "sig3", "times k = 0": ".2f"})]
+                         formats={"cut [mm]": "sig3", "median step [ms]": "sig3", "times k = 0": ".2f"})]
     if placement is not None and not placement.empty:
         image, caption = plots.placement_map(placement)
         blocks += [Heading("Where single shooting is stuck and multiple shooting converges", 3),

@@ -71,8 +71,9 @@ def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame
         rows.append({
             "backend": solver,
             "episodes": len(eps),
-            "success [%]": 100.0 * float((eps.status == "converged").mean()),
+            "success [%]": 100.0 * float(eps.succeeded.mean()),
             "goal reached [%]": 100.0 * float(eps.converged.mean()),
+            "accurate steps [%]": 100.0 * float(eps.success_rate.mean()) if "success_rate" in eps else np.nan,
             "sgm": shifted_geomean(episode_time(mine)) if len(mine) else np.nan,
             "median [ms]": float(np.median(times)) * 1e3 if times.size else np.nan,
             "p95 [ms]": float(np.percentile(times, 95)) * 1e3 if times.size else np.nan,
@@ -80,7 +81,7 @@ def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame
     df = pd.DataFrame(rows)
     if "failure_kind" in results and (results.reference_status.fillna("") != "").any():
         # failures the backend is to blame for: on scenarios the reference solved (bench/attribution.py)
-        solved = results[results.reference_status == "converged"]
+        solved = results[results.reference_solved]
         rate = solved.groupby("solver", sort=False).failure_kind.apply(
             lambda k: 100.0 * float((k == "solver").mean()))
         df.insert(3, "solver failures [%]", df.backend.map(rate))
@@ -89,26 +90,60 @@ def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame
     return df.reset_index(drop=True), n_common
 
 
-SCOREBOARD_FORMATS = {"success [%]": ".0f", "goal reached [%]": ".0f", "solver failures [%]": ".1f",
+SCOREBOARD_FORMATS = {"success [%]": ".0f", "goal reached [%]": ".0f", "accurate steps [%]": ".0f",
+                      "solver failures [%]": ".1f",
                       "times the fastest": ".2f",
                       "median [ms]": "sig3", "p95 [ms]": "sig3"}
 
 
-def fastest_line(board: pd.DataFrame, n_common: int) -> str:
-    """The verdict's speed line: the fastest backend that succeeded, and by how much."""
+def fastest_line(board: pd.DataFrame, n_common: int, results: pd.DataFrame | None = None) -> str:
+    """The verdict's speed line: the fastest backend that succeeded most often, and what any faster one lacks.
+
+    Success is the episode verdict (``succeeded``: converged, and a closed loop as good as the
+    reference's); a backend faster than the one named is named in the same line with what it
+    lacks on the scenario where it falls short most often.
+    """
     ranked = board.dropna(subset=["times the fastest"])
     if len(ranked) < 2:
         return "Speed: one backend only, nothing to rank." if len(board) < 2 else (
             "Speed: no episode was run by every backend, so none is ranked.")
     best = ranked["success [%]"].max()
+    where = f"(shifted geometric mean of step time over the {n_common} episodes every backend ran)"
+    if not best > 0:
+        return f"No backend succeeded on any episode, so none is named fastest {where}."
     winner = ranked[ranked["success [%]"] == best].iloc[0]
+    faster = ranked[ranked["times the fastest"] < winner["times the fastest"]]
     others = ranked[ranked.backend != winner.backend]
-    nxt = others.iloc[0]
-    factor = float(nxt["times the fastest"] / winner["times the fastest"])
-    rel = f"{factor:.2f} times faster than {nxt.backend}, the next" if factor >= 1 else (
-        f"{nxt.backend} is {1 / factor:.2f} times faster but succeeds less often")
-    return (f"Fastest that succeeded most often ({best:.0f} %): `{winner.backend}`, {rel} "
-            f"(shifted geometric mean of step time over the {n_common} episodes every backend ran).")
+    if len(faster):
+        rel = "; ".join(_lacking(str(b["backend"]), float(winner["times the fastest"] / b["times the fastest"]),
+                                 float(b["success [%]"]), results) for b in faster.head(2).to_dict("records"))
+    else:
+        nxt = others.iloc[0]
+        factor = float(nxt["times the fastest"] / winner["times the fastest"])
+        rel = f"{factor:.2f} times faster than {nxt.backend}, the next"
+    own = _shortfall(str(winner.backend), results)
+    return (f"Fastest that succeeded most often ({best:.0f} %): `{winner.backend}`"
+            + (f", short on {own}" if own else "") + f"; {rel} {where}.")
+
+
+def _lacking(backend: str, factor: float, success: float, results: pd.DataFrame | None) -> str:
+    """"b is 2.6x faster but <what it lacks> on <scenario>" (where it fell short most often)."""
+    head = f"`{backend}` is {factor:.2g}x faster but succeeds in {success:.0f} %"
+    short = _shortfall(backend, results)
+    return f"{head}, short on {short}" if short else head
+
+
+def _shortfall(backend: str, results: pd.DataFrame | None) -> str:
+    """Where ``backend`` fell short and what it lacked there: "s1 (0 % of its steps are accurate) and 2 more"."""
+    if results is None or "lacks" not in results:
+        return ""
+    short = results[(results.solver == backend) & ~results.succeeded & (results.lacks.fillna("") != "")]
+    if short.empty:
+        return ""
+    where = short.scenario.value_counts().index.tolist()
+    parts = [f"{sc} ({short[short.scenario == sc].lacks.value_counts().index[0]})" for sc in where[:2]]
+    more = f" and {len(where) - 2} more scenario{'s' if len(where) > 3 else ''}" if len(where) > 2 else ""
+    return " and ".join(parts) + more if not more else ", ".join(parts) + more
 
 
 def backend_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
@@ -213,7 +248,7 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
     return pd.DataFrame(rows)
 
 
-# The project's speed targets (issue 12), set on fig7 with --jobs 1: numerator, denominator,
+# The speed targets, set on fig7 with --jobs 1: numerator, denominator,
 # the largest ratio that meets it. "fastest" is this run's fastest backend that is not acados.
 TARGETS = (("fatrop-ms", "ipopt-ms", 0.45), ("rti-osqp", "acados-rti", 1.5), ("fastest", "acados-rti", 1.0))
 
@@ -360,7 +395,8 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
     if not ratios.empty:
         blocks.append(Table("Speed ratios (same run): numerator / denominator step time", ratios,
                             formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"}))
-    targets = target_table(results, steps)
+    # the targets were set on fig7: shown only in a run of fig7 alone (the speed comparison they belong to)
+    targets = target_table(results, steps) if set(results.scenario) == {"fig7"} else pd.DataFrame()
     if not targets.empty:
         blocks += [Text("The project's speed targets, set on fig7 with `--jobs 1`, as this run measured them "
                         "per scenario: each ratio is the median over the problems both backends ran of their "

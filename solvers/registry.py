@@ -247,12 +247,13 @@ for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
 _OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
          "polishing": True,  # an active-set refinement: exact solutions for the SQP's fixed point
          "warm_starting": True, "max_iter": 10000}
-# RTI applies one QP per step: polishing and the last digits cost time and change nothing
-# measurable in closed loop (fig7/fig8-9: same steps, final error within 2e-4). Nor does OSQP's
-# data scaling, which it redoes at every matrix update: without it the median step fell
-# 218 -> 170 us on fig7 and 311 -> 230 us on fig8-9 (rti-osqp-codegen), with the same status in
-# all 30 of 20 obstacle fields and 10 traps (well-posed, seeds 7 and 3).
-_OSQP_RTI = {"polishing": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "check_termination": 5, "scaling": 0}
+# RTI applies one QP per step. Polishing changes nothing measurable in closed loop (fig7/fig8-9:
+# same steps, final error within 2e-4) and costs time; so does OSQP's data scaling, which it redoes
+# at every matrix update (without it the median step fell 218 -> 170 us on fig7, 311 -> 230 us on
+# fig8-9 with rti-osqp-codegen). Its tolerance aims at the default profile's judge (violation 1e-6,
+# suboptimality 1e-5): at eps 1e-5 the accurate steps were 47 / 82 / 65 % on fig7 / fig8-9 / fig6,
+# at 1e-7 72 / 85 / 90 % with the same closed loops.
+_OSQP_RTI = {"polishing": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "check_termination": 5, "scaling": 0}
 _OSQP_PROFILES = {"high-accuracy": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 50000},
                   "low-accuracy": {"eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": False}}
 

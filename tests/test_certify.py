@@ -47,6 +47,7 @@ def test_max_speed_reads_the_bounds_of_every_model():
     assert max_speed(dyn) == pytest.approx(max(abs(dyn.state_min[3]), abs(dyn.state_max[3])))
 
 
+@pytest.mark.slow  # certifies and runs a generated grid: 11 s
 def test_the_margin_is_kept_by_the_constraints_but_not_by_the_clearance():
     sc = builtin("fig8-9")[0].with_(obstacle_substeps=3)
     cut = api.run(sc, ["ipopt-ms", "rti-osqp"]).results
@@ -176,14 +177,17 @@ def test_attribution_rules():
     ref = {"status": "converged", "steps": 40}
     assert attribute(ref, {"status": "converged", "steps": 44})["vs_reference"] == "same"  # within max(2, 10 %)
     assert attribute(ref, {"status": "converged", "steps": 45}) == {
-        "vs_reference": "worse", "reference_status": "converged", "steps_vs_reference": 5.0, "failure_kind": ""}
+        "vs_reference": "worse", "reference_status": "converged", "reference_solved": True,
+        "steps_vs_reference": 5.0, "cost_vs_reference": pytest.approx(np.nan, nan_ok=True), "failure_kind": "",
+        "succeeded": True, "lacks": ""}  # no costs given: nothing to compare them by
     assert attribute(ref, {"status": "converged", "steps": 35})["vs_reference"] == "better"
     assert attribute(ref, {"status": "collision", "steps": 40})["failure_kind"] == "solver"
     stuck = {"status": "stuck", "steps": 100}
     assert attribute(stuck, {"status": "stuck", "steps": 100}) == {
-        "vs_reference": "same", "reference_status": "stuck", "steps_vs_reference": pytest.approx(np.nan,
-                                                                                                 nan_ok=True),
-        "failure_kind": "formulation"}
+        "vs_reference": "same", "reference_status": "stuck", "reference_solved": False,
+        "steps_vs_reference": pytest.approx(np.nan, nan_ok=True),
+        "cost_vs_reference": pytest.approx(np.nan, nan_ok=True), "failure_kind": "formulation",
+        "succeeded": False, "lacks": "stuck"}
     assert attribute(stuck, {"status": "converged", "steps": 60})["vs_reference"] == "better"
     assert attribute({}, {"status": "converged", "steps": 60})["vs_reference"] == ""
 

@@ -82,7 +82,7 @@ def test_the_placement_map_counts_where_the_obstacle_holds_single_shooting_back(
                      _ep("fig8-9-placement", "ipopt-ms", v, final_error=0.04)]
     table = paper.placement_table(pd.DataFrame(rows))
     assert len(table) == len(PLACEMENT_ALONG) * len(PLACEMENT_ACROSS)
-    assert table.outcome.value_counts().to_dict() == {"both get past": 19, paper.SS_STUCK_MS_CONVERGES: 1}
+    assert table.outcome.value_counts().to_dict() == {paper.BOTH_PASS_STALL: 19, paper.SS_STUCK_MS_CONVERGES: 1}
     ours, verdict, reason = paper._placement(pd.DataFrame(rows))
     assert verdict == paper.REPRODUCED and reason.startswith("1 position;") and ours.endswith("(of 20 positions)")
     assert "(0.5, +0.05 m)" in paper.placement_answer(table)
@@ -100,6 +100,11 @@ def test_the_substep_and_terminal_answers_come_from_the_runs():
     assert list(sub.k) == [0, 1, 2] and list(sub.collision) == [True, True, False]
     assert paper.substeps_answer(sub).startswith("The smallest k with no collision is 2: its median step takes "
                                                  "4.00 ms, 2.0 times the paper's formulation")
+    cut = results.copy()
+    cut.loc[cut.variant == "k=2", ["collided", "collision_depth"]] = [True, 9.5e-6]
+    assert paper.substeps_answer(paper.substeps_table(cut)) == (
+        "No k up to 2 keeps the path clear between samples (the exact continuous check: k = 0 by 6.7 mm, "
+        "k = 1 by 1.5 mm, k = 2 by 0.0095 mm).")
     answer = paper.terminal_answer(paper.terminal_table(results))
     assert answer.startswith("With the terminal cost the stall remains: final error 0.0387 m without it, "
                              "0.0210 m with it; single and multiple shooting then end at different points")

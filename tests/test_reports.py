@@ -146,7 +146,7 @@ def test_collisions_are_explained_with_depth_and_place(obstacle_run):
 
 def _results(rows):
     base = {"variant": "", "profile": "default", "warm_start": "shifted", "failed": False, "dt": 0.2,
-            "status": "converged", "converged": True, "success_rate": 1.0}
+            "status": "converged", "converged": True, "success_rate": 1.0, "succeeded": True, "lacks": ""}
     return pd.DataFrame([base | r for r in rows])
 
 
@@ -164,6 +164,32 @@ def test_the_scoreboard_ranks_on_the_episodes_every_backend_ran():
     expected = speed.shifted_geomean(np.full(4, 2e-3)) / speed.shifted_geomean(np.full(4, 1e-3))
     assert board["times the fastest"].tolist() == pytest.approx([1.0, expected])
     assert "`fast`" in speed.fastest_line(board, n_common) and "4 episodes" in speed.fastest_line(board, n_common)
+
+
+def test_the_verdict_names_what_a_faster_backend_lacks_in_the_same_line():
+    from mpcbench.bench.attribution import RULES, judge
+
+    ref = {"status": "collision", "termination": "converged", "closed_loop_cost": 10.0, "control_variation": 1.4}
+    chatter = {"status": "converged", "termination": "converged", "profile": "default", "success_rate": 0.9,
+               "closed_loop_cost": 10.1, "control_variation": 20.9}
+    assert judge(ref, chatter) == (False, "control variation 21 against the reference's 1.4")
+    assert judge(ref, chatter | {"success_rate": 0.0}) == (False, "0 % of its steps are accurate")
+    assert judge(ref, chatter | {"closed_loop_cost": 12.0}) == (False, "closed-loop cost 1.20 x the reference's")
+    good = chatter | {"control_variation": 1.5}
+    assert judge(ref, good) == (True, "")
+    assert judge(ref, good | {"status": "collision", "collision_depth": 9.5e-6}) == (
+        False, "a collision, 0.0095 mm cut")
+    assert RULES["high-accuracy"].cost_ratio < RULES["default"].cost_ratio < RULES["low-accuracy"].cost_ratio
+    rows = [{"scenario": f"s{i}", "solver": "exact", "solve_time_median_s": 2.6e-3} for i in range(2)]
+    rows += [{"scenario": "s0", "solver": "rti", "solve_time_median_s": 1e-3},
+             {"scenario": "s1", "solver": "rti", "solve_time_median_s": 1e-3, "succeeded": False,
+              "lacks": "0 % of its steps are accurate", "success_rate": 0.0}]
+    results = _results(rows)
+    steps = pd.DataFrame({"solver": ["exact", "rti"], "steady": True, "solve_time_s": [2.6e-3, 1e-3]})
+    board, n_common = speed.scoreboard(results, steps)
+    line = speed.fastest_line(board, n_common, results)
+    assert line.startswith("Fastest that succeeded most often (100 %): `exact`;")
+    assert "`rti` is 2.6x faster but succeeds in 50 %, short on s1 (0 % of its steps are accurate)" in line
 
 
 def test_speed_targets_name_the_fastest_non_acados_backend_and_both_acados_times():

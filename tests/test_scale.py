@@ -6,7 +6,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -17,6 +19,7 @@ from mpcbench.bench.generators import GeneratorError, generate, reachable
 from mpcbench.bench.grid import GridError, load
 from mpcbench.bench.ids import id_strings
 from mpcbench.bench.runner import grid_ids
+from mpcbench.bench.scenarios import builtin
 from mpcbench.solvers import registry
 from mpcbench.solvers.registry import BackendSpec
 
@@ -67,8 +70,9 @@ def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path, monkeyp
         monkeypatch.setenv("MPCBENCH_SPILL", spill)
     grid = _grid(tmp_path, 30)
     out = tmp_path / "run"
+    # the harness under test, not the plans: no quality checks (a sampled grid's resume: test_quality)
     cmd = [sys.executable, "-m", "mpcbench.bench.cli", "run", str(grid), "--out", str(out), "--jobs", "2",
-           "--quiet", "--no-history"]
+           "--quiet", "--no-history", "--quality", "off"]
     # batches of 2 episodes: the run is killed with several batches written and more to come
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=os.environ | {"MPCBENCH_BATCH": "2"})
@@ -79,8 +83,9 @@ def test_sigkill_half_way_then_resume_gives_every_episode_once(tmp_path, monkeyp
     proc.wait()
     done_before = _held(out)
     assert 8 <= len(done_before) < 30 and not (out / "results.parquet").exists()
-    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history"]) == 2  # needs --resume
-    assert main(["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history"]) == 0
+    assert main(["run", str(grid), "--out", str(out), "--quiet", "--no-history", "--quality", "off"]) == 2
+    resume = ["run", str(grid), "--out", str(out), "--resume", "--quiet", "--no-history", "--quality", "off"]
+    assert main(resume) == 0
     r = pd.read_parquet(out / "results.parquet")
     assert len(r) == 30 and r.episode_id.is_unique
     ids = set(id_strings(grid_ids(out).read()))
@@ -146,6 +151,7 @@ def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path,
                  "--quiet", "--no-history"]) == 2  # other options: the long way, and refused
 
 
+@pytest.mark.slow  # a grid large enough to spill its ids: 9 s
 def test_the_parent_lets_the_ids_go_while_the_episodes_run_and_finds_them_again_at_the_end(tmp_path,
                                                                                           monkeypatch):
     """The local pool's episodes work their ids out where they run; the end reads grid-ids.npy, checked
@@ -509,19 +515,56 @@ def _die() -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 
 
+def _pid() -> list[int]:
+    return [os.getpid()]
+
+
+def _then_hang() -> Iterator[int]:
+    yield os.getpid()
+    time.sleep(30)
+
+
 def test_one_child_runs_a_batch_and_a_failure_costs_only_its_own_call():
-    """A Dask task forks once for its batch; a call past its limit or whose child dies is replaced."""
+    """A Dask task forks once for its batch; a call past its limit or whose child dies is replaced.
+
+    Each stage of a call has a deadline of its own, and a call that fails keeps the stages it had finished.
+    """
     from mpcbench.bench.pool import ChildFailed, _children
 
     t0 = time.monotonic()
-    out = list(_children([os.getpid, os.getpid, _die, os.getpid, lambda: time.sleep(30), os.getpid], 1.0))
-    assert time.monotonic() - t0 < 20
-    first, second, died, third, hung, fourth = out
+    out = list(_children([_pid, _pid, lambda: [_die()], _pid, lambda: [time.sleep(30)], _then_hang, _pid], 1.0))
+    assert time.monotonic() - t0 < 30
+    [first], [second], died, [third], hung, staged, [fourth] = out
     assert first == second != os.getpid()  # the first two calls shared one child
-    assert isinstance(died, ChildFailed) and died.status == "crashed" and "SIGKILL" in str(died)
+    assert isinstance(died, ChildFailed) and died.status == "crashed" and "SIGKILL" in str(died) and not died.done
     assert third not in (first, os.getpid())  # a new child took the calls after the dead one
     assert isinstance(hung, ChildFailed) and hung.status == "timeout" and "within 1 s" in str(hung)
-    assert fourth not in (first, third)
+    assert isinstance(staged, ChildFailed) and staged.status == "timeout" and len(staged.done) == 1
+    assert fourth not in (first, third, staged.done[0])
+
+
+def _hung_reference(*args: Any) -> dict[str, Any]:
+    time.sleep(30)
+    return {}
+
+
+@pytest.mark.parametrize("where", ["local", "forked"])
+def test_a_reference_past_its_deadline_costs_the_episode_nothing(monkeypatch, where):
+    """The reference closed loop has a deadline of its own: lost, it is recorded so; the episode keeps its row."""
+    from mpcbench.bench import jobs
+    from mpcbench.bench.pool import LocalPool, forked_results
+
+    monkeypatch.setattr(jobs, "reference_of", _hung_reference)  # the workers are forked: they see it
+    spec = jobs.EpisodeSpec(builtin("fig7")[0].with_(max_steps=3), "ipopt-ms", "sample")
+    got: list[Any] = []
+    if where == "local":
+        LocalPool(1, 2.0).run([spec], got.append)
+    else:
+        got = list(forked_results([spec], 2.0))
+    [(row, steps)] = got
+    assert row["status"] == "max_steps" and row["steps"] == 3 and len(steps) == 3  # the episode's own result
+    assert row["reference_status"] == "timeout" and not row["reference_solved"] and not row["succeeded"]
+    assert row["failure_kind"] == "" and "reference: no result within 2 s" in row["message"]
 
 
 @pytest.mark.slow  # runs and reports a grid: 6 s
@@ -842,6 +885,7 @@ def test_an_episode_listed_twice_is_refused_before_anything_is_written(tmp_path)
     assert runner.grid_id(specs) == runner.grid_id(specs[::-1])  # the sorted ids: not their order
 
 
+@pytest.mark.slow  # a grid large enough to spill its ids: 10 s
 def test_a_large_grids_ids_wait_in_an_unnamed_scratch_file_in_its_run_folder(tmp_path, monkeypatch):
     """Past ``spill_at()`` ids, ``expand`` writes them to a file with no name in the run folder: the same
     ids, slices, positions, pieces and digest as held ones; the run leaves nothing of it behind."""

@@ -195,3 +195,34 @@ def test_no_import_cycles_and_layers_point_down():
             assert all(d.startswith("solvers") for d in deps), (mod, deps)
         if layer == "reports":
             assert all(d.startswith("reports") for d in deps), (mod, deps)
+
+
+def test_no_episode_status_literal_is_compared_outside_the_vocabulary():
+    """Status strings are compared only through ``bench/status.py`` (``Status``), never as literals."""
+    import ast
+    from pathlib import Path
+
+    from mpcbench.bench.status import Status
+
+    names = {str(s) for s in Status}
+    root = Path(__file__).resolve().parents[1]
+    found = []
+    for folder in ("solvers", "bench", "reports"):
+        for path in (root / folder).rglob("*.py"):
+            if path.name == "status.py" and folder == "bench":
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Compare):
+                    operands = [node.left, *node.comparators]
+                    literals = [o for o in operands if isinstance(o, ast.Constant) and o.value in names]
+                    literals += [e for o in operands if isinstance(o, (ast.List, ast.Tuple, ast.Set))
+                                 for e in o.elts if isinstance(e, ast.Constant) and e.value in names]
+                    if literals:
+                        found.append(f"{path.relative_to(root)}:{node.lineno}")
+                elif isinstance(node, ast.Call) and getattr(node.func, "attr", "") in ("eq", "ne", "isin"):
+                    args = [a for a in node.args if isinstance(a, ast.Constant) and a.value in names]
+                    args += [e for a in node.args if isinstance(a, (ast.List, ast.Tuple, ast.Set))
+                             for e in a.elts if isinstance(e, ast.Constant) and e.value in names]
+                    if args:
+                        found.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert not found, found
