@@ -19,7 +19,7 @@ needs_acados = pytest.mark.skipif(not registry.is_available("acados-rti"),
 
 
 @needs_acados
-@pytest.mark.parametrize("scenario", ["fig7", "fig8-9"])
+@pytest.mark.parametrize("scenario", ["fig7", pytest.param("fig8-9", marks=pytest.mark.slow)])  # 5-9 s each
 @pytest.mark.parametrize("name", ["acados-rti", "acados-sqp"])
 def test_the_first_plan_is_ipopts(name, scenario, tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))

@@ -50,7 +50,7 @@ def test_generated_data_is_the_numpy_forms(label, problem, with_bounds, tmp_path
         np.testing.assert_allclose(ghi, hi, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("scenario", ["fig7", "fig8-9"])
+@pytest.mark.parametrize("scenario", ["fig7", pytest.param("fig8-9", marks=pytest.mark.slow)])  # 5-7 s each
 @pytest.mark.parametrize("name", ["rti-osqp", "sqp-osqp", "rti-piqp"])
 def test_compiled_backends_drive_the_same_closed_loop(name, scenario, tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))

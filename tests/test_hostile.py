@@ -138,6 +138,7 @@ def test_overwrite_clears_its_own_run_and_the_compare_inside(small_run, tmp_path
     assert not (out / "compare").exists() and (out / "report.html").is_file()
 
 
+@pytest.mark.slow  # two runs, two compares and their reports: 9 s
 def test_relative_folders_twice_over_like_make_guard(small_run, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     grid = _grid(tmp_path, SMALL)

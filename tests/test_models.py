@@ -72,9 +72,12 @@ CORE = {"ipopt-ms", "ipopt-ss", "fatrop-ms", "rti-osqp", "sqp-osqp", "rti-hpipm"
 EXPECTED = {"bicycle-park": (14, 0.0068), "dyn-fig6": (76, 0.0100)}
 
 
-@pytest.mark.parametrize("scenario", list(EXPECTED))
-@pytest.mark.parametrize("name", [n if n in CORE else pytest.param(n, marks=pytest.mark.slow)
-                                  for n in registry.REGISTRY])
+SLOW_PAIRS = {("acados-rti", "dyn-fig6")}  # acados' build and 76 steps: 7 s (its bicycle-park stays)
+
+
+@pytest.mark.parametrize("name,scenario", [
+    pytest.param(n, s, marks=[] if n in CORE and (n, s) not in SLOW_PAIRS else [pytest.mark.slow])
+    for n in registry.REGISTRY for s in EXPECTED])
 def test_every_backend_closes_the_loop_on_every_model(name, scenario, tmp_path, monkeypatch):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")
@@ -121,6 +124,7 @@ def test_substeps_shrink_the_cut_between_samples_to_micrometres(name):
     assert clear["final_error"] == pytest.approx(0.0376, abs=1e-3)  # where ipopt-ms stops with k = 2
 
 
+@pytest.mark.slow  # two acados builds and four closed loops: 30 s
 @pytest.mark.parametrize("name", ["acados-sqp", "acados-rti"])
 def test_substeps_shrink_the_cut_in_acados(name, tmp_path, monkeypatch):
     if not registry.is_available(name):

@@ -100,7 +100,9 @@ def _every_profile_and_warm_start(name):
 
 
 # The -jit twins run their twin's code path, compiled: 9 more compilations would add half a minute.
-@pytest.mark.parametrize("name", [n for n in registry.REGISTRY
+# acados' are in make test-slow (about 20 s each: a build per profile).
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if n.startswith("acados") else [])
+                                  for n in registry.REGISTRY
                                   if registry.is_available(n) and not n.endswith("-jit")])
 def test_every_backend_takes_every_profile_and_warm_start(name):
     from mpcbench.bench.pool import in_child, own_process
