@@ -13,6 +13,7 @@ import pandas as pd
 from mpcbench.bench import metrics
 from mpcbench.bench import quality as quality_
 from mpcbench.bench.scenarios import Scenario, episode_id
+from mpcbench.bench.schema import ROUTE_FIGURES
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import Backend, StepResult
@@ -159,6 +160,15 @@ def _closed_loop_cost(problem: OcpProblem, xs: np.ndarray, us: np.ndarray) -> fl
     return float(np.sum((dx @ problem.weight("Q")) * dx) + np.sum((du @ problem.weight("R")) * du))
 
 
+def _figure(name: str, value: Any) -> float:
+    """A number a backend reported, or the error that names it."""
+    try:
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        text = repr(value)
+        raise ValueError(f"{name} = {text if len(text) <= 40 else text[:37] + '...'}: expected a number") from None
+
+
 def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,
          clearance: float, steady: bool) -> dict[str, Any]:
     model = problem.dynamics
@@ -172,15 +182,19 @@ def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: flo
         "error": error,
         "clearance": clearance,
         "solve_time_s": solve_time,
-        "prepare_time_s": float(res.prepare_time),
-        "inner_time_s": float(res.inner_time),
-        "solver_iterations": int(res.iterations),
+        "prepare_time_s": _figure("prepare_time_s", res.prepare_time),
+        "inner_time_s": _figure("inner_time_s", res.inner_time),
+        "solver_iterations": res.iterations,  # as reported: the worker checks that it can be stored
         "solver_status": str(res.status),
-        "solver_ok": res.success,
+        "solver_ok": bool(res.success),
         "native_status": res.native_status,
-        "plan_cost": float(res.cost),
+        "plan_cost": _figure("plan_cost", res.cost),
     }
-    row |= {k: float(v) for k, v in res.extra.items()}
+    for key, value in res.extra.items():  # a route's own figures, never the harness's columns
+        if key not in ROUTE_FIGURES:
+            raise ValueError(f"extra figure {key!r} is not a route figure ({', '.join(ROUTE_FIGURES)}): "
+                             "a backend may not write the harness's columns")
+        row[key] = _figure(key, value)
     plan = np.asarray(res.x_plan, dtype=float)
     # arrays, not lists: the parent turns them into parquet list columns twice as fast (the same file)
     row |= {f"pred_{s}": plan[:, i].copy() for i, s in enumerate(model.states)}

@@ -20,6 +20,7 @@ from mpcbench.bench.episode import run_episode
 from mpcbench.bench.ids import CHUNK, Gathered, Ids, Picked, Spilled, id_strings, id_values
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
+from mpcbench.bench.schema import EPISODE, STEP, unstorable
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.problem import ProblemError
@@ -375,6 +376,11 @@ def run_stages(spec: EpisodeSpec) -> Iterator[Any]:
              for ident_step in [{k: ident[k] for k in ("episode_id", "scenario", "variant", "solver")}]]
     wall = {"wall_time_s": time.perf_counter() - t0}
     row = ident | episode.summary | wall | {"message": ""}
+    why = next((w for s in steps if (w := unstorable(s, STEP))), "") or unstorable(row, EPISODE)
+    if why:  # found here, not when the parent writes the batch (which would lose the batch, and every resume)
+        row = ident | {"status": str(Status.CRASHED), "failed": True, "termination": str(Status.CRASHED),
+                       "message": f"a value no table can hold: {why}"}
+        steps = []
     yield row, steps
     yield reference_of(spec, sc, row)
 

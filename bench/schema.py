@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from mpcbench.bench.status import FAILURES, Status
@@ -330,3 +331,70 @@ def conform(df: pd.DataFrame, level: str) -> pd.DataFrame:
         df[col] = df[col].fillna(DEFAULTS[dtype]).astype(dtype) if dtype != "float64" else df[col].astype(dtype)
     first = [c for c in declared if c in df]
     return df[[*first, *[c for c in df.columns if c not in declared]]]
+
+
+INT64_RANGE = (-(2**63), 2**63 - 1)
+# step figures a backend may add through StepResult.extra (the harness writes every other step column)
+ROUTE_FIGURES = ("reported_time_s", "sqp_iterations")
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _bad(value: Any, dtype: str | None) -> str:
+    """Why ``value`` cannot be stored in a column of ``dtype`` (``None``: undeclared), or empty."""
+    if value is None:
+        return ""
+    if dtype == "string":
+        if not isinstance(value, str):
+            return f"expected text, got {type(value).__name__}"
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            return "not UTF-8 text"
+        return ""
+    if dtype == "bool":
+        return "" if isinstance(value, (bool, np.bool_)) else f"expected true or false, got {type(value).__name__}"
+    if dtype == "int64":
+        if isinstance(value, (float, np.floating)) and math.isnan(value):
+            return ""  # missing
+        if isinstance(value, (float, np.floating)) and math.isfinite(value) and value == int(value):
+            value = int(value)
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            got = _short(value) if isinstance(value, float) else type(value).__name__
+            return f"expected an integer, got {got}"
+        return "" if INT64_RANGE[0] <= int(value) <= INT64_RANGE[1] else "outside the 64-bit integer range"
+    if dtype == "float64":
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+            return f"expected a number, got {type(value).__name__}"
+        try:
+            float(value)
+        except OverflowError:
+            return "too large for a 64-bit float"
+        return ""
+    if dtype == "list" or isinstance(value, np.ndarray):  # a plan's predicted states
+        array = np.asarray(value)
+        return "" if array.dtype.kind in "fiub" else f"expected numbers, got {array.dtype}"
+    if isinstance(value, str):  # an undeclared column (a plugin's figure): a scalar
+        return _bad(value, "string")
+    if isinstance(value, (bool, np.bool_)):
+        return ""
+    return _bad(value, "float64")
+
+
+def unstorable(row: dict[str, Any], level: str) -> str:
+    """Why ``row`` cannot be stored as a row of ``level`` (its first bad column and value), or empty.
+
+    What the parent would otherwise find only when it writes the batch (``conform``, parquet),
+    checked in the worker, where the episode can still be recorded as ``crashed``.
+    """
+    declared = dtypes(level)
+    for key, value in row.items():
+        if not isinstance(key, str):
+            return f"column {_short(key)}: not a name"
+        why = _bad(value, declared.get(key))
+        if why:
+            return f"{key} = {_short(value)}: {why}"
+    return ""

@@ -89,3 +89,33 @@ def register_on_workers():
             registry.register("test-kill-worker", registry.BackendSpec("tests.helpers:WorkerKillingBackend"))
 
     return Register()
+
+
+class HostileValuesBackend:
+    """``null``, except that its steps report values no table can hold, chosen by its name's last word.
+
+    ``...-iterations``: 2**70 iterations; ``...-bytes``: a native status that is bytes, not UTF-8;
+    ``...-extra``: extra figures named like the harness's own columns; ``...-text``: an extra
+    figure that is text; ``...-cost``: a cost that is a complex number.
+    """
+
+    def __init__(self, name: str, settings: dict | None = None, warm_start: str = "shifted") -> None:
+        from mpcbench.solvers.null import NullBackend
+
+        self._inner = NullBackend(name, settings, warm_start)
+        self._how = name.rsplit("-", 1)[-1]
+
+    def setup(self, problem):
+        self._inner.setup(problem)
+
+    def solve(self, state, goal):
+        from dataclasses import replace
+
+        res = self._inner.solve(state, goal)
+        return {
+            "iterations": lambda: replace(res, iterations=2**70),
+            "bytes": lambda: replace(res, native_status=b"\xff\xfe not text"),
+            "extra": lambda: replace(res, extra={"step": 0, "solve_time_s": 1e-12, "x": 42}),
+            "text": lambda: replace(res, extra={"reported_time_s": "fast"}),
+            "cost": lambda: replace(res, cost=1 + 2j),
+        }[self._how]()

@@ -621,3 +621,46 @@ def test_a_read_only_out_is_one_line(tmp_path, capsys):
                  str(disk / "c"), match="not writable")
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+HOSTILE = ["iterations", "bytes", "extra", "text", "cost"]
+
+
+def test_a_backends_unstorable_values_crash_its_episodes_only(tmp_path, capsys):
+    """Values no table can hold (2**70 iterations, bytes, a harness column in `extra`, text, complex).
+
+    They crash that backend's episodes in the worker; every other episode is stored, and --resume
+    finds the grid complete.
+    """
+    from mpcbench.solvers import registry
+    from mpcbench.solvers.registry import BackendSpec
+
+    names = [f"test-hostile-{how}" for how in HOSTILE]
+    for name in names:
+        registry.register(name, BackendSpec("tests.helpers:HostileValuesBackend"))
+    grid = tmp_path / "g.toml"
+    grid.write_text(f'solvers = {json.dumps([*names, "null"])}\n[[scenario]]\nname = "short"\nbase = "fig7"\n'
+                    'max_steps = 3\n[scenario.grid]\nhorizon = [10, 12]\n')
+    out = tmp_path / "run"
+    try:
+        argv = ["run", str(grid), "--out", str(out), "--quiet", "--no-history", "--quality", "off"]
+        assert main(argv) == 0
+        capsys.readouterr()
+        assert main([*argv, "--resume"]) == 0
+        assert "nothing to do: all 12 episodes" in capsys.readouterr().err
+    finally:
+        for name in names:
+            registry.unregister(name)
+    r = pd.read_parquet(out / "results.parquet").set_index(["solver", "variant"]).sort_index()
+    assert len(r) == 12 and (r.loc["null"].status == "max_steps").all()
+    why = {how: r.loc[f"test-hostile-{how}"] for how in HOSTILE}
+    for how, rows in why.items():
+        assert (rows.status == "crashed").all(), (how, list(rows.message))
+    big = "solver_iterations = 1180591620717411303424: outside the 64-bit integer range"
+    assert all(big in m for m in why["iterations"].message)
+    assert all("native_status = b'\\xff\\xfe not text': expected text" in m for m in why["bytes"].message)
+    assert all("extra figure 'step'" in m and "not a route figure" in m for m in why["extra"].message)
+    assert all("reported_time_s" in m for m in why["text"].message)
+    assert all("plan_cost" in m for m in why["cost"].message)
+    steps = pd.read_parquet(out / "steps.parquet")
+    assert set(steps.solver) == {"null"} and len(steps) == 6  # the crashed episodes left no steps
