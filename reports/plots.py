@@ -31,6 +31,11 @@ def smallest_font(fig: Figure) -> float:
     return float(min(sizes)) if sizes else float(plt.rcParams["font.size"])
 
 
+def close_all() -> None:
+    """Close every open figure (after a figure that could not be drawn)."""
+    plt.close("all")
+
+
 def png(fig: Figure) -> Image:
     """Render and close ``fig``: PNG at DPI, or at the dpi that makes it MAX_WIDTH_PX wide if wider.
 

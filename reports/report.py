@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -302,6 +303,41 @@ def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, pa
     return lines
 
 
+def _why(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
+
+
+def guarded(title: str, build: Callable[[], list[Block]], level: int = 2) -> list[Block]:
+    """A section's blocks; one that cannot be drawn from what it is given says so, and the rest stands.
+
+    The values of a run are whatever its backends and scenarios made (weights of 1e308, every
+    episode crashed): a figure or table that cannot be made of them is named, with why.
+    """
+    try:
+        return build()
+    except Exception as exc:
+        plots.close_all()
+        return [Heading(title, level),
+                Text(f"This section could not be drawn from this run's values ({_why(exc)}).")]
+
+
+def _scenario_section(name: str, results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any]) -> list[Block]:
+    figs = _scenario_figures(name, results, steps, meta)
+    return [Heading(f"Scenario {name}", 3), *figs] if figs else []
+
+
+def _no_episodes(title: str, meta: dict[str, Any]) -> Document:
+    """The report of a run that holds no episode: it says so, and what the run was."""
+    doc = Document(title)
+    doc.add(Bullets(["No episodes: this run holds no results, so there is nothing to score, compare or draw."],
+                    box=True))
+    doc.add(Heading("Run"), Details("Run metadata and package versions",
+                                    [Table("Run metadata", header_table(meta)),
+                                     Table("Package versions", package_table(meta))]))
+    return doc
+
+
 def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any],
                  columns: dict[str, tuple[str, str, str]], title: str = "mpcbench report",
                  notes: Mapping[str, str] | None = None, paper: bool = False) -> Document:
@@ -316,16 +352,21 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     """
     results, steps = tables["results"], tables["steps"]
     assert results is not None and steps is not None
+    if results.empty:
+        return _no_episodes(title, meta)
     if steps.empty:  # no step at all (every episode crashed at setup): the same sections, empty
         steps = pd.DataFrame({c: pd.Series(dtype=t) for c, t in STEP_COLUMNS.items()})
     claims, prediction = tables.get("claims"), tables.get("prediction_error")
     scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
-    board, n_common = speed.scoreboard(results, steps)
+    try:
+        board, n_common = speed.scoreboard(results, steps)
+        fastest = speed.fastest_line(board, n_common, results)
+    except Exception as exc:  # what there is is still reported: the scoreboard says why it is missing
+        board, n_common, fastest = pd.DataFrame(), 0, f"No scoreboard: {_why(exc)}."
     every = tables.get("totals")
     if every is not None and (every.empty or int(every.episodes.sum()) <= len(results)):
         every = None  # the report holds every episode: no sample to speak of
-    fastest = speed.fastest_line(board, n_common, results)
     doc.add(Bullets(verdict(results, claims, fastest, paper, every), box=True), Contents())
     sample = meta.get("steps_sample")
     if every is not None:  # a grid too large to hold: a fixed sample; the totals count all
@@ -359,7 +400,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                      "goal, the mean final error, and the smallest clearance of any episode (a dash where there "
                      "is no obstacle)."),
                 Table("Every episode", every, formats=TOTAL_FORMATS))
-    doc.add(*reference_section(results, tables.get("attribution"), meta))
+    doc.add(*guarded("Against the reference", lambda: reference_section(results, tables.get("attribution"), meta)))
     if claims is not None and not claims.empty:
         counts = claims.verdict.value_counts().to_dict()
         doc.add(Heading("Paper vs mpcbench"),
@@ -383,35 +424,36 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
         doc.add(Text(collided), Table("Collisions", hit, formats={"cut [mm]": "sig3"}))
     doc.add(*episode_tabs)
     for name in dict.fromkeys(results.scenario):
-        figs = _scenario_figures(str(name), results, steps, meta)
-        if figs:
-            doc.add(Heading(f"Scenario {name}", 3), *figs)
+        doc.add(*guarded(f"Scenario {name}", partial(_scenario_section, str(name), results, steps, meta), level=3))
     if not steps.empty and "solve_time_s" in steps:
         dts = results.dt.dropna().unique()
-        doc.add(Heading("Solve time per step"),
-                Figure("Solve time of every step", "solve-times.png",
-                       plots.solve_times(steps, float(dts[0]) if len(dts) == 1 else None),
-                       "one panel per scenario, a line per episode (or the median and a 10-90 % band "
-                       "per backend when there are many)" + ("; dotted red: the sampling time (deadline)"
-                                                             if len(dts) == 1 else "")))
+        doc.add(*guarded("Solve time per step", lambda: [
+            Heading("Solve time per step"),
+            Figure("Solve time of every step", "solve-times.png",
+                   plots.solve_times(steps, float(dts[0]) if len(dts) == 1 else None),
+                   "one panel per scenario, a line per episode (or the median and a 10-90 % band "
+                   "per backend when there are many)" + ("; dotted red: the sampling time (deadline)"
+                                                         if len(dts) == 1 else ""))]))
     machine = meta.get("machine", {})
     where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
-    doc.add(*speed.section(results, steps, scaling, where, meta.get("backends", {})))
-    doc.add(*accuracy.section(results))
+    doc.add(*guarded("Speed", lambda: speed.section(results, steps, scaling, where, meta.get("backends", {}))))
+    doc.add(*guarded("Accuracy", lambda: accuracy.section(results)))
     if trend is not None and not trend.empty:
-        doc.add(Heading("History"),
-                Text(f"{trend.run_id.nunique()} recorded runs of these scenarios and backends, oldest first."),
-                Figure("Trend across recorded runs", "history-trend.png", plots.trend(trend),
-                       "x: each run's date (UTC) and commit; top: median step time, bottom: steps"))
+        doc.add(*guarded("History", lambda: [
+            Heading("History"),
+            Text(f"{trend.run_id.nunique()} recorded runs of these scenarios and backends, oldest first."),
+            Figure("Trend across recorded runs", "history-trend.png", plots.trend(trend),
+                   "x: each run's date (UTC) and commit; top: median step time, bottom: steps")]))
     if prediction is not None and not prediction.empty:
-        doc.add(Heading("Euler vs RK4 prediction error"),
-                Text("Open-loop prediction of the same control sequence by each integrator, "
-                     "against the exact unicycle solution, for growing N (dt = 0.2 s)."),
-                Figure("Prediction error against N", "prediction-error.png",
-                       plots.prediction_error(prediction), "solid: Euler, dashed: RK4; log scale"),
-                Table("Largest open-loop position error [m] by horizon N", prediction_table(prediction),
-                      floatfmt=".2g"))
-    doc.add(*open_questions(tables, notes or {}))
+        doc.add(*guarded("Euler vs RK4 prediction error", lambda: [
+            Heading("Euler vs RK4 prediction error"),
+            Text("Open-loop prediction of the same control sequence by each integrator, "
+                 "against the exact unicycle solution, for growing N (dt = 0.2 s)."),
+            Figure("Prediction error against N", "prediction-error.png",
+                   plots.prediction_error(prediction), "solid: Euler, dashed: RK4; log scale"),
+            Table("Largest open-loop position error [m] by horizon N", prediction_table(prediction),
+                  floatfmt=".2g")]))
+    doc.add(*guarded("The paper's open questions", lambda: open_questions(tables, notes or {})))
     profiles = sorted(set(results.profile)) if "profile" in results and len(results) else None
     settings = settings_table(meta, profiles)
     run_blocks: list[Block] = [Table("Run metadata", header_table(meta))]

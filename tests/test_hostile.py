@@ -664,3 +664,30 @@ def test_a_backends_unstorable_values_crash_its_episodes_only(tmp_path, capsys):
     assert all("plan_cost" in m for m in why["cost"].message)
     steps = pd.read_parquet(out / "steps.parquet")
     assert set(steps.solver) == {"null"} and len(steps) == 6  # the crashed episodes left no steps
+
+
+def test_a_report_renders_what_there_is_and_names_what_it_could_not_draw(small_run, tmp_path, monkeypatch):
+    """No episodes at all; values at the edge of a float (1e308, inf); a figure that raises: it still renders."""
+    from mpcbench.bench import api
+    from mpcbench.reports import plots
+
+    empty = api.run([], ["null"], out=tmp_path / "empty")
+    assert empty.results.empty
+    md = (tmp_path / "empty" / "report.md").read_text()
+    assert "No episodes: this run holds no results" in md and (tmp_path / "empty" / "report.html").is_file()
+
+    run = api.load(small_run / "run")
+    results = run.results.copy()
+    results["closed_loop_cost"], results["solve_time_median_s"] = 1e308, float("inf")
+    steps = run.steps.copy()
+    steps["solve_time_s"] = 1e308
+
+    def broken(*args, **kwargs):
+        raise ValueError("Data cannot be log-scaled")
+
+    monkeypatch.setattr(plots, "solve_times", broken)
+    api.report(results, steps, tmp_path / "edge", meta=run.meta)
+    md = (tmp_path / "edge" / "report.md").read_text()
+    assert "## Solve time per step" in md
+    assert "could not be drawn from this run's values (ValueError: Data cannot be log-scaled)" in md
+    assert "## Scoreboard" in md and "## Accuracy" in md and "## Run" in md  # the rest stands
