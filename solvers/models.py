@@ -53,6 +53,24 @@ class Model:
     # arc or a line at heading ``x[heading]``: the collision check is then closed form
     arc: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
 
+    def __post_init__(self) -> None:
+        """Refuse a model whose fields contradict each other (a plugin's, say), naming the field."""
+        for field_, names in (("states", self.states), ("controls", self.controls)):
+            if not names or len(set(names)) != len(names) or not all(isinstance(n, str) and n for n in names):
+                raise ValueError(f"model {self.name!r}: {field_} = {names!r}: expected distinct non-empty names")
+        nx = len(self.states)
+        if (len(self.position) != 2 or self.position[0] == self.position[1]
+                or not all(isinstance(i, int) and 0 <= i < nx for i in self.position)):
+            raise ValueError(f"model {self.name!r}: position = {self.position!r}: expected two distinct state "
+                             f"indices in 0..{nx - 1}")
+        if not isinstance(self.heading, int) or not -1 <= self.heading < nx:
+            raise ValueError(f"model {self.name!r}: heading = {self.heading!r}: expected a state index or -1")
+        if self.units and len(self.units) != nx + len(self.controls):
+            raise ValueError(f"model {self.name!r}: units: {len(self.units)} given for {nx} states and "
+                             f"{len(self.controls)} controls")
+        if not callable(self.rhs):
+            raise ValueError(f"model {self.name!r}: rhs is not callable")
+
     def bind(self, values: dict[str, float]) -> Model:
         """The model with its parameters set to ``values`` (unknown names raise ``KeyError``)."""
         known = dict(self.params)

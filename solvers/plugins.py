@@ -22,13 +22,17 @@ ERRORS: list[str] = []  # one line per broken plugin; the CLI prints them as war
 FOUND: dict[str, str] = {}  # name -> the entry point that added it
 # group -> (the table its entries go into, the type they must have, a function giving an
 # entry its name); models.py and registry.py register theirs when imported (no import cycle)
-_TARGETS: dict[str, tuple[dict[str, Any], type, Any]] = {}
+_TARGETS: dict[str, tuple[dict[str, Any], type, Any, Any]] = {}
 _LOADED: set[str] = set()
 
 
-def target(group: str, table: dict[str, Any], kind: type, rename: Any = None) -> None:
-    """Where the entries of ``group`` go (called by the module that owns ``table``)."""
-    _TARGETS[group] = (table, kind, rename)
+def target(group: str, table: dict[str, Any], kind: type, rename: Any = None,
+           reserved: Any = ()) -> None:
+    """Where the entries of ``group`` go (called by the module that owns ``table``).
+
+    ``reserved``: further names the entries may not take (the instruments, for backends).
+    """
+    _TARGETS[group] = (table, kind, rename, reserved)
 
 
 def _error(name: str, value: str, group: str, exc: BaseException) -> str:
@@ -43,8 +47,12 @@ def load() -> None:
         if group in _LOADED or group not in _TARGETS:
             continue
         _LOADED.add(group)
-        table, kind, rename = _TARGETS[group]
+        table, kind, rename, reserved = _TARGETS[group]
         for ep in entry_points(group=group):
+            if ep.name in table or ep.name in reserved:  # refused before its code runs
+                ERRORS.append(f"plugin {ep.name!r} ({ep.value}, group {group}) is ignored: the name {ep.name!r} "
+                              "is taken")
+                continue
             try:
                 obj = ep.load()
                 item = obj if isinstance(obj, kind) else obj()
@@ -54,5 +62,5 @@ def load() -> None:
                     raise ValueError(f"the name {ep.name!r} is taken")
                 table[ep.name] = rename(item, ep.name) if rename else item
                 FOUND[ep.name] = ep.value
-            except Exception as exc:  # a broken plugin is reported, never fatal
+            except (Exception, SystemExit) as exc:  # a broken plugin is reported, never fatal (nor an exit)
                 ERRORS.append(_error(ep.name, ep.value, group, exc))

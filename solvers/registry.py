@@ -381,7 +381,8 @@ def register(name: str, spec: BackendSpec) -> None:
     REGISTRY[name] = spec
 
 
-plugins.target(plugins.BACKEND_GROUP, REGISTRY, BackendSpec)  # a plugin's backends join REGISTRY
+# a plugin's backends join REGISTRY; the instruments' names are taken too
+plugins.target(plugins.BACKEND_GROUP, REGISTRY, BackendSpec, reserved=INSTRUMENTS)
 
 
 def unregister(name: str) -> None:

@@ -65,3 +65,28 @@ def test_a_broken_plugin_is_one_line_and_breaks_nothing(site, tmp_path):
     assert any("'ipopt-ms'" in w and "is taken" in w for w in warnings)
     assert any("'unicycle'" in w and "is taken" in w for w in warnings)
     assert "ipopt-ms-lbfgs" in res.stdout  # the good plugin still works
+
+
+def test_a_hostile_plugin_is_one_line_and_breaks_nothing(site, tmp_path):
+    """One that exits at import, one named like the null instrument, a model whose position is not a state."""
+    dist = tmp_path / "mpcbench_hostile-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mpcbench-hostile\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(
+        "[mpcbench.backends]\nexiter = mpcbench_hostile_exit:spec\nnull = mpcbench_example_plugin:ipopt_ms_lbfgs\n"
+        "[mpcbench.models]\nfarpos = mpcbench_hostile_model:model\n")
+    (tmp_path / "mpcbench_hostile_exit.py").write_text("import sys\nsys.exit(3)\n")
+    (tmp_path / "mpcbench_hostile_model.py").write_text(
+        "from mpcbench.solvers.models import Model\n\n\ndef model():\n"
+        "    return Model('farpos', ('x', 'y'), ('v', 'w'), lambda x, u: u, position=(0, 7), heading=-1)\n")
+    both = Path(f"{tmp_path}{os.pathsep}{site}")
+    for command in ("solvers", "scenarios"):
+        res = _cli(both, command)
+        assert res.returncode == 0, res.stderr
+        warnings = res.stderr.strip().splitlines()
+        assert len(warnings) == 3 and all(w.startswith("mpcbench: warning: plugin ") for w in warnings), warnings
+        assert any("'exiter'" in w and "SystemExit: 3" in w for w in warnings)
+        assert any("'null'" in w and "is taken" in w for w in warnings)
+        assert any("'farpos'" in w and "position = (0, 7): expected two distinct state indices in 0..1" in w
+                   for w in warnings)
+    assert "instrument, not a solver" in _cli(both, "solvers").stdout  # null is still the instrument
