@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 
 from mpcbench.bench.scenarios import Scenario, builtin, check_name
-from mpcbench.solvers.problem import Obstacle, ProblemError
+from mpcbench.solvers.problem import MAX_OBSTACLES, Obstacle, ProblemError
 
 
 class GeneratorError(ValueError):
@@ -65,6 +65,7 @@ COMMON = {
     "max_draws": Param(0, "certify: give up after this many draws per value (0: 10 x count + 20)"),
 }
 FORMULATIONS = ("well-posed", "paper")
+MAX_DRAWS = 1_000_000  # attempts and max_draws: past this a generator would search for days
 TERMINAL_FACTOR = 200.0  # P = 200 Q: 30 of 40 fields and traps reach tol, against 13 at 10 Q (closing note)
 SUBSTEPS = 2
 MARGIN_SAFETY = 2.0
@@ -146,6 +147,9 @@ def _field(rng: np.random.Generator, p: dict[str, Any], base: Scenario) -> dict[
 
 def _wall(a: np.ndarray, b: np.ndarray, radius: float) -> list[Obstacle]:
     n = max(2, math.ceil(float(np.linalg.norm(b - a)) / (1.6 * radius)) + 1)
+    if n > MAX_OBSTACLES:  # counted before a single circle is made
+        raise GeneratorError(f"a wall {float(np.linalg.norm(b - a)):.3g} m long of circles of radius {radius:g} m "
+                             f"takes {n} obstacles, more than the {MAX_OBSTACLES} a problem may have")
     return [Obstacle(float(x), float(y), radius) for x, y in np.linspace(a, b, n)]
 
 
@@ -345,6 +349,8 @@ def _check_value(key: str, value: Any, default: Any) -> None:
     elif isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf or (
             isinstance(default, int) and not isinstance(value, int)):
         raise GeneratorError(f"{key} = {value!r}: expected a positive {type(default).__name__}")
+    elif key.endswith("obstacles") and value > MAX_OBSTACLES:
+        raise GeneratorError(f"{key} = {value!r}: expected at most {MAX_OBSTACLES} obstacles")
 
 
 def plan(kind: str, name: str, max_count: int | None = None, **given: Any) -> Plan:
@@ -362,9 +368,10 @@ def plan(kind: str, name: str, max_count: int | None = None, **given: Any) -> Pl
     p = {k: v.default for k, v in known.items()} | given
     for key in ("count", "seed", "attempts", "max_draws"):
         low = 0 if key in ("seed", "max_draws") else 1
-        if isinstance(p[key], bool) or not isinstance(p[key], int) or p[key] < low:
+        high = MAX_DRAWS if key in ("attempts", "max_draws") else 2**63 - 1
+        if isinstance(p[key], bool) or not isinstance(p[key], int) or not low <= p[key] <= high:
             kind_of = "non-negative" if low == 0 else "positive"
-            raise GeneratorError(f"{key} = {p[key]!r}: expected a {kind_of} integer")
+            raise GeneratorError(f"{key} = {p[key]!r}: expected a {kind_of} integer up to {high}")
     if p["formulation"] not in FORMULATIONS:
         raise GeneratorError(f"formulation = {p['formulation']!r}: expected one of {', '.join(FORMULATIONS)}")
     for key in ("certify", "reference"):

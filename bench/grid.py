@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import stat
 import tomllib
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -438,9 +439,20 @@ def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -
         raise GridError(f"{where}: {exc}") from None
 
 
+MAX_GRID_BYTES = 16 << 20  # a grid file is TOML a person wrote or a script made: 16 MiB is plenty
+
+
 def _read(path: Path) -> dict[str, Any]:
+    """The TOML of a regular file or a pipe of at most ``MAX_GRID_BYTES`` (a device, /dev/zero say: refused)."""
     try:
-        text = path.read_bytes().decode("utf-8")
+        mode = path.stat().st_mode
+        if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
+            raise GridError(f"{path}: not a file (a grid is a TOML file or a pipe)")
+        with path.open("rb") as f:
+            data = f.read(MAX_GRID_BYTES + 1)
+        if len(data) > MAX_GRID_BYTES:
+            raise GridError(f"{path}: larger than {MAX_GRID_BYTES >> 20} MiB; a grid file is TOML text")
+        text = data.decode("utf-8")
     except OSError as exc:
         raise GridError(f"{path}: cannot read ({exc.strerror})") from None
     except UnicodeDecodeError as exc:

@@ -37,6 +37,9 @@ REFERENCE_NOTE = (
 )
 
 
+MAX_STEPS = 100_000  # a closed loop longer than this is a mistake, not a benchmark (and its steps would not fit)
+
+
 @dataclass(frozen=True, slots=True)
 class Scenario:
     """One closed-loop task: an OCP, where the robot starts, and how the loop is run.
@@ -124,8 +127,8 @@ class Scenario:
             object.__setattr__(self, "plant", "cvodes")
         for name, least, what in (("max_steps", 1, "a positive"), ("stuck_window", 0, "a non-negative")):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ProblemError(name, value, f"must be {what} integer")
+            if isinstance(value, bool) or not isinstance(value, int) or not least <= value <= MAX_STEPS:
+                raise ProblemError(name, value, f"must be {what} integer up to {MAX_STEPS}")
         for name in ("tol", "stuck_tol"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:

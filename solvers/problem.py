@@ -13,6 +13,9 @@ from mpcbench.solvers.integrators import INTEGRATORS
 from mpcbench.solvers.models import MODELS, Model
 
 INF = math.inf
+# what an NLP can be built of here: past these a build runs for hours or out of memory
+MAX_HORIZON = 1000
+MAX_OBSTACLES = 500
 
 
 def shown(value: Any, limit: int = 80) -> str:
@@ -190,8 +193,9 @@ class OcpProblem:
                 or not 0 <= self.obstacle_substeps <= 50):
             raise ProblemError("obstacle_substeps", self.obstacle_substeps, "expected an integer from 0 to 50")
         nx, nu = model.nx, model.nu
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon <= 0:
-            raise ProblemError("horizon", self.horizon, "must be a positive integer")
+        if (isinstance(self.horizon, bool) or not isinstance(self.horizon, int)
+                or not 0 < self.horizon <= MAX_HORIZON):
+            raise ProblemError("horizon", self.horizon, f"must be a positive integer up to {MAX_HORIZON}")
         if _number("dt", self.dt) <= 0:
             raise ProblemError("dt", self.dt, "must be positive")
         set_(self, "dt", float(self.dt))
@@ -211,6 +215,9 @@ class OcpProblem:
         if not 0 <= _number("obstacle_margin", self.obstacle_margin) <= 1.0:
             raise ProblemError("obstacle_margin", self.obstacle_margin, "expected a number from 0 to 1 [m]")
         set_(self, "obstacle_margin", float(self.obstacle_margin))
+        if len(self.obstacles) > MAX_OBSTACLES:
+            raise ProblemError("obstacles", f"{len(self.obstacles)} obstacles",
+                               f"expected at most {MAX_OBSTACLES}")
         obstacles = tuple(o if isinstance(o, Obstacle) else Obstacle(**o) for o in self.obstacles)
         set_(self, "obstacles", obstacles)
         self.check_free("goal", self.goal)

@@ -691,3 +691,42 @@ def test_a_report_renders_what_there_is_and_names_what_it_could_not_draw(small_r
     assert "## Solve time per step" in md
     assert "could not be drawn from this run's values (ValueError: Data cannot be log-scaled)" in md
     assert "## Scoreboard" in md and "## Accuracy" in md and "## Run" in md  # the rest stands
+
+
+UNBOUNDED = {
+    "horizon": ('[[scenario]]\nname = "s"\nbase = "fig7"\nhorizon = 1000000000\n',
+                "horizon = 1000000000: must be a positive integer up to 1000"),
+    "max_steps": ('[[scenario]]\nname = "s"\nbase = "fig7"\nmax_steps = 10000000000\n',
+                  "max_steps = 10000000000: must be a positive integer up to 100000"),
+    "obstacles": ('[[generator]]\nname = "g"\nkind = "obstacle-field"\nobstacles = 1000000000\n',
+                  "obstacles = 1000000000: expected at most 500 obstacles"),
+    "sweep": ('[[generator]]\nname = "g"\nkind = "obstacle-field"\nsweep = {obstacles = [1, 1000000000]}\n',
+              "sweep.obstacles = 1000000000: expected at most 500 obstacles"),
+    "wall": ('[[generator]]\nname = "g"\nkind = "narrow-gap"\nlength = 1e9\n',
+             "more than the 500 a problem may have"),
+    "attempts": ('[[generator]]\nname = "g"\nkind = "random-poses"\nattempts = 100000000000\n',
+                 "attempts = 100000000000: expected a positive integer up to 1000000"),
+}
+
+
+@pytest.mark.parametrize("case", list(UNBOUNDED))
+def test_every_count_is_bounded_by_what_can_be_made(tmp_path, capsys, case):
+    """A count that cannot be made (10^9 obstacles, a wall of 10^9 circles, N = 10^9) is refused at load."""
+    text, match = UNBOUNDED[case]
+    _refused(capsys, "run", _grid(tmp_path, 'solvers = ["null"]\n' + text), "--out", str(tmp_path / "o"),
+             match=match)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("path", ["/dev/zero", "/dev/urandom"])
+def test_a_grid_that_is_a_device_is_refused_unread(tmp_path, capsys, path):
+    _refused(capsys, "run", path, "--out", str(tmp_path / "o"), match=f"{path}: not a file")
+
+
+def test_a_grid_file_too_large_is_refused_after_reading_its_limit(tmp_path, capsys):
+    from mpcbench.bench import grid
+
+    big = tmp_path / "big.toml"
+    with big.open("wb") as f:
+        f.truncate(grid.MAX_GRID_BYTES + 10)  # sparse: no disk used
+    _refused(capsys, "run", str(big), "--out", str(tmp_path / "o"), match="larger than 16 MiB")
