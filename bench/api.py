@@ -151,23 +151,36 @@ def execute(specs: Sequence[EpisodeSpec], out: Path, *, kind: str = "run", comma
     studies.check(wanted)
     grid = runner.grid_id(specs)  # refuses an episode listed twice
     runner.prepare(out, specs, grid, opts, scan=False)  # raises before anything is written
-    with folder.lock(out):
-        todo = runner.prepare(out, specs, grid, opts)  # again: another run may have used the folder meanwhile
-        if opts.resume and not todo:
-            if folder.sealed(out, grid, specs.ids):
-                print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}",
-                      file=sys.stderr)
-                return None
-            print(f"all {len(specs)} episodes are in {out}/parts; writing its tables and report again",
+    client = runner.connect(opts)  # an unreachable scheduler too: before the folder's lock is written
+    try:
+        with folder.lock(out):
+            return _execute_locked(specs, grid, out, kind, command, wanted, history, opts, quiet, progress,
+                                   certified, client)
+    finally:
+        if client is not None:  # run_grid closes it too; closing is idempotent
+            client.close()
+
+
+def _execute_locked(specs: Specs, grid: str, out: Path, kind: str, command: str, wanted: list[str],
+                    history: Path | None, opts: runner.RunOptions, quiet: bool, progress: str | None,
+                    certified: Sequence[certifylib.Certification], client: Any) -> store.Run | None:
+    """``execute`` once the folder's lock is held."""
+    todo = runner.prepare(out, specs, grid, opts)  # again: another run may have used the folder meanwhile
+    if opts.resume and not todo:
+        if folder.sealed(out, grid, specs.ids):
+            print(f"nothing to do: all {len(specs)} episodes of this grid are already in {out}",
                   file=sys.stderr)
-        mode = progress or progresslib.choose(quiet, verbose=False)
-        return _run_locked(specs, todo, grid, out, kind, command, wanted, history, opts, quiet, mode,
-                           list(certified))
+            return None
+        print(f"all {len(specs)} episodes are in {out}/parts; writing its tables and report again",
+              file=sys.stderr)
+    mode = progress or progresslib.choose(quiet, verbose=False)
+    return _run_locked(specs, todo, grid, out, kind, command, wanted, history, opts, quiet, mode,
+                       list(certified), client)
 
 
 def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, command: str,
                 wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool,
-                progress: str, certified: list[certifylib.Certification]) -> store.Run:
+                progress: str, certified: list[certifylib.Certification], client: Any = None) -> store.Run:
     t0 = time.perf_counter()
     interrupted = False
     solvers = specs.solvers
@@ -176,7 +189,7 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
     with build_dir(out / folder.BUILD):  # generated code stays inside the run folder
         try:
             runner.run_grid(specs, todo, grid, out, opts, progress,
-                            {certifylib.FILE: certifylib.as_json(certified)} if certified else None)
+                            {certifylib.FILE: certifylib.as_json(certified)} if certified else None, client)
         except KeyboardInterrupt:
             interrupted = True
         if not interrupted:

@@ -177,7 +177,7 @@ def _still_to_run(specs: Specs, known: store.HeldIds, stored: ids.Marks) -> ids.
     return ids.Picked(left)
 
 
-def _connect(opts: RunOptions) -> Any:
+def connect(opts: RunOptions) -> Any:
     """The Dask client, connected before anything is written (an unreachable scheduler writes nothing)."""
     if opts.executor != "dask":
         return None
@@ -235,7 +235,7 @@ def _write_grid(out: Path, specs: Specs, grid: str, source: str | None) -> None:
 
 
 def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
-             progress: str = "lines", files: dict[str, Any] | None = None) -> None:
+             progress: str = "lines", files: dict[str, Any] | None = None, client: Any = None) -> None:
     """Run ``todo`` (a subset of ``specs``) into ``out``, writing each episode as it finishes.
 
     ``grid``: the grid's identity (``grid_id(specs)``), worked out once by the caller. The
@@ -247,8 +247,10 @@ def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
     (``Specs.drop_ids``): each episode works its id out in the worker that runs it, so the
     parent holds nothing per episode while they run (a resume: the positions of those to run).
     Dask's client keeps them: it names its tasks and finds their lost episodes by id.
+    ``client``: the Dask client the caller connected before it wrote anything (``connect``),
+    closed here; connected here if not given.
     """
-    client = _connect(opts)
+    client = client if client is not None else connect(opts)
     try:
         if opts.overwrite:
             folder.clear(out)

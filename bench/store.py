@@ -284,6 +284,28 @@ def write_table(path: Path, df: pd.DataFrame) -> None:
     _atomic(path, lambda p: df.to_parquet(p, index=False))
 
 
+# run.json fields the reports read, and what each must be (a field a report reads is never taken on trust)
+_META_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "episodes": (int, "a count of episodes"), "wall_time_s": ((int, float), "seconds"), "kind": (str, "text"),
+    "command": (str, "text"), "solvers": (list, "a list of backend names"), "executor": (str, "text"),
+    "jobs": (int, "a count of workers"), "scenarios": (dict, "a table of scenarios"),
+    "backends": (dict, "a table of backends"), "machine": (dict, "a table"), "packages": (dict, "a table"),
+}
+
+
+def _meta_problem(meta: dict[str, Any]) -> str:
+    """What is wrong with ``meta``'s fields (the first), or empty."""
+    for key, (kind, what) in _META_FIELDS.items():
+        value = meta.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, kind)
+                                  or (isinstance(value, int) and value < 0)):
+            return f"{key} = {json.dumps(value)[:60]}: expected {what}"
+    for name in meta.get("tables", []):
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name):
+            return f"tables: {json.dumps(name)[:60]} is not a table name"
+    return ""
+
+
 def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None,
              result_episodes: int | None = None) -> Run:
     """Read a run folder (``step_columns``: read only those); older runs are read in today's schema.
@@ -300,6 +322,9 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
         raise RunError(f"run = '{path}': {META} unreadable ({type(exc).__name__})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("tables", []), list):
         raise RunError(f"run = '{path}': {META} is not an mpcbench run's metadata")
+    why = _meta_problem(meta)
+    if why:
+        raise RunError(f"run = '{path}': {META}: {why}")
     # pyarrow and pandas raise many types for a garbage or wrong-shaped file: each is one line here
     try:
         raw, total = _read_results(path / RESULTS, result_episodes)

@@ -730,3 +730,27 @@ def test_a_grid_file_too_large_is_refused_after_reading_its_limit(tmp_path, caps
     with big.open("wb") as f:
         f.truncate(grid.MAX_GRID_BYTES + 10)  # sparse: no disk used
     _refused(capsys, "run", str(big), "--out", str(tmp_path / "o"), match="larger than 16 MiB")
+
+
+@pytest.mark.parametrize("scheduler", ["not an address", "tcp://127.0.0.1:9"])
+def test_an_unreachable_scheduler_is_refused_before_anything_is_written(tmp_path, capsys, scheduler):
+    pytest.importorskip("distributed")
+    out = tmp_path / "new"
+    _refused(capsys, "run", "--scenarios", "fig7", "--solvers", "null", "--out", str(out), "--executor", "dask",
+             "--scheduler", scheduler, match="cannot connect")
+    assert not out.exists()  # no lock, no manifest
+
+
+@pytest.mark.parametrize("field", [{"episodes": "many"}, {"episodes": -3}, {"solvers": "ipopt-ms"},
+                                   {"tables": ["../../etc/passwd"]}, {"wall_time_s": "fast"}])
+def test_a_run_json_with_fields_of_the_wrong_kind_is_refused_unrendered(small_run, tmp_path, capsys, field):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(small_run / "run", run)
+    meta = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps(meta | field))
+    before = _snapshot(run)
+    key = next(iter(field))
+    _refused(capsys, "report", str(run), match=f"run.json: {key}")
+    assert _snapshot(run) == before
