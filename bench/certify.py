@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, outcome
+from mpcbench.bench.attribution import OUTCOME, REFERENCE_PROFILE, REFERENCE_SOLVER, outcome
 from mpcbench.bench.generators import GeneratorError, Plan
 from mpcbench.bench.jobs import EpisodeSpec, Result
 from mpcbench.bench.meta import version
@@ -166,9 +166,13 @@ def certify(plan: Plan, run_batch: RunBatch, jobs: int = 1, say: Callable[[str],
 
 
 def restore(plan: Plan, held: dict[str, Any]) -> tuple[list[Scenario], Certification] | None:
-    """The certified scenarios a run folder's ``certified.json`` entry holds, or ``None`` if it does not fit."""
+    """The certified scenarios a run folder's ``certified.json`` entry holds, or ``None`` if it does not fit.
+
+    ``None`` too for an entry damaged in any way (the file is the run's own, but a disk or a
+    hand may have changed it): the plan is then certified again.
+    """
     _, values = plan.sweep
-    entries = held.get("values")
+    entries = held.get("values") if isinstance(held, dict) else None
     if not isinstance(entries, list) or len(entries) != len(values):
         return None
     record = Certification(key(plan), plan.name, plan.kind, plan.count, plan.certify, entries)
@@ -177,10 +181,25 @@ def restore(plan: Plan, held: dict[str, Any]) -> tuple[list[Scenario], Certifica
         for value, entry in zip(values, entries, strict=True):
             if entry["value"] != value or len(entry["kept"]) != plan.count:
                 return None
-            kept += [attach(plan.draw(int(i), value), dict(entry["references"][str(i)])) for i in entry["kept"]]
-    except (KeyError, TypeError, ValueError):
+            for i in entry["kept"]:
+                ref = entry["references"][str(i)]
+                drawn = isinstance(i, int) and not isinstance(i, bool) and 0 <= i < plan.max_draws
+                if not drawn or not _outcome(ref):
+                    return None
+                kept.append(attach(plan.draw(i, value), dict(ref)))
+    except Exception:  # a damaged entry, however damaged: certified again
         return None
     return kept, record
+
+
+def _outcome(ref: Any) -> bool:
+    """Whether ``ref`` is a reference outcome as ``attribution.outcome`` makes them (the kinds its fields have)."""
+    if not isinstance(ref, dict) or not isinstance(ref.get("status"), str) or ref["status"] not in set(Status):
+        return False
+    if not isinstance(ref.get("termination", ""), str):
+        return False
+    numbers = [ref.get(k) for k in OUTCOME if k not in ("status", "termination")]
+    return all(v is None or (isinstance(v, int | float) and not isinstance(v, bool)) for v in numbers)
 
 
 def read(out: Path) -> dict[str, Any]:

@@ -754,3 +754,36 @@ def test_a_run_json_with_fields_of_the_wrong_kind_is_refused_unrendered(small_ru
     key = next(iter(field))
     _refused(capsys, "report", str(run), match=f"run.json: {key}")
     assert _snapshot(run) == before
+
+
+def _damage_certified(held: dict, how: str) -> str:
+    (key,) = held
+    if how == "garbage":
+        return "{not json"
+    if how == "entry":
+        return json.dumps({key: "certified"})
+    entry = held[key]["values"][0]
+    if how == "kept":
+        entry["kept"] = ["x"]
+    else:  # a reference outcome of the wrong kinds
+        entry["references"] = {str(i): {"status": 5, "steps": "many"} for i in entry["kept"]}
+    return json.dumps(held)
+
+
+@pytest.mark.parametrize("how", ["garbage", "entry", "kept", "reference"])
+def test_a_damaged_certified_json_is_certified_again_on_resume(tmp_path, capsys, how):
+    from mpcbench.bench import certify
+
+    grid = _grid(tmp_path, 'solvers = ["null"]\n[[generator]]\nkind = "random-poses"\nname = "cp"\n'
+                           "count = 1\nseed = 1\ncertify = true\n")
+    out = tmp_path / "out"
+    assert main(["run", grid, "--out", str(out), "--no-history", "--quiet", "--jobs", "1"]) == 0
+    path = out / certify.FILE
+    path.write_text(_damage_certified(json.loads(path.read_text()), how))
+    for batch in [*(out / "parts").glob("*.results.parquet"), out / "results.parquet"]:  # resume has work
+        batch.unlink()
+    capsys.readouterr()
+    assert main(["run", grid, "--out", str(out), "--no-history", "--resume", "--jobs", "1"]) == 0
+    assert "certifying cp" in capsys.readouterr().err  # re-derived, not trusted, not a traceback
+    assert json.loads(path.read_text())  # and written again whole
+    assert len(pd.read_parquet(out / "results.parquet")) == 1
