@@ -151,11 +151,14 @@ def test_a_certified_grid_runs_resumes_without_certifying_again_and_reports_it(t
     assert "solver failures [%]" in report
     base = api.load(out)
     worse = base.results.copy()
-    worse.loc[0, ["status", "converged", "vs_reference", "failure_kind"]] = ["stuck", False, "worse", "solver"]
+    n = int((worse.failure_kind == "solver").sum())  # rti-osqp may lack accuracy already
+    ok = int(np.flatnonzero(worse.succeeded.to_numpy())[0])
+    worse.loc[ok, ["status", "converged", "vs_reference", "failure_kind", "succeeded"]] = [
+        "stuck", False, "worse", "solver", False]
     c = comparelib.compare(base, store.Run(worse, base.steps, base.meta))
     assert "worse than the reference" in set(c.regressions.kind)
     lines = comparelib.verdict_lines(c)
-    assert "solver-attributable failures: 0 in base, 1 in new (formulation failures: 0, 0)" in lines
+    assert f"solver-attributable failures: {n} in base, {n + 1} in new (formulation failures: 0, 0)" in lines
     for batch in (out / "parts").glob("*.results.parquet"):  # the stored episodes lost: resume runs them
         batch.unlink()
     assert main(["run", str(grid), "--out", str(out), "--no-history", "--resume"]) == 0
