@@ -243,6 +243,7 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
     if history is not None:
         try:  # every episode, a row group at a time (the result may hold a sample)
             run_id = historylib.record(history, store.iter_results(out), result.meta)
+            result.meta["history_run"] = run_id  # in memory only: what the last line may claim
             if progress != "none":
                 print(f"recorded run {run_id} in {history}", file=sys.stderr)
         except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe

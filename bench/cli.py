@@ -75,6 +75,8 @@ def _select(args: argparse.Namespace, resolve: Resolver | None = None
         raise UsageError(f"max-episodes = {args.max_episodes}: must be at least 1")
     if args.grid:
         g = gridlib.load(Path(args.grid), args.max_episodes)
+        if g.pending and resolve is not None:  # the backends are checked before certification's work
+            registry.resolve(list(solvers if solvers is not None else g.solvers or []))
         pending = (resolve(g.pending) if resolve is not None else [s for p in g.pending for s in p.scenarios()]
                    ) if g.pending else []
         scenarios += g.with_certified(pending)
@@ -141,6 +143,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not 0 < args.episode_timeout <= MAX_TIMEOUT_S:  # also refuses nan
         raise UsageError(f"episode-timeout = {args.episode_timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
     jobs = args.jobs or os.cpu_count() or 1
+    if args.out.strip():
+        _check_history(history_path(args, Path(args.out)))  # before any work (certification included)
     source = grid_source(args)
     if args.resume and not args.overwrite and args.out.strip():
         held = runner.complete(Path(args.out), source)
@@ -194,7 +198,7 @@ def _progress(args: argparse.Namespace) -> str:
 def _finish(args: argparse.Namespace, result: store.Run, out: Path, history: Path | None) -> None:
     if not args.quiet:
         print(api.summary_table(result.results, result.tables.get("totals")), file=sys.stderr)
-    where = f"; history {history}" if history is not None else ""
+    where = f"; history {history}" if history is not None and result.meta.get("history_run") else ""
     print(f"wrote {out / 'report.html'} ({result.meta['wall_time_s']:.1f} s{where})")
 
 
@@ -202,10 +206,16 @@ def _command() -> str:
     return "mpcbench " + shlex.join(sys.argv[1:])
 
 
+def _check_history(path: Path | None) -> None:
+    if path is not None:
+        historylib.check(path)
+
+
 def cmd_paper(args: argparse.Namespace) -> int:
     """Run the paper and reference scenarios and write the reproduction report."""
     out = _out(args.out)
     history = history_path(args, out)
+    _check_history(history)
     result = api.reproduce(out, overwrite=args.overwrite, command=_command(), history=history,
                            quiet=args.quiet, progress=_progress(args))
     if result is not None:
@@ -228,6 +238,13 @@ def cmd_agree(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render the reports of a stored run."""
     out = Path(args.run)
+    if args.check:  # before the report is rewritten
+        from mpcbench.reports import browser
+
+        try:
+            browser.available(args.chromium)
+        except browser.BrowserMissing as exc:
+            raise UsageError(f"--check: {exc}") from None
     api.render(out, api.load(out, api.STEP_SAMPLE, api.RESULT_SAMPLE), history_path(args, out))
     print(f"wrote {out / 'report.html'}")
     if not args.check:

@@ -12,6 +12,7 @@ leaves nothing of its run and everything before it; concurrent writers wait for 
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import uuid
 from collections.abc import Iterable, Iterator
@@ -80,6 +81,28 @@ def _check_ours(path: Path, tables: set[str]) -> None:
     if tables and not {"runs", "summaries"} <= tables:
         raise HistoryError(f"history = '{path}': a SQLite database, but not mpcbench's (it holds "
                            f"{', '.join(sorted(tables)[:3])}); give another --history path")
+
+
+def check(path: Path) -> None:
+    """Refuse, before a run, a history path that cannot take it (another program's database, a folder, not SQLite).
+
+    Read only: nothing is made or changed. A path that does not exist yet is fine (``connect`` makes it).
+    """
+    if not os.path.lexists(path):
+        return
+    if not path.is_file():
+        raise HistoryError(f"history = '{path}': not a file")
+    if path.stat().st_size == 0:
+        return  # an empty file: SQLite makes the database in it
+    try:
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0)
+        try:
+            tables = _tables(conn)
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:
+        raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
+    _check_ours(path, tables)
 
 
 def connect(path: Path) -> sqlite3.Connection:

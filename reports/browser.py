@@ -120,13 +120,20 @@ def check_page(page: object, report: Path, shots: Path) -> Outcome:
     return out
 
 
-def run(reports: list[Path], chromium: str | None = None) -> list[Outcome]:
-    """Check every report in one browser; screenshots go to ``screenshots/`` in each report's folder."""
+def available(chromium: str | None = None) -> str:
+    """The Chromium executable ``run`` would drive, or ``BrowserMissing`` (playwright or the browser absent)."""
     try:
-        from playwright.sync_api import sync_playwright
+        import playwright.sync_api  # noqa: F401
     except ImportError:
         raise BrowserMissing(f"playwright is not installed: {BROWSER_HINT}") from None
-    exe = find_chromium(chromium)
+    return find_chromium(chromium)
+
+
+def run(reports: list[Path], chromium: str | None = None) -> list[Outcome]:
+    """Check every report in one browser; screenshots go to ``screenshots/`` in each report's folder."""
+    exe = available(chromium)
+    from playwright.sync_api import sync_playwright
+
     outcomes = []
     with sync_playwright() as p:
         try:

@@ -571,9 +571,11 @@ def test_history_on_another_programs_database_is_refused_unchanged(tmp_path, cap
     _refused(capsys, "history", "--db", str(db), match="not mpcbench's")
     assert db.read_bytes() == before
     grid = _grid(tmp_path, SMALL)
-    code, _, err = _cli(capsys, "run", grid, "--out", str(tmp_path / "r"), "--history", str(db), "--quiet")
-    assert code == 0 and "history not recorded" in err and "not mpcbench's" in err
-    assert db.read_bytes() == before
+    _refused(capsys, "run", grid, "--out", str(tmp_path / "r"), "--history", str(db), "--quiet",
+             match="not mpcbench's")  # up front: nothing run, nothing written
+    assert db.read_bytes() == before and not (tmp_path / "r").exists()
+    _refused(capsys, "paper", "--out", str(tmp_path / "p"), "--history", str(db), match="not mpcbench's")
+    assert not (tmp_path / "p").exists()
     empty = tmp_path / "empty.sqlite"
     empty.write_bytes(b"")
     _refused(capsys, "history", "--db", str(empty), match="no recorded run")
@@ -787,3 +789,22 @@ def test_a_damaged_certified_json_is_certified_again_on_resume(tmp_path, capsys,
     assert "certifying cp" in capsys.readouterr().err  # re-derived, not trusted, not a traceback
     assert json.loads(path.read_text())  # and written again whole
     assert len(pd.read_parquet(out / "results.parquet")) == 1
+
+
+def test_what_can_be_checked_before_work_is_checked_before(small_run, tmp_path, capsys, monkeypatch):
+    """A missing browser before the report is rewritten; a missing backend before certification runs."""
+    import shutil
+
+    from mpcbench.solvers import registry
+
+    run = tmp_path / "run"
+    shutil.copytree(small_run / "run", run)
+    before = _snapshot(run)
+    _refused(capsys, "report", str(run), "--check", "--chromium", "/nonexistent", match="--check:")
+    assert _snapshot(run) == before  # not rewritten
+    monkeypatch.setattr(registry, "missing_modules", lambda name: ["acados_template"] if "acados" in name else [])
+    grid = _grid(tmp_path, 'solvers = ["null", "acados-rti"]\n[[generator]]\nkind = "random-poses"\nname = "cp"\n'
+                           "count = 50\ncertify = true\n")
+    line = _refused(capsys, "run", grid, "--out", str(tmp_path / "o"),
+                    match="solver = 'acados-rti': not installed")
+    assert "certifying" not in line and not (tmp_path / "o").exists()  # one line: nothing was certified first
