@@ -33,7 +33,7 @@ from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
 from mpcbench.bench import quality as qualitylib
 from mpcbench.bench.ids import Ids, id_set
-from mpcbench.bench.jobs import EpisodeSpec, Specs, expand, run_one
+from mpcbench.bench.jobs import EpisodeSpec, Specs, expand
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
@@ -96,27 +96,53 @@ def _keep_step_column(episodes: int) -> Callable[[str], bool] | None:
     return None if episodes <= FULL_STEPS_UP_TO else (lambda name: not name.startswith("pred_"))
 
 
+def _scenarios_arg(scenarios: Any) -> list[Scenario]:
+    group = [scenarios] if isinstance(scenarios, Scenario) else scenarios
+    if isinstance(group, str | bytes) or not isinstance(group, Sequence) or not all(
+            isinstance(s, Scenario) for s in group):
+        shown = repr(scenarios)[:60]
+        raise TypeError(f"scenarios = {shown}: expected a Scenario or a list of them "
+                        "(mpcbench.builtin('fig7') gives the built-in ones)")
+    return list(group)
+
+
+def _solvers_arg(solvers: Any) -> list[str] | None:
+    if solvers is None:
+        return None
+    if isinstance(solvers, str | bytes) or not isinstance(solvers, Sequence) or not all(
+            isinstance(s, str) for s in solvers):
+        raise TypeError(f"solvers = {repr(solvers)[:60]}: expected a list of backend names, e.g. ['ipopt-ms']")
+    return list(solvers)
+
+
 def run(scenarios: Scenario | Sequence[Scenario], solvers: Sequence[str] | None = None,
         out: Path | str | None = None, *, jobs: int | None = None, overwrite: bool = False,
-        resume: bool = False, history: Path | None = None, quiet: bool = True) -> store.Run:
+        resume: bool = False, history: Path | None = None, quiet: bool = True,
+        timeout: float = 3600.0) -> store.Run:
     """Run ``scenarios`` x ``solvers`` in closed loop; the results and steps as DataFrames.
 
     With ``out`` the grid runs as ``mpcbench run`` does (worker processes, a run folder with
-    its tables and report, resumable); without, every episode runs here, one after the other,
-    and nothing is written. A backend that fails is a result row either way. ``solvers=None``
-    runs each scenario's own backends.
+    its tables and report, resumable); without, every episode runs in a forked child of this
+    process, one after the other, and nothing is written. A backend that fails is a result
+    row either way. ``solvers=None`` runs each scenario's own backends. ``timeout``: seconds
+    each episode (and, apart, its reference) may take; past it the episode is a ``timeout``
+    row. Wrong argument types raise ``TypeError`` naming the argument.
     """
-    group = [scenarios] if isinstance(scenarios, Scenario) else list(scenarios)
-    names = registry.resolve(list(solvers)) if solvers is not None else None
+    group = _scenarios_arg(scenarios)
+    given = _solvers_arg(solvers)
+    if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not 0 < timeout <= 7 * 24 * 3600:
+        raise ValueError(f"timeout = {timeout!r}: expected seconds in (0, {7 * 24 * 3600}]")
+    names = registry.resolve(given) if given is not None else None
     specs = expand(group, names)
     if out is None:
-        from mpcbench.bench.pool import own_process, run_forked
+        from mpcbench.bench.pool import forked_results
 
         with build_dir(None):  # nothing written that outlives the call
-            done = [run_forked(s, 3600.0) if own_process(s.solver) else run_one(s) for s in specs]
+            done = list(forked_results(list(specs), float(timeout)))  # isolated, each within its limit
         return store.Run(store.results_frame([row for row, _ in done]),
                          store.steps_frame([step for _, steps in done for step in steps]), {"kind": "run"})
-    opts = runner.RunOptions(jobs=jobs or os.cpu_count() or 1, overwrite=overwrite, resume=resume)
+    opts = runner.RunOptions(jobs=jobs or os.cpu_count() or 1, overwrite=overwrite, resume=resume,
+                             episode_timeout=float(timeout))
     result = execute(specs, Path(out), history=history, opts=opts, quiet=quiet)
     return result if result is not None else load(Path(out))
 
@@ -275,13 +301,16 @@ def reproduce(out: Path, *, overwrite: bool = False, command: str = "", history:
                    progress=progress)
 
 
-def load(out: Path, step_sample: int | None = None, result_sample: int | None = None) -> store.Run:
+def load(out: Path | str, step_sample: int | None = None, result_sample: int | None = None) -> store.Run:
     """A stored run, with the step columns its report needs.
 
     ``step_sample``: only the steps of at most that many episodes, as a large grid's report
     holds them; ``result_sample``: only the summaries of at most that many, and then the
     totals of every episode (``tables["totals"]``).
     """
+    if not isinstance(out, str | os.PathLike):
+        raise TypeError(f"out = {repr(out)[:60]}: expected a path to a run folder")
+    out = Path(out)
     columns = None
     if (out / store.META).is_file() and (out / store.STEPS).is_file():
         import json

@@ -58,7 +58,15 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     dense path, clearances, per-step rows and the plan-quality checks (``bench/quality.py``,
     ``quality`` = ``off`` | ``sample`` | ``all``) are computed afterwards, so that the harness
     adds as little as possible to each step (``overhead_per_step_s`` reports what it adds).
+    Wrong argument types raise ``TypeError`` naming the argument, an unknown ``quality``
+    ``ValueError``. It runs here, without a time limit: ``mpcbench.run`` gives one.
     """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario = {repr(scenario)[:60]}: expected a Scenario (mpcbench.builtin('fig7')[0])")
+    if not isinstance(solver, str):
+        raise TypeError(f"solver = {repr(solver)[:60]}: expected a backend name, e.g. 'ipopt-ms'")
+    if quality not in quality_.MODES:
+        raise ValueError(f"quality = {quality!r}: expected one of {', '.join(quality_.MODES)}")
     problem = scenario.problem
     model = problem.dynamics
     backend = backend or registry.create(solver, scenario.profile, scenario.warm_start)

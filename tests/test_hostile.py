@@ -7,6 +7,7 @@ nothing and resumes.
 import hashlib
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -808,3 +809,41 @@ def test_what_can_be_checked_before_work_is_checked_before(small_run, tmp_path, 
     line = _refused(capsys, "run", grid, "--out", str(tmp_path / "o"),
                     match="solver = 'acados-rti': not installed")
     assert "certifying" not in line and not (tmp_path / "o").exists()  # one line: nothing was certified first
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda m: m.run("fig7", ["null"]), "scenarios = 'fig7': expected a Scenario"),
+    (lambda m: m.run(m.builtin("fig7"), "null"), "solvers = 'null': expected a list of backend names"),
+    (lambda m: m.run(m.builtin("fig7"), ["null"], timeout=-1), "timeout = -1"),
+    (lambda m: m.run_episode(m.builtin("fig7")[0], "null", quality="bogus"), "quality = 'bogus': expected one of"),
+    (lambda m: m.run_episode("fig7", "null"), "scenario = 'fig7': expected a Scenario"),
+    (lambda m: m.load(42), "out = 42: expected a path"),
+])
+def test_the_python_api_names_a_wrong_argument(call, match):
+    import mpcbench
+
+    with pytest.raises((TypeError, ValueError), match=re.escape(match)):
+        call(mpcbench)
+
+
+def test_the_python_api_takes_a_path_as_text_and_limits_each_episode(small_run, tmp_path, monkeypatch):
+    """load('str') works; run() without out isolates each episode with a time limit (a hang is a timeout row);
+    an episode run in the process first does not change what a run's workers measure."""
+    import mpcbench
+    from mpcbench.solvers import registry
+    from mpcbench.solvers.registry import BackendSpec
+
+    assert len(mpcbench.load(str(small_run / "run")).results) == 2
+    sc = mpcbench.builtin("fig7")[0].with_(max_steps=4)
+    mpcbench.run_episode(sc, "rti-osqp")  # warms this process's caches, which forked workers inherit
+    fresh = mpcbench.run(sc, ["rti-osqp"], out=tmp_path / "r", jobs=1).results.iloc[0]
+    again = mpcbench.run(sc, ["rti-osqp"]).results.iloc[0]
+    for col in ("quality_steps", "success_rate", "suboptimality_max", "u0_deviation", "succeeded"):
+        assert fresh[col] == again[col] or (pd.isna(fresh[col]) and pd.isna(again[col])), col
+    assert fresh.quality_steps >= 1
+    registry.register("test-hang", BackendSpec("tests.helpers:HangingBackend"))
+    try:
+        hung = mpcbench.run(sc, ["test-hang"], timeout=2.0).results.iloc[0]
+    finally:
+        registry.unregister("test-hang")
+    assert hung.status == "timeout" and "within 2 s" in hung.message
