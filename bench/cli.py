@@ -295,7 +295,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_history(args: argparse.Namespace) -> int:
     """Print the recorded trend of summaries."""
-    path = Path(args.db) if args.db else (history_path(args) or historylib.DEFAULT_PATH)
+    if args.db and args.out:
+        raise UsageError("history: give --db PATH or --out DIR, not both")
+    if args.db:
+        path = Path(args.db)
+    elif args.out:  # where `mpcbench run --out DIR` records: beside DIR
+        path = history_path(argparse.Namespace(), Path(args.out)) or historylib.beside(Path(args.out))
+    else:
+        path = history_path(args) or historylib.DEFAULT_PATH
+    if not path.exists() and not args.db:
+        raise UsageError(f"history = '{path}': no such database; a run records beside its output folder "
+                         "(--out runs/fig7 records in runs/history.sqlite): pass --out DIR or --db PATH")
     df = historylib.trend(path, args.scenario, args.solver)
     if df.empty:
         print("no recorded runs match")
@@ -442,6 +452,7 @@ def parser() -> argparse.ArgumentParser:
     his.add_argument("--scenario", help="only this scenario")
     his.add_argument("--solver", help="only this backend")
     his.add_argument("--db", help=f"history database (default: $MPCBENCH_HISTORY, else {historylib.DEFAULT_PATH})")
+    his.add_argument("--out", help="the history that runs into DIR recorded (the one beside DIR, as `run` writes)")
     his.set_defaults(func=cmd_history)
     _sub(sub, "solvers", "list every backend, whether it is installed, and how to install it").set_defaults(
         func=cmd_solvers)

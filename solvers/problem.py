@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -41,10 +42,10 @@ def _floats(name: str, value: Any, length: int | None, *, allow_inf: bool = Fals
     if type(value) is tuple and all(type(v) is float for v in value):
         out = value  # already in this form: kept, so that a problem's copies share it (a grid holds many)
     else:
-        try:
-            out = tuple(float(v) for v in value)
-        except (TypeError, ValueError):
-            raise ProblemError(name, value, "expected a list of numbers") from None
+        items = list(value)
+        if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in items):
+            raise ProblemError(name, value, "expected a list of numbers")  # text ("0.2") too, as for a scalar
+        out = tuple(float(v) for v in items)
     if length is not None and len(out) != length:
         raise ProblemError(name, value, f"expected {length} numbers, got {len(out)}")
     if any(math.isnan(v) or (not allow_inf and math.isinf(v)) for v in out):

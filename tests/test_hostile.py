@@ -847,3 +847,22 @@ def test_the_python_api_takes_a_path_as_text_and_limits_each_episode(small_run, 
     finally:
         registry.unregister("test-hang")
     assert hung.status == "timeout" and "within 2 s" in hung.message
+
+
+def test_numbers_are_numbers_in_lists_as_in_scalars(tmp_path, capsys):
+    for field in ('goal = [" 7.8e-1 ", 0, 0]', 'dt = "0.2"', 'u_max = ["0.6", 0.785]'):
+        grid = _grid(tmp_path, f'solvers = ["null"]\n[[scenario]]\nname = "s"\nbase = "fig7"\n{field}\n')
+        _refused(capsys, "run", grid, "--out", str(tmp_path / "o"), match=field.split(" =")[0] + " = ")
+
+
+def test_history_finds_what_run_recorded_beside_its_out(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("MPCBENCH_HISTORY", raising=False)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "mine" / "fig7"
+    assert main(["run", "--scenarios", "fig7", "--solvers", "null", "--out", str(out), "--quiet",
+                 "--quality", "off"]) == 0
+    assert "history" in capsys.readouterr().out  # the last line names where it went
+    assert main(["history", "--out", str(out)]) == 0
+    assert "fig7" in capsys.readouterr().out
+    line = _refused(capsys, "history", match="no such database")  # ./runs/history.sqlite: none here
+    assert "pass --out DIR" in line
