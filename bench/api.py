@@ -404,8 +404,12 @@ def summary_table(results: pd.DataFrame, every: pd.DataFrame | None = None) -> s
     return "\n".join(lines)
 
 
-def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario: int = 4) -> pd.DataFrame:
-    """The agreement study into ``out``: agreement.parquet, agreement.md and agreement.html."""
+def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario: int = 4,
+          timeout: float = 300.0) -> pd.DataFrame:
+    """The agreement study into ``out``: agreement.parquet, agreement.md and agreement.html.
+
+    ``timeout``: seconds one backend's answers at one state may take (each runs in a child).
+    """
     from mpcbench.bench import agree as agreelib
     from mpcbench.reports import accuracy, html, markdown
     from mpcbench.reports.document import Document, Table
@@ -415,7 +419,7 @@ def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario
     names = registry.resolve(solvers)
     t0 = time.perf_counter()
     with build_dir(out / folder.BUILD):
-        table = agreelib.agreement(scenarios, names, per_scenario)
+        table = agreelib.agreement(scenarios, names, per_scenario, timeout)
     out.mkdir(parents=True, exist_ok=True)
     store.write_table(out / f"{agreelib.TABLE}.parquet", table)
     doc = Document("mpcbench: agreement with the reference")

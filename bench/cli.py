@@ -228,9 +228,13 @@ def cmd_agree(args: argparse.Namespace) -> int:
     out = _out(args.out)
     args.max_episodes, args.profile, args.warm_start = gridlib.MAX_EPISODES, None, None
     scenarios, solvers = _select(args)
-    if args.states < 1:
-        raise UsageError(f"states = {args.states}: must be at least 1")
-    table = api.agree([made(s) for s in scenarios], solvers or ["all"], out, args.states)
+    from mpcbench.bench.agree import MAX_STATES
+
+    if not 1 <= args.states <= MAX_STATES:
+        raise UsageError(f"states = {args.states}: expected 1 to {MAX_STATES} per scenario")
+    if not 0 < args.timeout <= MAX_TIMEOUT_S:  # also refuses nan
+        raise UsageError(f"timeout = {args.timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
+    table = api.agree([made(s) for s in scenarios], solvers or ["all"], out, args.states, args.timeout)
     print(f"wrote {out / 'agreement.html'} ({len(table)} answers, {int(table.flagged.sum())} flagged)")
     return 0
 
@@ -426,6 +430,8 @@ def parser() -> argparse.ArgumentParser:
     agr.add_argument("--states", type=int, default=4,
                      help="states per scenario: its start, then states of a recorded closed loop")
     agr.add_argument("--out", required=True, help="output folder: new, empty or mpcbench's own")
+    agr.add_argument("--timeout", type=float, default=300.0,
+                     help="seconds one backend's answers at one state may take (each runs isolated)")
     agr.set_defaults(func=cmd_agree)
     rep = _sub(sub, "report", "re-render report.md and report.html of a stored run")
     rep.add_argument("run", help="a run folder")

@@ -119,3 +119,10 @@ class HostileValuesBackend:
             "text": lambda: replace(res, extra={"reported_time_s": "fast"}),
             "cost": lambda: replace(res, cost=1 + 2j),
         }[self._how]()
+
+
+class FailingSetupBackend(CrashingBackend):
+    """Raises as it is set up for a problem."""
+
+    def setup(self, problem):
+        raise RuntimeError("deliberate failure in setup")

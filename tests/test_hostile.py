@@ -866,3 +866,29 @@ def test_history_finds_what_run_recorded_beside_its_out(tmp_path, capsys, monkey
     assert "fig7" in capsys.readouterr().out
     line = _refused(capsys, "history", match="no such database")  # ./runs/history.sqlite: none here
     assert "pass --out DIR" in line
+
+
+def test_agree_isolates_each_backend_and_bounds_its_states(tmp_path, capsys):
+    """A backend that raises or hangs is a row of agree's table; --states 10^9 is refused in one line."""
+    from mpcbench.solvers import registry
+    from mpcbench.solvers.registry import BackendSpec
+
+    _refused(capsys, "agree", "--scenarios", "fig7", "--solvers", "null", "--states", "1000000000",
+             "--out", str(tmp_path / "big"), match="states = 1000000000: expected 1 to 1000")
+    out = tmp_path / "agree"
+    registry.register("test-crash", BackendSpec("tests.helpers:FailingSetupBackend"))
+    registry.register("test-hang", BackendSpec("tests.helpers:HangingBackend"))
+    try:  # HangingBackend never returns from its second solve: its warm answer
+        assert main(["agree", "--scenarios", "fig7", "--solvers", "rti-osqp,test-crash,test-hang", "--states", "2",
+                     "--timeout", "3", "--out", str(out)]) == 0
+    finally:
+        registry.unregister("test-crash")
+        registry.unregister("test-hang")
+    t = pd.read_parquet(out / "agreement.parquet").set_index(["solver", "state", "start"])
+    assert len(t) == 3 * (1 + 2)
+    assert t.loc[("test-hang", 1, "warm"), "status"] == "timeout"
+    assert "within 3 s" in t.loc[("test-hang", 1, "warm"), "message"]
+    assert t.loc[("test-hang", 0, "cold"), "status"] != "timeout"  # its first solve returns
+    assert (t.loc["test-crash"].status == "crashed").all()
+    assert all("RuntimeError: deliberate failure in setup" in m for m in t.loc["test-crash"].message)
+    assert (t.loc["rti-osqp"].status != "crashed").all() and (out / "agreement.html").is_file()
