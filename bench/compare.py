@@ -2,7 +2,9 @@
 
 Episodes are paired by ``config_key`` (configuration and backend, not the mpcbench version);
 what is left is paired by (scenario, variant, solver), and the configuration fields that
-differ are listed; what is left then is paired by configuration alone, names left out,
+differ are listed; then by the same with the variant's ``profile=`` and ``warm_start=`` parts
+left out (the columns hold them: a run at another ``--profile`` pairs across it, the profile
+listed as a change); what is left then is paired by configuration alone, names left out,
 so a renamed scenario still meets itself. ``match`` keeps to one of the two ways: ``label``
 (names only) or ``config`` (configuration only). Quality regressions always fail; which
 change of which column is one is the column's rule in ``bench/schema.py``. A slowdown
@@ -25,6 +27,14 @@ from mpcbench.bench.store import Run
 from mpcbench.reports.document import plural
 
 LABEL = ["scenario", "variant", "solver"]
+AXES = ("profile", "warm_start")  # columns of their own: a run at another profile pairs across it
+BARE = ["scenario", "bare_variant", "solver"]
+
+
+def _bare(variant: pd.Series) -> pd.Series:
+    """The variant without its ``profile=`` and ``warm_start=`` parts (the columns hold them)."""
+    pattern = r"(?:^|,)(?:" + "|".join(AXES) + r")=[^,]*"
+    return variant.fillna("").str.replace(pattern, "", regex=True).str.strip(",")
 BOOTSTRAP = 2000
 MATCHES = ("auto", "label", "config")
 NAMES = ("name", "variant", "description", "figure", "assumptions", "controls")  # not what a scenario is
@@ -102,10 +112,12 @@ def pair(base: pd.DataFrame, new: pd.DataFrame, match: str = "auto", base_meta: 
             df["config_key"] = df.episode_id
     b["content_key"] = _content_key(b, base_meta or {})
     n["content_key"] = _content_key(n, new_meta or {})
+    b["bare_variant"], n["bare_variant"] = _bare(b.variant), _bare(n.variant)
     found = []
     ways: dict[str, list[tuple[list[str], str]]] = {
-        "auto": [(["config_key"], "config"), (LABEL, "label"), (["content_key"], "config, renamed")],
-        "label": [(LABEL, "label")],
+        "auto": [(["config_key"], "config"), (LABEL, "label"), (BARE, "label, across profile or warm start"),
+                 (["content_key"], "config, renamed")],
+        "label": [(LABEL, "label"), (BARE, "label, across profile or warm start")],
         "config": [(["config_key"], "config"), (["content_key"], "config, renamed")]}
     for cols, how in ways[match]:
         if b.empty or n.empty:
@@ -116,7 +128,7 @@ def pair(base: pd.DataFrame, new: pd.DataFrame, match: str = "auto", base_meta: 
         got = b1.merge(n1, on=cols, suffixes=("_base", "_new"))
         if got.empty:
             continue
-        for col in LABEL:
+        for col in [*LABEL, "bare_variant"]:
             if col not in cols:
                 got[col] = got[f"{col}_base"]
         got["matched_by"] = how
@@ -203,9 +215,13 @@ def _speed(pairs: pd.DataFrame, base: Run, new: Run, tol: Tolerances) -> pd.Data
 def _config_changes(pairs: pd.DataFrame, base: Run, new: Run) -> pd.DataFrame:
     rows = []
     cb, cn = base.meta.get("scenarios", {}), new.meta.get("scenarios", {})
-    for _, r in pairs[pairs.matched_by == "label"].iterrows():
-        label = f"{r.scenario}[{r.variant}]" if r.variant else r.scenario
-        a, b = _flatten(cb.get(label, {})), _flatten(cn.get(label, {}))
+    for _, r in pairs[pairs.matched_by.str.startswith("label")].iterrows():
+        vb, vn = (r.get("variant_base", r.variant), r.get("variant_new", r.variant))
+        a = _flatten(cb.get(f"{r.scenario}[{vb}]" if vb else r.scenario, {}))
+        b = _flatten(cn.get(f"{r.scenario}[{vn}]" if vn else r.scenario, {}))
+        for axis in AXES:  # the episodes' own columns (a scenario's config may leave a default out)
+            if f"{axis}_base" in r and f"{axis}_new" in r:
+                a[axis], b[axis] = str(r[f"{axis}_base"]), str(r[f"{axis}_new"])
         for key in sorted(set(a) | set(b)):
             if a.get(key) != b.get(key) and key.split(".")[0] not in NAMES[2:]:
                 rows.append({"episode": _label(r), "field": key, "base": a.get(key), "new": b.get(key)})
@@ -277,9 +293,12 @@ def _attribution(base: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
 def verdict_lines(c: Comparison) -> list[str]:
     """The short verdict printed by the CLI."""
     renamed = int((c.pairs.matched_by == "config, renamed").sum()) if "matched_by" in c.pairs else 0
+    across = int(c.pairs.matched_by.str.startswith("label, across").sum()) if "matched_by" in c.pairs else 0
     lines = [f"compared {plural(len(c.pairs), 'episode')} ({len(c.only_base)} only in base, "
              f"{len(c.only_new)} only in new" + (f", {renamed} paired by configuration across a rename"
-                                                 if renamed else "") + ")"]
+                                                 if renamed else "")
+             + (f", {across} paired across a profile or warm start: see the configuration changes"
+                if across else "") + ")"]
     lines += [f"warning: {w}" for w in c.warnings]
     if not c.attribution.empty:
         total = c.attribution.fillna(0)

@@ -332,7 +332,18 @@ def _vary_all(where: str, scenarios: Sequence[Source], combos: list[dict[str, An
 
 
 def vary(scenarios: Sequence[Source], axes: dict[str, list[Any]], where: str = "command line") -> Sources:
-    """Every scenario at every combination of ``axes`` (scenario or problem fields), as variants."""
+    """Every scenario at every combination of ``axes`` (scenario or problem fields), as variants.
+
+    An axis the scenarios are varied along already (a grid's ``[scenario.grid] profile``) is
+    refused: its label would name one value while the episode ran another.
+    """
+    for source in Sources.of(scenarios).representatives():
+        variant = source.label.partition("[")[2].rstrip("]")
+        taken = {part.split("=", 1)[0] for part in variant.split(",") if "=" in part}
+        for key in axes:
+            if key in taken:
+                raise GridError(f"{where}: {key} = {axes[key]!r}: {source.label!r} is varied along {key} "
+                                "already; give it in the grid or on the command line, not both")
     return _vary_all(where, scenarios, _axes(where, axes, PROBLEM_KEYS | SCENARIO_KEYS))
 
 

@@ -892,3 +892,26 @@ def test_agree_isolates_each_backend_and_bounds_its_states(tmp_path, capsys):
     assert (t.loc["test-crash"].status == "crashed").all()
     assert all("RuntimeError: deliberate failure in setup" in m for m in t.loc["test-crash"].message)
     assert (t.loc["rti-osqp"].status != "crashed").all() and (out / "agreement.html").is_file()
+
+
+def test_an_axis_is_a_column_never_a_label_that_lies(tmp_path, capsys):
+    """A profile varied in the grid and on the command line is refused; runs that differ only in
+    --profile pair across it in compare, which lists the change."""
+    grid = _grid(tmp_path, 'solvers = ["null"]\n[[scenario]]\nname = "s"\nbase = "fig7"\nmax_steps = 2\n'
+                           '[scenario.grid]\nprofile = ["default", "low-accuracy"]\n')
+    _refused(capsys, "run", grid, "--profile", "high-accuracy", "--out", str(tmp_path / "o"),
+             match="is varied along profile already")
+    runs = []
+    for profile in ("default", "high-accuracy"):
+        out = tmp_path / profile
+        assert main(["run", "--scenarios", "fig7", "--solvers", "rti-osqp", "--profile", profile,
+                     "--out", str(out), "--quiet", "--no-history", "--quality", "off"]) == 0
+        runs.append(out)
+    from mpcbench.bench import compare as cmp
+    from mpcbench.bench.store import load_run
+
+    c = cmp.compare(load_run(runs[0]), load_run(runs[1]))
+    assert len(c.pairs) == 1 and c.pairs.matched_by.iloc[0] == "label, across profile or warm start"
+    changes = c.config_changes.set_index("field")
+    assert changes.loc["profile", "base"] == "default" and changes.loc["profile", "new"] == "high-accuracy"
+    assert "1 paired across a profile or warm start" in cmp.verdict_lines(c)[0]
