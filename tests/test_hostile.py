@@ -735,7 +735,8 @@ def test_a_grid_file_too_large_is_refused_after_reading_its_limit(tmp_path, caps
     _refused(capsys, "run", str(big), "--out", str(tmp_path / "o"), match="larger than 16 MiB")
 
 
-@pytest.mark.parametrize("scheduler", ["not an address", "tcp://127.0.0.1:9"])
+@pytest.mark.parametrize("scheduler", ["not an address",  # the unreachable one waits out the connect timeout
+                                       pytest.param("tcp://127.0.0.1:9", marks=pytest.mark.slow)])
 def test_an_unreachable_scheduler_is_refused_before_anything_is_written(tmp_path, capsys, scheduler):
     pytest.importorskip("distributed")
     out = tmp_path / "new"
@@ -773,7 +774,8 @@ def _damage_certified(held: dict, how: str) -> str:
     return json.dumps(held)
 
 
-@pytest.mark.parametrize("how", ["garbage", "entry", "kept", "reference"])
+@pytest.mark.parametrize("how", [pytest.param("garbage", marks=pytest.mark.slow), "entry",  # 6 s each
+                                 pytest.param("kept", marks=pytest.mark.slow), "reference"])
 def test_a_damaged_certified_json_is_certified_again_on_resume(tmp_path, capsys, how):
     from mpcbench.bench import certify
 

@@ -72,7 +72,7 @@ CORE = {"ipopt-ms", "ipopt-ss", "fatrop-ms", "rti-osqp", "sqp-osqp", "rti-hpipm"
 EXPECTED = {"bicycle-park": (14, 0.0068), "dyn-fig6": (76, 0.0100)}
 
 
-SLOW_PAIRS = {("acados-rti", "dyn-fig6")}  # acados' build and 76 steps: 7 s (its bicycle-park stays)
+SLOW_PAIRS = {("acados-rti", "dyn-fig6"), ("acados-rti", "bicycle-park")}  # acados' build: 7-8 s each
 
 
 @pytest.mark.parametrize("name,scenario", [

@@ -49,11 +49,18 @@ def test_the_example_plugin_appears_and_runs(site, tmp_path):
     assert res.solver_iterations_mean["ipopt-ms-lbfgs"] != res.solver_iterations_mean["ipopt-ms"]
 
 
-def test_a_broken_plugin_is_one_line_and_breaks_nothing(site, tmp_path):
-    dist = tmp_path / "mpcbench_broken-0.1.dist-info"
+def _distribution(folder: Path, name: str, entry_points: str) -> Path:
+    """An installed distribution's metadata in ``folder`` (on the path beside the example plugin)."""
+    dist = folder / f"mpcbench_{name}-0.1.dist-info"
     dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mpcbench-broken\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text(
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: mpcbench-{name}\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(entry_points)
+    return dist
+
+
+def test_a_broken_plugin_is_one_line_and_breaks_nothing(site, tmp_path):
+    _distribution(
+        tmp_path, "broken",
         "[mpcbench.backends]\nghost = no_such_module:spec\nipopt-ms = mpcbench_example_plugin:ipopt_ms_lbfgs\n"
         "[mpcbench.models]\nunicycle = mpcbench_example_plugin:omni\n")
     both = Path(f"{tmp_path}{os.pathsep}{site}")
@@ -69,10 +76,8 @@ def test_a_broken_plugin_is_one_line_and_breaks_nothing(site, tmp_path):
 
 def test_a_hostile_plugin_is_one_line_and_breaks_nothing(site, tmp_path):
     """One that exits at import, one named like the null instrument, a model whose position is not a state."""
-    dist = tmp_path / "mpcbench_hostile-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mpcbench-hostile\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text(
+    _distribution(
+        tmp_path, "hostile",
         "[mpcbench.backends]\nexiter = mpcbench_hostile_exit:spec\nnull = mpcbench_example_plugin:ipopt_ms_lbfgs\n"
         "[mpcbench.models]\nfarpos = mpcbench_hostile_model:model\n")
     (tmp_path / "mpcbench_hostile_exit.py").write_text("import sys\nsys.exit(3)\n")
