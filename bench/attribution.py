@@ -13,8 +13,10 @@ accurate (the quality checks' ``success_rate``). The
 thresholds are declared once per tolerance profile (``RULES``) and printed in the report.
 ``lacks`` says, for an episode that did not succeed, the first thing it lacks.
 
-An episode that did not succeed is a **solver** failure when the reference succeeded on the
-scenario and a **formulation** failure when it did not either (an outcome the reference shares).
+An episode that did not succeed is a **formulation** failure when its outcome is one the
+reference shares (neither reached the goal cleanly: a corner cut every exact backend makes)
+and a **solver** failure otherwise: the reference did, or the episode reached the goal cleanly
+but lacks accuracy, cost or smoothness.
 """
 
 from __future__ import annotations
@@ -105,8 +107,8 @@ def attribute(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
     ``vs_reference``: ``worse`` (did not converge, collided, failed, or took more than
     max(2, 10 %) more steps), ``better`` (converged where the reference did not, or in that
     many fewer steps) or ``same``; ``steps_vs_reference``: steps minus the reference's (both
-    converged); ``failure_kind``: for an episode that did not succeed, ``solver`` when the
-    reference solved the scenario, ``formulation`` when it did not either, empty when the
+    converged); ``failure_kind``: for an episode that did not succeed, ``formulation`` when
+    neither it nor the reference converged cleanly, ``solver`` otherwise, empty when the
     reference gave no outcome (killed at its deadline, or crashed); ``succeeded`` and
     ``lacks`` from ``judge``.
     """
@@ -125,7 +127,10 @@ def attribute(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Any]:
     else:
         verdict = "same"
     lost = Status.rank(str(reference.get("status", ""))) >= Status.TIMEOUT.severity  # gave no outcome
-    kind = "" if succeeded or lost else ("solver" if ref_ok else "formulation")
+    # the formulation's only when the reference shares the outcome: an episode that reached the goal
+    # cleanly but lacks accuracy, cost or smoothness lacks it on its own, whatever the reference did
+    shared = not ref_ok and not ok
+    kind = "" if succeeded or lost else ("formulation" if shared else "solver")
     reached = row.get("termination", row.get("status")) == Status.CONVERGED and _reached(reference)
     ratio = _num(row.get("closed_loop_cost")) / _num(reference.get("closed_loop_cost")) if reached else math.nan
     return {"vs_reference": verdict, "reference_status": str(reference.get("status", "")),
@@ -151,8 +156,7 @@ def summary(results: pd.DataFrame) -> pd.DataFrame:
             "episodes": len(eps),
             "reference solved": n_solved,
             "solver failures": int((eps.failure_kind == "solver").sum()),
-            "solver failures [%]": 100.0 * float((eps.failure_kind == "solver").sum()) / n_solved
-            if n_solved else np.nan,
+            "solver failures [%]": 100.0 * float((eps.failure_kind == "solver").mean()),
             "formulation failures": int((eps.failure_kind == "formulation").sum()),
             "same [%]": 100.0 * float((eps.vs_reference == "same").mean()),
             "worse": int((eps.vs_reference == "worse").sum()),

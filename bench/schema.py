@@ -189,8 +189,8 @@ COLUMNS: tuple[Column, ...] = (
     _e("cost_vs_reference", "float64", "", "closed-loop cost over the reference's (both converged)",
        report="cost vs reference", fmt=".3f"),
     _e("reference_solved", "bool", description="the reference's closed loop converged on this scenario"),
-    _e("failure_kind", "string", description="solver (the reference solved it) or formulation (it did not "
-                                             "either), for an episode that did not succeed"),
+    _e("failure_kind", "string", description="formulation (neither it nor the reference reached the goal "
+                                             "cleanly) or solver, for an episode that did not succeed"),
     _e("succeeded", "bool", description="converged, and a closed loop as good as the reference's (cost, control "
                                         "variation, accurate steps: bench/attribution.py RULES)",
        rule=Flip(False, "no longer succeeds", "now succeeds"), history=True, report="succeeded"),

@@ -267,8 +267,8 @@ def _attributed(results: pd.DataFrame) -> str:
     kinds = short.failure_kind.value_counts()
     form, solver = int(kinds.get("formulation", 0)), int(kinds.get("solver", 0))
     return (f" Of the {plural(len(short), 'episode')} that did not succeed, {form} "
-            f"{'are' if form != 1 else 'is'} the formulation's (the reference's own closed loop did not succeed "
-            f"there either) and {solver} the backends' (see Against the reference).")
+            f"{'are' if form != 1 else 'is'} the formulation's (the reference's own closed loop ends short of a "
+            f"clean goal there too) and {solver} the backends' (see Against the reference).")
 
 
 def verdict(results: pd.DataFrame, claims: pd.DataFrame | None, fastest: str, paper: bool,
@@ -492,8 +492,10 @@ def reference_section(results: pd.DataFrame, board: pd.DataFrame | None, meta: d
     if not board.empty:
         solved = board["reference solved"].sum() / max(1, board.episodes.sum())
         blocks += [Text(f"The reference solved {100 * solved:.0f} % of these scenarios. `solver failures`: "
-                        "episodes that did not succeed on a scenario the reference solved (attributable to the "
-                        "backend); `formulation failures`: the reference failed there too. `same`: the same "
+                        "episodes that did not succeed for a reason of the backend's own (the reference "
+                        "succeeded there, or the episode reached the goal cleanly but lacks accuracy, cost or "
+                        "smoothness), as a share of its episodes in [%]; `formulation failures`: neither it nor "
+                        "the reference reached the goal cleanly (a corner cut they share, say). `same`: the same "
                         "outcome as the reference (converged within max(2, 10 %) of its steps, or failed as it "
                         "did); `steps vs reference`: steps minus the reference's where both converged."),
                    Table("Outcomes against the reference", board, formats=ATTRIBUTION_FORMATS)]

@@ -192,6 +192,9 @@ def test_attribution_rules():
         "cost_vs_reference": pytest.approx(np.nan, nan_ok=True), "failure_kind": "formulation",
         "succeeded": False, "lacks": "stuck"}
     assert attribute(stuck, {"status": "converged", "steps": 60})["vs_reference"] == "better"
+    # a clean goal the reference missed, but inaccurate: the backend's own shortfall, not the formulation's
+    sloppy = attribute(stuck, {"status": "converged", "steps": 60, "success_rate": 0.5})
+    assert sloppy["failure_kind"] == "solver" and sloppy["lacks"] == "50 % of its steps are accurate"
     assert attribute({}, {"status": "converged", "steps": 60})["vs_reference"] == ""
 
 
