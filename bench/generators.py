@@ -66,7 +66,7 @@ COMMON = {
 }
 FORMULATIONS = ("well-posed", "paper")
 MAX_DRAWS = 1_000_000  # attempts and max_draws: past this a generator would search for days
-TERMINAL_FACTOR = 200.0  # P = 200 Q: 30 of 40 fields and traps reach tol, against 13 at 10 Q (closing note)
+TERMINAL_FACTOR = 200.0  # P = 200 Q: 30 of 40 fields and traps reach tol, against 13 at 10 Q (measured)
 SUBSTEPS = 2
 MARGIN_SAFETY = 2.0
 HORIZON_ROUND = 5  # the well-posed horizon is rounded up to a multiple of this
