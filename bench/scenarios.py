@@ -8,12 +8,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
+from mpcbench.bench import schema
 from mpcbench.solvers.integrators import PLANT_METHODS
 from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
 from mpcbench.solvers.registry import PROFILES, WARM_STARTS
@@ -37,6 +39,7 @@ REFERENCE_NOTE = (
 )
 
 
+_HARNESS_STEP_COLUMNS = frozenset(schema.dtypes(schema.STEP))  # a model's state may not take one's name
 MAX_STEPS = 100_000  # a closed loop longer than this is a mistake, not a benchmark (and its steps would not fit)
 
 
@@ -112,10 +115,15 @@ class Scenario:
         if not isinstance(self.problem, OcpProblem):
             raise ProblemError("problem", type(self.problem).__name__, "expected an OcpProblem")
         nx = self.problem.dynamics.nx
-        try:
-            start = tuple(float(v) for v in self.start)
-        except (TypeError, ValueError):
-            raise ProblemError("start", self.start, f"expected {nx} finite numbers") from None
+        model = self.problem.dynamics
+        for name in (*model.states, *model.controls):  # a model's names become step columns
+            if name in _HARNESS_STEP_COLUMNS or name.startswith("pred_"):
+                raise ProblemError("model", self.problem.model, f"its state or control {name!r} would replace the "
+                                   "harness's step column of that name; rename it")
+        if isinstance(self.start, str | bytes) or not all(
+                isinstance(v, numbers.Real) and not isinstance(v, bool) for v in self.start):
+            raise ProblemError("start", self.start, f"expected {nx} finite numbers")
+        start = tuple(float(v) for v in self.start)
         if len(start) != nx or not all(math.isfinite(v) for v in start):
             raise ProblemError("start", list(self.start), f"expected {nx} finite numbers")
         object.__setattr__(self, "start", start)

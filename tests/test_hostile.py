@@ -917,3 +917,20 @@ def test_an_axis_is_a_column_never_a_label_that_lies(tmp_path, capsys):
     changes = c.config_changes.set_index("field")
     assert changes.loc["profile", "base"] == "default" and changes.loc["profile", "new"] == "high-accuracy"
     assert "1 paired across a profile or warm start" in cmp.verdict_lines(c)[0]
+
+
+def test_a_models_names_never_replace_the_harness_columns(monkeypatch):
+    """A (plugin) model whose state is named like a harness step column is refused when a scenario uses it."""
+    from dataclasses import replace
+
+    from mpcbench.bench.scenarios import builtin
+    from mpcbench.solvers import models
+    from mpcbench.solvers.problem import ProblemError
+
+    unicycle = models.MODELS["unicycle"]
+    monkeypatch.setitem(models.MODELS, "clash", replace(unicycle, name="clash", states=("x", "y", "error")))
+    sc = builtin("fig7")[0]
+    with pytest.raises(ProblemError, match="its state or control 'error' would replace the harness's step column"):
+        sc.with_(model="clash")
+    with pytest.raises(ProblemError, match="start"):
+        sc.with_(start=("0.5", 0.0, 0.0))  # numbers only, as everywhere
