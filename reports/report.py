@@ -135,7 +135,8 @@ def settings_table(meta: dict[str, Any], profiles: list[str] | None = None) -> p
             settings = ", ".join(f"{k}={v}" for k, v in sorted(by_profile.get(profile, {}).items()))
             tol = judged.get(profile)
             at = f"violation <= {tol['violation']:g}, suboptimality <= {tol['suboptimality']:g}" if tol else ""
-            rows.append({"backend": name, "profile": profile, "judged at": at, "route": b.get("route", ""),
+            rows.append({"backend": name, "profile": profile, "judged at": at,
+                         "limit": b.get("limit", "") or "", "route": b.get("route", ""),
                          "qp_form": b.get("qp_form", ""), "options": options, "settings": settings,
                          "quirks": ", ".join(b.get("quirks", []))})
     return pd.DataFrame(rows)

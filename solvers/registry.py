@@ -120,6 +120,7 @@ class BackendSpec:
     cold_drops: tuple[str, ...] = ()
     hint: str = ""
     lacks: Mapping[str, str] = field(default_factory=dict)
+    limit: str = ""  # what keeps its answers from a profile's judge whatever its settings (empty: nothing)
 
     def rejects(self, problem: Any) -> str | None:
         """Why this backend cannot solve ``problem`` (a feature it lacks is in use), or ``None``."""
@@ -156,7 +157,7 @@ class BackendSpec:
                 "options": dict(self.options), "settings": self.settings_for(),
                 "profiles": {p: self.settings_for(p) for p in self.settings},
                 "quirks": sorted(self.quirks | (self.qp.quirks if self.qp else frozenset())),
-                "reference": self.reference}
+                "reference": self.reference, "limit": self.limit}
 
 
 def check_policy(profile: str, warm_start: str) -> None:
@@ -242,6 +243,15 @@ for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
         # an acados episode runs in a worker of its own (measured: sqp-hpipm failed after one)
         quirks=frozenset({"own_process"}),
         description=f"acados {_what}, PARTIAL_CONDENSING_HPIPM, ERK, Gauss-Newton; C code generated per problem")
+
+# Why an RTI backend's steps miss the default judge at times whatever its QP's tolerance: one QP
+# per step is one Newton step of the NLP. Measured with --quality all on fig7 / fig8-9, every RTI
+# route alike (OSQP, PIQP, HPIPM, Clarabel, DAQP, quadprog, HiGHS, SCS, ProxQP, cvxpy, acados):
+# 59-72 % / 85-87 % of the steps accurate, p95 suboptimality 5e-5 and violation 1.7e-6 at worst,
+# where every SQP route reaches 94-100 %. The verdict counts it (accurate steps).
+RTI_LIMIT = ("one QP per step (a single Newton step of the NLP): p95 suboptimality about 5e-5 and "
+             "violation about 2e-6 on fig7, whatever the QP's tolerance; the judge counts it")
+REGISTRY["acados-rti"] = replace(REGISTRY["acados-rti"], limit=RTI_LIMIT)
 
 # -- the QP routes ----------------------------------------------------------------------------------
 _OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
@@ -345,7 +355,8 @@ def _qp_backends(route: QpRoute) -> dict[str, BackendSpec]:
                     for p in PROFILES}
         out[name] = BackendSpec("mpcbench.solvers.sqp:SqpBackend", {"mode": mode}, settings,
                                 (CASADI, *route.requires), route.extra, route, reference=reference,
-                                description=f"{_MODES[mode]}, {route.what}")
+                                description=f"{_MODES[mode]}, {route.what}",
+                                limit=RTI_LIMIT if mode == "rti" else "")
     return out
 
 

@@ -95,3 +95,15 @@ def test_missing_package_names_the_extra(capsys):
         assert "missing nothere_solver_pkg" in line and "mpcbench[qpsolvers]" in line
     finally:
         registry.unregister("rti-qpsolvers-nothere")
+
+
+def test_every_rti_backend_says_what_keeps_it_from_the_judge():
+    """One QP per step is the limit of RTI, not its QP's settings (measured: every RTI route alike)."""
+    from mpcbench.reports.report import settings_table
+
+    for name, spec in registry.REGISTRY.items():
+        rti = name.startswith(("rti-", "cvxpy-")) or name == "acados-rti"
+        assert bool(spec.limit) == rti, name
+    table = settings_table({"backends": registry.describe(["rti-osqp", "sqp-osqp"])})
+    limits = table.set_index("backend")["limit"]
+    assert "one QP per step" in limits["rti-osqp"] and limits["sqp-osqp"] == ""
