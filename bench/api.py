@@ -130,8 +130,9 @@ def run(scenarios: Scenario | Sequence[Scenario], solvers: Sequence[str] | None 
     """
     group = _scenarios_arg(scenarios)
     given = _solvers_arg(solvers)
-    if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not 0 < timeout <= 7 * 24 * 3600:
-        raise ValueError(f"timeout = {timeout!r}: expected seconds in (0, {7 * 24 * 3600}]")
+    limit = runner.MAX_TIMEOUT_S
+    if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not 0 < timeout <= limit:
+        raise ValueError(f"timeout = {timeout!r}: expected seconds in (0, {runner.MAX_TIMEOUT_S:g}]")
     names = registry.resolve(given) if given is not None else None
     specs = expand(group, names)
     if out is None:

@@ -34,7 +34,7 @@ from mpcbench.solvers.registry import PROFILES, WARM_STARTS
 
 USER_ERRORS = (ProblemError, SolverNotFound, gridlib.GridError, store.RunError, comparelib.CompareError,
                historylib.HistoryError, runner.RunFolderError, folder.FolderError)
-MAX_TIMEOUT_S = 7 * 24 * 3600.0
+MAX_TIMEOUT_S = runner.MAX_TIMEOUT_S
 DESCRIPTION = ("Reproducible solver comparisons for nonlinear MPC of non-holonomic robots. "
                "Bad input ends with one line and exit status 2.")
 
@@ -304,7 +304,7 @@ def cmd_history(args: argparse.Namespace) -> int:
     if args.db:
         path = Path(args.db)
     elif args.out:  # where `mpcbench run --out DIR` records: beside DIR
-        path = history_path(argparse.Namespace(), Path(args.out)) or historylib.beside(Path(args.out))
+        path = history_path(args, Path(args.out)) or historylib.beside(Path(args.out))
     else:
         path = history_path(args) or historylib.DEFAULT_PATH
     if not path.exists() and not args.db:

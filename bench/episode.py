@@ -13,7 +13,7 @@ import pandas as pd
 from mpcbench.bench import metrics
 from mpcbench.bench import quality as quality_
 from mpcbench.bench.scenarios import Scenario, episode_id
-from mpcbench.bench.schema import ROUTE_FIGURES
+from mpcbench.bench.schema import ROUTE_FIGURES, shown
 from mpcbench.bench.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import Backend, StepResult
@@ -173,8 +173,7 @@ def _figure(name: str, value: Any) -> float:
     try:
         return float(value)
     except (TypeError, ValueError, OverflowError):
-        text = repr(value)
-        raise ValueError(f"{name} = {text if len(text) <= 40 else text[:37] + '...'}: expected a number") from None
+        raise ValueError(f"{name} = {shown(value)}: expected a number") from None
 
 
 def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,

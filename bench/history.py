@@ -94,15 +94,22 @@ def check(path: Path) -> None:
         raise HistoryError(f"history = '{path}': not a file")
     if path.stat().st_size == 0:
         return  # an empty file: SQLite makes the database in it
+    _read_only(path)[0].close()
+
+
+def _read_only(path: Path) -> tuple[sqlite3.Connection, set[str]]:
+    """``path`` opened without changing it, and its tables; another program's database is refused."""
     try:
         conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0)
-        try:
-            tables = _tables(conn)
-        finally:
-            conn.close()
+        tables = _tables(conn)
     except sqlite3.DatabaseError as exc:
         raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
-    _check_ours(path, tables)
+    try:
+        _check_ours(path, tables)
+    except HistoryError:
+        conn.close()
+        raise
+    return conn, tables
 
 
 def connect(path: Path) -> sqlite3.Connection:
@@ -126,12 +133,7 @@ def open_read_only(path: Path) -> sqlite3.Connection:
     """Open an existing history database without changing it (no tables made, no migration)."""
     if not path.is_file():
         raise HistoryError(f"history = '{path}': no such database (run with history recording first)")
-    try:
-        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0)
-        tables = _tables(conn)
-    except sqlite3.DatabaseError as exc:
-        raise HistoryError(f"history = '{path}': not a usable SQLite database ({exc})") from None
-    _check_ours(path, tables)
+    conn, tables = _read_only(path)
     if not tables:
         conn.close()
         raise HistoryError(f"history = '{path}': holds no recorded run")

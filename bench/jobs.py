@@ -343,9 +343,13 @@ Result = tuple[dict[str, Any], list[dict[str, Any]]]  # summary row, step rows
 def failed_row(spec: EpisodeSpec, status: Status, message: str, sc: Scenario | None = None) -> Result:
     """The result of an episode that produced none: ``crashed`` or ``timeout``, with why."""
     sc = sc if sc is not None else spec.scenario
-    row = _identity(spec, sc) | {"status": str(status), "failed": status.failed, "termination": str(status),
-                                 "message": message}
+    row = _failed(_identity(spec, sc), status, message)
     return row | attribute(sc.reference_outcome, row), []
+
+
+def _failed(ident: dict[str, Any], status: Status, message: str) -> dict[str, Any]:
+    """The summary row of an episode that gave no usable result."""
+    return ident | {"status": str(status), "failed": status.failed, "termination": str(status), "message": message}
 
 
 def run_stages(spec: EpisodeSpec) -> Iterator[Any]:
@@ -367,8 +371,7 @@ def run_stages(spec: EpisodeSpec) -> Iterator[Any]:
     except Exception as exc:  # a crashing backend is a result, not the end of the run
         last = traceback.extract_tb(exc.__traceback__)[-1:]
         where = f" at {last[0].filename}:{last[0].lineno}" if last else ""
-        row = ident | {"status": str(Status.CRASHED), "failed": True, "termination": str(Status.CRASHED),
-                       "message": f"{type(exc).__name__}: {exc}{where}"}
+        row = _failed(ident, Status.CRASHED, f"{type(exc).__name__}: {exc}{where}")
         yield row, []
         yield reference_of(spec, sc, row)
         return
@@ -378,9 +381,7 @@ def run_stages(spec: EpisodeSpec) -> Iterator[Any]:
     row = ident | episode.summary | wall | {"message": ""}
     why = next((w for s in steps if (w := unstorable(s, STEP))), "") or unstorable(row, EPISODE)
     if why:  # found here, not when the parent writes the batch (which would lose the batch, and every resume)
-        row = ident | {"status": str(Status.CRASHED), "failed": True, "termination": str(Status.CRASHED),
-                       "message": f"a value no table can hold: {why}"}
-        steps = []
+        row, steps = _failed(ident, Status.CRASHED, f"a value no table can hold: {why}"), []
     yield row, steps
     yield reference_of(spec, sc, row)
 
@@ -430,8 +431,7 @@ def reference_of(spec: EpisodeSpec, sc: Scenario, row: dict[str, Any]) -> dict[s
         backend = registry.create(REFERENCE_SOLVER, ref.profile, ref.warm_start)
         found = outcome(run_episode(ref, REFERENCE_SOLVER, backend, "off").summary)
     except Exception as exc:  # the reference failing is a result too
-        found = {"status": str(Status.CRASHED), "termination": str(Status.CRASHED),
-                 "message": f"reference: {type(exc).__name__}: {exc}"}
+        found = reference_lost(Status.CRASHED, f"{type(exc).__name__}: {exc}")
     _REFERENCES[key] = found
     while len(_REFERENCES) > 256:
         _REFERENCES.popitem(last=False)

@@ -18,6 +18,7 @@ from mpcbench.bench.pool import LocalPool, run_dask
 from mpcbench.bench.progress import Progress
 
 # -- running a grid into a folder: isolation, incremental results, resume -------------------
+MAX_TIMEOUT_S = 7 * 24 * 3600.0  # the longest limit an episode (or an agree state) may be given
 CONNECT_TIMEOUT_S = 10.0  # how long a Dask scheduler may take to answer
 
 

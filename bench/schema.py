@@ -338,7 +338,8 @@ INT64_RANGE = (-(2**63), 2**63 - 1)
 ROUTE_FIGURES = ("reported_time_s", "sqp_iterations")
 
 
-def _short(value: Any) -> str:
+def shown(value: Any) -> str:
+    """``value`` as an error message shows it: its repr, cut at 40 characters."""
     text = repr(value)
     return text if len(text) <= 40 else text[:37] + "..."
 
@@ -363,7 +364,7 @@ def _bad(value: Any, dtype: str | None) -> str:
         if isinstance(value, (float, np.floating)) and math.isfinite(value) and value == int(value):
             value = int(value)
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-            got = _short(value) if isinstance(value, float) else type(value).__name__
+            got = shown(value) if isinstance(value, float) else type(value).__name__
             return f"expected an integer, got {got}"
         return "" if INT64_RANGE[0] <= int(value) <= INT64_RANGE[1] else "outside the 64-bit integer range"
     if dtype == "float64":
@@ -393,8 +394,8 @@ def unstorable(row: dict[str, Any], level: str) -> str:
     declared = dtypes(level)
     for key, value in row.items():
         if not isinstance(key, str):
-            return f"column {_short(key)}: not a name"
+            return f"column {shown(key)}: not a name"
         why = _bad(value, declared.get(key))
         if why:
-            return f"{key} = {_short(value)}: {why}"
+            return f"{key} = {shown(value)}: {why}"
     return ""

@@ -85,16 +85,17 @@ def pareto_table(results: pd.DataFrame) -> pd.DataFrame:
         a = eps.success_rate.dropna().to_numpy() * 100.0
         if not t.size:
             continue
-        rows.append({"backend": solver, "episodes": len(eps),
-                     "step [ms]": float(np.median(t)), "step p10": float(np.percentile(t, 10)),
-                     "step p90": float(np.percentile(t, 90)),
-                     "cost ratio": float(np.median(c)) if c.size else np.nan,
-                     "cost p10": float(np.percentile(c, 10)) if c.size else np.nan,
-                     "cost p90": float(np.percentile(c, 90)) if c.size else np.nan,
-                     "accurate [%]": float(np.median(a)) if a.size else np.nan,
-                     "accurate p10": float(np.percentile(a, 10)) if a.size else np.nan,
-                     "accurate p90": float(np.percentile(a, 90)) if a.size else np.nan})
+        rows.append({"backend": solver, "episodes": len(eps), **_spread("step [ms]", "step", t),
+                     **_spread("cost ratio", "cost", c), **_spread("accurate [%]", "accurate", a)})
     return pd.DataFrame(rows)
+
+
+def _spread(label: str, key: str, values: np.ndarray) -> dict[str, float]:
+    """The median of ``values`` as ``label`` and its 10th and 90th percentiles as ``key p10`` / ``key p90``."""
+    if not values.size:
+        return {label: np.nan, f"{key} p10": np.nan, f"{key} p90": np.nan}
+    p10, median, p90 = np.percentile(values, [10, 50, 90])
+    return {label: float(median), f"{key} p10": float(p10), f"{key} p90": float(p90)}
 
 
 def pareto_figure(table: pd.DataFrame) -> Image:
