@@ -23,7 +23,6 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from mpcbench.bench import attribution, folder, paper, runner, schema, store, studies
@@ -32,7 +31,7 @@ from mpcbench.bench import history as historylib
 from mpcbench.bench import meta as metalib
 from mpcbench.bench import progress as progresslib
 from mpcbench.bench import quality as qualitylib
-from mpcbench.bench.ids import Ids, id_set
+from mpcbench.bench.ids import Ids
 from mpcbench.bench.jobs import EpisodeSpec, Specs, expand
 from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
 from mpcbench.bench.status import Status
@@ -248,15 +247,9 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
     }
     folder.unseal(out)
 
-    def episode_ids() -> Ids | store.HeldIds:  # given to consolidate to load: held while it counts only
-        held = specs.held_ids()
-        if isinstance(held, np.ndarray):
-            return held
-        found = runner.grid_set(out, grid)  # dropped while the episodes ran, or spilled: grid-ids.npy holds them
-        if found is not None:
-            return found
-        again = specs.ids  # else they are worked out again
-        return again if isinstance(again, np.ndarray) else store.HeldIds(id_set(again[0:len(again)]))
+    def episode_ids() -> Ids:  # given to consolidate to load
+        found = runner.grid_set(out, grid)
+        return found if found is not None else specs.ids
 
     result = store.consolidate(out, episode_ids, meta, tables, keep=_keep_step_column(len(specs)),
                                sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
@@ -313,7 +306,7 @@ def load(out: Path | str, step_sample: int | None = None, result_sample: int | N
         raise TypeError(f"out = {repr(out)[:60]}: expected a path to a run folder")
     out = Path(out)
     columns = None
-    if (out / store.META).is_file() and (out / store.STEPS).is_file():
+    if (out / store.META).is_file() and store.step_files(out):
         import json
 
         try:
@@ -323,7 +316,7 @@ def load(out: Path | str, step_sample: int | None = None, result_sample: int | N
             episodes = 0  # load_run below says what is wrong with it
         keep = _keep_step_column(episodes)
         if keep is not None:
-            columns = [c for c in store.pq_names(out / store.STEPS) if keep(c)]
+            columns = [c for c in store.step_names(out) if keep(c)]
     run_ = store.load_run(out, columns, step_sample, result_sample)
     _count_every_episode(out, run_)
     return run_

@@ -172,8 +172,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"grid: {len(scenarios)} scenarios x {len(solvers or [1])} backends, more than "
                          f"--max-episodes {args.max_episodes}")
     out = Path(args.out)
-    with folder.made_for(out):  # a large grid's ids wait in a scratch file there (``expand``'s spill)
-        specs = expand(scenarios, solvers, args.quality, spill=out if args.out.strip() else None)
+    with folder.made_for(out):  # a refusal below leaves no folder it made behind
+        specs = expand(scenarios, solvers, args.quality)
         if len(specs) > args.max_episodes:
             raise UsageError(f"grid: {len(specs)} episodes, more than --max-episodes {args.max_episodes}")
         for name in specs.solvers:

@@ -28,7 +28,7 @@ from mpcbench.bench import store
 MANIFEST = ".mpcbench-manifest.json"
 BUILD = ".build"  # code backends generate (acados), reused across episodes of a problem
 LOCK = ".mpcbench.lock"
-SEALED = ("results.parquet", "steps.parquet", "run.json", "report.html", "report.md")
+SEALED = ("results.parquet", "run.json", "report.html", "report.md")
 # Names a folder written before the manifest existed holds (mpcbench 0.1.0).
 LEGACY = {store.RESULTS, store.STEPS, store.META, store.GRID, "report.md", "report.html",
           # where `make guard` put its comparison
@@ -81,7 +81,13 @@ def _ours(out: Path, rel: str, files: set[str], legacy: bool) -> bool:
         return True
     if parts[0] == store.PARTS and len(parts) == 2 and PART.fullmatch(parts[1]):
         return True
-    if len(parts) == 1 and store.MORE_STEPS.fullmatch(rel):  # steps past steps.parquet's (``step_files``)
+    if len(parts) == 1 and store.LEGACY_MORE.fullmatch(rel):  # an older run's steps past steps.parquet's
+        return True
+    if parts[0] == store.STEPS and len(parts) == 2 and store.STEP_PART.fullmatch(parts[1]):
+        return True
+    if parts[0] == f"{store.PARTS}" and parts[-1] == store.MERGED and len(parts) == 2:
+        return True
+    if TMP.fullmatch(parts[0]):  # a staging folder (DuckDB's scratch, steps being written) a kill left
         return True
     if legacy:
         if rel in LEGACY or (len(parts) == 1 and rel.endswith(".parquet") and rel in _legacy_tables(out)):
@@ -165,8 +171,7 @@ def clear(out: Path) -> None:
 def made_for(out: Path) -> Iterator[None]:
     """Undo the making of ``out`` (and of its missing parents) if the block raises and leaves them empty.
 
-    A large grid's start-up keeps its ids in a scratch file in the run folder before the run
-    is checked (``ids.Spilled``), so the folder may be made before a refusal: it goes again.
+    A start-up refused after it made the run folder (or its parents) leaves nothing behind.
     """
     absent = [p for p in [out, *out.parents] if not os.path.lexists(p)]  # the deepest first
     try:
@@ -208,27 +213,31 @@ def unseal(out: Path) -> None:
         _write(out, data)
 
 
+def _covered(out: Path) -> list[str]:
+    """What the seal covers: the tables, the report and each file of the steps."""
+    steps = [p.relative_to(out).as_posix() for p in store.step_files(out)]
+    return [*(n for n in SEALED if (out / n).is_file()), *steps]
+
+
 def seal(out: Path, grid: str) -> None:
     """Record that the tables and the report now hold the whole grid ``grid``."""
     data = _read(out)
-    more = [p.name for p in store.step_files(out)[:-1]]
-    data["complete"] = {"grid": grid, "sizes": {n: (out / n).stat().st_size for n in (*SEALED, *more)
-                                                if (out / n).is_file()}}
+    data["complete"] = {"grid": grid, "sizes": {n: (out / n).stat().st_size for n in _covered(out)}}
     _write(out, data)
 
 
-def sealed(out: Path, grid: str, ids: store.Ids | store.HeldIds | store.Spilled) -> bool:
+def sealed(out: Path, grid: str, ids: store.Ids) -> bool:
     """Whether the tables are complete for ``grid``: a matching seal, sizes and episode ids (any order)."""
     seal_ = _read(out).get("complete")
     if not isinstance(seal_, dict) or seal_.get("grid") != grid:
         return False
     sizes = seal_.get("sizes", {})
     try:
-        more = [p.name for p in store.step_files(out)[:-1]]
-        for name in ("results.parquet", "steps.parquet", "run.json", "report.html", *more):
-            path = out / name
-            if not path.is_file() or sizes.get(name) != path.stat().st_size:
-                return False
+        names = _covered(out)
+        if not {"results.parquet", "run.json", "report.html"} <= set(names) or set(names) != set(sizes):
+            return False
+        if any(sizes.get(n) != (out / n).stat().st_size for n in names):
+            return False
         return store.holds_exactly(out, ids)
     except Exception:  # any unreadable table means: consolidate again
         return False

@@ -10,14 +10,13 @@ import time
 import traceback
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from typing import Any, Protocol, overload
 
 import numpy as np
 
 from mpcbench.bench.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, attribute, outcome
 from mpcbench.bench.episode import run_episode
-from mpcbench.bench.ids import CHUNK, Gathered, Ids, Picked, Spilled, id_strings, id_values
+from mpcbench.bench.ids import CHUNK, Ids, as_bytes, id_strings, id_values
 from mpcbench.bench.meta import version
 from mpcbench.bench.scenarios import Scenario, episode_id
 from mpcbench.bench.schema import EPISODE, STEP, unstorable
@@ -105,30 +104,18 @@ class Specs(Sequence[EpisodeSpec]):
     A run is consecutive sources run by the same (backend, quality) pairs: episode ``k`` of a
     run whose sources start at ``s`` with ``P`` pairs is source ``s + k // P`` run by its
     pair ``k % P``, as ``expand`` lists them. A generator's draws are one run, so the grid costs
-    8 bytes an episode (its id, ``bench/ids.py``) and nothing else; a subset (what resume finds
-    still to run, a slice) also holds the positions it keeps in the whole grid (8 bytes each). An
-    ``EpisodeSpec`` is made when one is asked for (indexing, iterating), and dropped when its
-    user drops it. ``sources`` may itself be lazy (``grid.Sources``: a generator's draws are
-    made on demand).
-
-    The ids of specs that ``expand`` made can be let go (``drop_ids``): they are worked out
-    again from the sources when asked for (``ids``), and the episodes handed out meanwhile
-    carry none, so each works its own out where it runs (``EpisodeSpec.id_of``).
+    8 bytes an episode (its id, ``bench/ids.py``); a subset (what resume finds still to run, a
+    slice) also holds the positions it keeps in the whole grid. An ``EpisodeSpec`` is made when
+    one is asked for (indexing, iterating). ``sources`` may itself be lazy (``grid.Sources``: a
+    generator's draws are made on demand).
     """
 
-    __slots__ = ("_first", "_ids", "_pick", "_rows", "_runs", "_size", "derived", "pairs", "sources")
+    __slots__ = ("_first", "_pick", "_rows", "_runs", "ids", "pairs", "sources")
 
     def __init__(self, sources: Sequence[Scenario | Recipe], runs: Sequence[tuple[int, int, tuple[int, ...]]],
-                 pairs: tuple[tuple[str, str], ...], ids: Ids | Spilled, pick: np.ndarray | Picked | None = None,
-                 derived: bool = False) -> None:
-        """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's.
-
-        ``derived``: every id is ``episode_id`` of its scenario and backend (``expand``'s), so
-        the ids may be dropped and worked out again.
-        """
-        self.sources, self.pairs, self._pick, self.derived = sources, pairs, pick, derived
-        self._ids: Ids | Spilled | None = ids
-        self._size = len(ids)
+                 pairs: tuple[tuple[str, str], ...], ids: Ids, pick: np.ndarray | None = None) -> None:
+        """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's."""
+        self.sources, self.pairs, self._pick, self.ids = sources, pairs, pick, ids
         self._runs = tuple((int(a), int(n), tuple(p)) for a, n, p in runs if n and p)
         self._first = np.cumsum([0, *(n * len(p) for _, n, p in self._runs)], dtype=np.int64)  # episode of each
         self._rows = (np.array([a for a, _, _ in self._runs], dtype=np.int64),  # per run: first source,
@@ -137,44 +124,6 @@ class Specs(Sequence[EpisodeSpec]):
                       np.array([i for _, _, p in self._runs for i in p], dtype=np.int64))  # in this
         if pick is None and int(self._first[-1]) != len(ids):
             raise ValueError(f"runs of {int(self._first[-1])} episodes for {len(ids)} ids")
-
-    @property
-    def ids(self) -> Ids | Spilled:
-        """Each episode's id (``bench/ids.py``), in order: worked out again from the sources if dropped.
-
-        A large grid's are in a scratch file in its run folder (``Spilled``, see ``expand``):
-        read a slice at a time.
-        """
-        if self._ids is None:
-            self._ids = self._work_out()
-        return self._ids
-
-    def held_ids(self) -> Ids | Spilled | None:
-        """The ids, or ``None`` when they were dropped (and are not worked out for this)."""
-        return self._ids
-
-    def drop_ids(self) -> None:
-        """Let the ids go when they can be worked out again (``derived``): 8 bytes an episode freed."""
-        if self.derived:
-            self._ids = None
-
-    def _work_out(self) -> Ids | Spilled:
-        """Every episode's id, from its scenario (each scenario made once)."""
-        gathered = Gathered(len(self))
-        made_at = -1
-        for a in range(0, len(self), CHUNK):
-            source, pair = self._locate(self._positions(a, min(a + CHUNK, len(self))))
-            for at, p in zip(source.tolist(), pair.tolist(), strict=True):
-                if at != made_at:
-                    made_at, sc = at, made(self.sources[at])
-                gathered.append(episode_id(sc, self.pairs[p][0], version()))
-        return gathered.ids()
-
-    def _id_strings(self, start: int, stop: int) -> list[str | None]:
-        """The ids of episodes ``start:stop`` as strings, or ``None`` each when they were dropped."""
-        if self._ids is None:
-            return [None] * (stop - start)
-        return list(id_strings(self._ids[start:stop]))
 
     @classmethod
     def of(cls, specs: Sequence[EpisodeSpec]) -> Specs:
@@ -199,7 +148,7 @@ class Specs(Sequence[EpisodeSpec]):
         return self._pick[start:stop] if self._pick is not None else np.arange(start, stop, dtype=np.int64)
 
     def __len__(self) -> int:
-        return self._size
+        return len(self.ids)
 
     @overload
     def __getitem__(self, k: int) -> EpisodeSpec: ...
@@ -207,20 +156,19 @@ class Specs(Sequence[EpisodeSpec]):
     def __getitem__(self, k: slice) -> Specs: ...
     def __getitem__(self, k: int | slice) -> EpisodeSpec | Specs:
         if isinstance(k, slice):
-            picked = range(len(self))[k]  # the positions, without an array of every position
-            return self._subset(np.arange(picked.start, picked.stop, picked.step, dtype=np.int64))
+            return self.at(np.arange(len(self))[k])
         k = int(k) + (len(self) if int(k) < 0 else 0)
         if not 0 <= k < len(self):
             raise IndexError(f"episode {k} of {len(self)}")
         source, pair = self._locate(self._positions(k, k + 1))
         solver, quality = self.pairs[int(pair[0])]
-        return EpisodeSpec(self.sources[int(source[0])], solver, quality, self._id_strings(k, k + 1)[0])
+        return EpisodeSpec(self.sources[int(source[0])], solver, quality, id_strings(self.ids[k:k + 1])[0])
 
     def __iter__(self) -> Iterator[EpisodeSpec]:
         for start in range(0, len(self), CHUNK):  # a chunk of plain values at a time: fast, and small
             stop = min(start + CHUNK, len(self))
             source, pair = self._locate(self._positions(start, stop))
-            for at, p, eid in zip(source.tolist(), pair.tolist(), self._id_strings(start, stop), strict=True):
+            for at, p, eid in zip(source.tolist(), pair.tolist(), id_strings(self.ids[start:stop]), strict=True):
                 solver, quality = self.pairs[p]
                 yield EpisodeSpec(self.sources[at], solver, quality, eid)
 
@@ -233,27 +181,15 @@ class Specs(Sequence[EpisodeSpec]):
     def __repr__(self) -> str:
         return f"Specs({len(self)} episodes)"
 
-    def at(self, keep: np.ndarray | Picked) -> Specs:
-        """The episodes at positions ``keep`` of this sequence, in that order.
-
-        ``keep`` as a ``Picked`` (ascending, a bit an episode of this sequence) is held as it is
-        when this is a whole grid, and so are the ids, when they are ``Spilled`` (a view of them):
-        the subset then holds nothing an episode.
-        """
-        if isinstance(keep, Picked) and self._pick is None:
-            ids = self.ids
-            kept = ids.view(keep) if isinstance(ids, Spilled) else ids[keep[0:len(keep)]]
-            return Specs(self.sources, self._runs, self.pairs, kept, keep, self.derived)
-        return self._subset(np.asarray(keep[0:len(keep)] if isinstance(keep, Picked) else keep, dtype=np.int64))
-
-    def _subset(self, keep: np.ndarray) -> Specs:
+    def at(self, keep: np.ndarray) -> Specs:
         """The episodes at positions ``keep`` of this sequence, in that order."""
+        keep = np.asarray(keep, dtype=np.int64)
         pick = self._pick[keep] if self._pick is not None else keep
-        return Specs(self.sources, self._runs, self.pairs, self.ids[keep], pick, self.derived)
+        return Specs(self.sources, self._runs, self.pairs, self.ids[keep], pick)
 
     def where(self, keep: np.ndarray) -> Specs:
         """The episodes ``keep`` (a boolean mask) selects, in order."""
-        return self._subset(np.flatnonzero(keep))
+        return self.at(np.flatnonzero(keep))
 
     def representatives(self) -> Iterator[Scenario | Recipe]:
         """One source of each kind (``grid.Sources.representatives``: a generator's first draws), or all."""
@@ -271,8 +207,7 @@ class Specs(Sequence[EpisodeSpec]):
         if self._pick is None:
             used = [i for _, _, p in self._runs for i in p]
         else:  # the pairs of the episodes kept, in order of their first episode
-            pair = np.concatenate([self._locate(self._pick[a:a + CHUNK])[1] for a in range(0, len(self), CHUNK)]
-                                  or [np.zeros(0, np.int64)])
+            pair = self._locate(self._pick)[1]
             found, first = np.unique(pair, return_index=True)
             used = found[np.argsort(first)].tolist()
         return list(dict.fromkeys(self.pairs[i][0] for i in used))
@@ -287,19 +222,18 @@ def _join(runs: list[tuple[int, int, tuple[int, ...]]], source: int, pairs: tupl
 
 
 def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
-           quality: str = "sample", spill: Path | None = None) -> Specs:
+           quality: str = "sample") -> Specs:
     """Cartesian product of scenarios and backends (each scenario's own list when ``None``).
 
     A pair whose backend lacks a feature the scenario uses is refused here, in one line,
     before anything runs. A ``Recipe`` (a generated scenario) is made once here, to check it
     and to give each of its episodes its id; the specs keep only the sources (``Specs``).
-    ``spill``: the run folder: past ``ids.spill_at()`` episodes (2^21), their ids go to an
-    unnamed scratch file there (``ids.Spilled``), so that the start-up does not hold them.
     """
     sources = scenarios if isinstance(scenarios, Sequence) else list(scenarios)
     pairs: dict[tuple[str, str], int] = {}
     runs: list[tuple[int, int, tuple[int, ...]]] = []
-    ids = Gathered(len(sources) * len(solvers) if solvers is not None else None, spill)
+    found: list[Ids] = []
+    chunk: list[str] = []
     for k, source in enumerate(sources):
         sc = made(source)
         mine = []
@@ -311,9 +245,15 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
             mine.append(pairs.setdefault((solver, quality), len(pairs)))
-            ids.append(episode_id(sc, solver, version()))
+            chunk.append(episode_id(sc, solver, version()))
+        if len(chunk) >= CHUNK:  # as numbers a chunk at a time: no list of every id's string
+            found.append(id_values(chunk))
+            chunk = []
         _join(runs, k, tuple(mine))
-    return Specs(sources, runs, tuple(pairs), ids.ids(), derived=True)
+    found.append(id_values(chunk))
+    same = all(v.dtype == found[0].dtype for v in found)
+    values = np.concatenate(found if same else [as_bytes(v) for v in found])
+    return Specs(sources, runs, tuple(pairs), values)
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

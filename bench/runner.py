@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,23 +41,12 @@ class RunOptions:
 
 
 def grid_id(specs: Sequence[EpisodeSpec]) -> str:
-    """Identity of a grid: the hash of its sorted episode ids. Refuses a grid that holds an episode twice.
-
-    The ids are sorted and hashed a piece at a time (``ids.set_pieces``), and counted on the way.
-    """
+    """Identity of a grid: the hash of its sorted episode ids. Refuses a grid that holds an episode twice."""
     values = Specs.of(specs).ids
-    distinct = 0
-
-    def counted() -> Iterator[ids.Ids]:
-        nonlocal distinct
-        for piece in ids.set_pieces(values):
-            distinct += len(piece)
-            yield piece
-
-    grid = ids.digest(counted())
-    if distinct != len(values):
+    distinct = ids.id_set(values)
+    if len(distinct) != len(values):
         raise RunFolderError("grid: the same episode appears twice (a scenario listed twice?)")
-    return grid
+    return ids.digest(distinct)
 
 
 def _held_grid(out: Path) -> dict[str, Any] | None:
@@ -69,31 +58,26 @@ def _held_grid(out: Path) -> dict[str, Any] | None:
     return held if isinstance(held, dict) and isinstance(held.get("grid"), str) else None
 
 
-def grid_ids(out: Path, held: dict[str, Any] | None = None) -> store.HeldIds | None:
+def grid_ids(out: Path, held: dict[str, Any] | None = None) -> ids.Ids | None:
     """The folder's grid's episode ids (an ``id_set``), or ``None`` when they cannot be read.
 
     ``held``: grid.json, when the caller has read it. The ids are in grid-ids.npy when
-    grid.json names it, left there (``store.file_ids``), else in grid.json (as
-    older versions wrote them).
+    grid.json names it, else in grid.json (as older versions wrote them).
     """
     held = held if held is not None else _held_grid(out)
     if held is None:
         return None
     if held.get("ids_file") != store.GRID_IDS:
-        values = ids.unpack(held)
-        return store.HeldIds(values) if values is not None else None
-    grid = store.file_ids(out / store.GRID_IDS)
+        return ids.unpack(held)
+    grid = store.read_ids(out / store.GRID_IDS)
     return grid if grid is not None and len(grid) == held.get("episodes") else None
 
 
-def grid_set(out: Path, grid: str) -> store.HeldIds | None:
-    """The folder's grid's ids (grid-ids.npy, left there), or ``None`` unless they hash to ``grid``."""
+def grid_set(out: Path, grid: str) -> ids.Ids | None:
+    """The folder's grid's ids (grid-ids.npy), or ``None`` unless they hash to ``grid``."""
     held = _held_grid(out)
     values = grid_ids(out, held) if held is not None and held.get("grid") == grid else None
-    try:
-        return values if values is not None and ids.digest(values.chunks()) == grid else None
-    except (OSError, ValueError):  # changed since it was opened
-        return None
+    return values if values is not None and ids.digest(values) == grid else None
 
 
 def complete(out: Path, source: str | None) -> int | None:
@@ -141,15 +125,15 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
             return specs
         known = grid_set(out, grid) if held is not None else None  # the folder's grid-ids.npy, this grid's
         if known is None:  # unreadable (grid.json, or its ids): the specs' ids, held sorted
-            known = store.HeldIds(ids.id_set(ids.id_values(specs.ids[0:len(specs)])))
+            known = ids.id_set(specs.ids)
         if held is None:
-            strays = (known.positions(store.done_ids(store.scan_parts(out, None)[0])) < 0).any()
+            strays = not ids.contains(known, store.done_ids(store.batches(out)[0])).all()
             if not opts.resume or strays:
                 raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
                                      "again" + ("" if opts.resume else ", or --resume if it is this grid"))
         stored = store.stored(out, known)
         if not opts.resume:
-            raise RunFolderError(f"out = '{out}': already holds this grid ({stored.count} of {len(specs)} "
+            raise RunFolderError(f"out = '{out}': already holds this grid ({int(stored.sum())} of {len(specs)} "
                                  "episodes done); pass --resume to finish it or --overwrite to start again")
         if not scan:
             return specs
@@ -163,19 +147,10 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
     return specs
 
 
-def _still_to_run(specs: Specs, known: store.HeldIds, stored: ids.Marks) -> ids.Picked:
-    """The positions of the episodes of ``specs`` that ``stored`` (marks over ``known``, the grid's set) lacks.
-
-    The specs' ids are looked up ``PIECE_IDS`` (2^20) at a time, in their order: not all held;
-    what is left is a bit an episode (``Picked``), not a list of positions.
-    """
-    left = ids.Marks(len(specs))
-    for start in range(0, len(specs), ids.PIECE_IDS):  # many at a time: the file is read about once each
-        at = known.positions(ids.id_values(specs.ids[start:start + ids.PIECE_IDS]))
-        done = np.zeros(len(at), dtype=bool)
-        done[at >= 0] = stored.has(at[at >= 0])
-        left.first(np.flatnonzero(~done) + start)
-    return ids.Picked(left)
+def _still_to_run(specs: Specs, known: ids.Ids, stored: np.ndarray) -> np.ndarray:
+    """The positions of the episodes of ``specs`` that ``stored`` (a mask over ``known``, the grid's set) lacks."""
+    done = ids.id_values(known[stored]) if len(known) else known
+    return np.flatnonzero(~ids.contains(done, specs.ids))
 
 
 def connect(opts: RunOptions) -> Any:
@@ -225,12 +200,11 @@ def _write_grid(out: Path, specs: Specs, grid: str, source: str | None) -> None:
 
     prepare checked that the folder's grid.json, if any, is this grid's; its ids file is read
     whole and hashed, so that what the end of the run reads there (``grid_set``) is this grid.
-    The ids are sorted and written a piece at a time (``ids.set_pieces``).
     """
     held = _held_grid(out)
     if held is None or held.get("source") != source or grid_set(out, held["grid"]) is None:
         folder.record(out, [out / store.GRID_IDS, out / store.GRID])  # first: a kill leaves nothing unowned
-        store.write_ids(out / store.GRID_IDS, ids.set_pieces(specs.ids), len(specs))  # unique: prepare saw
+        store.write_ids(out / store.GRID_IDS, ids.id_set(specs.ids))  # unique: prepare saw
         store.write_json(out / store.GRID, {"grid": grid, "episodes": len(specs),
                                             "ids_file": store.GRID_IDS, "source": source})
 
@@ -244,10 +218,6 @@ def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
     before they run again. ``files``: JSON files (name -> content) written first, once
     the folder is known to take the run (``certified.json``).
 
-    With the local pool, ``specs`` and ``todo`` let their ids go once grid-ids.npy holds them
-    (``Specs.drop_ids``): each episode works its id out in the worker that runs it, so the
-    parent holds nothing per episode while they run (a resume: the positions of those to run).
-    Dask's client keeps them: it names its tasks and finds their lost episodes by id.
     ``client``: the Dask client the caller connected before it wrote anything (``connect``),
     closed here; connected here if not given.
     """
@@ -262,6 +232,7 @@ def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
             stale.unlink(missing_ok=True)
         for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
             orphan.unlink(missing_ok=True)
+        store.clean_steps(out)
         broken = store.drop_broken(out)
         for why in broken[:5]:
             print(f"mpcbench: warning: {why}: its episodes run again", file=sys.stderr)
@@ -271,12 +242,6 @@ def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
             store.write_json(out / name, content)
             folder.record(out, [out / name])
         _write_grid(out, specs, grid, opts.source)
-        if client is None:
-            specs.drop_ids()
-            todo.drop_ids()
-        # making and hashing the grid's scenarios, and sorting their ids, left freed heap behind:
-        # give it back before the workers fork and the episodes run
-        store.release()
         bar = Progress(len(specs), len(specs) - len(todo), progress)
         parts = store.PartWriter(out)
 

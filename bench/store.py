@@ -1,27 +1,38 @@
-"""Results on disk: results.parquet (one row per episode), steps.parquet (one per step), run.json.
+"""Results on disk: results.parquet (one row per episode), steps.parquet/ (one row per step), run.json.
 
-Every file is written to a temporary name in the same folder and moved into place, so a
-reader never sees a half-written file. Both tables are written batch by batch, so that no
-process holds a whole grid: results.parquet holds the batches in the order they were
-written, each sorted (readers sort: ``results_frame``); steps.parquet holds each episode's
-steps together, episodes in the order they finished (readers sort by episode and step:
-``steps_frame``). Past ``STEP_FILE_GROUPS`` row groups, the steps go on in further files
-(``steps-<token>-<k>.parquet``) that steps.parquet's footer names, and steps.parquet holds
-the last rows (``step_files``): one parquet writer holds every row group's description until
-it closes, so one file of a grid's steps would grow with the grid.
+Layout, chosen so that any Parquet reader reads a run whole with nothing but its path:
+
+- ``results.parquet`` is one file: a row per episode (10^6 episodes: a few hundred MB).
+- ``steps.parquet`` is a directory of Parquet files (``part-<token>-<k>.parquet``, about two
+  million rows each): ``pd.read_parquet``, ``pyarrow.dataset.dataset``, polars and DuckDB's
+  ``read_parquet('steps.parquet/*.parquet')`` read it whole. A directory because the steps of
+  a large grid are tens of millions of rows: files of bounded size keep every writer's footer
+  small and let readers split the work; a sealed run's directory holds exactly one copy of
+  each episode's steps.
+- While a grid runs, finished episodes go to ``parts/`` in batches (``PartWriter``), each an
+  atomic pair of files whose results file is the manifest of the batch. Consolidation turns
+  the batches into the tables with DuckDB: the schema union of the batches
+  (``union_by_name``), one copy of an episode stored twice (the first batch by name), the
+  steps of the episodes that count (a join on id and batch) and the files of bounded size
+  (streamed into pyarrow's writer). ``parts/steps.json`` names the files of steps.parquet/ and the
+  batches whose steps they hold; it is written once they are in place, so a kill at any point
+  leaves either the previous steps or the new ones, never a mix.
+
+Older runs wrote steps.parquet as one file (and, past 128 row groups, further files its footer
+named): they are read as they are.
 """
 
 from __future__ import annotations
 
-import functools
-import itertools
 import json
 import math
 import os
 import re
 import secrets
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,20 +41,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench import schema
-from mpcbench.bench.ids import (
-    CHUNK,
-    Ids,
-    Marks,
-    Spilled,
-    Tally,
-    column_ids,
-    contains,
-    id_set,
-    id_strings,
-    id_values,
-    joined,
-    positions,
-)
+from mpcbench.bench.ids import Ids, alike, as_bytes, column_ids, contains, id_set, id_values
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -51,6 +49,24 @@ os.umask(_UMASK)
 RESULTS = "results.parquet"
 STEPS = "steps.parquet"
 META = "run.json"
+PARTS = "parts"
+GRID = "grid.json"
+GRID_IDS = "grid-ids.npy"  # the grid's sorted episode ids (an ``id_set``), in numpy's format
+MERGED = "steps.json"  # in parts/: the files of steps.parquet/ and the batches they hold
+STEP_PART = re.compile(r"part-[0-9a-f]{8}-[0-9]+\.parquet")
+LEGACY_MORE = re.compile(r"steps-[0-9a-f]{8}-[0-9]{4}\.parquet")  # older runs' further steps files
+RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
+BATCH = re.compile(r"(b-[0-9a-f]{16}(?:-[0-9a-f]{8})?)\.(?:results|steps)\.parquet")
+# Steps per row group of steps.parquet/: a row group is what the writer holds (with a predicted
+# horizon of 30, 8,192 steps are some 10 MB decoded; 65,536 took the end phase of 10,000 null
+# episodes from 280 to 800 MB)
+ROW_GROUP = 8_192
+STEP_FILE_GROUPS = 256  # row groups per file of steps.parquet/ (about two million steps)
+RESULT_ROWS = 16_384  # episodes per row group of results.parquet
+DUCK_MEMORY = "256MB"  # DuckDB's memory limit while it consolidates; past it, it spills into the run folder
+BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
+BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever comes first
+RESULT_READ = 4_096  # summaries read at a time (``iter_results``: totals and the history)
 
 RESULT_KEY, STEP_KEY = schema.RESULT_KEY, schema.STEP_KEY
 
@@ -124,164 +140,53 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     _atomic(path, lambda p: p.write_text(text))
 
 
-def write_ids(path: Path, values: Ids | Iterable[Ids], count: int | None = None) -> None:
-    """Write an array of ids in numpy's format (no pickle), atomically.
-
-    ``values``: the array, or its pieces in order (``ids.set_pieces``), written one after the
-    other under a header that says ``count`` ids (checked: else nothing is written).
-    """
+def write_ids(path: Path, values: Ids) -> None:
+    """Write an array of ids in numpy's format (no pickle), atomically."""
     def save(p: Path) -> None:
         with p.open("wb") as f:  # a file, not a name: ``np.save`` would add ".npy" to the temporary's
-            if isinstance(values, np.ndarray):
-                np.save(f, values, allow_pickle=False)
-                return
-            if count is None:
-                raise TypeError("write_ids: pieces need their count")
-            pieces = iter(values)
-            first = next(pieces, np.zeros(0, dtype=np.uint64))
-            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(first.dtype),
-                                                     "fortran_order": False, "shape": (count,)})
-            written = 0
-            for piece in itertools.chain([first], pieces):
-                f.write(np.ascontiguousarray(piece, dtype=first.dtype).tobytes())
-                written += len(piece)
-            if written != count:
-                raise ValueError(f"{path.name}: {written} ids where {count} were announced")
+            np.save(f, values, allow_pickle=False)
 
     _atomic(path, save)
 
 
-BLOCK = 512  # ids an ids file is searched by (4 KB): ``FileIds`` holds every 512th, and reads the blocks it needs
-QUERY = 2_048  # values looked up in an ids file at a time: at most as many blocks read together (8 MB)
-
-
-class HeldIds:
-    """An id set searched batch after batch (``positions``) and read in order (``chunks``).
-
-    Made of an array (an ``id_set``), it is that array; a ``FileIds`` stays in its file.
-    """
-
-    def __init__(self, values: Ids) -> None:
-        self._values = values
-
-    def __len__(self) -> int:
-        return len(self._values)
-
-    def positions(self, values: Ids) -> np.ndarray:
-        """Where each of ``values`` is in the set, -1 for those it lacks (``ids.positions``)."""
-        return positions(self._values, values)
-
-    def chunks(self) -> Iterator[Ids]:
-        """The set ``CHUNK`` ids at a time, in order."""
-        for start in range(0, len(self), CHUNK):
-            yield self._values[start:start + CHUNK]
-
-    def read(self) -> Ids:
-        """The whole set as one array."""
-        return self._values
-
-
-class FileIds(HeldIds):
-    """A set of numeric ids left in its file (``write_ids``): memory holds every ``BLOCK``th id.
-
-    A search reads only the blocks its values fall in, so a grid's ids (80 MB at 10^7
-    episodes) are not held while each batch is looked up in them: 160 KB of them are. (The
-    file mapped instead is no lighter: on this machine a touch maps a megabyte of it.)
-    """
-
-    def __init__(self, path: Path, size: int, offset: int) -> None:
-        self._path, self._size, self._offset = path, size, offset
-        self._fence: Ids | None = None
-
-    def __len__(self) -> int:
-        return self._size
-
-    def chunks(self) -> Iterator[Ids]:
-        """The set ``CHUNK`` ids at a time, in order, read from the file."""
-        with self._path.open("rb") as f:
-            f.seek(self._offset)
-            for start in range(0, self._size, CHUNK):
-                want = min(CHUNK, self._size - start)
-                piece = np.fromfile(f, dtype=np.uint64, count=want)
-                if len(piece) != want:
-                    raise ValueError(f"{self._path.name}: shorter than its header says")
-                yield piece
-
-    def read(self) -> Ids:
-        """The whole set, read from the file."""
-        return joined(list(self.chunks()))
-
-    def positions(self, values: Ids) -> np.ndarray:
-        """Where each of ``values`` is in the set, -1 for those it lacks: the blocks they fall in read.
-
-        Many values are looked up in their sorted order, ``QUERY`` at a time, so that each
-        group's blocks lie together, and consecutive blocks are read in one call: looking up
-        a whole grid's ids, a chunk of 2^20 at a time, reads the file about once a chunk.
-        """
-        if values.dtype != np.uint64:  # ids that are not all 16 hex digits (none mpcbench makes): the whole set
-            return positions(self.read(), values)
-        if self._fence is None:  # the first id of each block (``CHUNK`` is a multiple of ``BLOCK``)
-            self._fence = joined([piece[::BLOCK].copy() for piece in self.chunks()])
-        order = np.argsort(values, kind="stable") if len(values) > QUERY else None
-        ordered = values[order] if order is not None else values
-        at = np.full(len(values), -1, dtype=np.int64)
-        with self._path.open("rb") as f:
-            for start in range(0, len(values) if self._size else 0, QUERY):
-                query = ordered[start:start + QUERY]
-                block = np.searchsorted(self._fence, query, side="right") - 1
-                need = np.unique(block[block >= 0])
-                first = need * BLOCK
-                size = np.minimum(BLOCK, self._size - first)
-                cuts = (np.flatnonzero(np.diff(need) != 1) + 1).tolist()  # consecutive blocks: one read a run
-                spans = [(int(first[b]), int(first[e - 1] + size[e - 1])) for b, e in
-                         zip([0, *cuts], [*cuts, len(need)], strict=True) if e > b]
-                read = np.frombuffer(b"".join(os.pread(f.fileno(), (stop - a) * 8, self._offset + a * 8)
-                                              for a, stop in spans), dtype=np.uint64)
-                if len(read) != int(size.sum()):
-                    raise ValueError(f"{self._path.name}: shorter than its header says")
-                where = positions(read, query)  # the blocks read, in order, are a sorted run of the set
-                found = where >= 0
-                begins = np.cumsum(size) - size  # where each block starts in ``read``
-                row = np.searchsorted(begins, where[found], side="right") - 1
-                got = at[start:start + QUERY] if order is None else np.full(len(query), -1, dtype=np.int64)
-                got[found] = first[row] + where[found] - begins[row]
-                if order is not None:
-                    at[order[start:start + QUERY]] = got
-        return at
-
-
-def held_ids(values: Iterable[str] | Ids | HeldIds) -> HeldIds:
-    """``values`` as a ``HeldIds``: itself, or their ``id_set``."""
-    return values if isinstance(values, HeldIds) else HeldIds(id_set(values))
-
-
-def file_ids(path: Path) -> HeldIds | None:
-    """What ``write_ids`` wrote, left in the file (``FileIds``), or ``None`` unless it is a whole array of ids.
-
-    Ids held as bytes (none mpcbench makes) are read whole.
-    """
-    readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+def read_ids(path: Path) -> Ids | None:
+    """What ``write_ids`` wrote, or ``None`` unless it is a whole one-dimensional array of ids."""
     try:
-        with path.open("rb") as f:
-            read = readers.get(np.lib.format.read_magic(f))
-            if read is None:
-                return None
-            shape, fortran, dtype = read(f)
-            offset, length = f.tell(), os.fstat(f.fileno()).st_size
-            if len(shape) != 1 or fortran or not (dtype == np.uint64 or dtype.kind == "S"):
-                return None
-            if length != offset + shape[0] * dtype.itemsize:  # cut short, or more than it says
-                return None
-            if dtype != np.uint64:
-                return HeldIds(np.fromfile(f, dtype=dtype, count=shape[0]))
+        values = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError):
         return None
-    return FileIds(path, shape[0], offset)
+    if values.ndim != 1 or not (values.dtype == np.uint64 or values.dtype.kind == "S"):
+        return None
+    return values
 
 
 def write_table(path: Path, df: pd.DataFrame) -> None:
     """Write a DataFrame as parquet, atomically."""
     _atomic(path, lambda p: df.to_parquet(p, index=False))
+
+
+@contextmanager
+def duck(out: Path) -> Iterator[Any]:
+    """A DuckDB connection for storage work in ``out``: bounded memory, spilling into ``out`` only."""
+    import duckdb
+
+    scratch = out / f".duckdb-{secrets.token_hex(4)}.tmp"
+    con = duckdb.connect(config={"memory_limit": DUCK_MEMORY, "temp_directory": str(scratch),
+                                 "threads": max(1, min(4, os.cpu_count() or 1)),
+                                 "preserve_insertion_order": True})
+    try:
+        yield con
+    finally:
+        con.close()
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _id_table(values: Ids, **columns: Any) -> Any:
+    """An arrow table of ids (as the strings the tables hold) and ``columns``, for DuckDB to join with."""
+    import pyarrow as pa
+
+    ids = pa.array(as_bytes(values)).cast(pa.string())
+    return pa.table({"episode_id": ids, **columns})
 
 
 # run.json fields the reports read, and what each must be (a field a report reads is never taken on trust)
@@ -306,14 +211,7 @@ def _meta_problem(meta: dict[str, Any]) -> str:
     return ""
 
 
-def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None,
-             result_episodes: int | None = None) -> Run:
-    """Read a run folder (``step_columns``: read only those); older runs are read in today's schema.
-
-    ``result_episodes``: read the summaries of at most that many episodes (the smallest ids,
-    ``step_sample``; ``meta["results_sample"]`` says so); ``step_episodes``: the steps of at
-    most that many of them.
-    """
+def _read_meta(path: Path) -> dict[str, Any]:
     if not (path / META).is_file() or not (path / RESULTS).is_file():
         raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
     try:
@@ -325,9 +223,20 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
     why = _meta_problem(meta)
     if why:
         raise RunError(f"run = '{path}': {META}: {why}")
-    # pyarrow and pandas raise many types for a garbage or wrong-shaped file: each is one line here
+    return meta
+
+
+def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None,
+             result_episodes: int | None = None) -> Run:
+    """Read a run folder (``step_columns``: read only those); older runs are read in today's schema.
+
+    ``result_episodes``: read the summaries of at most that many episodes (the smallest ids,
+    ``meta["results_sample"]`` says so); ``step_episodes``: the steps of at most that many of them.
+    """
+    meta = _read_meta(path)
+    # pyarrow, DuckDB and pandas raise many types for a garbage or wrong-shaped file: each is one line here
     try:
-        raw, total = _read_results(path / RESULTS, result_episodes)
+        raw, total = _read_results(path, result_episodes)
     except Exception as exc:
         raise RunError(f"run = '{path}': {RESULTS} unreadable ({type(exc).__name__})") from None
     missing = [c for c in ("episode_id", "scenario", "solver", "status") if c not in raw]
@@ -337,14 +246,13 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
         results = results_frame(raw)
         if total > len(results):
             meta = meta | {"results_sample": {"episodes": len(results), "of": total}}
-        files = step_files(path)
-        if files and step_columns is not None:
-            names = pq_names(path / STEPS)
-            step_columns = [c for c in step_columns if c in names]
-        chosen = step_sample(results.episode_id, step_episodes) if step_episodes is not None else None
+        chosen = results.episode_id.sort_values().iloc[:step_episodes] if step_episodes is not None else None
+        if chosen is not None and len(chosen) >= total:
+            chosen = None
         if chosen is None and total > len(results):  # every step of the episodes sampled, and only theirs
-            chosen = set(results.episode_id)
-        steps = steps_frame(_read_steps(files, step_columns, chosen)) if files else steps_frame([])
+            chosen = results.episode_id
+        files = step_files(path)
+        steps = steps_frame(_read_steps(path, files, step_columns, chosen)) if files else steps_frame([])
         if chosen is not None:
             meta = meta | {"steps_sample": {"episodes": len(chosen), "of": total}}
         tables = {str(n): pd.read_parquet(path / f"{n}.parquet") for n in meta.get("tables", [])}
@@ -354,84 +262,65 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
 
 
 def _read_results(path: Path, size: int | None) -> tuple[pd.DataFrame, int]:
-    """results.parquet, or the rows of its ``size`` smallest episode ids (a row group at a time); and its rows."""
-    import pyarrow as pa
+    """results.parquet, or the rows of its ``size`` smallest episode ids; and how many rows it holds."""
     import pyarrow.parquet as pq
 
-    f = pq.ParquetFile(path)
+    f = pq.ParquetFile(path / RESULTS)
     total = f.metadata.num_rows
     if size is None or total <= size or "episode_id" not in f.schema_arrow.names:
         return f.read().to_pandas(), total
-    smallest = pa.array([], pa.large_string())
-    for i in range(f.num_row_groups):  # the ``size`` smallest ids, one row group at a time
-        ids = pa.concat_arrays([smallest, f.read_row_group(i, columns=["episode_id"]).column(0)
-                                .combine_chunks().cast(pa.large_string())])
-        smallest = ids.take(pa.compute.array_sort_indices(ids)[:size])
-    parts = [t.filter(pa.compute.is_in(t.column("episode_id"), value_set=smallest))
-             for t in (f.read_row_group(i) for i in range(f.num_row_groups))]
-    return pa.concat_tables(parts).to_pandas(), total
+    with duck(path) as con:
+        table = con.sql("SELECT * FROM read_parquet($f) ORDER BY episode_id LIMIT $n",
+                        params={"f": str(path / RESULTS), "n": size}).to_arrow_table()
+    return table.to_pandas(), total
 
 
-def _read_steps(files: list[Path], columns: list[str] | None, chosen: set[str] | None) -> pd.DataFrame:
-    """The steps ``files`` hold (``columns`` of them), or those of the episodes ``chosen``, by row group."""
+def _read_steps(path: Path, files: list[Path], columns: list[str] | None,
+                chosen: pd.Series | None) -> pd.DataFrame:
+    """The steps ``files`` hold (``columns`` of them), or those of the episodes ``chosen``."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    if columns is not None:
+        names = set(step_names(path))
+        columns = [c for c in columns if c in names]
     if chosen is None:
-        return pa.concat_tables([pq.ParquetFile(f).read(columns=columns) for f in files]).to_pandas()
-    names = columns if columns is None or "episode_id" in columns else [*columns, "episode_id"]
-    keep = pa.array(sorted(chosen))
-    parts = []
-    for path in files:
-        f = pq.ParquetFile(path)
-        for i in range(f.num_row_groups):  # memory of one row group at a time, not of the whole table
-            table = f.read_row_group(i, columns=names)
-            parts.append(table.filter(pa.compute.is_in(table.column("episode_id"), value_set=keep)))
-    return pa.concat_tables(parts).to_pandas() if parts else pd.DataFrame(columns=names)
+        return pa.concat_tables([pq.read_table(f, columns=columns) for f in files],
+                                promote_options="permissive").to_pandas()
+    picked = ", ".join(f'"{c}"' for c in columns) if columns is not None else "*"
+    with duck(path) as con:
+        con.register("chosen", _id_table(id_values(list(chosen))))
+        table = con.sql(f"SELECT {picked} FROM read_parquet($f, union_by_name = true) "
+                        "WHERE episode_id IN (SELECT episode_id FROM chosen)",
+                        params={"f": [str(f) for f in files]}).to_arrow_table()
+    return table.to_pandas()
 
 
-def pq_names(path: Path) -> list[str]:
-    """Column names of a parquet file, read from its footer."""
+def step_names(path: Path) -> list[str]:
+    """The columns of a run's steps, read from a footer."""
     import pyarrow.parquet as pq
 
-    return list(pq.read_schema(path).names)
+    files = step_files(path)
+    return list(pq.read_schema(files[-1]).names) if files else []
+
+
+def step_files(out: Path) -> list[Path]:
+    """The files of a run's steps: those of steps.parquet/ (an older run's file and the further ones it names)."""
+    import pyarrow.parquet as pq
+
+    head = out / STEPS
+    if head.is_dir():
+        return sorted(p for p in head.iterdir() if p.suffix == ".parquet" and not p.name.startswith((".", "_")))
+    if not head.is_file():
+        return []
+    try:  # an older run: steps.parquet, and the files its footer names
+        names = json.loads((pq.read_metadata(head).metadata or {}).get(b"mpcbench.more_steps", b"[]"))
+    except Exception:  # garbage: the reader of steps.parquet says what is wrong with it
+        return [head]
+    return [*(out / str(n) for n in names if LEGACY_MORE.fullmatch(str(n))), head]
 
 
 # -- incremental results: batches of finished episodes -----------------------------------------
-PARTS = "parts"
-GRID = "grid.json"
-# the grid's sorted episode ids (an ``id_set``), in numpy's binary format: as a string in
-# grid.json they took some 50 bytes an episode to write and as many to read again
-GRID_IDS = "grid-ids.npy"
-# Steps per row group of the consolidated steps. The end phase holds about two row groups
-# of them as it streams (the rows pending and the writer's pages): on 200,000 synthetic
-# 30-step episodes its peak was 388 MB with 32,768, 365 with 16,384, 352 with 8,192.
-ROW_GROUP = 8_192
-# steps read at a time when streaming: decoding a whole row group of 32,768 steps with their
-# predicted horizons took 200 MB at its peak, 4,096 at a time 70 MB
-STEP_READ = 4_096
-RESULT_READ = 4_096  # summaries read at a time (``iter_results``: totals and the history)
-# episodes per row group of the consolidated results.parquet: RESULT_ROWS, or more for a grid of
-# over RESULT_GROUPS of them, up to RESULT_ROWS_MAX. Its writer holds every row group's
-# description until it closes (84 KB each: 51 MB at 10^7 episodes in groups of 16,384, 510 at
-# 10^8) and a row group while it writes it (17 MiB at 16,384 summaries, 48 at 65,536, 84 at
-# 131,072): so fewer, larger row groups for a larger grid, the two bounded until 1.3 x 10^8
-RESULT_ROWS, RESULT_GROUPS, RESULT_ROWS_MAX = 16_384, 1_024, 131_072
-RELEASE_EVERY = 16  # batches streamed between two ``release`` calls
-BATCH_EPISODES = 256  # a batch is written once it holds this many episodes ...
-BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever comes first
-RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
-# steps.parquet's footer key: the batches whose steps it holds (their own steps files are removed)
-MERGED_KEY = b"mpcbench.batches"
-# Row groups per file of consolidated steps (a million steps). A parquet writer keeps each
-# row group's description (about 850 bytes a column: 38 KB a group of steps) until it closes,
-# and doubles it then: one file for the steps of 10^6 episodes grew the end phase by 80 MB,
-# of 10^7 it would by 750. The further files' names: steps.parquet's footer key.
-STEP_FILE_GROUPS = 128
-MORE_KEY = b"mpcbench.more_steps"
-MORE_STEPS = re.compile(r"steps-[0-9a-f]{8}-[0-9]{4}\.parquet")
-
-
 def batch_policy() -> tuple[int, float]:
     """Episodes and seconds per batch: ``$MPCBENCH_BATCH`` (``"K"`` or ``"K,T"``), else the defaults.
 
@@ -455,9 +344,9 @@ class PartWriter:
     each atomically: the results file marks the batch done, and it is the manifest of the
     episode ids the batch holds. A batch is written when it holds ``episodes`` episodes or
     ``seconds`` after the last write (``tick`` checks that while no episode finishes), and at
-    ``close`` (also on Ctrl-C). A kill -9 loses at
-    most the episodes not yet written, which ``--resume`` runs again; a batch cut short is
-    never taken for a result (``scan_parts`` checks it whole).
+    ``close`` (also on Ctrl-C). A kill -9 loses at most the episodes not yet written, which
+    ``--resume`` runs again; a batch cut short is never taken for a result (``batches``
+    checks it whole).
     """
 
     def __init__(self, out: Path, episodes: int | None = None, seconds: float | None = None,
@@ -489,7 +378,7 @@ class PartWriter:
         self._last = self._clock()
         if not self._rows:
             return
-        # named by the clock: name order is write order, so the tables keep the order episodes finished in
+        # named by the clock: name order is write order, so the first copy of an episode is the first stored
         self._name = max(time.time_ns(), self._name + 1)
         name = f"b-{self._name:016x}{self._tag}"
         self.out.mkdir(parents=True, exist_ok=True)
@@ -509,136 +398,17 @@ class PartWriter:
         self.flush()
 
 
-BATCH_COLUMNS = ("episode_id", "status", "steps")
-
-
 @dataclass(frozen=True, slots=True, eq=False)
 class Batch:
-    """One whole batch on disk: its episodes' ids and the steps their summaries announce.
-
-    ``ids`` are ``id_values``, in the file's row order. Its rows are ``<name>.results.parquet``,
-    its steps ``<name>.steps.parquet`` or, once consolidated, in steps.parquet. Plain values,
-    not a table: a grid holds one per batch from the scan to the end (a DataFrame each cost
-    about 120 KB: 46 MB at 100,000 episodes; a tuple of strings, 80 bytes an episode; the
-    array, 8).
-    """
+    """One whole batch on disk: its episodes' ids (in row order) and the steps their summaries announce."""
 
     name: str
     ids: Ids
     steps: int
 
-    @property
-    def has_steps(self) -> bool:
-        """Whether any of its episodes has a step."""
-        return self.steps > 0
-
-
-def _step_count(steps: Any) -> int:
-    """Steps the summaries announce (an episode that produced none, e.g. crashed, counts -1 or NaN: none)."""
-    return int(pd.to_numeric(pd.Series(steps), errors="coerce").fillna(0).clip(lower=0).sum())
-
-
-def read_batch(parts: Path, name: str, merged: dict[str, int] | None = None) -> Batch:
-    """Batch ``name`` checked whole; raises ``ValueError`` saying why not.
-
-    ``merged``: the batches whose steps the consolidated steps.parquet holds, with their step
-    counts (``merged_batches``); such a batch's own steps file is no longer needed.
-    """
-    import pyarrow.parquet as pq
-
-    rpath, spath = parts / f"{name}{RESULTS_SUFFIX}", parts / f"{name}{STEPS_SUFFIX}"
-    try:  # only what says the batch is whole: the rows themselves are read where they are used
-        f = pq.ParquetFile(rpath)
-        table = f.read(columns=[c for c in BATCH_COLUMNS if c in f.schema_arrow.names])
-        ids = column_ids(table) if "episode_id" in table.column_names else id_values([])
-        want = _step_count(table.column("steps").to_numpy()) if "steps" in table.column_names else 0
-    except Exception as exc:  # pyarrow raises several types for a garbage file
-        raise ValueError(f"{PARTS}/{rpath.name}: unreadable ({type(exc).__name__})") from None
-    columns = table.column_names
-    if "episode_id" not in columns or "status" not in columns or len(np.unique(ids)) != len(ids):
-        raise ValueError(f"{PARTS}/{rpath.name}: not a batch of episode summaries")
-    if want:
-        if merged is not None and name in merged:
-            got = merged[name]
-        elif not spath.is_file():
-            raise ValueError(f"{PARTS}/{spath.name}: missing, and {STEPS} does not hold its steps")
-        else:
-            try:
-                got = pq.read_metadata(spath).num_rows
-            except Exception as exc:
-                raise ValueError(f"{PARTS}/{spath.name}: unreadable ({type(exc).__name__})") from None
-        if got != want:
-            raise ValueError(f"{PARTS}/{spath.name}: {got} steps where the summaries say {want}")
-    return Batch(name, ids, want)
-
-
-def merged_batches(out: Path) -> dict[str, int]:
-    """Batch name -> steps, for the batches whose steps the consolidated steps.parquet holds.
-
-    Read from its footer (``MERGED_KEY``); an absent or unreadable steps.parquet holds none,
-    so those batches' episodes run again. So does one whose further files (``step_files``) are
-    not all there with a readable footer.
-    """
-    import pyarrow.parquet as pq
-
-    if not (out / STEPS).is_file():
-        return {}
-    try:
-        data = json.loads((pq.read_schema(out / STEPS).metadata or {}).get(MERGED_KEY, b"{}"))
-        for more in step_files(out)[:-1]:
-            pq.read_metadata(more)
-        return {str(k): int(v) for k, v in data.items()}
-    except Exception:  # garbage, or a steps.parquet not written by consolidate: holds no batch
-        return {}
-
-
-def step_files(out: Path) -> list[Path]:
-    """The files of the consolidated steps, in row order: those steps.parquet's footer names, then itself.
-
-    Only steps.parquet for a grid of up to ``STEP_FILE_GROUPS`` row groups; none when it is
-    absent. A footer that does not parse names no further file (its reader then says why).
-    """
-    import pyarrow.parquet as pq
-
-    head = out / STEPS
-    if not head.is_file():
-        return []
-    try:
-        names = json.loads((pq.read_metadata(head).metadata or {}).get(MORE_KEY, b"[]"))
-    except Exception:  # garbage: the reader of steps.parquet says what is wrong with it
-        return [head]
-    return [*(out / str(n) for n in names if MORE_STEPS.fullmatch(str(n))), head]
-
-
-def stray_steps(out: Path) -> list[Path]:
-    """Further steps files no steps.parquet names: written by a consolidation a kill cut short, or replaced."""
-    named = {p.name for p in step_files(out)}
-    return [p for p in out.glob("steps-*.parquet") if MORE_STEPS.fullmatch(p.name) and p.name not in named]
-
-
-def tagged_rows(out: Path, tag: str) -> dict[str, dict[str, Any]]:
-    """Episode id -> summary row, of the whole batches a writer with ``tag`` stored in ``out``.
-
-    A Dask task run again after its worker was lost asks this to skip what its first run
-    stored; a broken batch of the tag's is removed (its episodes run again).
-    """
-    parts = out / PARTS
-    rows: dict[str, dict[str, Any]] = {}
-    merged = merged_batches(out)
-    for path in sorted(parts.glob(f"b-*-{tag}{RESULTS_SUFFIX}")):
-        name = path.name[: -len(RESULTS_SUFFIX)]
-        try:
-            read_batch(parts, name, merged)
-        except ValueError:
-            drop_batch(out, name)
-            continue
-        for row in pd.read_parquet(path).to_dict("records"):
-            rows.setdefault(str(row["episode_id"]), row)
-    return rows
-
 
 def batch_names(out: Path) -> list[str]:
-    """Names of the batches whose results file is in place (whole or not)."""
+    """Names of the batches whose results file is in place (whole or not), in name order."""
     parts = out / PARTS
     if not parts.is_dir():
         return []
@@ -646,75 +416,115 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
-def _scan(out: Path, drop: bool, merged: dict[str, int]) -> Iterator[Batch | str]:
-    """Each whole batch, or why a batch is broken (``drop``: and remove it), in name order."""
-    parts = out / PARTS
-    for name in batch_names(out):
+def merged_batches(out: Path) -> dict[str, int]:
+    """Batch name -> steps, for the batches whose steps steps.parquet/ holds (``parts/steps.json``).
+
+    None when steps.json is absent or unreadable, or a file it names is missing, unreadable or
+    the files hold another number of steps than it says: those batches' episodes then run again.
+    """
+    import pyarrow.parquet as pq
+
+    try:
+        data = json.loads((out / PARTS / MERGED).read_text())
+        files, batches = data["files"], {str(k): int(v) for k, v in data["batches"].items()}
+        if not all(isinstance(f, str) and STEP_PART.fullmatch(f) for f in files):
+            return {}
+        held = sum(pq.read_metadata(out / STEPS / f).num_rows for f in files)
+    except Exception:  # garbage of any kind (json, pyarrow and int raise several types): holds no batch
+        return {}
+    return batches if held == sum(batches.values()) else {}
+
+
+def _committed(out: Path) -> list[str]:
+    """The files of steps.parquet/ that ``parts/steps.json`` names."""
+    try:
+        files = json.loads((out / PARTS / MERGED).read_text())["files"]
+        return [f for f in files if isinstance(f, str) and STEP_PART.fullmatch(f)]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def _summaries(out: Path, names: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
+    """Per batch its ids and the steps its rows announce, read together; and why each unreadable one is not."""
+    import pyarrow.parquet as pq
+
+    found: dict[str, Any] = {}
+    broken: dict[str, str] = {}
+    for name in names:
+        path = out / PARTS / f"{name}{RESULTS_SUFFIX}"
+        try:  # only what says the batch is whole: the rows themselves are read where they are used
+            f = pq.ParquetFile(path)
+            have = f.schema_arrow.names
+            if "episode_id" not in have or "status" not in have:
+                broken[name] = f"{PARTS}/{path.name}: not a batch of episode summaries"
+                continue
+            found[name] = f.read(columns=[c for c in ("episode_id", "steps") if c in have])
+        except Exception as exc:  # pyarrow raises several types for a garbage file
+            broken[name] = f"{PARTS}/{path.name}: unreadable ({type(exc).__name__})"
+    return found, broken
+
+
+def _step_count(table: Any) -> int:
+    """Steps the summaries announce (an episode that produced none, e.g. crashed, counts -1 or NaN: none)."""
+    if "steps" not in table.column_names:
+        return 0
+    steps = pd.to_numeric(pd.Series(table.column("steps").to_numpy(zero_copy_only=False)), errors="coerce")
+    return int(steps.fillna(0).clip(lower=0).sum())
+
+
+def _step_rows(out: Path, names: Iterable[str]) -> dict[str, int]:
+    """Rows of each batch's steps file (footers only), -1 where it is missing, -2 unreadable."""
+    import pyarrow.parquet as pq
+
+    rows = {}
+    for name in names:
+        path = out / PARTS / f"{name}{STEPS_SUFFIX}"
         try:
-            batch = read_batch(parts, name, merged)
-        except ValueError as exc:
-            if drop:
-                drop_batch(out, name)
-            yield str(exc)
-            continue
-        yield batch
+            rows[name] = pq.read_metadata(path).num_rows if path.is_file() else -1
+        except Exception:
+            rows[name] = -2
+    return rows
 
 
-def scan_parts(out: Path, ids: Iterable[str] | Ids | None, drop: bool = False,
-               merged: dict[str, int] | None = None) -> tuple[dict[str, Batch], list[str]]:
-    """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not.
+def batches(out: Path, drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
+    """The whole batches (name -> batch, in name order) and why each broken one is not (``drop``: removed).
 
-    ``drop``: remove the broken batches (their episodes run again). An episode held by two
-    batches counts once (the first by name). ``merged``: ``merged_batches(out)``, when the
-    caller has read it already.
+    Whole: its results file reads, names each episode once, and its steps are where they
+    should be (its own steps file, or steps.parquet/), as many as its rows announce.
     """
+    names = batch_names(out)
+    found, broken = _summaries(out, names)
+    merged = merged_batches(out)
+    rows = _step_rows(out, [n for n in found if n not in merged])
     whole: dict[str, Batch] = {}
-    broken: list[str] = []
-    merged = merged if merged is not None else merged_batches(out)
-    wanted = id_set(ids) if ids is not None else None
-    for found in _scan(out, drop, merged):
-        if isinstance(found, str):
-            broken.append(found)
-        elif wanted is None or contains(wanted, found.ids).any():
-            whole[found.name] = found
-    return whole, broken
-
-
-def drop_broken(out: Path) -> list[str]:
-    """Remove the broken batches (their episodes run again) and say why each is."""
-    return [why for why in _scan(out, True, merged_batches(out)) if isinstance(why, str)]
-
-
-def stored(out: Path, grid: HeldIds) -> Marks:
-    """Which of ``grid``'s ids whole batches hold: a bit an id (``Marks``), the batches read one at a time."""
-    held = Marks(len(grid))
-    for batch in _scan(out, False, merged_batches(out)):
-        if not isinstance(batch, str):
-            at = grid.positions(batch.ids)
-            held.first(at[at >= 0])
-    return held
-
-
-def done_ids(batches: dict[str, Batch]) -> Ids:
-    """The ids the batches hold (an ``id_set``)."""
-    return id_set(joined([b.ids for b in batches.values()]))
-
-
-def _owned(at: np.ndarray, counted: Marks) -> np.ndarray | None:
-    """Which of a batch's rows count: wanted, and not ``counted`` yet. ``None``: all of them.
-
-    ``at``: its ids' positions among the wanted ids (``positions``; -1: not wanted). Marks
-    them in ``counted`` (a bit per wanted id); an id the batch holds twice counts once.
-    """
-    counts = at >= 0
-    counts[counts] = counted.first(at[counts])  # not stored by an earlier batch
-    return None if counts.all() else counts
+    for name, table in found.items():
+        ids, want = column_ids(table), _step_count(table)
+        got = merged.get(name, rows.get(name, -1)) if want else 0
+        if len(np.unique(ids)) != len(ids):
+            broken[name] = f"{PARTS}/{name}{RESULTS_SUFFIX}: not a batch of episode summaries"
+        elif got == -1:
+            broken[name] = f"{PARTS}/{name}{STEPS_SUFFIX}: missing, and {STEPS} does not hold its steps"
+        elif got == -2:
+            broken[name] = f"{PARTS}/{name}{STEPS_SUFFIX}: unreadable"
+        elif got != want:
+            broken[name] = f"{PARTS}/{name}{STEPS_SUFFIX}: {got} steps where the summaries say {want}"
+        else:
+            whole[name] = Batch(name, ids, want)
+    if drop:
+        for name in broken:
+            drop_batch(out, name)
+    return whole, [broken[n] for n in names if n in broken]
 
 
 def drop_batch(out: Path, name: str) -> None:
     """Remove batch ``name``'s files (a broken one: its episodes run again)."""
     for suffix in (RESULTS_SUFFIX, STEPS_SUFFIX):
         (out / PARTS / f"{name}{suffix}").unlink(missing_ok=True)
+
+
+def drop_broken(out: Path) -> list[str]:
+    """Remove the broken batches (their episodes run again) and say why each is."""
+    return batches(out, drop=True)[1]
 
 
 def orphan_steps(out: Path) -> list[Path]:
@@ -727,417 +537,196 @@ def orphan_steps(out: Path) -> list[Path]:
             if not p.name.startswith(".") and p.name[: -len(STEPS_SUFFIX)] not in done]
 
 
-def step_sample(ids: list[str] | pd.Series | Ids, size: int) -> set[str] | None:
-    """A fixed sample of ``size`` episode ids (the smallest, ids being hashes), or ``None`` for all."""
-    held = id_set(ids if isinstance(ids, np.ndarray) else [str(i) for i in ids])
-    return None if len(held) <= size else set(id_strings(held[:size]))
+def scan_parts(out: Path, ids: Iterable[str] | Ids | None,
+               drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
+    """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not."""
+    whole, broken = batches(out, drop)
+    wanted = id_set(ids) if ids is not None else None
+    return {n: b for n, b in whole.items() if wanted is None or contains(wanted, b.ids).any()}, broken
 
 
-def consolidate(out: Path, ids: Iterable[str] | Ids | HeldIds | Callable[[], Ids | HeldIds], meta: dict[str, Any],
-                tables: dict[str, pd.DataFrame],
+def stored(out: Path, grid: Ids) -> np.ndarray:
+    """Which of ``grid``'s ids whole batches hold: a boolean mask over them."""
+    return contains(done_ids(batches(out)[0]), grid)
+
+
+def done_ids(whole: dict[str, Batch]) -> Ids:
+    """The ids the batches hold (an ``id_set``)."""
+    return id_set(np.concatenate([b.ids for b in whole.values()])) if whole else id_values([])
+
+
+def tagged_rows(out: Path, tag: str) -> dict[str, dict[str, Any]]:
+    """Episode id -> summary row, of the whole batches a writer with ``tag`` stored in ``out``.
+
+    A Dask task run again after its worker was lost asks this to skip what its first run
+    stored; a broken batch of the tag's is removed (its episodes run again).
+    """
+    whole, _ = batches(out)
+    rows: dict[str, dict[str, Any]] = {}
+    for name in batch_names(out):
+        if not name.endswith(f"-{tag}"):
+            continue
+        if name not in whole:
+            drop_batch(out, name)
+            continue
+        for row in pd.read_parquet(out / PARTS / f"{name}{RESULTS_SUFFIX}").to_dict("records"):
+            rows.setdefault(str(row["episode_id"]), row)
+    return rows
+
+
+# -- consolidation: the batches into the tables ---------------------------------------------
+def _counted(whole: dict[str, Batch], wanted: Ids, merged: dict[str, int]) -> Any:
+    """Each wanted episode's first batch by name: an arrow table (episode_id, batch, merged)."""
+    import pyarrow as pa
+
+    names = list(whole)
+    if not names:
+        return _id_table(id_values([]), batch=pa.array([], pa.string()), merged=pa.array([], pa.bool_()))
+    ids = np.concatenate([whole[n].ids for n in names])
+    where = np.repeat(np.arange(len(names)), [len(whole[n].ids) for n in names])
+    keep = contains(wanted, ids)
+    ids, where = ids[keep], where[keep]
+    _, first = np.unique(ids, return_index=True)  # batches are in name order: the first copy counts
+    batch = np.array(names, dtype=object)[where[first]]
+    return _id_table(ids[first], batch=pa.array(batch, pa.string()),
+                     merged=pa.array([b in merged for b in batch], pa.bool_()))
+
+
+def _write_results(con: Any, out: Path, files: list[str]) -> None:
+    def write(p: Path) -> None:
+        if not files:
+            results_frame([]).to_parquet(p, index=False)
+            return
+        con.execute(
+            "COPY (SELECT * EXCLUDE (filename) FROM read_parquet($f, union_by_name = true, filename = true) r "
+            "SEMI JOIN counted c ON c.episode_id = r.episode_id "
+            "AND c.batch = regexp_extract(r.filename, '([^/]+)\\.results\\.parquet$', 1) "
+            f"ORDER BY {', '.join(RESULT_KEY)}) TO '{p}' (FORMAT parquet, ROW_GROUP_SIZE {RESULT_ROWS})",
+            {"f": files})
+
+    _atomic(out / RESULTS, write)
+
+
+def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path]) -> list[str]:
+    """The steps that count into new files of steps.parquet/; their names (not yet committed).
+
+    DuckDB reads the sources and keeps the rows that count, streamed a row group at a time
+    into files of ``STEP_FILE_GROUPS`` row groups (pyarrow's writer): memory holds a row group,
+    not the steps.
+    """
+    import pyarrow.parquet as pq
+
+    token = secrets.token_hex(4)
+    staging = out / f".steps-{token}.tmp"
+    staging.mkdir()
+    made: list[str] = []
+    writer, rows = None, 0
+    if old or fresh:  # rows of steps.parquet/ count when their episode counts from a batch it holds
+        query = con.sql(
+            "SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = true, filename = true) s "
+            "SEMI JOIN counted c ON c.episode_id = s.episode_id AND (c.batch = regexp_extract("
+            "s.filename, '([^/]+)\\.steps\\.parquet$', 1) "
+            "OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))",
+            params={"f": [str(p) for p in [*old, *fresh]]})
+        for batch in query.to_arrow_reader(ROW_GROUP):
+            if writer is None or rows >= ROW_GROUP * STEP_FILE_GROUPS:
+                if writer is not None:
+                    writer.close()
+                made.append(f"part-{token}-{len(made)}.parquet")
+                writer, rows = pq.ParquetWriter(staging / made[-1], batch.schema), 0
+            writer.write_batch(batch)
+            rows += batch.num_rows
+    if writer is not None:
+        writer.close()
+    if not made:  # no step counts: an empty table, so that readers still find the columns
+        made = [f"part-{token}-0.parquet"]
+        steps_frame([]).to_parquet(staging / made[0], index=False)
+    target = out / STEPS
+    if target.is_file():  # an older run's single file: its rows are in the new files
+        target.unlink()
+    target.mkdir(exist_ok=True)
+    for name in made:
+        os.chmod(staging / name, 0o666 & ~_UMASK)
+        os.replace(staging / name, target / name)
+    staging.rmdir()
+    return made
+
+
+def stray_steps(out: Path) -> list[Path]:
+    """Steps files no steps.json names: written by a consolidation a kill cut short, or replaced."""
+    named = set(_committed(out))
+    found = [p for p in (out / STEPS).iterdir() if STEP_PART.fullmatch(p.name) and p.name not in named] \
+        if (out / STEPS).is_dir() else []
+    return found + [p for p in out.glob("steps-*.parquet") if LEGACY_MORE.fullmatch(p.name)
+                    and (out / STEPS).is_dir()]
+
+
+def clean_steps(out: Path) -> None:
+    """Remove what a consolidation a kill cut short left: staging folders, files steps.json does not name."""
+    for stale in out.glob(".steps-*.tmp"):
+        shutil.rmtree(stale, ignore_errors=True)
+    for stale in out.glob(".duckdb-*.tmp"):
+        shutil.rmtree(stale, ignore_errors=True)
+    for p in stray_steps(out):
+        p.unlink(missing_ok=True)
+
+
+def consolidate(out: Path, ids: Ids | Callable[[], Ids], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
                 keep: Callable[[str], bool] | None = None, sample: int | None = None,
                 rows: int | None = None) -> Run:
-    """results.parquet, steps.parquet and run.json from the batches holding ``ids``, streamed.
+    """results.parquet, steps.parquet/ and run.json from the whole batches holding ``ids``.
 
-    ``ids`` may be a function that gives them (grid-ids.npy, ``file_ids``): they are then
-    held while the batches are counted only, not while the tables are streamed.
-
-    Both tables are written batch by batch, so memory holds one batch (or row group) at a
-    time, not the grid. results.parquet holds the episodes in the order their batches were
-    written, each batch's rows sorted (readers sort: ``results_frame``). Steps go first those
-    the previous steps.parquet already holds, then each batch's (each episode's steps
-    together). The new steps.parquet names in its footer the batches it holds
-    (``MERGED_KEY``), and once every table is in place their steps files are removed, so the
-    steps are on disk once. A kill before that leaves both copies, and the footer says which
-    one counts.
-
-    The returned run holds, gathered on the way so that the report reads nothing twice: with
-    ``rows``, the summaries of at most that many episodes (the smallest ids, ``step_sample``;
-    ``meta["results_sample"]`` says so and ``Run.episodes`` counts them all); the step columns
-    ``keep`` accepts (all by default), of at most ``sample`` episodes (the smallest ids again,
-    so a subset of the summaries held).
+    An episode stored twice counts once, from the first batch by name. The steps of the
+    batches steps.parquet/ already holds are carried over (those that still count), the rest
+    come from the batches' own files, which are removed once ``parts/steps.json`` names the
+    new files. The returned run holds the summaries of at most ``rows`` episodes and the steps
+    (the columns ``keep`` accepts) of at most ``sample`` of them: the smallest ids.
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    # arrow's default pool (mimalloc) keeps what each streamed table freed, so the process would
-    # grow with the steps; the system allocator gives it back (20,000 episodes: 358 -> 313 MB peak)
-    pa.set_memory_pool(pa.system_memory_pool())
-    parts = out / PARTS
+    clean_steps(out)
+    wanted = id_set(ids() if callable(ids) else ids)
+    whole, _ = batches(out)
     merged = merged_batches(out)
-    count = _count(out, ids, merged, rows, sample)
-    release()  # the id arrays it sorted
-    old = {name for name in count.steps if name in merged}  # their steps are in the previous steps.parquet
-    fresh = [name for name in count.steps if name not in old]  # names, not paths: 75 bytes each, not 325
-    shown = _Gather(count.summaries)
-    kept = _Gather(count.chosen)
-
-    def write_results(path: Path) -> None:
-        if not count.names:
-            results_frame([]).to_parquet(path, index=False)
-            return
-        # the schema's columns and types, then any other column a batch has (a plugin's); a batch is
-        # written sorted and conformed (``PartWriter``), and readers conform what an older one lacks
-        declared = pa.Schema.from_pandas(results_frame([]), preserve_index=False).remove_metadata()
-        def results_of(name: str) -> Path:
-            return parts / f"{name}{RESULTS_SUFFIX}"
-
-        schemas = (pq.read_schema(results_of(name)).remove_metadata() for name in count.names)
-        arrow = _unified(itertools.chain([declared], schemas), "permissive")
-        sources = ((_read(results_of(name)), m) for name, m in zip(count.names, count.owned, strict=True))
-        for table in _stream(path, arrow, sources, result_rows(count.episodes)):
-            shown.add(table)
-
-
-    def step_tables() -> Iterator[tuple[Any, np.ndarray | None]]:
-        """Each source (a piece of the previous steps' files, or of a batch) and which of its rows count."""
-        owned = {} if count.exact else dict(zip(count.names, count.owned, strict=True))
-        if old:
-            theirs = None if count.exact else _mine(out, owned, sorted(old), merged)
-            for table in (t for f in step_files(out) for t in _pieces(f)):
-                yield table, None if theirs is None else contains(theirs, column_ids(table))
-        for name in fresh:
-            mine = None if count.clean else _mine(out, owned, [name], merged)
-            for table in _pieces(parts / f"{name}{STEPS_SUFFIX}"):
-                yield table, None if mine is None else contains(mine, column_ids(table))
-
-    def write_steps(path: Path) -> None:
-        if not old and not fresh:
-            steps_frame([]).to_parquet(path, index=False)
-            return
-        arrow = _unified(itertools.chain([pq.read_schema(out / STEPS)] if old else [],
-                                         (pq.read_schema(parts / f"{n}{STEPS_SUFFIX}") for n in fresh)), "default")
-        names = [n for n in arrow.names if keep is None or keep(n)]
-        footer = (arrow.metadata or {}) | {MERGED_KEY: json.dumps(count.steps, sort_keys=True).encode()}
-        taken = {p.name[:14] for p in step_files(out)}  # "steps-<token>": not a token the files read have
-        token = secrets.token_hex(4)
-        while f"steps-{token}" in taken:
-            token = secrets.token_hex(4)
-        for table in _stream(path, arrow.with_metadata(footer), step_tables(), ROW_GROUP, STEP_FILE_GROUPS,
-                             lambda k: out / f"steps-{token}-{k:04d}.parquet"):
-            kept.add(table.select(names))
-
-    _atomic(out / RESULTS, write_results)
-    _atomic(out / STEPS, write_steps)
-    for stray in stray_steps(out):  # the previous steps' further files, or a cut-short write's
-        stray.unlink(missing_ok=True)
+    counted = _counted(whole, wanted, merged)
+    used = set(counted.column("batch").to_pylist())
+    results = [str(out / PARTS / f"{n}{RESULTS_SUFFIX}") for n in whole if n in used]
+    with_steps = {n: whole[n].steps for n in whole if whole[n].steps and n in used}
+    fresh = [out / PARTS / f"{n}{STEPS_SUFFIX}" for n in with_steps if n not in merged]
+    old = [out / STEPS / f for f in _committed(out)] if merged else []
+    with duck(out) as con:
+        con.register("counted", counted)
+        _write_results(con, out, results)
+        if fresh or set(merged) != set(with_steps) or not (out / STEPS).is_dir():
+            made = _write_steps(con, out, old, fresh)
+            (out / PARTS).mkdir(exist_ok=True)
+            write_json(out / PARTS / MERGED, {"files": made, "batches": with_steps})
+            clean_steps(out)  # the previous files
+    for name in with_steps:  # steps.parquet/ holds them now
+        (out / PARTS / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
-    write_json(out / META, meta | {"tables": sorted(tables)})
-    for name in count.steps:  # steps.parquet holds them now
-        (parts / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
-    results = results_frame(shown.frame()) if shown.tables else results_frame([])
-    steps = steps_frame(kept.frame()) if kept.tables else steps_frame([])
     meta = meta | {"tables": sorted(tables)}
-    if count.summaries is not None:
-        meta |= {"results_sample": {"episodes": len(results), "of": count.episodes}}
-    if count.chosen is not None:
-        meta |= {"steps_sample": {"episodes": len(count.chosen), "of": count.episodes}}
-    return Run(results=results, steps=steps, meta=meta, tables=tables)
+    write_json(out / META, meta)
+    names = step_names(out)
+    stored = load_run(out, [n for n in names if keep is None or keep(n)], sample, rows)
+    return Run(stored.results, stored.steps, meta | {k: stored.meta[k] for k in ("results_sample", "steps_sample")
+                                                      if k in stored.meta}, tables)
 
 
-def result_rows(episodes: int) -> int:
-    """Summaries a row group of results.parquet holds for ``episodes``: in ``RESULT_GROUPS`` row groups at most.
-
-    Each holds ``RESULT_ROWS`` to ``RESULT_ROWS_MAX`` of them.
-    """
-    return min(max(RESULT_ROWS, -(-episodes // RESULT_GROUPS)), RESULT_ROWS_MAX)
-
-
-def _unified(schemas: Iterable[Any], promote: str) -> Any:
-    """``pa.unify_schemas`` of ``schemas`` (the first's metadata kept), each new one merged as it comes.
-
-    Not a list of them all: a batch's schema takes some 16 KB, so the schemas of 10^6
-    episodes' batches took 63 MB, and nearly all of them are the same.
-    """
-    import pyarrow as pa
-
-    arrow, seen = None, set()
-    for one in schemas:
-        if one not in seen:
-            seen.add(one)
-            arrow = one if arrow is None else pa.unify_schemas([arrow, one], promote_options=promote)
-    return arrow
-
-
-@dataclass(frozen=True)
-class _Counted:
-    """What ``consolidate`` streams: which batches, which of their rows count, which are sampled.
-
-    Made by ``_count``, so that the arrays of every episode's id it needed are gone before
-    the tables are streamed.
-    """
-
-    names: list[str]  # the whole batches holding wanted episodes, in name (write) order
-    owned: list[np.ndarray | None]  # per batch, which of its rows count (``None``: all)
-    steps: dict[str, int]  # the batches with steps, and how many
-    clean: bool  # each wanted episode in one batch, each batch's rows all wanted
-    exact: bool  # clean, and the previous steps.parquet holds only batches that count
-    episodes: int
-    summaries: Ids | None  # the sample of summaries held (``None``: all)
-    chosen: Ids | None  # the sample of steps held (``None``: all)
-
-
-def _count(out: Path, ids: Iterable[str] | Ids | HeldIds | Callable[[], Ids | HeldIds], merged: dict[str, int],
-           rows: int | None, sample: int | None) -> _Counted:
-    """Which rows of which batches count: each wanted episode's first (batches in name order).
-
-    The batches are read one at a time and only what counts is kept of each (a mask, or
-    ``None`` for all its rows), so memory holds the wanted ids and a bit for each, not every
-    batch's ids too; wanted ids left in grid-ids.npy (``FileIds``) are a 512th of that.
-    """
-    wanted = held_ids(ids() if callable(ids) else ids)
-    counted = Marks(len(wanted))
-    names: list[str] = []
-    owned: list[np.ndarray | None] = []
-    steps: dict[str, int] = {}
-    for batch in _scan(out, False, merged):
-        if isinstance(batch, str):
-            continue  # broken: the run dropped it and ran its episodes again, or it ends as not stored
-        at = wanted.positions(batch.ids)
-        if not (at >= 0).any():
-            continue  # none of this grid's episodes
-        names.append(batch.name)
-        owned.append(_owned(at, counted))
-        if batch.steps:
-            steps[batch.name] = batch.steps
-    clean = all(m is None for m in owned)
-    summaries = _first(wanted, counted, rows) if rows is not None and counted.count > rows else None
-    chosen = None
-    if sample is not None:  # the steps of the smallest ids among the summaries held (all of theirs, at most)
-        if summaries is not None:
-            chosen = summaries[:sample].copy() if len(summaries) > sample else summaries
-        elif counted.count > sample:
-            chosen = _first(wanted, counted, sample)
-    return _Counted(names, owned, steps, clean, clean and set(merged) <= set(steps), counted.count,
-                    summaries, chosen)
-
-
-def _first(wanted: HeldIds, counted: Marks, k: int) -> Ids:
-    """The ``k`` smallest of ``wanted``'s ids that are ``counted``."""
-    found: list[Ids] = []
-    n = 0
-    for start, piece in zip(itertools.count(0, CHUNK), wanted.chunks(), strict=False):
-        found.append(piece[counted.marked(start, start + len(piece))][:k - n])
-        n += len(found[-1])
-        if n >= k:
-            break
-    return joined(found)
-
-
-def _mine(out: Path, owned: dict[str, np.ndarray | None], names: Iterable[str], merged: dict[str, int]) -> Ids:
-    """The episodes whose steps count of batches ``names`` (an ``id_set``): their ids, read again.
-
-    ``owned``: ``_Counted.owned`` by name. Only a run that is not ``clean`` needs them, so a
-    clean one does not hold every batch's ids.
-    """
-    ids = [read_batch(out / PARTS, name, merged).ids for name in names]
-    return id_set(joined([i if owned[n] is None else i[owned[n]] for n, i in zip(names, ids, strict=True)]))
-
-
-class _Gather:
-    """The rows of the episodes ``ids`` (an ``id_set``; ``None``: every row) of each streamed table.
-
-    Held as a few large tables: thousands of small filtered ones (a few rows of each batch)
-    cost several times their data in buffers and headers, and their number grows with the grid.
-    """
-
-    EVERY = 64  # tables gathered between two merges
-
-    def __init__(self, ids: Ids | None) -> None:
-        import pyarrow as pa
-
-        self.ids = pa.array(id_strings(ids), pa.large_string()) if ids is not None else None
-        self.tables: list[Any] = []
-        self._small = 0
-
-    def add(self, table: Any) -> None:
-        import pyarrow as pa
-
-        if self.ids is not None:
-            table = table.filter(pa.compute.is_in(table.column("episode_id"), value_set=self.ids))
-        if not len(table):
-            return
-        self.tables.append(table)
-        self._small += 1
-        if self._small >= self.EVERY:
-            merged = pa.concat_tables(self.tables).combine_chunks()
-            self.tables, self._small = [merged], 0
-
-    def frame(self) -> pd.DataFrame:
-        import pyarrow as pa
-
-        return pa.concat_tables(self.tables).to_pandas()
-
-
-class _Files:
-    """A parquet writer that, every ``per_file`` row groups, moves the file written so far to ``more(k)``.
-
-    It goes on at ``path``, so the file there when it closes holds the last rows, and its
-    footer names the files moved (``MORE_KEY``), in order. ``per_file`` 0: one file. So that a
-    writer holds the descriptions of at most ``per_file`` row groups, whatever the table's size.
-    """
-
-    def __init__(self, path: Path, arrow: Any, per_file: int = 0, more: Callable[[int], Path] | None = None):
-        import pyarrow.parquet as pq
-
-        self.path, self.arrow, self.per_file, self.more = path, arrow, per_file, more
-        self.moved: list[Path] = []
-        self.groups = 0
-        self.writer = pq.ParquetWriter(path, arrow)
-
-    def write_table(self, table: Any) -> None:
-        import pyarrow.parquet as pq
-
-        if self.per_file and self.more is not None and self.groups >= self.per_file:
-            self.writer.close()
-            target = self.more(len(self.moved))
-            os.chmod(self.path, 0o666 & ~_UMASK)
-            os.replace(self.path, target)
-            self.moved.append(target)
-            self.writer, self.groups = pq.ParquetWriter(self.path, self.arrow), 0
-        self.writer.write_table(table)
-        self.groups += 1
-
-    def close(self) -> None:
-        if self.moved:
-            self.writer.add_key_value_metadata({MORE_KEY: json.dumps([p.name for p in self.moved])})
-        self.writer.close()
-
-    def abort(self) -> None:
-        """Close, and remove the files moved (a write that failed: the file at ``path`` is its caller's)."""
-        self.writer.close()
-        for p in self.moved:
-            p.unlink(missing_ok=True)
-
-
-def _stream(path: Path, arrow: Any, sources: Iterator[tuple[Any, np.ndarray | None]], group: int,
-            per_file: int = 0, more: Callable[[int], Path] | None = None) -> Iterator[Any]:
-    """Write ``sources`` into a parquet file of schema ``arrow``, in row groups of about ``group`` rows.
-
-    Each source is a table and which of its rows count (a boolean mask; ``None``: all). Yields
-    each table as written, so a caller gathers what it needs on the way; memory holds one
-    source and one row group. ``per_file``, ``more``: past that many row groups, the rows so far
-    go to further files (``_Files``).
-    """
-    import pyarrow as pa
-
-    pending: list[Any] = []
-    writer = _Files(path, arrow, per_file, more)
-    try:
-        for n, (table, rows) in enumerate(sources, 1):
-            if n % RELEASE_EVERY == 0:
-                release()
-            if rows is not None:
-                table = table.filter(pa.array(rows))
-            for col in arrow.names:
-                if col not in table.column_names:
-                    table = table.append_column(col, pa.nulls(len(table), arrow.field(col).type))
-            table = table.select(arrow.names).cast(arrow)
-            yield table
-            pending.append(table)
-            if sum(len(t) for t in pending) >= group:
-                _flush(writer, pending, group)
-        _flush(writer, pending, 0)
-        writer.close()
-    except BaseException:
-        writer.abort()
-        raise
-    # a closed writer still holds the file's description (about 60 KB a row group of summaries)
-    # until it is freed: free it before giving the heap back
-    del writer, pending
-    release()
-
-
-def _flush(writer: Any, pending: list[Any], group: int) -> None:
-    """Write ``pending`` as row groups of ``group`` rows, keeping back the rest (``group`` 0: write it all)."""
-    import pyarrow as pa
-
-    if not pending:
-        return
-    table = pa.concat_tables(pending)
-    pending.clear()
-    size = group or max(1, len(table))
-    whole = len(table) - len(table) % size
-    for start in range(0, whole, size):
-        writer.write_table(table.slice(start, size))
-    if whole < len(table):
-        pending.append(table.slice(whole))
-
-
-def release() -> None:
-    """Give the heap memory freed so far back to the system, where the C library can (glibc's ``malloc_trim``).
-
-    glibc keeps what a streamed table freed in its heap, fragmented among live objects, so a
-    phase that holds one batch at a time would look as if it held them all (100,000 episodes:
-    180 MB given back after consolidation). A few milliseconds; called every few batches.
-    """
-    trim = _malloc_trim()
-    if trim is not None:
-        trim(0)
-
-
-@functools.cache
-def _malloc_trim() -> Callable[[int], int] | None:
-    import ctypes
-    import ctypes.util
-
-    try:
-        return getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), "malloc_trim", None)
-    except OSError:  # no C library to load (not Linux): nothing to give back this way
-        return None
-
-
-def _pieces(path: Path, size: int = STEP_READ) -> Iterator[Any]:
-    """A parquet file as tables of ``size`` rows, decoded one at a time, row group by row group.
-
-    Not ``iter_batches`` over the whole file: its read-ahead (``pre_buffer``) kept what it had
-    read until the reader was dropped, 145 MB over 400 row groups of steps (the whole end phase
-    of 10^6 episodes grew to 620 MB by it); read this way, memory is flat.
-    """
-    import pyarrow as pa
+def holds_exactly(out: Path, grid: Ids) -> bool:
+    """Whether results.parquet holds each of ``grid``'s ids once and no other."""
     import pyarrow.parquet as pq
 
-    f = pq.ParquetFile(path, pre_buffer=False)
-    for i in range(f.num_row_groups):
-        for batch in f.iter_batches(batch_size=size, row_groups=[i], use_threads=False):
-            yield pa.Table.from_batches([batch])
-
-
-def _read(path: Path) -> Any:
-    """One parquet file as an arrow table.
-
-    Not ``pq.read_table``: it goes through arrow's dataset layer, which keeps about 0.15 MB per
-    file it has read (60 MB over the 400 batches of 100,000 episodes).
-    """
-    import pyarrow.parquet as pq
-
-    return pq.ParquetFile(path).read()
-
-
-def holds_exactly(out: Path, grid: HeldIds | Spilled | Ids) -> bool:
-    """Whether results.parquet holds each of ``grid``'s ids once and no other: the same ``Tally``.
-
-    Read a row group at a time, and ``grid`` (a ``HeldIds``, or an array of distinct ids in any
-    order) a chunk at a time: not a sorted set of either (results.parquet's took 16 bytes an
-    episode, and its read 24 more).
-    """
-    import pyarrow.parquet as pq
-
-    f = pq.ParquetFile(out / RESULTS)
-    if f.metadata.num_rows != len(grid):
+    held = column_ids(pq.read_table(out / RESULTS, columns=["episode_id"]))
+    if len(held) != len(grid):
         return False
-    theirs, ours = Tally(), Tally()
-    for i in range(f.num_row_groups):
-        theirs.add(column_ids(f.read_row_group(i, columns=["episode_id"])))
-    for piece in grid.chunks() if isinstance(grid, HeldIds | Spilled) else HeldIds(grid).chunks():
-        ours.add(piece)
-    return theirs == ours
+    mine, theirs = np.unique(held), id_set(grid)
+    return len(mine) == len(held) and bool(np.array_equal(*alike(mine, theirs)))
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:
     """results.parquet ``RESULT_READ`` rows at a time, each conformed to the schema."""
-    for n, table in enumerate(_pieces(out / RESULTS, RESULT_READ)):
-        yield results_frame(table.to_pandas())
-        if n % 4 == 3:
-            release()
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(out / RESULTS)
+    for batch in f.iter_batches(batch_size=RESULT_READ):
+        yield results_frame(batch.to_pandas())

@@ -1,5 +1,7 @@
 """Backends that misbehave on purpose; registered only by the tests that use them."""
 
+from pathlib import Path
+
 import numpy as np
 
 from mpcbench.solvers import registry
@@ -126,3 +128,11 @@ class FailingSetupBackend(CrashingBackend):
 
     def setup(self, problem):
         raise RuntimeError("deliberate failure in setup")
+
+
+def poses_grid(tmp_path: Path, count: int, solvers: str = '"rti-osqp"', extra: str = "") -> Path:
+    """A grid file of ``count`` seeded random poses on mehrez-free, run by ``solvers`` (TOML list items)."""
+    path = tmp_path / "grid.toml"
+    path.write_text(f'solvers = [{solvers}]\n{extra}\n[[generator]]\nkind = "random-poses"\nname = "poses"\n'
+                    f'count = {count}\nseed = 11\nbase = "mehrez-free"\n')
+    return path

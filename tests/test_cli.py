@@ -22,8 +22,9 @@ def test_run_writes_every_output(tmp_path, capsys):
     code = main(["run", "--scenarios", "fig7", "--solvers", "ipopt-ms,ipopt-ss", "--out", str(out),
                  "--quiet"])
     assert code == 0
-    for name in ("results.parquet", "steps.parquet", "run.json", "report.md", "report.html"):
+    for name in ("results.parquet", "run.json", "report.md", "report.html"):
         assert (out / name).is_file(), name
+    assert [p.suffix for p in (out / "steps.parquet").iterdir()] == [".parquet"]  # a folder of one file here
     results = pd.read_parquet(out / "results.parquet")
     assert set(REQUIRED) <= set(results.columns)
     assert list(results.solver) == ["ipopt-ms", "ipopt-ss"]  # sorted

@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -281,7 +282,7 @@ def test_resume_rewrites_tables_that_do_not_match_the_parts(small_run, tmp_path,
         data = (out / "results.parquet").read_bytes()
         (out / "results.parquet").write_bytes(data[: len(data) // 2])
     elif damage == "drop-steps":
-        (out / "steps.parquet").unlink()
+        shutil.rmtree(out / "steps.parquet")
     elif damage == "drop-meta":
         (out / "run.json").unlink()
     else:
@@ -395,7 +396,8 @@ def test_workers_die_with_mpcbench(tmp_path, how):
         time.sleep(0.1)
     assert not any(_alive(w) for w in workers), "workers outlived mpcbench"
     if how == signal.SIGTERM:
-        assert proc.returncode == 130 and "interrupted" in proc.stderr.read()
+        err = proc.stderr.read()
+        assert proc.returncode == 130 and "interrupted" in err, err
         assert (out / "grid.json").is_file()  # resumable
 
 
@@ -421,7 +423,8 @@ def test_corrupt_parts_and_grid_json_are_named_and_rerun(small_run, unconsolidat
         named = steps_file.name
     else:  # the only copy of the batch's steps, in the consolidated steps.parquet
         assert not steps_file.exists()
-        (out / "steps.parquet").write_bytes(b"garbage, not parquet")
+        for part in store.step_files(out):
+            part.write_bytes(b"garbage, not parquet")
         named = f"{steps_file.name}: missing, and steps.parquet does not hold its steps"
     (out / "grid.json").write_text("{not json")
     code, _, err = _cli(capsys, "run", _grid(tmp_path, SMALL), "--out", str(out), "--resume", "--no-history",
@@ -437,7 +440,7 @@ def _held(out: Path) -> set[str]:
     """The episodes whose batch is stored whole."""
     if not (out / "grid.json").is_file():
         return set()
-    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out).read())[0])))
+    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out))[0])))
 
 
 @pytest.mark.slow

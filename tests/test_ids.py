@@ -1,0 +1,35 @@
+"""Episode ids as 64-bit numbers: their order, the grid's digest, the ids older folders hold, set work."""
+
+import hashlib
+
+import numpy as np
+
+from mpcbench.bench import ids
+
+
+def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings():
+    """Hex ids as 64-bit numbers (8 bytes, not 16), the grid digest as the sorted strings'; other ids as bytes."""
+    strings = [hashlib.sha256(str(i).encode()).hexdigest()[:16] for i in range(1000)]
+    held = ids.id_values(strings)
+    assert held.dtype == np.uint64 and held.nbytes == 8 * len(strings)
+    assert ids.id_strings(held) == strings  # in their order
+    assert ids.id_strings(ids.id_set(held)) == sorted(strings)  # numbers sort as the strings do
+    want = hashlib.sha256("\n".join(sorted(strings)).encode()).hexdigest()[:16]
+    assert ids.digest(ids.id_set(strings)) == want  # the grid id older folders hold
+    assert ids.digest(ids.id_set(strings[:3])) == hashlib.sha256("\n".join(sorted(strings[:3])).encode()) \
+        .hexdigest()[:16]
+    assert np.array_equal(ids.unpack({"ids": "".join(sorted(strings)), "id_width": 16}), ids.id_set(strings))
+    assert np.array_equal(ids.unpack({"ids": strings}), ids.id_set(strings))  # a list, as the first versions wrote
+    assert ids.unpack({"ids": "abc", "id_width": 2}) is None
+    assert ids.id_values(np.array(strings, dtype="S16")).dtype == np.uint64
+
+
+def test_ids_that_are_not_hex_digits_are_bytes_and_meet_numbers_as_bytes():
+    strings = [f"{k:016x}" for k in (5, 3, 9)]
+    other = ["a", "0123456789ABCDEF", "xyz"]  # not 16 lowercase hex digits: bytes
+    values = ids.id_values(other)
+    assert values.dtype.kind == "S" and ids.id_strings(values) == other
+    assert ids.contains(ids.id_set(strings + other), ids.id_values(strings)).all()
+    assert ids.contains(ids.id_values(strings), values).tolist() == [False] * 3
+    assert ids.id_strings(ids.id_set(strings + strings[:2])) == sorted(strings)  # each once
+    assert len(ids.id_values([])) == 0 and ids.contains(ids.id_values([]), ids.id_values(strings)).sum() == 0
