@@ -4,8 +4,8 @@ The command line (``bench/cli.py``) is a thin layer over these functions; a scri
 them the same way::
 
     from mpcbench.bench import api
-    from mpcbench.bench.jobs import expand
-    from mpcbench.bench.scenarios import builtin
+    from mpcbench.bench.execute.jobs import expand
+    from mpcbench.bench.define.scenarios import builtin
 
     specs = expand(builtin("fig7"), ["ipopt-ms", "rti-osqp"])
     run = api.run(specs, Path("runs/fig7"))
@@ -25,16 +25,20 @@ from typing import Any
 
 import pandas as pd
 
-from mpcbench.bench import attribution, folder, paper, runner, schema, store, studies
-from mpcbench.bench import certify as certifylib
-from mpcbench.bench import history as historylib
-from mpcbench.bench import meta as metalib
-from mpcbench.bench import progress as progresslib
-from mpcbench.bench import quality as qualitylib
-from mpcbench.bench.ids import Ids
-from mpcbench.bench.jobs import EpisodeSpec, Specs, expand
-from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario
-from mpcbench.bench.status import Status
+from mpcbench.bench import studies
+from mpcbench.bench.define.scenarios import BUILTIN_SETS, Scenario
+from mpcbench.bench.execute import certify as certifylib
+from mpcbench.bench.execute import progress as progresslib
+from mpcbench.bench.execute import runner
+from mpcbench.bench.execute.jobs import EpisodeSpec, Specs, expand
+from mpcbench.bench.judge import attribution
+from mpcbench.bench.judge import quality as qualitylib
+from mpcbench.bench.record import folder, schema, store
+from mpcbench.bench.record import history as historylib
+from mpcbench.bench.record import meta as metalib
+from mpcbench.bench.record.ids import Ids
+from mpcbench.bench.record.status import Status
+from mpcbench.bench.studies import paper
 from mpcbench.solvers import registry
 
 RUN_KINDS = ("run", "paper")
@@ -135,7 +139,7 @@ def run(scenarios: Scenario | Sequence[Scenario], solvers: Sequence[str] | None 
     names = registry.resolve(given) if given is not None else None
     specs = expand(group, names)
     if out is None:
-        from mpcbench.bench.pool import forked_results
+        from mpcbench.bench.execute.pool import forked_results
 
         with build_dir(None):  # nothing written that outlives the call
             done = list(forked_results(list(specs), float(timeout)))  # isolated, each within its limit
@@ -220,7 +224,36 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
             interrupted = True
         if not interrupted:
             tables = studies.run(wanted, solvers, _say(quiet))
-    meta = metalib.collect() | {
+    meta = _run_meta(specs, described, more, kind, command, wanted, opts, certified) \
+        | {"wall_time_s": time.perf_counter() - t0}
+    folder.unseal(out)
+
+    def episode_ids() -> Ids:  # given to consolidate to load
+        found = runner.grid_set(out, grid)
+        return found if found is not None else specs.ids
+
+    result = store.consolidate(out, episode_ids, meta, tables, keep=_keep_step_column(len(specs)),
+                               sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
+    written = (store.RESULTS, store.META, *(f"{t}.parquet" for t in tables))
+    folder.record(out, [*(out / name for name in written), *store.step_files(out)])
+    if interrupted:
+        print(f"interrupted: {result.episodes} of {len(specs)} episodes are stored in {out}; "
+              "finish with --resume", file=sys.stderr)
+        raise KeyboardInterrupt
+    _count_every_episode(out, result)
+    if history is not None:
+        _record_history(out, result, history, progress)
+    render(out, result, history)
+    if result.episodes == len(specs):
+        folder.seal(out, grid)
+    return result
+
+
+def _run_meta(specs: Specs, described: list[Any], more: bool, kind: str, command: str, wanted: list[str],
+              opts: runner.RunOptions, certified: list[certifylib.Certification]) -> dict[str, Any]:
+    """run.json's fields: the machine, the command, the backends and scenarios, the verdict's rules."""
+    solvers = specs.solvers
+    return metalib.collect() | {
         "kind": kind,
         "command": command,
         "solvers": sorted(solvers),
@@ -243,35 +276,18 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
         "episodes": len(specs),
         "executor": opts.executor,
         "jobs": opts.jobs,
-        "wall_time_s": time.perf_counter() - t0,
     }
-    folder.unseal(out)
 
-    def episode_ids() -> Ids:  # given to consolidate to load
-        found = runner.grid_set(out, grid)
-        return found if found is not None else specs.ids
 
-    result = store.consolidate(out, episode_ids, meta, tables, keep=_keep_step_column(len(specs)),
-                               sample=STEP_SAMPLE, rows=RESULT_SAMPLE)
-    written = (store.RESULTS, store.META, *(f"{t}.parquet" for t in tables))
-    folder.record(out, [*(out / name for name in written), *store.step_files(out)])
-    if interrupted:
-        print(f"interrupted: {result.episodes} of {len(specs)} episodes are stored in {out}; "
-              "finish with --resume", file=sys.stderr)
-        raise KeyboardInterrupt
-    _count_every_episode(out, result)
-    if history is not None:
-        try:  # every episode, a row group at a time (the result may hold a sample)
-            run_id = historylib.record(history, store.iter_results(out), result.meta)
-            result.meta["history_run"] = run_id  # in memory only: what the last line may claim
-            if progress != "none":
-                print(f"recorded run {run_id} in {history}", file=sys.stderr)
-        except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
-            print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
-    render(out, result, history)
-    if result.episodes == len(specs):
-        folder.seal(out, grid)
-    return result
+def _record_history(out: Path, result: store.Run, history: Path, progress: str) -> None:
+    """Every episode into the history, a row group at a time (the result may hold a sample); never fatal."""
+    try:
+        run_id = historylib.record(history, store.iter_results(out), result.meta)
+        result.meta["history_run"] = run_id  # in memory only: what the last line may claim
+        if progress != "none":
+            print(f"recorded run {run_id} in {history}", file=sys.stderr)
+    except (OSError, historylib.HistoryError, sqlite3.Error) as exc:  # the run itself is safe
+        print(f"mpcbench: warning: history not recorded ({exc})", file=sys.stderr)
 
 
 def _count_every_episode(out: Path, run_: store.Run) -> None:
@@ -404,7 +420,7 @@ def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario
 
     ``timeout``: seconds one backend's answers at one state may take (each runs in a child).
     """
-    from mpcbench.bench import agree as agreelib
+    from mpcbench.bench.studies import agree as agreelib
     from mpcbench.reports import accuracy, html, markdown
     from mpcbench.reports.document import Document, Table
     from mpcbench.reports.report import header_table

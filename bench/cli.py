@@ -15,18 +15,21 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench import api, folder, quality, runner, store
-from mpcbench.bench import certify as certifylib
-from mpcbench.bench import compare as comparelib
-from mpcbench.bench import grid as gridlib
-from mpcbench.bench import history as historylib
-from mpcbench.bench import meta as metalib
-from mpcbench.bench import progress as progresslib
-from mpcbench.bench.generators import GeneratorError, Plan
-from mpcbench.bench.jobs import expand, made
-from mpcbench.bench.pool import LocalPool
-from mpcbench.bench.scenarios import BUILTIN_SETS, Scenario, builtin
-from mpcbench.bench.status import Status
+from mpcbench.bench import api
+from mpcbench.bench.define import grid as gridlib
+from mpcbench.bench.define.generators import GeneratorError, Plan
+from mpcbench.bench.define.scenarios import BUILTIN_SETS, Scenario, builtin
+from mpcbench.bench.execute import certify as certifylib
+from mpcbench.bench.execute import progress as progresslib
+from mpcbench.bench.execute import runner
+from mpcbench.bench.execute.jobs import expand, made
+from mpcbench.bench.execute.pool import LocalPool
+from mpcbench.bench.judge import compare as comparelib
+from mpcbench.bench.judge import quality
+from mpcbench.bench.record import folder, store
+from mpcbench.bench.record import history as historylib
+from mpcbench.bench.record import meta as metalib
+from mpcbench.bench.record.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import SolverNotFound
 from mpcbench.solvers.problem import ProblemError
@@ -228,7 +231,7 @@ def cmd_agree(args: argparse.Namespace) -> int:
     out = _out(args.out)
     args.max_episodes, args.profile, args.warm_start = gridlib.MAX_EPISODES, None, None
     scenarios, solvers = _select(args)
-    from mpcbench.bench.agree import MAX_STATES
+    from mpcbench.bench.studies.agree import MAX_STATES
 
     if not 1 <= args.states <= MAX_STATES:
         raise UsageError(f"states = {args.states}: expected 1 to {MAX_STATES} per scenario")
@@ -348,7 +351,7 @@ def cmd_scenarios(_args: argparse.Namespace) -> int:
             p = s.problem
             print(f"  {s.label:26s} {p.model:12s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
                   f"obstacles={len(p.obstacles)} solvers={','.join(s.solvers)}  {s.description}")
-    from mpcbench.bench import generators
+    from mpcbench.bench.define import generators
 
     print("generators ([[generator]] tables in a grid file, kind = NAME):")
     for kind in generators.BUILDERS:
@@ -386,6 +389,24 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mpcbench", formatter_class=_Help, description=DESCRIPTION)
     ap.add_argument("--version", action="version", version=f"mpcbench {metalib.version()}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _run_parser(sub)
+    pap = _sub(sub, "paper", "reproduce the paper: its scenarios and its reference's, and the report")
+    pap.add_argument("--out", default="runs/paper", help="output folder: new, empty or mpcbench's own")
+    pap.add_argument("--overwrite", action="store_true",
+                     help="replace a run already in --out (removes only what mpcbench wrote)")
+    _progress_flags(pap)
+    _history_flags(pap)
+    pap.set_defaults(func=cmd_paper)
+    _reading_parsers(sub)
+    _sub(sub, "solvers", "list every backend, whether it is installed, and how to install it").set_defaults(
+        func=cmd_solvers)
+    _sub(sub, "scenarios", "list the built-in scenario sets and the generators with their parameters"
+         ).set_defaults(func=cmd_scenarios)
+    return ap
+
+
+def _run_parser(sub: Any) -> None:
+    """``mpcbench run``."""
     run = _sub(sub, "run", "run scenarios x backends in closed loop into a folder, with its report")
     run.add_argument("grid", nargs="?", help="a TOML grid file (see examples/custom.toml)")
     run.add_argument("--scenarios", help="built-in scenarios or sets, comma separated (mpcbench scenarios)")
@@ -416,13 +437,10 @@ def parser() -> argparse.ArgumentParser:
     _progress_flags(run)
     _history_flags(run)
     run.set_defaults(func=cmd_run)
-    pap = _sub(sub, "paper", "reproduce the paper: its scenarios and its reference's, and the report")
-    pap.add_argument("--out", default="runs/paper", help="output folder: new, empty or mpcbench's own")
-    pap.add_argument("--overwrite", action="store_true",
-                     help="replace a run already in --out (removes only what mpcbench wrote)")
-    _progress_flags(pap)
-    _history_flags(pap)
-    pap.set_defaults(func=cmd_paper)
+
+
+def _reading_parsers(sub: Any) -> None:
+    """``agree``, ``report``, ``compare`` and ``history``."""
     agr = _sub(sub, "agree", "every backend against the reference on sampled states, cold and warm")
     agr.add_argument("grid", nargs="?", help="a TOML grid file")
     agr.add_argument("--scenarios", help="built-in scenarios or sets, comma separated")
@@ -460,11 +478,7 @@ def parser() -> argparse.ArgumentParser:
     his.add_argument("--db", help=f"history database (default: $MPCBENCH_HISTORY, else {historylib.DEFAULT_PATH})")
     his.add_argument("--out", help="the history that runs into DIR recorded (the one beside DIR, as `run` writes)")
     his.set_defaults(func=cmd_history)
-    _sub(sub, "solvers", "list every backend, whether it is installed, and how to install it").set_defaults(
-        func=cmd_solvers)
-    _sub(sub, "scenarios", "list the built-in scenario sets and the generators with their parameters"
-         ).set_defaults(func=cmd_scenarios)
-    return ap
+
 
 
 def _terminate(signum: int, _frame: object) -> None:

@@ -24,9 +24,9 @@ except PackageNotFoundError:  # run from a checkout that is not installed
 _API = {
     "OcpProblem": "mpcbench.solvers.problem",
     "Obstacle": "mpcbench.solvers.problem",
-    "Scenario": "mpcbench.bench.scenarios",
-    "builtin": "mpcbench.bench.scenarios",
-    "run_episode": "mpcbench.bench.episode",
+    "Scenario": "mpcbench.bench.define.scenarios",
+    "builtin": "mpcbench.bench.define.scenarios",
+    "run_episode": "mpcbench.bench.execute.episode",
     "run": "mpcbench.bench.api",
     "reproduce": "mpcbench.bench.api",
     "report": "mpcbench.bench.api",

@@ -357,9 +357,30 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
         return _no_episodes(title, meta)
     if steps.empty:  # no step at all (every episode crashed at setup): the same sections, empty
         steps = pd.DataFrame({c: pd.Series(dtype=t) for c, t in STEP_COLUMNS.items()})
-    claims, prediction = tables.get("claims"), tables.get("prediction_error")
-    scaling, trend = tables.get("scaling"), tables.get("trend")
     doc = Document(title)
+    _opening(doc, results, steps, tables, meta, paper)
+    doc.add(*guarded("Against the reference", lambda: reference_section(results, tables.get("attribution"), meta)))
+    claims = tables.get("claims")
+    if claims is not None and not claims.empty:
+        counts = claims.verdict.value_counts().to_dict()
+        doc.add(Heading("Paper vs mpcbench"),
+                Text("Each of the paper's claims beside what this run measured. "
+                     + ", ".join(f"{v}: {n}" for v, n in counts.items()) + ". " + (notes or {}).get("claims", "")),
+                Table("Paper vs mpcbench", claims))
+    assumptions = _assumptions(meta)
+    if assumptions:
+        doc.add(Heading("Assumptions"),
+                Text("What the paper leaves open and this run chose:"), Bullets(assumptions))
+    _episodes(doc, results, steps, meta, columns)
+    _figures(doc, results, steps, tables, meta)
+    doc.add(*guarded("The paper's open questions", lambda: open_questions(tables, notes or {})))
+    _run_details(doc, results, meta)
+    return doc
+
+
+def _opening(doc: Document, results: pd.DataFrame, steps: pd.DataFrame, tables: Mapping[str, pd.DataFrame | None],
+             meta: dict[str, Any], paper: bool) -> None:
+    """The verdict, the contents, what sample the report holds, the scoreboard and the totals of every episode."""
     try:
         board, n_common = speed.scoreboard(results, steps)
         fastest = speed.fastest_line(board, n_common, results)
@@ -368,7 +389,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     every = tables.get("totals")
     if every is not None and (every.empty or int(every.episodes.sum()) <= len(results)):
         every = None  # the report holds every episode: no sample to speak of
-    doc.add(Bullets(verdict(results, claims, fastest, paper, every), box=True), Contents())
+    doc.add(Bullets(verdict(results, tables.get("claims"), fastest, paper, every), box=True), Contents())
     sample = meta.get("steps_sample")
     if every is not None:  # a grid too large to hold: a fixed sample; the totals count all
         doc.add(Text(f"This grid has {int(every.episodes.sum())} episodes. Every table and figure below uses a "
@@ -401,17 +422,11 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                      "goal, the mean final error, and the smallest clearance of any episode (a dash where there "
                      "is no obstacle)."),
                 Table("Every episode", every, formats=TOTAL_FORMATS))
-    doc.add(*guarded("Against the reference", lambda: reference_section(results, tables.get("attribution"), meta)))
-    if claims is not None and not claims.empty:
-        counts = claims.verdict.value_counts().to_dict()
-        doc.add(Heading("Paper vs mpcbench"),
-                Text("Each of the paper's claims beside what this run measured. "
-                     + ", ".join(f"{v}: {n}" for v, n in counts.items()) + ". " + (notes or {}).get("claims", "")),
-                Table("Paper vs mpcbench", claims))
-    assumptions = _assumptions(meta)
-    if assumptions:
-        doc.add(Heading("Assumptions"),
-                Text("What the paper leaves open and this run chose:"), Bullets(assumptions))
+
+
+def _episodes(doc: Document, results: pd.DataFrame, steps: pd.DataFrame, meta: dict[str, Any],
+              columns: dict[str, tuple[str, str, str]]) -> None:
+    """The episode tables, the collisions explained, and a section of figures per scenario."""
     episode_tabs, shared = episode_tables(results, columns)
     doc.add(Heading("Episodes"),
             Text("`steps`: closed-loop MPC steps until ||x - goal|| <= tol or a stop; `status` is how the "
@@ -426,6 +441,11 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
     doc.add(*episode_tabs)
     for name in dict.fromkeys(results.scenario):
         doc.add(*guarded(f"Scenario {name}", partial(_scenario_section, str(name), results, steps, meta), level=3))
+
+
+def _figures(doc: Document, results: pd.DataFrame, steps: pd.DataFrame, tables: Mapping[str, pd.DataFrame | None],
+             meta: dict[str, Any]) -> None:
+    """Solve time per step, the speed and accuracy sections, the history trend and the prediction error."""
     if not steps.empty and "solve_time_s" in steps:
         dts = results.dt.dropna().unique()
         doc.add(*guarded("Solve time per step", lambda: [
@@ -437,6 +457,7 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                                                          if len(dts) == 1 else ""))]))
     machine = meta.get("machine", {})
     where = f"{machine.get('cpu', '?')} ({machine.get('cores', '?')} cores)"
+    scaling, trend, prediction = tables.get("scaling"), tables.get("trend"), tables.get("prediction_error")
     doc.add(*guarded("Speed", lambda: speed.section(results, steps, scaling, where, meta.get("backends", {}))))
     doc.add(*guarded("Accuracy", lambda: accuracy.section(results)))
     if trend is not None and not trend.empty:
@@ -454,7 +475,10 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                    plots.prediction_error(prediction), "solid: Euler, dashed: RK4; log scale"),
             Table("Largest open-loop position error [m] by horizon N", prediction_table(prediction),
                   floatfmt=".2g")]))
-    doc.add(*guarded("The paper's open questions", lambda: open_questions(tables, notes or {})))
+
+
+def _run_details(doc: Document, results: pd.DataFrame, meta: dict[str, Any]) -> None:
+    """Run metadata, backend settings and package versions, folded."""
     profiles = sorted(set(results.profile)) if "profile" in results and len(results) else None
     settings = settings_table(meta, profiles)
     run_blocks: list[Block] = [Table("Run metadata", header_table(meta))]
@@ -463,7 +487,6 @@ def build_report(tables: Mapping[str, pd.DataFrame | None], meta: dict[str, Any]
                                 "its steps are judged at)", settings))
     run_blocks.append(Table("Package versions", package_table(meta)))
     doc.add(Heading("Run"), Details("Run metadata, backend settings and package versions", run_blocks))
-    return doc
 
 
 

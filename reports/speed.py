@@ -80,7 +80,7 @@ def scoreboard(results: pd.DataFrame, steps: pd.DataFrame) -> tuple[pd.DataFrame
         })
     df = pd.DataFrame(rows)
     if "failure_kind" in results and (results.reference_status.fillna("") != "").any():
-        # failures the backend is to blame for: on scenarios the reference solved (bench/attribution.py)
+        # failures the backend is to blame for: on scenarios the reference solved (bench/judge/attribution.py)
         solved = results[results.reference_solved]
         rate = solved.groupby("solver", sort=False).failure_kind.apply(
             lambda k: 100.0 * float((k == "solver").mean()))

@@ -118,44 +118,32 @@ class AcadosBackend:
             if not hasattr(opts, key):
                 raise ValueError(f"settings.{key} = {value!r}: not an acados solver option")
             setattr(opts, key, value)
-        q, r, p = problem.weight("Q"), problem.weight("R"), problem.weight("terminal_weight")
-        cost = ocp.cost
-        cost.cost_type = cost.cost_type_0 = "LINEAR_LS"
-        cost.cost_type_e = "LINEAR_LS"
-        cost.Vx = cost.Vx_0 = np.vstack([np.eye(nx), np.zeros((nu, nx))])
-        cost.Vu = cost.Vu_0 = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
-        cost.W = cost.W_0 = 2.0 * np.block([[q, np.zeros((nx, nu))], [np.zeros((nu, nx)), r]])
-        cost.yref = cost.yref_0 = np.concatenate([problem.goal, problem.u_ref])
-        cost.Vx_e, cost.W_e, cost.yref_e = np.eye(nx), 2.0 * p, np.array(problem.goal)
-        con = ocp.constraints
-        con.x0 = np.zeros(nx)
-        con.lbu, con.ubu, con.idxbu = np.array(problem.u_min), np.array(problem.u_max), np.arange(nu)
-        lo, hi = problem.state_bounds()
-        idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
-        if idx.size:
-            con.idxbx = idx
-            con.lbx, con.ubx = np.maximum(lo[idx], -1e9), np.minimum(hi[idx], 1e9)
-        elo, ehi = problem.terminal_bounds(lo, hi)
-        idx_e = np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi))
-        if idx_e.size:  # x_N: the state bounds within the terminal box
-            con.idxbx_e = idx_e
-            con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)
+        _cost(ocp.cost, problem, nx, nu)
+        _constraints(ocp.constraints, problem, nx, nu)
         if problem.obstacles:
-            # the NLP backends' own rows: the node distance, and obstacle_substeps as h(x, u) at
-            # the integrator's states inside the interval (acados' ERK stages match it); the
-            # obstacles are parameters, so another field of the same shape reuses the code
-            model.p = ca.SX.sym("p", 3 * len(problem.obstacles))
-            ocp.parameter_values = self._parameters(problem)
-            node = _rows(problem, model.x, model.p)
-            sub = [r for x in substep_states(problem, discretize(m, problem.integrator), model.x, model.u)
-                   for r in _rows(problem, x, model.p)]
-            model.con_h_expr, model.con_h_expr_e = ca.vertcat(*node, *sub), ca.vertcat(*node)
-            con.lh, con.uh = np.zeros(len(node) + len(sub)), np.full(len(node) + len(sub), OBSTACLE_UPPER)
-            con.lh_e, con.uh_e = np.zeros(len(node)), np.full(len(node), OBSTACLE_UPPER)
-            if sub:  # node 0 is the measured state: only its interval's substeps
-                model.con_h_expr_0 = ca.vertcat(*sub)
-                con.lh_0, con.uh_0 = np.zeros(len(sub)), np.full(len(sub), OBSTACLE_UPPER)
+            self._obstacles(ocp, problem)
         return ocp
+
+    def _obstacles(self, ocp: Any, problem: OcpProblem) -> None:
+        """The NLP backends' own rows: the node distance, and obstacle_substeps as h(x, u).
+
+        At the integrator's states inside the interval (acados' ERK stages match it); the
+        obstacles are parameters, so another field of the same shape reuses the code.
+        """
+        import casadi as ca
+
+        model, con, m = ocp.model, ocp.constraints, problem.dynamics
+        model.p = ca.SX.sym("p", 3 * len(problem.obstacles))
+        ocp.parameter_values = self._parameters(problem)
+        node = _rows(problem, model.x, model.p)
+        sub = [r for x in substep_states(problem, discretize(m, problem.integrator), model.x, model.u)
+               for r in _rows(problem, x, model.p)]
+        model.con_h_expr, model.con_h_expr_e = ca.vertcat(*node, *sub), ca.vertcat(*node)
+        con.lh, con.uh = np.zeros(len(node) + len(sub)), np.full(len(node) + len(sub), OBSTACLE_UPPER)
+        con.lh_e, con.uh_e = np.zeros(len(node)), np.full(len(node), OBSTACLE_UPPER)
+        if sub:  # node 0 is the measured state: only its interval's substeps
+            model.con_h_expr_0 = ca.vertcat(*sub)
+            con.lh_0, con.uh_0 = np.zeros(len(sub)), np.full(len(sub), OBSTACLE_UPPER)
 
     @staticmethod
     def structure(problem: OcpProblem) -> dict[str, Any]:
@@ -293,3 +281,31 @@ class AcadosBackend:
         return StepResult(u=us[0].copy(), u_plan=us, x_plan=xs, status=step_status,
                           native_status=NATIVE.get(status, str(status)), iterations=iters, cost=cost,
                           prepare_time=total - inner, inner_time=inner, extra={"reported_time_s": own})
+
+
+def _cost(cost: Any, problem: OcpProblem, nx: int, nu: int) -> None:
+    """LINEAR_LS stage and terminal costs: acados weighs 1/2 ||y - yref||^2_W, so W is twice our weights."""
+    q, r, p = problem.weight("Q"), problem.weight("R"), problem.weight("terminal_weight")
+    cost.cost_type = cost.cost_type_0 = "LINEAR_LS"
+    cost.cost_type_e = "LINEAR_LS"
+    cost.Vx = cost.Vx_0 = np.vstack([np.eye(nx), np.zeros((nu, nx))])
+    cost.Vu = cost.Vu_0 = np.vstack([np.zeros((nx, nu)), np.eye(nu)])
+    cost.W = cost.W_0 = 2.0 * np.block([[q, np.zeros((nx, nu))], [np.zeros((nu, nx)), r]])
+    cost.yref = cost.yref_0 = np.concatenate([problem.goal, problem.u_ref])
+    cost.Vx_e, cost.W_e, cost.yref_e = np.eye(nx), 2.0 * p, np.array(problem.goal)
+
+
+def _constraints(con: Any, problem: OcpProblem, nx: int, nu: int) -> None:
+    """Control bounds, the bounded states and the terminal box (infinite bounds left out)."""
+    con.x0 = np.zeros(nx)
+    con.lbu, con.ubu, con.idxbu = np.array(problem.u_min), np.array(problem.u_max), np.arange(nu)
+    lo, hi = problem.state_bounds()
+    idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
+    if idx.size:
+        con.idxbx = idx
+        con.lbx, con.ubx = np.maximum(lo[idx], -1e9), np.minimum(hi[idx], 1e9)
+    elo, ehi = problem.terminal_bounds(lo, hi)
+    idx_e = np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi))
+    if idx_e.size:  # x_N: the state bounds within the terminal box
+        con.idxbx_e = idx_e
+        con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
 
 
 @pytest.fixture

@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 
 from mpcbench.bench.cli import main
-from mpcbench.bench.pool import in_child
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.pool import in_child
 from mpcbench.solvers import registry
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -15,8 +15,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import pytest
 
-from mpcbench.bench import folder
 from mpcbench.bench.cli import main
+from mpcbench.bench.record import folder
 from mpcbench.reports import plots
 
 from .test_reports import obstacle_run  # noqa: F401 - the fixture

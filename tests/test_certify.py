@@ -10,13 +10,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mpcbench.bench import api, certify, store
-from mpcbench.bench import compare as comparelib
-from mpcbench.bench.attribution import attribute, summary
+from mpcbench.bench import api
 from mpcbench.bench.cli import main
-from mpcbench.bench.generators import GeneratorError, generate, max_speed, plan
-from mpcbench.bench.jobs import run_one
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.generators import GeneratorError, generate, max_speed, plan
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute import certify
+from mpcbench.bench.execute.jobs import run_one
+from mpcbench.bench.judge import compare as comparelib
+from mpcbench.bench.judge.attribution import attribute, summary
+from mpcbench.bench.record import store
 from mpcbench.solvers import registry
 
 

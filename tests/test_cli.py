@@ -4,8 +4,8 @@ import re
 import pandas as pd
 import pytest
 
-from mpcbench.bench import schema
 from mpcbench.bench.cli import main
+from mpcbench.bench.record import schema
 from mpcbench.solvers import registry
 from mpcbench.solvers.registry import BackendSpec
 

@@ -7,8 +7,8 @@ import pandas as pd
 import pytest
 
 from mpcbench.bench import api, cli
-from mpcbench.bench.grid import GridError, load
-from mpcbench.bench.progress import Progress
+from mpcbench.bench.define.grid import GridError, load
+from mpcbench.bench.execute.progress import Progress
 
 GRID = textwrap.dedent("""\
     solvers = ["rti-osqp"]

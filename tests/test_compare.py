@@ -9,10 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mpcbench.bench import compare as cmp
-from mpcbench.bench import history
 from mpcbench.bench.cli import main
-from mpcbench.bench.store import META, RESULTS, STEPS, Run, load_run, write_json, write_table
+from mpcbench.bench.judge import compare as cmp
+from mpcbench.bench.record import history
+from mpcbench.bench.record.store import META, RESULTS, STEPS, Run, load_run, write_json, write_table
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +151,7 @@ def _writer_script(db, mode):
     return textwrap.dedent(f"""
         import os, signal
         import pandas as pd
-        from mpcbench.bench import history
+        from mpcbench.bench.record import history
         results = pd.DataFrame([{{"scenario": "s", "variant": "", "solver": "b", "status": "converged",
                                   "converged": True, "steps": 3, "final_error": 0.01}}])
         meta = {{"date": "2026-01-01", "git": {{}}, "machine": {{}}, "packages": {{}}}}

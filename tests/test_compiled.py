@@ -5,8 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
 from mpcbench.solvers import registry
 from mpcbench.solvers.compiled import QpData, build_root
 from mpcbench.solvers.qp.forms import Layout, SparsePattern

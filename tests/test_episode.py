@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.metrics import is_stuck
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
+from mpcbench.bench.judge.metrics import is_stuck
 
 # Golden closed loop of fig7 with ipopt-ms (IPOPT 3.14 in CasADi 3.8): the paper reports 32
 # iterations and error 0.01.

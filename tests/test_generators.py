@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from mpcbench.bench.cli import main
-from mpcbench.bench.generators import GeneratorError, generate, reachable
-from mpcbench.bench.grid import GridError, load
-from mpcbench.bench.ids import id_strings
+from mpcbench.bench.define.generators import GeneratorError, generate, reachable
+from mpcbench.bench.define.grid import GridError, load
+from mpcbench.bench.record.ids import id_strings
 from tests.helpers import poses_grid as _grid
 
 
@@ -72,10 +72,10 @@ def test_a_generated_grid_holds_recipes_that_make_the_same_scenarios_and_ids(tmp
     import pickle
     import tracemalloc
 
-    from mpcbench.bench.grid import Draw
-    from mpcbench.bench.jobs import expand
-    from mpcbench.bench.meta import version
-    from mpcbench.bench.scenarios import episode_id
+    from mpcbench.bench.define.grid import Draw
+    from mpcbench.bench.define.scenarios import episode_id
+    from mpcbench.bench.execute.jobs import expand
+    from mpcbench.bench.record.meta import version
 
     path = _grid(tmp_path, 300, '"null"', extra="[grid]\nhorizon = [15, 25]\n")
 
@@ -116,7 +116,7 @@ def test_a_generated_grid_is_held_as_its_plans_not_its_draws(tmp_path):
     """A million generated scenarios are a few objects until one is asked for, in the grid's order."""
     import tracemalloc
 
-    from mpcbench.bench.grid import Draw, Draws
+    from mpcbench.bench.define.grid import Draw, Draws
 
     path = tmp_path / "big.toml"
     path.write_text('solvers = ["null"]\n[[scenario]]\nname = "own"\nbase = "mehrez-free"\n'

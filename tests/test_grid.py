@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from mpcbench.bench.grid import GridError, load
+from mpcbench.bench.define.grid import GridError, load
 
 
 def _write(tmp_path: Path, text: str) -> Path:

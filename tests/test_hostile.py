@@ -20,10 +20,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from mpcbench.bench import folder, store
 from mpcbench.bench.cli import main
-from mpcbench.bench.ids import id_strings
-from mpcbench.bench.runner import grid_ids
+from mpcbench.bench.record import folder, store
+from mpcbench.bench.record.ids import id_strings
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = textwrap.dedent("""\
@@ -197,7 +196,7 @@ def _before_consolidation(unconsolidated: Path, dst: Path) -> Path:
 
 
 # consolidated steps spread over several files: a row group of 2 steps, one a file (8 steps: 4 files)
-SPLIT = "import mpcbench.bench.store as s; s.ROW_GROUP = 2; s.STEP_FILE_GROUPS = 1\n"
+SPLIT = "import mpcbench.bench.record.store as s; s.ROW_GROUP = 2; s.STEP_FILE_GROUPS = 1\n"
 
 
 def _count_replaces(out: Path, grid: str, prefix: str = "") -> int:
@@ -307,7 +306,7 @@ def test_a_lock_left_by_a_killed_run_does_not_block(tmp_path, capsys):
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import time
         from pathlib import Path
-        from mpcbench.bench import folder
+        from mpcbench.bench.record import folder
         with folder.lock(Path({str(out)!r})):
             print("held", flush=True)
             time.sleep(600)
@@ -331,9 +330,9 @@ def test_two_grids_on_one_folder_one_after_the_other(tmp_path, capsys):
 
 # -- 5. the worker pool ---------------------------------------------------------------------------------
 def test_a_worker_that_died_idle_is_replaced():
-    from mpcbench.bench.jobs import expand
-    from mpcbench.bench.pool import LocalPool
-    from mpcbench.bench.scenarios import builtin
+    from mpcbench.bench.define.scenarios import builtin
+    from mpcbench.bench.execute.jobs import expand
+    from mpcbench.bench.execute.pool import LocalPool
 
     spec = expand([builtin("fig7")[0].with_(max_steps=2)], ["rti-osqp"])[0]
     pool = LocalPool(1, 60.0)
@@ -440,7 +439,7 @@ def _held(out: Path) -> set[str]:
     """The episodes whose batch is stored whole."""
     if not (out / "grid.json").is_file():
         return set()
-    return set(id_strings(store.done_ids(store.scan_parts(out, grid_ids(out))[0])))
+    return set(id_strings(store.done_ids(store.batches(out)[0])))
 
 
 @pytest.mark.slow
@@ -730,7 +729,7 @@ def test_a_grid_that_is_a_device_is_refused_unread(tmp_path, capsys, path):
 
 
 def test_a_grid_file_too_large_is_refused_after_reading_its_limit(tmp_path, capsys):
-    from mpcbench.bench import grid
+    from mpcbench.bench.define import grid
 
     big = tmp_path / "big.toml"
     with big.open("wb") as f:
@@ -780,7 +779,7 @@ def _damage_certified(held: dict, how: str) -> str:
 @pytest.mark.parametrize("how", [pytest.param("garbage", marks=pytest.mark.slow), "entry",  # 6 s each
                                  pytest.param("kept", marks=pytest.mark.slow), "reference"])
 def test_a_damaged_certified_json_is_certified_again_on_resume(tmp_path, capsys, how):
-    from mpcbench.bench import certify
+    from mpcbench.bench.execute import certify
 
     grid = _grid(tmp_path, 'solvers = ["null"]\n[[generator]]\nkind = "random-poses"\nname = "cp"\n'
                            "count = 1\nseed = 1\ncertify = true\n")
@@ -912,8 +911,8 @@ def test_an_axis_is_a_column_never_a_label_that_lies(tmp_path, capsys):
         assert main(["run", "--scenarios", "fig7", "--solvers", "rti-osqp", "--profile", profile,
                      "--out", str(out), "--quiet", "--no-history", "--quality", "off"]) == 0
         runs.append(out)
-    from mpcbench.bench import compare as cmp
-    from mpcbench.bench.store import load_run
+    from mpcbench.bench.judge import compare as cmp
+    from mpcbench.bench.record.store import load_run
 
     c = cmp.compare(load_run(runs[0]), load_run(runs[1]))
     assert len(c.pairs) == 1 and c.pairs.matched_by.iloc[0] == "label, across profile or warm start"
@@ -926,7 +925,7 @@ def test_a_models_names_never_replace_the_harness_columns(monkeypatch):
     """A (plugin) model whose state is named like a harness step column is refused when a scenario uses it."""
     from dataclasses import replace
 
-    from mpcbench.bench.scenarios import builtin
+    from mpcbench.bench.define.scenarios import builtin
     from mpcbench.solvers import models
     from mpcbench.solvers.problem import ProblemError
 

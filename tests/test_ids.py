@@ -4,7 +4,7 @@ import hashlib
 
 import numpy as np
 
-from mpcbench.bench import ids
+from mpcbench.bench.record import ids
 
 
 def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings():

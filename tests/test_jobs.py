@@ -9,8 +9,8 @@ def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
     """Scenarios with backends of their own (the paper's): runs of sources, a subset of a subset,
     negative indices and the backends used, against the specs listed one by one."""
     from mpcbench.bench.api import paper_specs
-    from mpcbench.bench.jobs import EpisodeSpec, Specs
-    from mpcbench.bench.scenarios import BUILTIN_SETS
+    from mpcbench.bench.define.scenarios import BUILTIN_SETS
+    from mpcbench.bench.execute.jobs import EpisodeSpec, Specs
 
     specs = paper_specs()
     listed = [EpisodeSpec(sc, solver, "sample") for sc in BUILTIN_SETS["paper"] + BUILTIN_SETS["mehrez"]

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from mpcbench.bench.cli import main
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.generators import generate
-from mpcbench.bench.jobs import expand
-from mpcbench.bench.pool import in_child
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.generators import generate
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
+from mpcbench.bench.execute.jobs import expand
+from mpcbench.bench.execute.pool import in_child
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import Plant, discretize
 from mpcbench.solvers.models import MODELS

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import SUCCESS as SUCCESS_STATUSES
 

@@ -1,8 +1,8 @@
 import pandas as pd
 import pytest
 
-from mpcbench.bench import paper
-from mpcbench.bench.store import results_frame
+from mpcbench.bench.record.store import results_frame
+from mpcbench.bench.studies import paper
 
 
 def _row(scenario, solver, steps, error, converged=True, variant="", **kw):
@@ -71,7 +71,7 @@ def _ep(scenario, solver, variant="", **kw):
 
 
 def test_the_placement_map_counts_where_the_obstacle_holds_single_shooting_back():
-    from mpcbench.bench.scenarios import PLACEMENT_ACROSS, PLACEMENT_ALONG, placement_variant
+    from mpcbench.bench.define.scenarios import PLACEMENT_ACROSS, PLACEMENT_ALONG, placement_variant
 
     rows = []
     for t in PLACEMENT_ALONG:

@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 
 from mpcbench.bench.cli import main
-from mpcbench.bench.grid import load
-from mpcbench.bench.ids import id_strings
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.grid import load
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.record.ids import id_strings
 from mpcbench.solvers import registry
 from mpcbench.solvers.registry import BackendSpec
 from tests.helpers import poses_grid as _grid
@@ -59,7 +59,7 @@ def test_one_child_runs_a_batch_and_a_failure_costs_only_its_own_call():
 
     Each stage of a call has a deadline of its own, and a call that fails keeps the stages it had finished.
     """
-    from mpcbench.bench.pool import ChildFailed, _children
+    from mpcbench.bench.execute.pool import ChildFailed, _children
 
     t0 = time.monotonic()
     out = list(_children([_pid, _pid, lambda: [_die()], _pid, lambda: [time.sleep(30)], _then_hang, _pid], 1.0))
@@ -81,8 +81,8 @@ def _hung_reference(*args: Any) -> dict[str, Any]:
 @pytest.mark.parametrize("where", ["local", "forked"])
 def test_a_reference_past_its_deadline_costs_the_episode_nothing(monkeypatch, where):
     """The reference closed loop has a deadline of its own: lost, it is recorded so; the episode keeps its row."""
-    from mpcbench.bench import jobs
-    from mpcbench.bench.pool import LocalPool, forked_results
+    from mpcbench.bench.execute import jobs
+    from mpcbench.bench.execute.pool import LocalPool, forked_results
 
     monkeypatch.setattr(jobs, "reference_of", _hung_reference)  # the workers are forked: they see it
     spec = jobs.EpisodeSpec(builtin("fig7")[0].with_(max_steps=3), "ipopt-ms", "sample")
@@ -111,7 +111,7 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
         assert main(["run", str(grid), "--out", str(remote), *dask]) == 0
         # the workers store the episodes themselves (here they see the folder at the same path)
         assert main(["run", str(grid), "--out", str(shared), "--shared-dir", str(shared), *dask]) == 0
-    from mpcbench.bench import store
+    from mpcbench.bench.record import store
 
     # results.parquet keeps the order the batches were written in; compare them sorted, as readers do
     a, b, c_ = (store.results_frame(pd.read_parquet(d / "results.parquet")) for d in (local, remote, shared))
@@ -130,8 +130,8 @@ def test_dask_executor_gives_the_same_results_as_the_local_pool(tmp_path):
 def test_dask_submits_a_bounded_window_of_tasks_ahead_of_the_results(tmp_path, monkeypatch):
     """The client holds a few tasks per worker, not the grid: one more is submitted as each finishes."""
     distributed = pytest.importorskip("distributed")
-    from mpcbench.bench import pool
-    from mpcbench.bench.jobs import expand
+    from mpcbench.bench.execute import pool
+    from mpcbench.bench.execute.jobs import expand
 
     monkeypatch.setattr(pool, "DASK_AHEAD", 2)
     specs = expand(load(_grid(tmp_path, 12, '"null"')).scenarios, ["null"])
@@ -177,9 +177,9 @@ def test_shared_dir_the_workers_do_not_see_is_refused_in_one_line(tmp_path, caps
 def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path, monkeypatch):
     """Tasks of five episodes; the third kills its worker, which is restarted and runs that task again."""
     distributed = pytest.importorskip("distributed")
-    from mpcbench.bench import store
-    from mpcbench.bench.jobs import expand
-    from mpcbench.bench.pool import run_dask, task_tag
+    from mpcbench.bench.execute.jobs import expand
+    from mpcbench.bench.execute.pool import run_dask, task_tag
+    from mpcbench.bench.record import store
     from tests.helpers import register_on_workers
 
     registry.register("test-kill-worker", BackendSpec("tests.helpers:WorkerKillingBackend"))
@@ -200,7 +200,7 @@ def test_a_lost_dask_worker_reruns_only_the_episodes_it_had_not_stored(tmp_path,
         run_dask(specs, client, 60.0, lost.append, (out, str(out)), stored.append, size=5)
     assert (tmp_path / "killed").is_file()  # the worker was lost once
     assert lost == [] and sorted(r["episode_id"] for r in stored) == sorted(s.id for s in specs)
-    batches, broken = store.scan_parts(out, None)
+    batches, broken = store.batches(out)
     ids = [e for b in batches.values() for e in id_strings(b.ids)]
     assert broken == [] and sorted(ids) == sorted(s.id for s in specs)  # each stored once: none ran twice
     tag = task_tag(specs[:5])  # the task that lost its worker

@@ -6,7 +6,7 @@ import osqp
 import pytest
 import qpsolvers
 
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.qp import forms

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import Plant
@@ -105,7 +105,7 @@ def _every_profile_and_warm_start(name):
                                   for n in registry.REGISTRY
                                   if registry.is_available(n) and not n.endswith("-jit")])
 def test_every_backend_takes_every_profile_and_warm_start(name):
-    from mpcbench.bench.pool import in_child, own_process
+    from mpcbench.bench.execute.pool import in_child, own_process
 
     if own_process(name):  # in a process of its own, as the harness runs it
         assert in_child(_every_profile_and_warm_start, name, timeout=600)
@@ -132,7 +132,7 @@ def test_profiles_change_what_the_solver_is_told():
 
 
 def test_quality_sampling_is_seeded_by_the_episode_not_by_timing():
-    from mpcbench.bench import quality
+    from mpcbench.bench.judge import quality
 
     sc = builtin("fig7")[0]
     full = run_episode(sc, "rti-osqp", quality="all").summary
@@ -166,7 +166,7 @@ def test_the_reference_solves_where_the_state_grazes_the_obstacle():
 
 
 def test_a_failed_reference_is_recorded_and_nothing_is_measured_against_it(monkeypatch):
-    from mpcbench.bench import quality
+    from mpcbench.bench.judge import quality
     from mpcbench.solvers import quality as judge_lib
 
     sc = builtin("fig7")[0]
@@ -230,8 +230,8 @@ def test_a_killed_and_resumed_sampled_grid_equals_an_uninterrupted_one(tmp_path)
 
     import pandas as pd
 
-    from mpcbench.bench import schema
     from mpcbench.bench.cli import main
+    from mpcbench.bench.record import schema
 
     grid = tmp_path / "grid.toml"
     grid.write_text('solvers = ["rti-osqp", "ipopt-ms"]\n[[generator]]\nkind = "random-poses"\nname = "poses"\n'

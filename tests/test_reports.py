@@ -14,8 +14,8 @@ import pandas as pd
 import pytest
 
 from mpcbench.bench.cli import main
-from mpcbench.bench.compare import compare
-from mpcbench.bench.store import load_run
+from mpcbench.bench.judge.compare import compare
+from mpcbench.bench.record.store import load_run
 from mpcbench.reports import html, markdown, plots, speed
 from mpcbench.reports.document import NA, Document, Image, Table, cell, sig, table_cells
 from mpcbench.reports.report import collision_text
@@ -76,7 +76,8 @@ def test_log_ticks_are_plain_numbers():
 
 
 def test_every_figure_is_rendered_at_2x_with_readable_text(obstacle_run):
-    from mpcbench.bench import api, schema
+    from mpcbench.bench import api
+    from mpcbench.bench.record import schema
     from mpcbench.reports.report import build_report
 
     run = load_run(obstacle_run)
@@ -92,7 +93,7 @@ def test_every_figure_is_rendered_at_2x_with_readable_text(obstacle_run):
 
 
 def test_captions_say_what_is_drawn(obstacle_run):
-    from mpcbench.bench import schema
+    from mpcbench.bench.record import schema
     from mpcbench.reports.report import build_report
 
     run = load_run(obstacle_run)
@@ -167,7 +168,7 @@ def test_the_scoreboard_ranks_on_the_episodes_every_backend_ran():
 
 
 def test_the_verdict_names_what_a_faster_backend_lacks_in_the_same_line():
-    from mpcbench.bench.attribution import RULES, judge
+    from mpcbench.bench.judge.attribution import RULES, judge
 
     ref = {"status": "collision", "termination": "converged", "closed_loop_cost": 10.0, "control_variation": 1.4}
     chatter = {"status": "converged", "termination": "converged", "profile": "default", "success_rate": 0.9,
@@ -224,7 +225,7 @@ def test_performance_profile_ratios_and_failures():
 
 
 def test_the_paper_table_states_its_rule_once_with_units(tmp_path):
-    from mpcbench.bench import paper
+    from mpcbench.bench.studies import paper
 
     assert paper.times(357089.2) == "357,089 times" and paper.times(1.94) == "1.9 times"
     rule = paper.TOLERANCE_RULE

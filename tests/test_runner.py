@@ -13,14 +13,14 @@ import pandas as pd
 import pytest
 
 from mpcbench.bench.cli import main
-from mpcbench.bench.grid import load
-from mpcbench.bench.ids import id_strings
-from mpcbench.bench.runner import grid_ids
+from mpcbench.bench.define.grid import load
+from mpcbench.bench.execute.runner import grid_ids
+from mpcbench.bench.record.ids import id_strings
 from tests.helpers import poses_grid as _grid
 
 
 def _held(out: Path) -> set[str]:
-    from mpcbench.bench import store
+    from mpcbench.bench.record import store
 
     if not (out / "grid.json").is_file():
         return set()
@@ -67,7 +67,7 @@ def test_resuming_a_complete_grid_does_nothing_and_says_so(tmp_path, capsys):
 
 def test_resuming_a_complete_grid_from_the_same_file_generates_nothing(tmp_path, capsys, monkeypatch):
     """The fingerprint in grid.json stands for the grid; any change to what made it takes the full path."""
-    from mpcbench.bench import grid as gridlib
+    from mpcbench.bench.define import grid as gridlib
 
     grid = _grid(tmp_path, 2)
     out = tmp_path / "run"
@@ -130,8 +130,9 @@ def test_a_grid_read_from_a_pipe_is_read_once(tmp_path):
 
 def test_an_episode_listed_twice_is_refused_before_anything_is_written(tmp_path):
     """The grid's hash is worked out once, and the walk that works it out finds an episode listed twice."""
-    from mpcbench.bench import api, runner
-    from mpcbench.bench.jobs import expand
+    from mpcbench.bench import api
+    from mpcbench.bench.execute import runner
+    from mpcbench.bench.execute.jobs import expand
 
     specs = list(expand(load(_grid(tmp_path, 3, '"null"')).scenarios, ["null"]))
     with pytest.raises(runner.RunFolderError, match="the same episode appears twice"):
@@ -163,7 +164,8 @@ def test_a_grid_too_large_to_hold_is_stored_and_recorded_whole_and_reported_from
     """Past ``RESULT_SAMPLE`` episodes the end phase holds a fixed sample; the tables and the history keep all."""
     import sqlite3
 
-    from mpcbench.bench import api, store
+    from mpcbench.bench import api
+    from mpcbench.bench.record import store
 
     monkeypatch.setattr(api, "RESULT_SAMPLE", 5)
     monkeypatch.setattr(api, "STEP_SAMPLE", 2)

@@ -9,11 +9,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mpcbench.bench import history, schema, store, studies
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.grid import GridError, load
-from mpcbench.bench.scenarios import builtin
-from mpcbench.bench.status import FAILURES, Status
+from mpcbench.bench import studies
+from mpcbench.bench.define.grid import GridError, load
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
+from mpcbench.bench.record import history, schema, store
+from mpcbench.bench.record.status import FAILURES, Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import StepStatus
 
@@ -197,12 +198,29 @@ def test_no_import_cycles_and_layers_point_down():
             assert all(d.startswith("reports") for d in deps), (mod, deps)
 
 
+# mpcbench.bench's subpackages, the path of a run from the bottom up: each imports only those before it
+FLOORS = ("record", "define", "judge", "execute", "studies")
+
+
+def test_the_bench_subpackages_import_only_the_floors_below_them():
+    graph = _graph()
+    floors = sorted({mod.split(".")[1] for mod in graph if mod.startswith("bench.") and mod.count(".") >= 1})
+    assert set(FLOORS) <= set(floors) and set(floors) - set(FLOORS) <= {"api", "cli"}, floors
+    for mod, deps in graph.items():
+        if not mod.startswith("bench.") or mod.split(".")[1] in ("api", "cli"):
+            continue
+        floor = FLOORS.index(mod.split(".")[1])
+        for dep in deps:
+            if dep.startswith("bench."):
+                assert dep.split(".")[1] in FLOORS[:floor + 1], f"{mod} imports {dep}, a floor above it"
+
+
 def test_no_episode_status_literal_is_compared_outside_the_vocabulary():
-    """Status strings are compared only through ``bench/status.py`` (``Status``), never as literals."""
+    """Status strings are compared only through ``bench/record/status.py`` (``Status``), never as literals."""
     import ast
     from pathlib import Path
 
-    from mpcbench.bench.status import Status
+    from mpcbench.bench.record.status import Status
 
     names = {str(s) for s in Status}
     root = Path(__file__).resolve().parents[1]

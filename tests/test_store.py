@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mpcbench.bench import store
-from mpcbench.bench.ids import id_strings
+from mpcbench.bench.record import store
+from mpcbench.bench.record.ids import id_strings
 
 
 def _episode(i: int, steps: int) -> tuple[dict, list[dict]]:

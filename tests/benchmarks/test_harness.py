@@ -9,9 +9,9 @@ import os
 import numpy as np
 import pytest
 
-from mpcbench.bench.jobs import EpisodeSpec, run_one
-from mpcbench.bench.scenarios import builtin
-from mpcbench.bench.store import PartWriter, results_frame, steps_frame
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.jobs import EpisodeSpec, run_one
+from mpcbench.bench.record.store import PartWriter, results_frame, steps_frame
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import Plant
 

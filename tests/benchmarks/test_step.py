@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import Plant
 

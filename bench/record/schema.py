@@ -7,7 +7,7 @@ RegressionCheck), whether the history database keeps it, and its label in the re
 store's frames and dtypes, the history table and its migration, compare's quality checks and
 the report's episode table are all derived from ``COLUMNS``.
 
-Adding a metric: return it from a function in ``bench/metrics.py`` and declare it here.
+Adding a metric: return it from a function in ``bench/judge/metrics.py`` and declare it here.
 Columns that depend on the model (``final_<state>``, ``<state>``, ``<control>``,
 ``pred_<state>``) are not declared one by one: they are float64 (lists for ``pred_``).
 """
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench.status import FAILURES, Status
+from mpcbench.bench.record.status import FAILURES, Status
 from mpcbench.solvers.base import SUCCESS
 
 EPISODE, STEP = "episode", "step"
@@ -153,7 +153,7 @@ COLUMNS: tuple[Column, ...] = (
     _e("knob", "string", description="the generator parameter a difficulty sweep varies (empty outside one)"),
     _e("knob_value", "float64", description="its value in this scenario"),
     # outcome
-    _e("status", "string", description="the episode-status vocabulary (bench/status.py)",
+    _e("status", "string", description="the episode-status vocabulary (bench/record/status.py)",
        rule=Ranked(Status.rank, "status worse", "status better"), history=True, report="status"),
     _e("failed", "bool", description="the backend, not the task, ended the episode"),
     _e("termination", "string", description="why the loop ended (differs from status on a collision)",
@@ -179,7 +179,7 @@ COLUMNS: tuple[Column, ...] = (
        rule=Threshold(+1, abs=0.05, rel=0.25, combine="sum", worse="jumpier controls"), history=True,
        report="control variation", fmt=".3f"),
     _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
-    # beside the scenario's reference outcome (certified or referenced generators, bench/certify.py)
+    # beside the scenario's reference outcome (certified or referenced generators, bench/execute/certify.py)
     _e("vs_reference", "string", description="same, worse or better than the reference (empty: no reference)",
        rule=Ranked(lambda v: {"better": 0, "worse": 2}.get(v, 1), "worse than the reference",
                    "now as good as the reference"), history=True, report="vs reference"),
@@ -192,11 +192,11 @@ COLUMNS: tuple[Column, ...] = (
     _e("failure_kind", "string", description="formulation (neither it nor the reference reached the goal "
                                              "cleanly) or solver, for an episode that did not succeed"),
     _e("succeeded", "bool", description="converged, and a closed loop as good as the reference's (cost, control "
-                                        "variation, accurate steps: bench/attribution.py RULES)",
+                                        "variation, accurate steps: bench/judge/attribution.py RULES)",
        rule=Flip(False, "no longer succeeds", "now succeeds"), history=True, report="succeeded"),
     _e("lacks", "string", description="what an episode that did not succeed lacks (empty when it succeeded)",
        report="lacks"),
-    # the plans' quality on the exact NLP (bench/quality.py), measured off the clock
+    # the plans' quality on the exact NLP (bench/judge/quality.py), measured off the clock
     *(c for name, unit, what in (("dyn_gap", "", "largest dynamics gap under the problem's integrator"),
                                  ("u_violation", "", "largest control-bound violation of a plan"),
                                  ("x_violation", "", "largest state-bound violation of a plan"),
@@ -395,6 +395,10 @@ def unstorable(row: dict[str, Any], level: str) -> str:
     for key, value in row.items():
         if not isinstance(key, str):
             return f"column {shown(key)}: not a name"
+        kind = type(value)
+        if (kind is float and declared.get(key, "float64") == "float64") or \
+                (kind is bool and declared.get(key, "bool") == "bool"):
+            continue  # the common cases, settled without the general check (a step has some 40 columns)
         why = _bad(value, declared.get(key))
         if why:
             return f"{key} = {shown(value)}: {why}"

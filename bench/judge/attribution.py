@@ -1,8 +1,8 @@
 """Outcomes attributed and judged: each episode beside its scenario's reference closed loop.
 
 The reference controller is ``REFERENCE_SOLVER`` under ``REFERENCE_PROFILE`` on the scenario's
-own problem. A certified generator carries its outcome (``bench/certify.py``); every other
-scenario gets it in the worker, off the clock, once per scenario and worker (``bench/jobs.py``).
+own problem. A certified generator carries its outcome (``bench/execute/certify.py``); every other
+scenario gets it in the worker, off the clock, once per scenario and worker (``bench/execute/jobs.py``).
 
 An episode **succeeds** (``succeeded``) when the loop reached the goal with no collision beyond
 tolerance (``status`` is ``converged``) and its closed loop is as good as the reference's: its
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench.status import Status
+from mpcbench.bench.record.status import Status
 
 STEPS_SLACK_ABS, STEPS_SLACK_REL = 2, 0.1  # "more steps" than the reference: beyond max(2, 10 %)
 REFERENCE_SOLVER = "ipopt-ms"

@@ -14,8 +14,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench.scenarios import PLACEMENT_ACROSS, PLACEMENT_ALONG, TERMINAL_WEIGHT, builtin, placement_variant
-from mpcbench.bench.status import Status
+from mpcbench.bench.define.scenarios import (
+    PLACEMENT_ACROSS,
+    PLACEMENT_ALONG,
+    TERMINAL_WEIGHT,
+    builtin,
+    placement_variant,
+)
+from mpcbench.bench.record.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import discretize
 

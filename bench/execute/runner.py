@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from mpcbench.bench import folder, ids, store
-from mpcbench.bench.jobs import EpisodeSpec, Result, Specs
-from mpcbench.bench.pool import LocalPool, run_dask
-from mpcbench.bench.progress import Progress
+from mpcbench.bench.execute.jobs import EpisodeSpec, Result, Specs
+from mpcbench.bench.execute.pool import LocalPool, run_dask
+from mpcbench.bench.execute.progress import Progress
+from mpcbench.bench.record import folder, ids, store
 
 # -- running a grid into a folder: isolation, incremental results, resume -------------------
 MAX_TIMEOUT_S = 7 * 24 * 3600.0  # the longest limit an episode (or an agree state) may be given

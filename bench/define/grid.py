@@ -41,9 +41,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar, overload
 
-from mpcbench.bench import studies
-from mpcbench.bench.generators import GeneratorError, Plan, plan
-from mpcbench.bench.scenarios import Scenario, builtin, builtin_names
+from mpcbench.bench.define.generators import GeneratorError, Plan, plan
+from mpcbench.bench.define.scenarios import Scenario, builtin, builtin_names, check_studies
 from mpcbench.solvers.problem import OcpProblem, ProblemError, shown
 
 PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
@@ -65,7 +64,7 @@ class Grid:
     """Scenarios to run and, optionally, the backends for all of them.
 
     ``pending``: generators whose scenarios need the reference first (``certify`` or
-    ``reference``; ``bench/certify.py`` resolves them in the worker pool), each scenario then
+    ``reference``; ``bench/execute/certify.py`` resolves them in the worker pool), each scenario then
     repeated ``repeats`` times.
     """
 
@@ -430,7 +429,7 @@ def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -
         _names(where, "solvers", settings["solvers"])
     if "studies" in settings:
         try:
-            studies.check(_names(where, "studies", settings["studies"]))
+            check_studies(_names(where, "studies", settings["studies"]))
         except ValueError as exc:
             raise GridError(f"{where}: {exc}") from None
     for key in ("description", "plant", "integrator", "model"):

@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench import metrics
-from mpcbench.bench import quality as quality_
-from mpcbench.bench.scenarios import Scenario, episode_id
-from mpcbench.bench.schema import ROUTE_FIGURES, shown
-from mpcbench.bench.status import Status
+from mpcbench.bench.define.scenarios import Scenario, episode_id
+from mpcbench.bench.judge import metrics
+from mpcbench.bench.judge import quality as quality_
+from mpcbench.bench.record.schema import ROUTE_FIGURES, shown
+from mpcbench.bench.record.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.base import Backend, StepResult
 from mpcbench.solvers.clearance import interval_clearance
@@ -34,7 +34,7 @@ class Episode:
 
     def steps_frame(self) -> pd.DataFrame:
         """The per-step trace as a DataFrame, with the result schema's dtypes."""
-        from mpcbench.bench.store import steps_frame
+        from mpcbench.bench.record.store import steps_frame
 
         return steps_frame(self.steps)
 
@@ -55,25 +55,44 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     saturate); ``u0_violation`` keeps by how much it was out of bounds.
 
     Only the solve, the clipping, the plant step and the stop tests run inside the loop; the
-    dense path, clearances, per-step rows and the plan-quality checks (``bench/quality.py``,
+    dense path, clearances, per-step rows and the plan-quality checks (``bench/judge/quality.py``,
     ``quality`` = ``off`` | ``sample`` | ``all``) are computed afterwards, so that the harness
     adds as little as possible to each step (``overhead_per_step_s`` reports what it adds).
     Wrong argument types raise ``TypeError`` naming the argument, an unknown ``quality``
     ``ValueError``. It runs here, without a time limit: ``mpcbench.run`` gives one.
     """
+    _check_arguments(scenario, solver, quality)
+    problem = scenario.problem
+    backend = backend or registry.create(solver, scenario.profile, scenario.warm_start)
+    t_build = time.perf_counter_ns()
+    backend.setup(problem)
+    build_time = (time.perf_counter_ns() - t_build) * 1e-9
+    plant = Plant(problem.dynamics, scenario.plant, problem.dt)
+    states, results, times, errors, status, loop_time = _closed_loop(scenario, backend, plant)
+    solve_times = np.array(times, dtype=float) * 1e-9
+    summary, rows = _summarize(scenario, plant, states, results, solve_times, errors, status, build_time,
+                               loop_time)
+    q_rows, q_summary = quality_.assess(problem, scenario.profile, states, results, quality,
+                                        episode_id(scenario, solver, None))
+    for row, extra in zip(rows, q_rows, strict=True):
+        row |= extra
+    return Episode(summary | q_summary, rows)
+
+
+def _check_arguments(scenario: Any, solver: Any, quality: Any) -> None:
+    """``TypeError`` or ``ValueError`` naming the first argument of ``run_episode`` that is wrong."""
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario = {repr(scenario)[:60]}: expected a Scenario (mpcbench.builtin('fig7')[0])")
     if not isinstance(solver, str):
         raise TypeError(f"solver = {repr(solver)[:60]}: expected a backend name, e.g. 'ipopt-ms'")
     if quality not in quality_.MODES:
         raise ValueError(f"quality = {quality!r}: expected one of {', '.join(quality_.MODES)}")
+
+
+def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[
+        list[np.ndarray], list[StepResult], list[int], list[float], Status, float]:
+    """The loop itself: solve, clip, step the plant, test for a stop; nothing else is timed with it."""
     problem = scenario.problem
-    model = problem.dynamics
-    backend = backend or registry.create(solver, scenario.profile, scenario.warm_start)
-    t_build = time.perf_counter_ns()
-    backend.setup(problem)
-    build_time = (time.perf_counter_ns() - t_build) * 1e-9
-    plant = Plant(model, scenario.plant, problem.dt)
     goal = np.array(problem.goal)
     u_lo, u_hi = np.array(problem.u_min), np.array(problem.u_max)
     x = np.array(scenario.start)
@@ -103,15 +122,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     else:
         if errors[-1] <= scenario.tol:
             status = Status.CONVERGED
-    loop_time = (perf() - t_loop) * 1e-9
-    solve_times = np.array(times, dtype=float) * 1e-9
-    summary, rows = _summarize(scenario, plant, states, results, solve_times, errors, status, build_time,
-                               loop_time)
-    q_rows, q_summary = quality_.assess(problem, scenario.profile, states, results, quality,
-                                        episode_id(scenario, solver, None))
-    for row, extra in zip(rows, q_rows, strict=True):
-        row |= extra
-    return Episode(summary | q_summary, rows)
+    return states, results, times, errors, status, (perf() - t_loop) * 1e-9
 
 
 def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], results: list[StepResult],

@@ -1,6 +1,6 @@
 """Scenarios (an OcpProblem plus a start and closed-loop settings) and the built-in sets.
 
-TOML grid files are read by ``bench/grid.py``; seeded generators live in ``bench/generators.py``.
+TOML grid files are read by ``bench/define/grid.py``; seeded generators live in ``bench/define/generators.py``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcbench.bench import schema
+from mpcbench.bench.record import schema
 from mpcbench.solvers.integrators import PLANT_METHODS
 from mpcbench.solvers.problem import Obstacle, OcpProblem, ProblemError
 from mpcbench.solvers.registry import PROFILES, WARM_STARTS
@@ -40,6 +40,17 @@ REFERENCE_NOTE = (
 
 
 _HARNESS_STEP_COLUMNS = frozenset(schema.dtypes(schema.STEP))  # a model's state may not take one's name
+# the side studies a scenario may carry (``mpcbench.bench.studies`` makes their tables)
+STUDY_NAMES = ("prediction_error", "scaling")
+
+
+def check_studies(names: tuple[str, ...] | list[str], where: str = "studies") -> None:
+    """Raise ``ValueError`` naming the first unknown study."""
+    for name in names:
+        if name not in STUDY_NAMES:
+            raise ValueError(f"{where} = {name!r}: unknown study; known: {', '.join(STUDY_NAMES)}")
+
+
 MAX_STEPS = 100_000  # a closed loop longer than this is a mistake, not a benchmark (and its steps would not fit)
 
 
@@ -65,7 +76,7 @@ class Scenario:
     figure : the paper figure this reproduces, if any
     description : one line
     assumptions : what the paper leaves open and we chose
-    studies : side studies a run of this scenario carries (``bench/studies.py``); they do not
+    studies : side studies a run of this scenario carries (``bench/studies/__init__.py``); they do not
         change the episode, so they are not part of its configuration
     profile : the tolerance profile every backend runs under (``default``, ``high-accuracy``,
         ``low-accuracy``: each backend's record maps it to its solver's own options)
@@ -73,7 +84,7 @@ class Scenario:
         it was) or ``cold`` (nothing), primal and, where the solver takes them, dual
     knob, knob_value : the generator parameter a difficulty sweep varies, and its value here
         (``""`` outside a sweep); implied by the problem, so not part of the configuration
-    reference : the reference controller's outcome on this scenario (``bench/certify.py``:
+    reference : the reference controller's outcome on this scenario (``bench/execute/certify.py``:
         status, steps, final_error, min_clearance, closed_loop_cost), or empty; derived from
         the configuration, so not part of it
 

@@ -14,13 +14,13 @@ from typing import Any, Protocol, overload
 
 import numpy as np
 
-from mpcbench.bench.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, attribute, outcome
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.ids import CHUNK, Ids, as_bytes, id_strings, id_values
-from mpcbench.bench.meta import version
-from mpcbench.bench.scenarios import Scenario, episode_id
-from mpcbench.bench.schema import EPISODE, STEP, unstorable
-from mpcbench.bench.status import Status
+from mpcbench.bench.define.scenarios import Scenario, episode_id
+from mpcbench.bench.execute.episode import run_episode
+from mpcbench.bench.judge.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, attribute, outcome
+from mpcbench.bench.record.ids import CHUNK, Ids, as_bytes, id_strings, id_values
+from mpcbench.bench.record.meta import version
+from mpcbench.bench.record.schema import EPISODE, STEP, unstorable
+from mpcbench.bench.record.status import Status
 from mpcbench.solvers import registry
 from mpcbench.solvers.problem import ProblemError
 
@@ -104,7 +104,7 @@ class Specs(Sequence[EpisodeSpec]):
     A run is consecutive sources run by the same (backend, quality) pairs: episode ``k`` of a
     run whose sources start at ``s`` with ``P`` pairs is source ``s + k // P`` run by its
     pair ``k % P``, as ``expand`` lists them. A generator's draws are one run, so the grid costs
-    8 bytes an episode (its id, ``bench/ids.py``); a subset (what resume finds still to run, a
+    8 bytes an episode (its id, ``bench/record/ids.py``); a subset (what resume finds still to run, a
     slice) also holds the positions it keeps in the whole grid. An ``EpisodeSpec`` is made when
     one is asked for (indexing, iterating). ``sources`` may itself be lazy (``grid.Sources``: a
     generator's draws are made on demand).

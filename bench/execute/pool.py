@@ -25,9 +25,9 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench import store
-from mpcbench.bench.jobs import EpisodeSpec, Result, failed_row, judged, reference_lost, run_stages
-from mpcbench.bench.status import Status
+from mpcbench.bench.execute.jobs import EpisodeSpec, Result, failed_row, judged, reference_lost, run_stages
+from mpcbench.bench.record import store
+from mpcbench.bench.record.status import Status
 from mpcbench.solvers import registry
 
 OnResult = Callable[[Result], None]
@@ -170,38 +170,8 @@ class LocalPool:
                 if on_tick is not None:
                     on_tick()
                 for i, slot in enumerate(slots):
-                    if slot.spec is None:
-                        continue
-                    spec = slot.spec
-                    if slot.conn in ready:
-                        try:
-                            result = slot.conn.recv()
-                        except (EOFError, OSError):
-                            result = None
-                        ran = slot.ran
-                        if result is not None and ran is None:  # the episode: now its reference
-                            slot.ran, slot.started = result, time.monotonic()
-                            continue
-                        if result is not None and ran is not None:
-                            slot.spec = None
-                            on_result(judged(ran, result))
-                            if slot.exclusive:
-                                self._retire(slot, kill=True)
-                                slots[i] = self._spawn()
-                            continue
-                    if slot.process.sentinel in ready or not slot.process.is_alive():
-                        slot.process.join(timeout=1)
-                        status, why = Status.CRASHED, f"worker {_signal_name(slot.process.exitcode)}"
-                    elif time.monotonic() - slot.started >= self.timeout:
-                        status, why = Status.TIMEOUT, f"no result within {self.timeout:g} s; worker killed"
-                    else:
-                        continue
-                    if slot.ran is None:
-                        on_result(failed_row(spec, status, why))
-                    else:  # the episode is done: its reference is what was lost
-                        on_result(judged(slot.ran, reference_lost(status, why)))
-                    self._retire(slot, kill=True)
-                    slots[i] = self._spawn()
+                    if slot.spec is not None:
+                        slots[i] = self._settle(slot, ready, on_result)
         finally:
             for slot in slots:
                 if slot.spec is None and slot.process.is_alive():
@@ -210,6 +180,41 @@ class LocalPool:
                     except OSError:
                         pass
                 self._retire(slot, kill=slot.spec is not None)
+
+
+    def _settle(self, slot: _Slot, ready: list[Any], on_result: OnResult) -> _Slot:
+        """What became of a busy slot's episode: a stage read, a result given, or its worker lost and replaced."""
+        spec = slot.spec
+        assert spec is not None
+        if slot.conn in ready:
+            try:
+                result = slot.conn.recv()
+            except (EOFError, OSError):
+                result = None
+            ran = slot.ran
+            if result is not None and ran is None:  # the episode: now its reference
+                slot.ran, slot.started = result, time.monotonic()
+                return slot
+            if result is not None and ran is not None:
+                slot.spec = None
+                on_result(judged(ran, result))
+                if slot.exclusive:
+                    self._retire(slot, kill=True)
+                    return self._spawn()
+                return slot
+        if slot.process.sentinel in ready or not slot.process.is_alive():
+            slot.process.join(timeout=1)
+            status, why = Status.CRASHED, f"worker {_signal_name(slot.process.exitcode)}"
+        elif time.monotonic() - slot.started >= self.timeout:
+            status, why = Status.TIMEOUT, f"no result within {self.timeout:g} s; worker killed"
+        else:
+            return slot
+        if slot.ran is None:
+            on_result(failed_row(spec, status, why))
+        else:  # the episode is done: its reference is what was lost
+            on_result(judged(slot.ran, reference_lost(status, why)))
+        self._retire(slot, kill=True)
+        return self._spawn()
 
 
 class ChildFailed(RuntimeError):
@@ -250,48 +255,17 @@ def _children(calls: list[Callable[[], Iterable[Any]]], timeout: float) -> Itera
         parent = os.getpid()
         pid = os.fork()
         if pid == 0:  # child
-            _die_with_parent(parent)
-            _mute_stdout()
             os.close(read_fd)
-            try:
-                with os.fdopen(write_fd, "wb") as f:
-                    for call in calls[i:]:
-                        for stage in itertools.chain(((True, x) for x in call()), [(False, None)]):
-                            blob = pickle.dumps(stage)
-                            f.write(len(blob).to_bytes(8, "little") + blob)
-                            f.flush()
-            finally:
-                os._exit(0)
+            _serve(calls[i:], write_fd, parent)
         os.close(write_fd)
         alive = True
         try:
             with os.fdopen(read_fd, "rb", buffering=0) as f:
                 while i < len(calls):
-                    done: list[Any] = []
-                    while True:
-                        deadline = time.monotonic() + timeout
-                        try:
-                            head = _read(f, 8, deadline)
-                            data = _read(f, int.from_bytes(head, "little"), deadline) if head is not None else None
-                        except TimeoutError:
-                            os.kill(pid, signal.SIGKILL)
-                            os.waitpid(pid, 0)
-                            alive = False
-                            why = f"no result within {timeout:g} s; child killed"
-                            failed = ChildFailed(Status.TIMEOUT, why, done)
-                            break
-                        if data is None:  # the child died before this call's next stage
-                            _, status = os.waitpid(pid, 0)
-                            alive = False
-                            code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-                            failed = ChildFailed(Status.CRASHED, f"child {_signal_name(code)}", done)
-                            break
-                        more, stage = pickle.loads(data)
-                        if not more:
-                            break
-                        done.append(stage)
+                    done, failed = _stages(f, pid, timeout)
                     i += 1
-                    if not alive:
+                    if failed is not None:
+                        alive = False
                         yield failed
                         break
                     yield done
@@ -300,6 +274,46 @@ def _children(calls: list[Callable[[], Iterable[Any]]], timeout: float) -> Itera
                 if i < len(calls):
                     os.kill(pid, signal.SIGKILL)
                 os.waitpid(pid, 0)
+
+
+def _serve(calls: list[Callable[[], Iterable[Any]]], write_fd: int, parent: int) -> None:
+    """In the forked child: make each call's stages and send each, framed, as it comes; then exit."""
+    _die_with_parent(parent)
+    _mute_stdout()
+    try:
+        with os.fdopen(write_fd, "wb") as f:
+            for call in calls:
+                for stage in itertools.chain(((True, x) for x in call()), [(False, None)]):
+                    blob = pickle.dumps(stage)
+                    f.write(len(blob).to_bytes(8, "little") + blob)
+                    f.flush()
+    finally:
+        os._exit(0)
+
+
+def _stages(f: Any, pid: int, timeout: float) -> tuple[list[Any], ChildFailed | None]:
+    """One call's stages read from its child ``pid``, each within ``timeout``; and how the child failed, if it did.
+
+    A child that fails is reaped here (killed first when it is past the limit).
+    """
+    done: list[Any] = []
+    while True:
+        deadline = time.monotonic() + timeout
+        try:
+            head = _read(f, 8, deadline)
+            data = _read(f, int.from_bytes(head, "little"), deadline) if head is not None else None
+        except TimeoutError:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return done, ChildFailed(Status.TIMEOUT, f"no result within {timeout:g} s; child killed", done)
+        if data is None:  # the child died before this call's next stage
+            _, status = os.waitpid(pid, 0)
+            code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+            return done, ChildFailed(Status.CRASHED, f"child {_signal_name(code)}", done)
+        more, stage = pickle.loads(data)
+        if not more:
+            return done, None
+        done.append(stage)
 
 
 def in_child(fn: Callable[..., Any], *args: Any, timeout: float = 3600.0) -> Any:

@@ -7,7 +7,7 @@ left out (the columns hold them: a run at another ``--profile`` pairs across it,
 listed as a change); what is left then is paired by configuration alone, names left out,
 so a renamed scenario still meets itself. ``match`` keeps to one of the two ways: ``label``
 (names only) or ``config`` (configuration only). Quality regressions always fail; which
-change of which column is one is the column's rule in ``bench/schema.py``. A slowdown
+change of which column is one is the column's rule in ``bench/record/schema.py``. A slowdown
 fails only when the whole bootstrap confidence interval of the ratio of median per-step
 solve times lies beyond the tolerance, so machine noise does not fail a build.
 """
@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench import attribution, schema, store
-from mpcbench.bench.store import Run
+from mpcbench.bench.judge import attribution
+from mpcbench.bench.record import schema, store
+from mpcbench.bench.record.store import Run
 from mpcbench.reports.document import plural
 
 LABEL = ["scenario", "variant", "solver"]
@@ -278,7 +279,7 @@ def compare(base: Run, new: Run, tol: Tolerances | None = None, fail_on_speed: b
 def _attribution(base: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
     """Per backend, solver-attributable failures and agreement with the reference in each run.
 
-    The same attribution as the report's (``bench/attribution.py``); empty when neither run
+    The same attribution as the report's (``bench/judge/attribution.py``); empty when neither run
     has referenced scenarios.
     """
     b, n = attribution.summary(base), attribution.summary(new)

@@ -1,7 +1,10 @@
 """Side studies a run can carry beside its episodes, each written as a table of its own.
 
-Scenarios declare the studies they need (``Scenario.studies``); ``--scaling`` asks for the
-scaling study. A study runs after the episodes, in the parent process, off the episodes' clock.
+The paper's claims and its prediction-error study (``paper``), the speed study (``speed``)
+and the agreement of backends on sampled states (``agree``). May import every other
+subpackage of ``mpcbench.bench``; only the API and the CLI import it. Scenarios declare the
+studies they need (``Scenario.studies``); ``--scaling`` asks for the scaling study. A study
+runs after the episodes, in the parent process, off the episodes' clock.
 """
 
 from __future__ import annotations
@@ -11,7 +14,8 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from mpcbench.bench import paper, speed
+from mpcbench.bench.define.scenarios import STUDY_NAMES, check_studies
+from mpcbench.bench.studies import paper, speed
 
 Say = Callable[[str], None] | None
 
@@ -35,11 +39,9 @@ STUDIES: dict[str, Study] = {
 }
 
 
-def check(names: tuple[str, ...] | list[str], where: str = "studies") -> None:
-    """Raise ``ValueError`` naming the first unknown study."""
-    for name in names:
-        if name not in STUDIES:
-            raise ValueError(f"{where} = {name!r}: unknown study; known: {', '.join(STUDIES)}")
+if tuple(STUDIES) != STUDY_NAMES:
+    raise ImportError("every study's name is declared in bench/define/scenarios.py (STUDY_NAMES) too")
+check = check_studies
 
 
 def run(names: list[str], solvers: list[str], say: Say = None) -> dict[str, pd.DataFrame]:

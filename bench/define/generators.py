@@ -15,7 +15,7 @@ its outcome depends on the solver rather than on artifacts every solver shares:
 
 ``formulation = "paper"`` keeps the base scenario's own formulation. ``sweep`` draws ``count``
 scenarios for each value of one parameter (a difficulty knob: obstacles, gap, depth, ...).
-Certification (``certify = true``) is done by ``bench/certify.py``: it draws past ``count``.
+Certification (``certify = true``) is done by ``bench/execute/certify.py``: it draws past ``count``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from mpcbench.bench.scenarios import Scenario, builtin, check_name
+from mpcbench.bench.define.scenarios import Scenario, builtin, check_name
 from mpcbench.solvers.problem import MAX_OBSTACLES, Obstacle, ProblemError
 
 
@@ -378,20 +378,7 @@ def plan(kind: str, name: str, max_count: int | None = None, **given: Any) -> Pl
         if not isinstance(p[key], bool):
             raise GeneratorError(f"{key} = {p[key]!r}: expected true or false")
     sweep = p["sweep"]
-    if not isinstance(sweep, dict) or len(sweep) > 1 or (
-            sweep and not isinstance(next(iter(sweep.values())), list)):
-        raise GeneratorError(f"sweep = {sweep!r}: expected one parameter and a list of its values, "
-                             "e.g. {gap = [0.5, 0.4]}")
-    if sweep:
-        knob, values = next(iter(sweep.items()))
-        if knob not in SPECIFIC[kind] or isinstance(known[knob].default, list):
-            numeric = [k for k, v in SPECIFIC[kind].items() if not isinstance(v.default, list)]
-            raise GeneratorError(f"sweep = {sweep!r}: {knob!r} is not a number parameter of {kind!r}; "
-                                 f"sweep one of: {', '.join(numeric) or 'none'}")
-        if not values or len(set(map(repr, values))) != len(values):
-            raise GeneratorError(f"sweep.{knob} = {values!r}: expected distinct values")
-        for v in values:
-            _check_value(f"sweep.{knob}", v, known[knob].default)
+    _check_sweep(kind, known, sweep)
     n_values = len(next(iter(sweep.values()))) if sweep else 1
     if max_count is not None and p["count"] * n_values > max_count:
         raise GeneratorError(f"count = {p['count']}: {p['count'] * n_values} scenarios, more than the "
@@ -408,6 +395,30 @@ def plan(kind: str, name: str, max_count: int | None = None, **given: Any) -> Pl
         isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in region)
     if not (numbers and region[0] < region[1] and region[2] < region[3]):
         raise GeneratorError(f"region = {region!r}: expected [xmin, xmax, ymin, ymax], finite numbers, min < max")
+    base = _base(p, given)
+    return Plan(kind, name, p, base)
+
+
+def _check_sweep(kind: str, known: dict[str, Any], sweep: Any) -> None:
+    """A sweep is one number parameter of ``kind`` and a list of its distinct values."""
+    if not isinstance(sweep, dict) or len(sweep) > 1 or (
+            sweep and not isinstance(next(iter(sweep.values())), list)):
+        raise GeneratorError(f"sweep = {sweep!r}: expected one parameter and a list of its values, "
+                             "e.g. {gap = [0.5, 0.4]}")
+    if sweep:
+        knob, values = next(iter(sweep.items()))
+        if knob not in SPECIFIC[kind] or isinstance(known[knob].default, list):
+            numeric = [k for k, v in SPECIFIC[kind].items() if not isinstance(v.default, list)]
+            raise GeneratorError(f"sweep = {sweep!r}: {knob!r} is not a number parameter of {kind!r}; "
+                                 f"sweep one of: {', '.join(numeric) or 'none'}")
+        if not values or len(set(map(repr, values))) != len(values):
+            raise GeneratorError(f"sweep.{knob} = {values!r}: expected distinct values")
+        for v in values:
+            _check_value(f"sweep.{knob}", v, known[knob].default)
+
+
+def _base(p: dict[str, Any], given: dict[str, Any]) -> Scenario:
+    """The scenario a generator draws from: ``base``, or the model's own base (without its map)."""
     model = p["model"]
     if model and model not in MODEL_BASES:
         raise GeneratorError(f"model = {model!r}: expected one of {', '.join(MODEL_BASES)}")
@@ -419,13 +430,13 @@ def plan(kind: str, name: str, max_count: int | None = None, **given: Any) -> Pl
         raise GeneratorError(f"model = {model!r}: base {base.name!r} is a {base.problem.model} scenario")
     if model and "base" not in given:
         base = base.with_(obstacles=())  # the model's base gives weights and bounds, not its map
-    return Plan(kind, name, p, base)
+    return base
 
 
 def generate(kind: str, name: str, max_count: int | None = None, **given: Any) -> list[Scenario]:
     """``count`` scenarios named ``name`` (variant ``0000``, ``0001``, ...) from generator ``kind``.
 
     ``max_count`` refuses a larger ``count`` before anything is generated. Certification is
-    not done here (``bench/certify.py`` draws past ``count``): these are the first draws.
+    not done here (``bench/execute/certify.py`` draws past ``count``): these are the first draws.
     """
     return plan(kind, name, max_count, **given).scenarios()

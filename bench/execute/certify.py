@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench.attribution import OUTCOME, REFERENCE_PROFILE, REFERENCE_SOLVER, outcome
-from mpcbench.bench.generators import GeneratorError, Plan
-from mpcbench.bench.jobs import EpisodeSpec, Result
-from mpcbench.bench.meta import version
-from mpcbench.bench.scenarios import Scenario
-from mpcbench.bench.status import Status
+from mpcbench.bench.define.generators import GeneratorError, Plan
+from mpcbench.bench.define.scenarios import Scenario
+from mpcbench.bench.execute.jobs import EpisodeSpec, Result
+from mpcbench.bench.judge.attribution import OUTCOME, REFERENCE_PROFILE, REFERENCE_SOLVER, outcome
+from mpcbench.bench.record.meta import version
+from mpcbench.bench.record.status import Status
 
 FILE = "certified.json"
 RunBatch = Callable[[list[EpisodeSpec], Callable[[Result], None]], None]

@@ -1,7 +1,7 @@
 """History of runs in SQLite: one row per run, one per (run, scenario, variant, solver).
 
 The summary columns are the episode columns the result schema marks ``history``
-(``bench/schema.py``). A database made by an older version gets the columns it lacks by
+(``bench/record/schema.py``). A database made by an older version gets the columns it lacks by
 ``ALTER TABLE ... ADD COLUMN`` when it is opened; its old rows read NULL there.
 
 Each record is one transaction (``BEGIN IMMEDIATE`` ... ``COMMIT``): a writer killed half-way
@@ -21,7 +21,7 @@ from typing import Any
 
 import pandas as pd
 
-from mpcbench.bench import schema
+from mpcbench.bench.record import schema
 
 FILE_NAME = "history.sqlite"
 DEFAULT_PATH = Path("runs") / FILE_NAME  # what `mpcbench history` reads without --db

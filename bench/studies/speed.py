@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.pool import in_child, own_process
-from mpcbench.bench.scenarios import builtin
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
+from mpcbench.bench.execute.pool import in_child, own_process
 
 SCALING_TABLE = "scaling"
 HORIZONS = (10, 20, 50, 100, 200)

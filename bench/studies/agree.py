@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench import quality
-from mpcbench.bench.episode import run_episode
-from mpcbench.bench.pool import ChildFailed, in_child
-from mpcbench.bench.scenarios import Scenario
-from mpcbench.bench.status import Status
+from mpcbench.bench.define.scenarios import Scenario
+from mpcbench.bench.execute.episode import run_episode
+from mpcbench.bench.execute.pool import ChildFailed, in_child
+from mpcbench.bench.judge import quality
+from mpcbench.bench.record.status import Status
 from mpcbench.solvers import registry
 
 TABLE = "agreement"

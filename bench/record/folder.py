@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from mpcbench.bench import store
+from mpcbench.bench.record import store
 
 MANIFEST = ".mpcbench-manifest.json"
 BUILD = ".build"  # code backends generate (acados), reused across episodes of a problem

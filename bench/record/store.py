@@ -40,8 +40,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench import schema
-from mpcbench.bench.ids import Ids, alike, as_bytes, column_ids, contains, id_set, id_values
+from mpcbench.bench.record import schema
+from mpcbench.bench.record.ids import Ids, alike, as_bytes, column_ids, contains, id_set, id_values
+from mpcbench.bench.record.meta import RunError, read_run_meta
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -56,7 +57,6 @@ MERGED = "steps.json"  # in parts/: the files of steps.parquet/ and the batches 
 STEP_PART = re.compile(r"part-[0-9a-f]{8}-[0-9]+\.parquet")
 LEGACY_MORE = re.compile(r"steps-[0-9a-f]{8}-[0-9]{4}\.parquet")  # older runs' further steps files
 RESULTS_SUFFIX, STEPS_SUFFIX = ".results.parquet", ".steps.parquet"
-BATCH = re.compile(r"(b-[0-9a-f]{16}(?:-[0-9a-f]{8})?)\.(?:results|steps)\.parquet")
 # Steps per row group of steps.parquet/: a row group is what the writer holds (with a predicted
 # horizon of 30, 8,192 steps are some 10 MB decoded; 65,536 took the end phase of 10,000 null
 # episodes from 280 to 800 MB)
@@ -69,10 +69,6 @@ BATCH_SECONDS = 2.0  # ... or this long after the previous write, whichever come
 RESULT_READ = 4_096  # summaries read at a time (``iter_results``: totals and the history)
 
 RESULT_KEY, STEP_KEY = schema.RESULT_KEY, schema.STEP_KEY
-
-
-class RunError(ValueError):
-    """A folder that does not hold a readable mpcbench run."""
 
 
 @dataclass
@@ -189,43 +185,6 @@ def _id_table(values: Ids, **columns: Any) -> Any:
     return pa.table({"episode_id": ids, **columns})
 
 
-# run.json fields the reports read, and what each must be (a field a report reads is never taken on trust)
-_META_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
-    "episodes": (int, "a count of episodes"), "wall_time_s": ((int, float), "seconds"), "kind": (str, "text"),
-    "command": (str, "text"), "solvers": (list, "a list of backend names"), "executor": (str, "text"),
-    "jobs": (int, "a count of workers"), "scenarios": (dict, "a table of scenarios"),
-    "backends": (dict, "a table of backends"), "machine": (dict, "a table"), "packages": (dict, "a table"),
-}
-
-
-def _meta_problem(meta: dict[str, Any]) -> str:
-    """What is wrong with ``meta``'s fields (the first), or empty."""
-    for key, (kind, what) in _META_FIELDS.items():
-        value = meta.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, kind)
-                                  or (isinstance(value, int) and value < 0)):
-            return f"{key} = {json.dumps(value)[:60]}: expected {what}"
-    for name in meta.get("tables", []):
-        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name):
-            return f"tables: {json.dumps(name)[:60]} is not a table name"
-    return ""
-
-
-def _read_meta(path: Path) -> dict[str, Any]:
-    if not (path / META).is_file() or not (path / RESULTS).is_file():
-        raise RunError(f"run = '{path}': not an mpcbench run (no {META} and {RESULTS})")
-    try:
-        meta = json.loads((path / META).read_text())
-    except (OSError, ValueError) as exc:
-        raise RunError(f"run = '{path}': {META} unreadable ({type(exc).__name__})") from None
-    if not isinstance(meta, dict) or not isinstance(meta.get("tables", []), list):
-        raise RunError(f"run = '{path}': {META} is not an mpcbench run's metadata")
-    why = _meta_problem(meta)
-    if why:
-        raise RunError(f"run = '{path}': {META}: {why}")
-    return meta
-
-
 def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: int | None = None,
              result_episodes: int | None = None) -> Run:
     """Read a run folder (``step_columns``: read only those); older runs are read in today's schema.
@@ -233,7 +192,7 @@ def load_run(path: Path, step_columns: list[str] | None = None, step_episodes: i
     ``result_episodes``: read the summaries of at most that many episodes (the smallest ids,
     ``meta["results_sample"]`` says so); ``step_episodes``: the steps of at most that many of them.
     """
-    meta = _read_meta(path)
+    meta = read_run_meta(path)
     # pyarrow, DuckDB and pandas raise many types for a garbage or wrong-shaped file: each is one line here
     try:
         raw, total = _read_results(path, result_episodes)
@@ -535,14 +494,6 @@ def orphan_steps(out: Path) -> list[Path]:
     done = set(batch_names(out))
     return [p for p in parts.glob(f"*{STEPS_SUFFIX}")
             if not p.name.startswith(".") and p.name[: -len(STEPS_SUFFIX)] not in done]
-
-
-def scan_parts(out: Path, ids: Iterable[str] | Ids | None,
-               drop: bool = False) -> tuple[dict[str, Batch], list[str]]:
-    """The whole batches (name -> batch) holding any of ``ids`` (``None``: any), and why each broken one is not."""
-    whole, broken = batches(out, drop)
-    wanted = id_set(ids) if ids is not None else None
-    return {n: b for n, b in whole.items() if wanted is None or contains(wanted, b.ids).any()}, broken
 
 
 def stored(out: Path, grid: Ids) -> np.ndarray:

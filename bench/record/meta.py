@@ -6,6 +6,7 @@ import datetime as dt
 import functools
 import json
 import platform
+import re
 import subprocess
 import sys
 import tomllib
@@ -124,3 +125,45 @@ def collect() -> dict[str, Any]:
         "packages": package_versions() | {k: v for k, v in package_versions(
             [*registry.packages(), *EXECUTOR_PACKAGES]).items() if v != "missing"},
     }
+
+
+class RunError(ValueError):
+    """A folder that does not hold a readable mpcbench run."""
+
+
+# run.json fields the reports read, and what each must be (a field a report reads is never taken on trust)
+_RUN_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "episodes": (int, "a count of episodes"), "wall_time_s": ((int, float), "seconds"), "kind": (str, "text"),
+    "command": (str, "text"), "solvers": (list, "a list of backend names"), "executor": (str, "text"),
+    "jobs": (int, "a count of workers"), "scenarios": (dict, "a table of scenarios"),
+    "backends": (dict, "a table of backends"), "machine": (dict, "a table"), "packages": (dict, "a table"),
+}
+
+
+def _meta_problem(meta: dict[str, Any]) -> str:
+    """What is wrong with ``meta``'s fields (the first), or empty."""
+    for key, (kind, what) in _RUN_FIELDS.items():
+        value = meta.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, kind)
+                                  or (isinstance(value, int) and value < 0)):
+            return f"{key} = {json.dumps(value)[:60]}: expected {what}"
+    for name in meta.get("tables", []):
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name):
+            return f"tables: {json.dumps(name)[:60]} is not a table name"
+    return ""
+
+
+def read_run_meta(path: Path) -> dict[str, Any]:
+    """A run folder's run.json, its fields checked (``RunError`` names the first that is wrong)."""
+    if not (path / "run.json").is_file() or not (path / "results.parquet").is_file():
+        raise RunError(f"run = '{path}': not an mpcbench run (no run.json and results.parquet)")
+    try:
+        meta = json.loads((path / "run.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise RunError(f"run = '{path}': run.json unreadable ({type(exc).__name__})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("tables", []), list):
+        raise RunError(f"run = '{path}': run.json is not an mpcbench run's metadata")
+    why = _meta_problem(meta)
+    if why:
+        raise RunError(f"run = '{path}': run.json: {why}")
+    return meta
