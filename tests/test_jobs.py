@@ -21,7 +21,7 @@ def test_specs_held_as_runs_give_the_episodes_expand_lists_in_its_order():
 
     want = [key(s) for s in listed]
     assert len(specs) == len(want) and len({s for _, s, _, _ in want}) > 1
-    assert len(specs._runs) < len(specs)  # sources with the same backends share a run
+    assert specs.source.nbytes + specs.pair.nbytes == 6 * len(specs)  # a source and a pair index an episode
     assert [key(s) for s in specs] == want and [key(specs[k]) for k in range(len(specs))] == want
     assert key(specs[-1]) == want[-1] and key(specs[-len(specs)]) == want[0]
     assert [key(s) for s in specs[::-3]] == want[::-3] and [key(s) for s in specs[-5:]] == want[-5:]

@@ -99,31 +99,23 @@ class EpisodeSpec:
 
 
 class Specs(Sequence[EpisodeSpec]):
-    """A grid's episodes, held compactly: its sources once, runs of them, and per episode its id.
+    """A grid's episodes, held compactly: its sources once, and per episode its id, source and pair.
 
-    A run is consecutive sources run by the same (backend, quality) pairs: episode ``k`` of a
-    run whose sources start at ``s`` with ``P`` pairs is source ``s + k // P`` run by its
-    pair ``k % P``, as ``expand`` lists them. A generator's draws are one run, so the grid costs
-    8 bytes an episode (its id, ``bench/record/ids.py``); a subset (what resume finds still to run, a
-    slice) also holds the positions it keeps in the whole grid. An ``EpisodeSpec`` is made when
-    one is asked for (indexing, iterating). ``sources`` may itself be lazy (``grid.Sources``: a
-    generator's draws are made on demand).
+    ``source[k]`` indexes ``sources`` and ``pair[k]`` the (backend, quality) ``pairs`` of
+    episode ``k``: 8 + 4 + 2 bytes an episode (14 MB at 10^6), a subset (what a resume finds
+    still to run, a slice) the same. An ``EpisodeSpec`` is made when one is asked for
+    (indexing, iterating). ``sources`` may itself be lazy (``grid.Sources``: a generator's
+    draws are made on demand).
     """
 
-    __slots__ = ("_first", "_pick", "_rows", "_runs", "ids", "pairs", "sources")
+    __slots__ = ("ids", "pair", "pairs", "source", "sources")
 
-    def __init__(self, sources: Sequence[Scenario | Recipe], runs: Sequence[tuple[int, int, tuple[int, ...]]],
-                 pairs: tuple[tuple[str, str], ...], ids: Ids, pick: np.ndarray | None = None) -> None:
-        """``runs``: (first source, sources, pair indices) each, in episode order; ``pick``: a subset's."""
-        self.sources, self.pairs, self._pick, self.ids = sources, pairs, pick, ids
-        self._runs = tuple((int(a), int(n), tuple(p)) for a, n, p in runs if n and p)
-        self._first = np.cumsum([0, *(n * len(p) for _, n, p in self._runs)], dtype=np.int64)  # episode of each
-        self._rows = (np.array([a for a, _, _ in self._runs], dtype=np.int64),  # per run: first source,
-                      np.array([len(p) for _, _, p in self._runs], dtype=np.int64),  # pairs a source,
-                      np.cumsum([0, *(len(p) for _, _, p in self._runs)], dtype=np.int64)[:-1],  # where they start
-                      np.array([i for _, _, p in self._runs for i in p], dtype=np.int64))  # in this
-        if pick is None and int(self._first[-1]) != len(ids):
-            raise ValueError(f"runs of {int(self._first[-1])} episodes for {len(ids)} ids")
+    def __init__(self, sources: Sequence[Scenario | Recipe], pairs: tuple[tuple[str, str], ...], ids: Ids,
+                 source: np.ndarray, pair: np.ndarray) -> None:
+        if not len(ids) == len(source) == len(pair):
+            raise ValueError(f"{len(ids)} ids for {len(source)} sources and {len(pair)} pairs")
+        self.sources, self.pairs, self.ids = sources, pairs, ids
+        self.source, self.pair = source.astype(np.int32, copy=False), pair.astype(np.int16, copy=False)
 
     @classmethod
     def of(cls, specs: Sequence[EpisodeSpec]) -> Specs:
@@ -131,21 +123,9 @@ class Specs(Sequence[EpisodeSpec]):
         if isinstance(specs, Specs):
             return specs
         pairs: dict[tuple[str, str], int] = {}
-        runs: list[tuple[int, int, tuple[int, ...]]] = []
-        for k, s in enumerate(specs):
-            _join(runs, k, (pairs.setdefault((s.solver, s.quality), len(pairs)),))
-        return cls([s.source for s in specs], runs, tuple(pairs), id_values([s.id for s in specs]))
-
-    def _locate(self, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The source and the pair of the grid's episodes ``at`` (positions in the whole grid)."""
-        first, width, offset, flat = self._rows
-        run = np.searchsorted(self._first, at, side="right") - 1
-        k = at - self._first[run]
-        return first[run] + k // width[run], flat[offset[run] + k % width[run]]
-
-    def _positions(self, start: int, stop: int) -> np.ndarray:
-        """Where episodes ``start:stop`` of this sequence are in the whole grid."""
-        return self._pick[start:stop] if self._pick is not None else np.arange(start, stop, dtype=np.int64)
+        pair = [pairs.setdefault((s.solver, s.quality), len(pairs)) for s in specs]
+        return cls([s.source for s in specs], tuple(pairs), id_values([s.id for s in specs]),
+                   np.arange(len(specs)), np.array(pair, dtype=np.int16))
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -160,15 +140,14 @@ class Specs(Sequence[EpisodeSpec]):
         k = int(k) + (len(self) if int(k) < 0 else 0)
         if not 0 <= k < len(self):
             raise IndexError(f"episode {k} of {len(self)}")
-        source, pair = self._locate(self._positions(k, k + 1))
-        solver, quality = self.pairs[int(pair[0])]
-        return EpisodeSpec(self.sources[int(source[0])], solver, quality, id_strings(self.ids[k:k + 1])[0])
+        solver, quality = self.pairs[int(self.pair[k])]
+        return EpisodeSpec(self.sources[int(self.source[k])], solver, quality, id_strings(self.ids[k:k + 1])[0])
 
     def __iter__(self) -> Iterator[EpisodeSpec]:
         for start in range(0, len(self), CHUNK):  # a chunk of plain values at a time: fast, and small
             stop = min(start + CHUNK, len(self))
-            source, pair = self._locate(self._positions(start, stop))
-            for at, p, eid in zip(source.tolist(), pair.tolist(), id_strings(self.ids[start:stop]), strict=True):
+            for at, p, eid in zip(self.source[start:stop].tolist(), self.pair[start:stop].tolist(),
+                                  id_strings(self.ids[start:stop]), strict=True):
                 solver, quality = self.pairs[p]
                 yield EpisodeSpec(self.sources[at], solver, quality, eid)
 
@@ -184,8 +163,7 @@ class Specs(Sequence[EpisodeSpec]):
     def at(self, keep: np.ndarray) -> Specs:
         """The episodes at positions ``keep`` of this sequence, in that order."""
         keep = np.asarray(keep, dtype=np.int64)
-        pick = self._pick[keep] if self._pick is not None else keep
-        return Specs(self.sources, self._runs, self.pairs, self.ids[keep], pick)
+        return Specs(self.sources, self.pairs, self.ids[keep], self.source[keep], self.pair[keep])
 
     def where(self, keep: np.ndarray) -> Specs:
         """The episodes ``keep`` (a boolean mask) selects, in order."""
@@ -204,21 +182,8 @@ class Specs(Sequence[EpisodeSpec]):
     @property
     def solvers(self) -> list[str]:
         """The backends the episodes use, in the order they first appear."""
-        if self._pick is None:
-            used = [i for _, _, p in self._runs for i in p]
-        else:  # the pairs of the episodes kept, in order of their first episode
-            pair = self._locate(self._pick)[1]
-            found, first = np.unique(pair, return_index=True)
-            used = found[np.argsort(first)].tolist()
-        return list(dict.fromkeys(self.pairs[i][0] for i in used))
-
-
-def _join(runs: list[tuple[int, int, tuple[int, ...]]], source: int, pairs: tuple[int, ...]) -> None:
-    """Add ``source``, run by ``pairs``, to ``runs``: to the last run if it ends just before, with those pairs."""
-    if runs and runs[-1][2] == pairs and runs[-1][0] + runs[-1][1] == source:
-        runs[-1] = (runs[-1][0], runs[-1][1] + 1, pairs)
-    elif pairs:
-        runs.append((source, 1, pairs))
+        found, first = np.unique(self.pair, return_index=True)
+        return list(dict.fromkeys(self.pairs[i][0] for i in found[np.argsort(first)].tolist()))
 
 
 def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
@@ -231,12 +196,11 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     """
     sources = scenarios if isinstance(scenarios, Sequence) else list(scenarios)
     pairs: dict[tuple[str, str], int] = {}
-    runs: list[tuple[int, int, tuple[int, ...]]] = []
     found: list[Ids] = []
     chunk: list[str] = []
-    for k, source in enumerate(sources):
-        sc = made(source)
-        mine = []
+    source, pair = [], []
+    for k, src in enumerate(sources):
+        sc = made(src)
         for solver in solvers if solvers is not None else list(sc.solvers):
             if registry.spec_of(solver) is None:
                 registry.check_name(solver)  # loads plugins; an unknown name is refused in one line
@@ -244,16 +208,16 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             why = spec.rejects(sc.problem) if spec is not None else None
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
-            mine.append(pairs.setdefault((solver, quality), len(pairs)))
+            source.append(k)
+            pair.append(pairs.setdefault((solver, quality), len(pairs)))
             chunk.append(episode_id(sc, solver, version()))
         if len(chunk) >= CHUNK:  # as numbers a chunk at a time: no list of every id's string
             found.append(id_values(chunk))
             chunk = []
-        _join(runs, k, tuple(mine))
     found.append(id_values(chunk))
     same = all(v.dtype == found[0].dtype for v in found)
     values = np.concatenate(found if same else [as_bytes(v) for v in found])
-    return Specs(sources, runs, tuple(pairs), values)
+    return Specs(sources, tuple(pairs), values, np.array(source, dtype=np.int32), np.array(pair, dtype=np.int16))
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

@@ -364,6 +364,7 @@ class Batch:
     name: str
     ids: Ids
     steps: int
+    forms: tuple[int, int] = (0, -1)  # its results' and its own steps file's schema, by number (``_Forms``)
 
 
 def batch_names(out: Path) -> list[str]:
@@ -403,7 +404,22 @@ def _committed(out: Path) -> list[str]:
         return []
 
 
-def _summaries(out: Path, names: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
+class _Forms:
+    """The distinct schemas of a table's batch files, each named by a small number (most grids have one)."""
+
+    def __init__(self) -> None:
+        self.seen: list[Any] = []
+
+    def of(self, schema: Any) -> int:
+        schema = schema.remove_metadata()
+        for k, known in enumerate(self.seen):
+            if known.equals(schema):
+                return k
+        self.seen.append(schema)
+        return len(self.seen) - 1
+
+
+def _summaries(out: Path, names: list[str], forms: _Forms) -> tuple[dict[str, Any], dict[str, str]]:
     """Per batch its ids and the steps its rows announce, read together; and why each unreadable one is not."""
     import pyarrow.parquet as pq
 
@@ -417,7 +433,8 @@ def _summaries(out: Path, names: list[str]) -> tuple[dict[str, Any], dict[str, s
             if "episode_id" not in have or "status" not in have:
                 broken[name] = f"{PARTS}/{path.name}: not a batch of episode summaries"
                 continue
-            found[name] = f.read(columns=[c for c in ("episode_id", "steps") if c in have])
+            table = f.read(columns=[c for c in ("episode_id", "steps") if c in have])
+            found[name] = (table, forms.of(f.schema_arrow))
         except Exception as exc:  # pyarrow raises several types for a garbage file
             broken[name] = f"{PARTS}/{path.name}: unreadable ({type(exc).__name__})"
     return found, broken
@@ -431,17 +448,18 @@ def _step_count(table: Any) -> int:
     return int(steps.fillna(0).clip(lower=0).sum())
 
 
-def _step_rows(out: Path, names: Iterable[str]) -> dict[str, int]:
-    """Rows of each batch's steps file (footers only), -1 where it is missing, -2 unreadable."""
+def _step_rows(out: Path, names: Iterable[str], forms: _Forms) -> dict[str, tuple[int, int]]:
+    """Rows (-1 where the file is missing, -2 unreadable) and schema of each batch's steps file, from footers."""
     import pyarrow.parquet as pq
 
     rows = {}
     for name in names:
         path = out / PARTS / f"{name}{STEPS_SUFFIX}"
         try:
-            rows[name] = pq.read_metadata(path).num_rows if path.is_file() else -1
+            md = pq.read_metadata(path) if path.is_file() else None
+            rows[name] = (md.num_rows, forms.of(md.schema.to_arrow_schema())) if md is not None else (-1, -1)
         except Exception:
-            rows[name] = -2
+            rows[name] = (-2, -1)
     return rows
 
 
@@ -452,13 +470,14 @@ def batches(out: Path, drop: bool = False) -> tuple[dict[str, Batch], list[str]]
     should be (its own steps file, or steps.parquet/), as many as its rows announce.
     """
     names = batch_names(out)
-    found, broken = _summaries(out, names)
+    found, broken = _summaries(out, names, _Forms())
     merged = merged_batches(out)
-    rows = _step_rows(out, [n for n in found if n not in merged])
+    rows = _step_rows(out, [n for n in found if n not in merged], _Forms())
     whole: dict[str, Batch] = {}
-    for name, table in found.items():
+    for name, (table, form) in found.items():
         ids, want = column_ids(table), _step_count(table)
-        got = merged.get(name, rows.get(name, -1)) if want else 0
+        got, steps_form = (merged[name], -1) if name in merged else rows.get(name, (-1, -1))
+        got = got if want else 0
         if len(np.unique(ids)) != len(ids):
             broken[name] = f"{PARTS}/{name}{RESULTS_SUFFIX}: not a batch of episode summaries"
         elif got == -1:
@@ -468,7 +487,7 @@ def batches(out: Path, drop: bool = False) -> tuple[dict[str, Batch], list[str]]
         elif got != want:
             broken[name] = f"{PARTS}/{name}{STEPS_SUFFIX}: {got} steps where the summaries say {want}"
         else:
-            whole[name] = Batch(name, ids, want)
+            whole[name] = Batch(name, ids, want, (form, steps_form))
     if drop:
         for name in broken:
             drop_batch(out, name)
@@ -543,22 +562,27 @@ def _counted(whole: dict[str, Batch], wanted: Ids, merged: dict[str, int]) -> An
                      merged=pa.array([b in merged for b in batch], pa.bool_()))
 
 
-def _write_results(con: Any, out: Path, files: list[str]) -> None:
+def _write_results(con: Any, out: Path, files: list[str], union: bool) -> None:
+    """results.parquet: the rows that count, in the order their batches were written (each batch sorted).
+
+    ``union``: the batches' schemas differ (a plugin's column in some), so DuckDB matches their
+    columns by name; it then holds every file's schema at once (700 MB over 3,906 files), so
+    only then.
+    """
     def write(p: Path) -> None:
         if not files:
             results_frame([]).to_parquet(p, index=False)
             return
         con.execute(
-            "COPY (SELECT * EXCLUDE (filename) FROM read_parquet($f, union_by_name = true, filename = true) r "
+            f"COPY (SELECT * EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) r "
             "SEMI JOIN counted c ON c.episode_id = r.episode_id "
-            "AND c.batch = regexp_extract(r.filename, '([^/]+)\\.results\\.parquet$', 1) "
-            f"ORDER BY {', '.join(RESULT_KEY)}) TO '{p}' (FORMAT parquet, ROW_GROUP_SIZE {RESULT_ROWS})",
-            {"f": files})
+            "AND c.batch = regexp_extract(r.filename, '([^/]+)\\.results\\.parquet$', 1)) "
+            f"TO '{p}' (FORMAT parquet, ROW_GROUP_SIZE {RESULT_ROWS})", {"f": files})
 
     _atomic(out / RESULTS, write)
 
 
-def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path]) -> list[str]:
+def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union: bool) -> list[str]:
     """The steps that count into new files of steps.parquet/; their names (not yet committed).
 
     DuckDB reads the sources and keeps the rows that count, streamed a row group at a time
@@ -574,7 +598,7 @@ def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path]) -> lis
     writer, rows = None, 0
     if old or fresh:  # rows of steps.parquet/ count when their episode counts from a batch it holds
         query = con.sql(
-            "SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = true, filename = true) s "
+            f"SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) s "
             "SEMI JOIN counted c ON c.episode_id = s.episode_id AND (c.batch = regexp_extract("
             "s.filename, '([^/]+)\\.steps\\.parquet$', 1) "
             "OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))",
@@ -622,6 +646,40 @@ def clean_steps(out: Path) -> None:
         p.unlink(missing_ok=True)
 
 
+def _mixed(old: list[Path], fresh: list[Path], forms: list[int]) -> bool:
+    """Whether the steps' sources differ in schema: the fresh batches' among them, or against steps.parquet/'s."""
+    import pyarrow.parquet as pq
+
+    if len(set(forms)) > 1:
+        return True
+    heads = [pq.read_schema(p).remove_metadata() for p in [*old, *fresh[:1]]]  # steps.parquet/ has a few files
+    return any(not h.equals(heads[0]) for h in heads[1:])
+
+
+def _write_tables(out: Path, wanted: Ids) -> None:
+    """results.parquet and steps.parquet/ from the whole batches, the batches' steps files then removed."""
+    clean_steps(out)
+    whole, _ = batches(out)
+    merged = merged_batches(out)
+    counted = _counted(whole, wanted, merged)
+    used = set(counted.column("batch").to_pylist())
+    results = [str(out / PARTS / f"{n}{RESULTS_SUFFIX}") for n in whole if n in used]
+    with_steps = {n: whole[n].steps for n in whole if whole[n].steps and n in used}
+    fresh = [out / PARTS / f"{n}{STEPS_SUFFIX}" for n in with_steps if n not in merged]
+    old = [out / STEPS / f for f in _committed(out)] if merged else []
+    with duck(out) as con:
+        con.register("counted", counted)
+        _write_results(con, out, results, len({whole[n].forms[0] for n in whole if n in used}) > 1)
+        if fresh or set(merged) != set(with_steps) or not (out / STEPS).is_dir():
+            mixed = _mixed(old, fresh, [whole[n].forms[1] for n in with_steps if n not in merged])
+            made = _write_steps(con, out, old, fresh, mixed)
+            (out / PARTS).mkdir(exist_ok=True)
+            write_json(out / PARTS / MERGED, {"files": made, "batches": with_steps})
+            clean_steps(out)  # the previous files
+    for name in with_steps:  # steps.parquet/ holds them now
+        (out / PARTS / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
+
+
 def consolidate(out: Path, ids: Ids | Callable[[], Ids], meta: dict[str, Any], tables: dict[str, pd.DataFrame],
                 keep: Callable[[str], bool] | None = None, sample: int | None = None,
                 rows: int | None = None) -> Run:
@@ -633,26 +691,10 @@ def consolidate(out: Path, ids: Ids | Callable[[], Ids], meta: dict[str, Any], t
     new files. The returned run holds the summaries of at most ``rows`` episodes and the steps
     (the columns ``keep`` accepts) of at most ``sample`` of them: the smallest ids.
     """
-    clean_steps(out)
-    wanted = id_set(ids() if callable(ids) else ids)
-    whole, _ = batches(out)
-    merged = merged_batches(out)
-    counted = _counted(whole, wanted, merged)
-    used = set(counted.column("batch").to_pylist())
-    results = [str(out / PARTS / f"{n}{RESULTS_SUFFIX}") for n in whole if n in used]
-    with_steps = {n: whole[n].steps for n in whole if whole[n].steps and n in used}
-    fresh = [out / PARTS / f"{n}{STEPS_SUFFIX}" for n in with_steps if n not in merged]
-    old = [out / STEPS / f for f in _committed(out)] if merged else []
-    with duck(out) as con:
-        con.register("counted", counted)
-        _write_results(con, out, results)
-        if fresh or set(merged) != set(with_steps) or not (out / STEPS).is_dir():
-            made = _write_steps(con, out, old, fresh)
-            (out / PARTS).mkdir(exist_ok=True)
-            write_json(out / PARTS / MERGED, {"files": made, "batches": with_steps})
-            clean_steps(out)  # the previous files
-    for name in with_steps:  # steps.parquet/ holds them now
-        (out / PARTS / f"{name}{STEPS_SUFFIX}").unlink(missing_ok=True)
+    import pyarrow as pa
+
+    _write_tables(out, id_set(ids() if callable(ids) else ids))
+    pa.default_memory_pool().release_unused()  # what the streamed tables freed, before the sample is read
     for name, table in tables.items():
         write_table(out / f"{name}.parquet", table)
     meta = meta | {"tables": sorted(tables)}
