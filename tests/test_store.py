@@ -52,11 +52,34 @@ def test_a_finished_episode_is_written_within_the_batch_time_even_if_no_other_fi
     assert broken == [] and id_strings(whole[name].ids) == ["0" * 16] and whole[name].steps == 1
 
 
-def test_a_run_whose_steps_span_several_files_is_read_whole_by_every_reader(tmp_path, split):
-    """pandas, pyarrow.dataset, DuckDB and polars read the folder's tables by their paths alone."""
-    import duckdb
-    import pyarrow.dataset as ds
+def _read_whole(reader: str, out: Path) -> tuple[int, set[str], float, int]:
+    """Steps (rows, episodes, sum of x) and results (rows) as ``reader`` reads the folder, by its paths alone."""
+    if reader == "pandas":
+        steps, results = pd.read_parquet(out / "steps.parquet"), pd.read_parquet(out / "results.parquet")
+        return len(steps), set(steps.episode_id), float(steps.x.sum()), len(results)
+    if reader == "pyarrow.dataset":
+        import pyarrow.dataset as ds
 
+        steps = ds.dataset(out / "steps.parquet").to_table()
+        return (steps.num_rows, set(steps.column("episode_id").to_pylist()),
+                float(steps.column("x").to_numpy().sum()), ds.dataset(out / "results.parquet").count_rows())
+    if reader == "duckdb":
+        import duckdb
+
+        n, ids, x = duckdb.sql(f"SELECT count(*), list(DISTINCT episode_id), sum(x) FROM "
+                               f"read_parquet('{out}/steps.parquet/*.parquet')").fetchall()[0]
+        return n, set(ids), x, duckdb.sql(f"SELECT count(*) FROM '{out}/results.parquet'").fetchall()[0][0]
+    polars = pytest.importorskip("polars")
+    steps = polars.read_parquet(out / "steps.parquet")
+    return steps.height, set(steps["episode_id"].to_list()), float(steps["x"].sum()), \
+        polars.read_parquet(out / "results.parquet").height
+
+
+@pytest.mark.parametrize("reader", ["pandas", "pyarrow.dataset", "duckdb", "polars"])
+def test_a_run_whose_steps_span_several_files_is_read_whole_by_every_reader(tmp_path, monkeypatch, reader):
+    """Each reader reads the folder's tables by their paths alone, and mpcbench.load returns the same rows."""
+    monkeypatch.setattr(store, "ROW_GROUP", 4)  # small row groups, one a file: the steps in several files
+    monkeypatch.setattr(store, "STEP_FILE_GROUPS", 1)
     out = tmp_path / "run"
     writer = store.PartWriter(out, episodes=3, seconds=60)
     episodes = [_episode(i, 3 + i % 4) for i in range(9)]
@@ -64,19 +87,12 @@ def test_a_run_whose_steps_span_several_files_is_read_whole_by_every_reader(tmp_
         writer.add(row, steps)
     writer.close()
     run = store.consolidate(out, [row["episode_id"] for row, _ in episodes], {"kind": "run"}, {})
+    assert len(store.step_files(out)) > 1
     want = store.steps_frame([s for _, steps in episodes for s in steps])
-    got = _steps_files(out, split)
-    pd.testing.assert_frame_equal(got[want.columns], want, check_dtype=False)
+    rows, ids, x, results = _read_whole(reader, out)
+    assert (rows, ids, results) == (len(want), set(want.episode_id), 9) and x == pytest.approx(want.x.sum())
     pd.testing.assert_frame_equal(run.steps[want.columns], want, check_dtype=False)  # mpcbench.load's rows
-    arrow = ds.dataset(out / "steps.parquet").to_table()
-    assert arrow.num_rows == len(want) and set(arrow.column("episode_id").to_pylist()) == set(want.episode_id)
-    duck = duckdb.sql(f"SELECT count(*), count(DISTINCT episode_id), sum(x) FROM "
-                      f"read_parquet('{out}/steps.parquet/*.parquet')").fetchall()[0]
-    assert duck == (len(want), 9, pytest.approx(want.x.sum()))
-    assert duckdb.sql(f"SELECT count(*) FROM '{out}/results.parquet'").fetchall()[0] == (9,)
-    polars = pytest.importorskip("polars")
-    assert polars.read_parquet(out / "steps.parquet").height == len(want)
-    assert polars.read_parquet(out / "results.parquet").height == 9
+    pd.testing.assert_frame_equal(store.load_run(out).steps[want.columns], want, check_dtype=False)
 
 
 def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode_once(tmp_path, split):

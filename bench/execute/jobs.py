@@ -198,7 +198,9 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     pairs: dict[tuple[str, str], int] = {}
     found: list[Ids] = []
     chunk: list[str] = []
-    source, pair = [], []
+    source: list[int] = []
+    pair: list[int] = []
+    indices: list[np.ndarray] = []
     for k, src in enumerate(sources):
         sc = made(src)
         for solver in solvers if solvers is not None else list(sc.solvers):
@@ -211,13 +213,16 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             source.append(k)
             pair.append(pairs.setdefault((solver, quality), len(pairs)))
             chunk.append(episode_id(sc, solver, version()))
-        if len(chunk) >= CHUNK:  # as numbers a chunk at a time: no list of every id's string
+        if len(chunk) >= CHUNK:  # as arrays a chunk at a time: no list of every episode's id, source and pair
             found.append(id_values(chunk))
-            chunk = []
+            indices.append(np.array([source, pair], dtype=np.int32))
+            chunk, source, pair = [], [], []
     found.append(id_values(chunk))
+    indices.append(np.array([source, pair], dtype=np.int32).reshape(2, -1))
     same = all(v.dtype == found[0].dtype for v in found)
     values = np.concatenate(found if same else [as_bytes(v) for v in found])
-    return Specs(sources, tuple(pairs), values, np.array(source, dtype=np.int32), np.array(pair, dtype=np.int16))
+    at = np.concatenate(indices, axis=1)
+    return Specs(sources, tuple(pairs), values, at[0], at[1])
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:
