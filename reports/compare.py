@@ -42,7 +42,7 @@ def ratio_figure(speed: pd.DataFrame, tolerance: float) -> Image:
 
 def build_compare(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], tolerance: float,
           verdict: list[str]) -> Document:
-    """The compare document for a ``bench.compare.Comparison``."""
+    """The compare document for a ``bench.judge.compare.Comparison``."""
     doc = Document("mpcbench compare")
     doc.add(Bullets(verdict, box=True), Contents(), Heading("Runs compared"),
             Table("Runs compared", pd.DataFrame([_run_row("base", base_meta), _run_row("new", new_meta)])))

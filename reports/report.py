@@ -496,7 +496,7 @@ ATTRIBUTION_FORMATS = {"solver failures [%]": ".1f", "same [%]": ".0f", "steps v
 def reference_section(results: pd.DataFrame, board: pd.DataFrame | None, meta: dict[str, Any]) -> list[Block]:
     """Outcomes against the reference, what certification drew, and the difficulty sweep, where present.
 
-    ``board`` is ``bench.attribution.summary`` of the results.
+    ``board`` is ``bench.judge.attribution.summary`` of the results.
     """
     board = board if board is not None else pd.DataFrame()
     sweep = plots.sweep_table(results)

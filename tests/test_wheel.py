@@ -92,7 +92,7 @@ def test_a_venv_inside_another_repository_records_no_foreign_commit(venv, tmp_pa
     other = tmp_path / "other-repo"
     other.mkdir()
     subprocess.run(["git", "init", "-q", str(other)], check=True)
-    res = subprocess.run([str(venv / "bin" / "python"), "-c",
-                          "import json; from mpcbench.bench import meta; print(json.dumps(meta.git_state()))"],
+    code = "import json; from mpcbench.bench.record import meta; print(json.dumps(meta.git_state()))"
+    res = subprocess.run([str(venv / "bin" / "python"), "-c", code],
                          cwd=other, capture_output=True, text=True, check=True)
     assert json.loads(res.stdout)["commit"] is None
