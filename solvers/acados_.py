@@ -45,9 +45,10 @@ from mpcbench.solvers.quiet import quiet
 
 # acados' own return codes -> the step-status vocabulary.
 STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.FAILED, 2: StepStatus.MAX_ITER, 3: StepStatus.FAILED,
-              4: StepStatus.FAILED, 5: StepStatus.SOLVED}
+              4: StepStatus.FAILED, 5: StepStatus.SOLVED, 7: StepStatus.MAX_ITER}
 NATIVE = {0: "ACADOS_SUCCESS", 1: "ACADOS_NAN_DETECTED", 2: "ACADOS_MAXITER", 3: "ACADOS_MINSTEP",
-          4: "ACADOS_QP_FAILURE", 5: "ACADOS_READY"}
+          4: "ACADOS_QP_FAILURE", 5: "ACADOS_READY", 7: "ACADOS_TIMEOUT"}
+TIMEOUT = 7  # timeout_max_time (a step's compute budget) stopped the SQP
 OBSTACLE_UPPER = 1e10  # acados' ACADOS_INFTY: bounds at it are masked out (a finite 1e9 made HPIPM stall)
 
 
@@ -280,7 +281,8 @@ class AcadosBackend:
         total = time.perf_counter() - t0
         return StepResult(u=us[0].copy(), u_plan=us, x_plan=xs, status=step_status,
                           native_status=NATIVE.get(status, str(status)), iterations=iters, cost=cost,
-                          prepare_time=total - inner, inner_time=inner, extra={"reported_time_s": own})
+                          prepare_time=total - inner, inner_time=inner, extra={"reported_time_s": own},
+                          timed_out=status == TIMEOUT)
 
 
 def _cost(cost: Any, problem: OcpProblem, nx: int, nu: int) -> None:

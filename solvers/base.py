@@ -50,6 +50,8 @@ class StepResult:
     prepare_time : seconds spent building the solver's inputs (linearization, updates)
     inner_time : seconds spent inside the solver library itself
     extra : further per-step figures, each a step column declared in the result schema
+    timed_out : the solver's own time limit (a step's compute budget) stopped it: the plan is
+        its last iterate
 
     """
 
@@ -63,6 +65,7 @@ class StepResult:
     prepare_time: float = 0.0
     inner_time: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
+    timed_out: bool = False
 
     @property
     def success(self) -> bool:

@@ -35,6 +35,7 @@ IPOPT_STATUS_MAP = {
 }
 
 # CasADi's unified return status (used for fatrop) -> the step-status vocabulary.
+TIME_LIMITED = frozenset({"Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded"})  # IPOPT's time limits
 UNIFIED_STATUS_MAP = {
     "SOLVER_RET_SUCCESS": StepStatus.SOLVED,
     "SOLVER_RET_LIMITED": StepStatus.MAX_ITER,
@@ -290,5 +291,6 @@ class NlpBackend:
             prepare_time=(t1 - t0) + (t3 - t2),
             inner_time=t2 - t1,
             extra={"reported_time_s": float(stats.get("t_wall_total", float("nan")))},
+            timed_out=native in TIME_LIMITED,
         )
 

@@ -68,6 +68,8 @@ class QpRoute:
         shooting; ``DIRECT``: the direct route of the solver a wrapper calls, else OSQP's)
     modes : ``("sqp", "rti")``, or ``("rti",)`` for routes named by themselves
     what : one line for ``mpcbench solvers``
+    time_limit : the QP solver's own wall-time limit [s] (a setting), set to a step's compute
+        budget; empty where the solver has none
 
     """
 
@@ -84,6 +86,7 @@ class QpRoute:
     reference: str | None = "osqp"
     modes: tuple[str, ...] = ("sqp", "rti")
     what: str = ""
+    time_limit: str = ""
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,8 @@ class BackendSpec:
     hint : how to install it, where that is not a pip extra
     lacks : problem features (``OcpProblem`` fields) it does not implement; a scenario that
         uses one is refused with one line when the grid is loaded (``rejects``)
+    time_limit : the solver's own wall-time limit [s] (a setting), set to a step's compute
+        budget (``budget_ms``); empty where it has none (the harness's budget still holds)
 
     """
 
@@ -121,6 +126,17 @@ class BackendSpec:
     hint: str = ""
     lacks: Mapping[str, str] = field(default_factory=dict)
     limit: str = ""  # what keeps its answers from a profile's judge whatever its settings (empty: nothing)
+    time_limit: str = ""
+
+    def own_limit(self) -> str:
+        """How the solver itself keeps a compute budget, in words (the settings table, ``mpcbench solvers``)."""
+        parts = [f"{self.time_limit} [s]"] if self.time_limit else []
+        if self.qp is not None:
+            if self.options.get("mode") == "sqp":
+                parts.append("the SQP loop stops once the budget is spent")
+            if self.qp.time_limit:
+                parts.append(f"the QP's {self.qp.time_limit} [s]")
+        return "; ".join(parts) or "none: the harness's budget only"
 
     def rejects(self, problem: Any) -> str | None:
         """Why this backend cannot solve ``problem`` (a feature it lacks is in use), or ``None``."""
@@ -157,7 +173,7 @@ class BackendSpec:
                 "options": dict(self.options), "settings": self.settings_for(),
                 "profiles": {p: self.settings_for(p) for p in self.settings},
                 "quirks": sorted(self.quirks | (self.qp.quirks if self.qp else frozenset())),
-                "reference": self.reference, "limit": self.limit}
+                "reference": self.reference, "limit": self.limit, "time_limit": self.own_limit()}
 
 
 def check_policy(profile: str, warm_start: str) -> None:
@@ -201,14 +217,15 @@ _IPOPT_COLD = ("ipopt.warm_start_init_point", "ipopt.mu_init", "ipopt.warm_start
                "ipopt.warm_start_mult_bound_push")
 
 _NLP = "mpcbench.solvers.nlp:NlpBackend"
+_IPOPT_TIME = "ipopt.max_wall_time"  # fatrop has no time limit (iterations only)
 REGISTRY: dict[str, BackendSpec] = {
     "ipopt-ss": BackendSpec(
         _NLP, {"transcription": "single", "solver": "ipopt", "warm_start_multipliers": True},
-        _IPOPT_PROFILES, reference="ipopt-ms", cold_drops=_IPOPT_COLD,
+        _IPOPT_PROFILES, reference="ipopt-ms", cold_drops=_IPOPT_COLD, time_limit=_IPOPT_TIME,
         description="IPOPT on the single-shooting NLP (controls only), primal-dual warm start"),
     "ipopt-ms": BackendSpec(
         _NLP, {"transcription": "multiple", "solver": "ipopt", "warm_start_multipliers": True},
-        _IPOPT_PROFILES, cold_drops=_IPOPT_COLD,
+        _IPOPT_PROFILES, cold_drops=_IPOPT_COLD, time_limit=_IPOPT_TIME,
         description="IPOPT on the multiple-shooting NLP (states and controls), primal-dual warm start"),
     "fatrop-ms": BackendSpec(
         _NLP, {"transcription": "multiple", "solver": "fatrop"}, _FATROP_PROFILES,
@@ -223,7 +240,7 @@ for _name in ("ipopt-ms", "ipopt-ss", "fatrop-ms"):
     _twin = REGISTRY[_name]
     REGISTRY[f"{_name}-jit"] = BackendSpec(
         _twin.route, _twin.options, {p: dict(v) | _JIT for p, v in _twin.settings.items()}, _twin.requires,
-        reference=_name, cold_drops=_twin.cold_drops,
+        reference=_name, cold_drops=_twin.cold_drops, time_limit=_twin.time_limit,
         description=_twin.description + "; CasADi JIT-compiled with gcc")
 
 # acados is built from source (`make acados`); its records carry acados' own option names.
@@ -242,6 +259,8 @@ for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
         # acados' libhpipm.so and CasADi's share a soname: whichever loads first serves both, so
         # an acados episode runs in a worker of its own (measured: sqp-hpipm failed after one)
         quirks=frozenset({"own_process"}),
+        # acados' timeout is a code-generation option (one build per budget); RTI solves one QP
+        time_limit="timeout_max_time" if _mode == "sqp" else "",
         description=f"acados {_what}, PARTIAL_CONDENSING_HPIPM, ERK, Gauss-Newton; C code generated per problem")
 
 # Why an RTI backend's steps miss the default judge at times whatever its QP's tolerance: one QP
@@ -278,12 +297,12 @@ DIRECT = "<direct>"  # a wrapper's reference: the solver's own direct route wher
 
 def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping[str, Any] | None = None,
                quirks: frozenset[str] = frozenset(), why: str = "",
-               profiles: Mapping[str, Mapping[str, Any]] | None = None) -> QpRoute:
+               profiles: Mapping[str, Mapping[str, Any]] | None = None, time_limit: str = "") -> QpRoute:
     """A row for one solver behind qpsolvers; its speed is reported against its direct route if any."""
     return QpRoute(f"qpsolvers-{solver}", "mpcbench.solvers.qp.qpsolvers_:QpsolversRoute", form,
                    (Package("qpsolvers"), Package(module)), "qpsolvers", settings or {},
                    profiles=profiles or {}, args={"solver": solver, "form": form}, quirks=quirks,
-                   reference=DIRECT,
+                   reference=DIRECT, time_limit=time_limit,
                    what=f"{form} QP through qpsolvers -> {solver}{why}")
 
 
@@ -296,7 +315,8 @@ def _qpsolvers(solver: str, module: str, form: str = "sparse", settings: Mapping
 # bounded, so that a hang becomes a failed step rather than a stuck run.
 QP_ROUTES: tuple[QpRoute, ...] = (
     QpRoute("osqp", "mpcbench.solvers.qp.osqp_:OsqpRoute", "sparse", (Package("osqp"),), "osqp", _OSQP, _OSQP_RTI,
-            _OSQP_PROFILES, reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)"),
+            _OSQP_PROFILES, reference=None, what="sparse QP through the OSQP API (in-place updates, warm start)",
+            time_limit="time_limit"),
     # HPIPM's stopping tests: stationarity, equalities, inequalities, complementarity. Its "robust" mode
     # at 1e-10 hit iter_max on every fig8-9 QP (the episode ended stuck); "balance" converges.
     QpRoute("hpipm", "mpcbench.solvers.qp.hpipm_:HpipmRoute", "sparse", (), "", {"mode": "speed", "iter_max": 100},
@@ -310,24 +330,26 @@ QP_ROUTES: tuple[QpRoute, ...] = (
             profiles=_eps(1e-9, 1e-3, "eps_abs", "eps_rel"), quirks=frozenset({"no_warm_start"}),
             what="sparse QP through the PIQP API (pattern fixed at setup, values updated in place)"),
     _qpsolvers("clarabel", "clarabel", settings={"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-               profiles=_eps(1e-12, 1e-4, "tol_gap_abs", "tol_gap_rel", "tol_feas")),
+               profiles=_eps(1e-12, 1e-4, "tol_gap_abs", "tol_gap_rel", "tol_feas"), time_limit="time_limit"),
     _qpsolvers("daqp", "daqp", "condensed", profiles=_eps(1e-10, 1e-4, "primal_tol", "dual_tol")),
     _qpsolvers("highs", "highspy", "condensed",
                {"output_flag": False, "time_limit": 1.0, "qp_iteration_limit": 20000},
                frozenset({"finite_bounds", "sparse_only", "no_warm_start"}),
-               profiles=_eps(1e-10, 1e-4, "primal_feasibility_tolerance", "dual_feasibility_tolerance")),
+               profiles=_eps(1e-10, 1e-4, "primal_feasibility_tolerance", "dual_feasibility_tolerance"),
+               time_limit="time_limit"),
     _qpsolvers("osqp", "osqp", settings={"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True},
-               profiles=_OSQP_PROFILES),
+               profiles=_OSQP_PROFILES, time_limit="time_limit"),
     _qpsolvers("piqp", "piqp", profiles=_eps(1e-9, 1e-3, "eps_abs", "eps_rel")),
     _qpsolvers("proxqp", "proxsuite", "condensed", {"eps_abs": 1e-9, "eps_rel": 0.0},
                profiles=_eps(1e-12, 1e-4, "eps_abs")),
     # quadprog (Goldfarb-Idnani, dense active set) has no tolerance: every profile is the same.
     _qpsolvers("quadprog", "quadprog", "condensed", quirks=frozenset({"exact"})),
     _qpsolvers("scs", "scs", settings={"eps_abs": 1e-7, "eps_rel": 1e-7},
-               profiles=_eps(1e-9, 1e-4, "eps_abs", "eps_rel")),
+               profiles=_eps(1e-9, 1e-4, "eps_abs", "eps_rel"), time_limit="time_limit_secs"),
     *(QpRoute(f"cvxpy-{solver}", "mpcbench.solvers.qp.cvxpy_:CvxpyRoute", "sparse",
               (Package("cvxpy"), Package(solver)), "cvxpy", settings, profiles=profiles, args={"solver": solver},
-              modes=("rti",), what=f"the QP built once in cvxpy with Parameters (DPP) -> {solver}")
+              modes=("rti",), time_limit="time_limit",
+              what=f"the QP built once in cvxpy with Parameters (DPP) -> {solver}")
       for solver, settings, profiles in (
           ("osqp", {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}, _OSQP_PROFILES),
           ("clarabel", {}, _eps(1e-10, 1e-4, "tol_gap_abs", "tol_gap_rel", "tol_feas")))),
@@ -466,18 +488,28 @@ def _load(factory: str) -> Any:
     return getattr(importlib.import_module(module_name), cls_name)
 
 
-def create(name: str, profile: str = "default", warm_start: str = "shifted") -> Backend:
-    """Instantiate the backend ``name`` with its settings for ``profile`` and the policy ``warm_start``."""
+def create(name: str, profile: str = "default", warm_start: str = "shifted",
+           budget_s: float | None = None) -> Backend:
+    """Instantiate the backend ``name`` with its settings for ``profile`` and the policy ``warm_start``.
+
+    ``budget_s``: a step's compute budget on this machine, given to the solver's own time
+    limits (``BackendSpec.time_limit``, ``QpRoute.time_limit``, the SQP loop).
+    """
     check_name(name)
     spec = spec_of(name)
     assert spec is not None, name
     settings = spec.settings_for(profile, warm_start)
     cls = _load(spec.route)
     if spec.qp is not None:
+        if budget_s is not None and spec.qp.time_limit:
+            settings[spec.qp.time_limit] = min(budget_s, settings.get(spec.qp.time_limit, budget_s))
         route = _load(spec.qp.factory)(settings, spec.qp.quirks, **spec.qp.args)
         route.warm_start = warm_start
-        backend: Backend = cls(name=name, route=route, warm_start=warm_start, **spec.options)
+        budget = {"budget_s": budget_s} if budget_s is not None else {}
+        backend: Backend = cls(name=name, route=route, warm_start=warm_start, **spec.options, **budget)
     else:
+        if budget_s is not None and spec.time_limit:
+            settings[spec.time_limit] = budget_s
         backend = cls(name=name, settings=settings, warm_start=warm_start, **spec.options)
     return backend
 

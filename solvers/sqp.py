@@ -142,11 +142,13 @@ class SqpBackend:
     """
 
     def __init__(self, name: str, route: QpRoute, mode: str = "sqp", max_iter: int = 50,
-                 tol: float = 1e-6, warm_start: str = "shifted", compiled: bool = False) -> None:
+                 tol: float = 1e-6, warm_start: str = "shifted", compiled: bool = False,
+                 budget_s: float | None = None) -> None:
         if mode not in ("sqp", "rti"):
             raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
         self.name, self.route, self.mode, self.warm_start = name, route, mode, warm_start
         self.max_iter, self.tol, self.compiled = max_iter, tol, compiled
+        self.budget_s = budget_s  # a step's compute budget: no SQP iteration starts that would end past it
 
     def setup(self, problem: OcpProblem) -> None:
         """Build the linearizer and the QP route (compiled: and the QP data's C library)."""
@@ -232,9 +234,8 @@ class SqpBackend:
         return alpha
 
     # -- solve -------------------------------------------------------------------------------
-    def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
-        """One control step: RTI's single QP, or SQP iterations to convergence."""
-        t0 = time.perf_counter()
+    def _start(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The first iterate, as the warm-start policy says, from ``state``."""
         L = self.layout
         if self._prev is None or self.warm_start == "cold":
             xs, us = np.tile(state, (L.N + 1, 1)), np.clip(np.zeros((L.N, L.nu)), L.u_lo, L.u_hi)
@@ -243,12 +244,27 @@ class SqpBackend:
         else:
             xs, us = shift(self._prev[0]), shift(self._prev[1])
         xs[0] = state
+        return xs, us
+
+    def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
+        """One control step: RTI's single QP, or SQP iterations to convergence."""
+        t0 = time.perf_counter()
+        L = self.layout
+        xs, us = self._start(state)
         one_qp = self.mode == "rti" and self._prev is not None
         qp_iters, t_solve, t_own, mu, it = 0, 0.0, 0.0, 0.0, 0
         status, native = StepStatus.MAX_ITER, ""
-        known_iters = True
+        known_iters, timed_out = True, False
         cost = float("nan")
+        t_it = t0
         for it in range(1, (1 if one_qp else self.max_iter) + 1):
+            now = time.perf_counter()
+            # acados' "LAST" heuristic: no iteration starts that would end past the budget if it took
+            # as long as the last one
+            if it > 1 and self.budget_s is not None and 2 * now - t_it - t0 > self.budget_s:
+                it -= 1  # the iterations made
+                status, native, timed_out = StepStatus.MAX_ITER, f"budget spent after {it} SQP iterations", True
+                break
             if self._data is not None:
                 z = L.stack(xs, us)
                 values, head = self._data(z, state)
@@ -263,6 +279,7 @@ class SqpBackend:
             native = sol.native_status
             if not sol.ok:
                 status = sol.status
+                timed_out = self.budget_s is not None and "time" in native.lower()  # the QP's own limit
                 break
             if one_qp:
                 xs, us, status = sol.xs, sol.us, sol.status
@@ -270,6 +287,7 @@ class SqpBackend:
                     cost = sol.objective + self._offset(goal)
                 break
             dx, du = sol.xs - xs, sol.us - us
+            t_it = now  # when this iteration began
             mu = max(mu, 1.1 * sol.multiplier_norm + 1e-3)
             alpha = self._line_search(xs, us, dx, du, state, goal, mu)
             xs, us = xs + alpha * dx, us + alpha * du
@@ -287,5 +305,6 @@ class SqpBackend:
             cost=cost if np.isfinite(cost) else self.cost(xs, us, goal),
             prepare_time=total - t_solve, inner_time=t_solve,
             extra={"sqp_iterations": float(it), "reported_time_s": t_own},
+            timed_out=timed_out,
         )
 

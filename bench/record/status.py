@@ -10,8 +10,10 @@ class Status(StrEnum):
 
     ``converged``: the error reached ``tol``; ``max_steps``: the step limit came first;
     ``stuck``: no progress over ``stuck_window`` steps; ``collision``: the plant path entered
-    an obstacle (``termination`` keeps why the loop ended); ``solver_failed``: the backend
-    returned a non-finite control; ``timeout``: the episode exceeded its wall-clock limit;
+    an obstacle (``termination`` keeps why the loop ended); ``overrun``: the backend missed its
+    compute budget (``budget_ms``) a horizon of steps in a row, or through a whole ``stuck_window``;
+    ``solver_failed``: the backend returned a non-finite control; ``timeout``: the episode exceeded
+    its wall-clock limit;
     ``crashed``: the backend raised or its worker died.
     """
 
@@ -19,6 +21,7 @@ class Status(StrEnum):
     MAX_STEPS = "max_steps"
     STUCK = "stuck"
     COLLISION = "collision"
+    OVERRUN = "overrun"
     SOLVER_FAILED = "solver_failed"
     TIMEOUT = "timeout"
     CRASHED = "crashed"
@@ -43,4 +46,4 @@ class Status(StrEnum):
 
 
 _ORDER = list(Status)
-FAILURES = frozenset({Status.SOLVER_FAILED, Status.TIMEOUT, Status.CRASHED})
+FAILURES = frozenset({Status.OVERRUN, Status.SOLVER_FAILED, Status.TIMEOUT, Status.CRASHED})
