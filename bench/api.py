@@ -259,7 +259,8 @@ def _run_meta(specs: Specs, described: list[Any], more: bool, kind: str, command
         "solvers": sorted(solvers),
         "backends": registry.describe(solvers),
         "scenarios": {label: sc.config() | {
-            "description": sc.description, "figure": sc.figure, "assumptions": list(sc.assumptions),
+            "description": sc.description, "figure": sc.figure,
+            "assumptions": [*sc.assumptions, *sc.lived_notes()],
             "controls": _controls(sc), **({"reference": sc.reference_outcome} if sc.reference else {})}
             for label, sc in ((s.label, s.scenario) for s in described)},
         **({"scenarios_described": SCENARIOS_IN_META} if more else {}),

@@ -55,6 +55,17 @@ def _csv(flag: str, text: str | None) -> list[str] | None:
     return names
 
 
+def _numbers(flag: str, text: str | None) -> list[float] | None:
+    """A comma-separated list of numbers (a grid axis), or ``None``; each checked where it is used."""
+    names = _csv(flag, text)
+    if names is None:
+        return None
+    try:
+        return [float(n) for n in names]
+    except ValueError:
+        raise UsageError(f"{flag} = {text!r}: expected numbers, comma separated") from None
+
+
 def _out(text: str) -> Path:
     if not text.strip():
         raise UsageError(f"out = {text!r}: expected a folder (name the current one as '.')")
@@ -86,8 +97,11 @@ def _select(args: argparse.Namespace, resolve: Resolver | None = None
         solvers = solvers if solvers is not None else g.solvers
     for name in _csv("scenarios", args.scenarios) or []:
         scenarios += builtin(name)
-    axes = {key: names for key, names in (("profile", _csv("profile", args.profile)),
-                                          ("warm_start", _csv("warm-start", args.warm_start))) if names}
+    given = {"profile": _csv("profile", args.profile), "warm_start": _csv("warm-start", args.warm_start),
+             "budget_ms": _numbers("budget-ms", getattr(args, "budget_ms", None)),
+             "cpu_factor": _numbers("cpu-factor", getattr(args, "cpu_factor", None)),
+             "on_overrun": _csv("on-overrun", getattr(args, "on_overrun", None))}
+    axes = {key: names for key, names in given.items() if names}
     if axes and scenarios:
         scenarios = gridlib.vary(scenarios, axes)
     if not scenarios:
@@ -111,7 +125,7 @@ def grid_source(args: argparse.Namespace) -> str | None:
 
     h = hashlib.sha256()
     options = {k: getattr(args, k, None) for k in ("scenarios", "solvers", "profile", "warm_start", "scaling",
-                                                    "max_episodes")}
+                                                    "max_episodes", "budget_ms", "cpu_factor", "on_overrun")}
     h.update(json.dumps([options, metalib.version()], sort_keys=True, default=str).encode())
     try:
         if args.grid:
@@ -428,6 +442,12 @@ def _run_parser(sub: Any) -> None:
                                        f"{', '.join(PROFILES)} (default: each scenario's, 'default')")
     run.add_argument("--warm-start", help="warm-start policies as a grid axis, comma separated: "
                                           f"{', '.join(WARM_STARTS)} (default: each scenario's, 'shifted')")
+    run.add_argument("--budget-ms", help="compute budgets of a step [ms] as a grid axis, comma separated: an "
+                                         "answer later than its budget is not applied (default: none)")
+    run.add_argument("--cpu-factor", help="step times x this before the budget is applied, as a grid axis: "
+                                          "a model of a computer that many times slower (default 1)")
+    run.add_argument("--on-overrun", help="what a step that missed its budget applies, as a grid axis: "
+                                          "previous-plan (default), hold, iterate")
     run.add_argument("--quality", choices=quality.MODES, default="sample",
                      help="measure each plan on the exact NLP against a reference solve: every step, step 0 "
                           "and an eighth of the others (picked by the episode's configuration and step), or "

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcbench.reports import accuracy, plots, speed
+from mpcbench.reports import accuracy, plots, realtime, speed
 from mpcbench.reports.document import (
     Block,
     Bullets,
@@ -460,6 +460,8 @@ def _figures(doc: Document, results: pd.DataFrame, steps: pd.DataFrame, tables: 
     scaling, trend, prediction = tables.get("scaling"), tables.get("trend"), tables.get("prediction_error")
     doc.add(*guarded("Speed", lambda: speed.section(results, steps, scaling, where, meta.get("backends", {}))))
     doc.add(*guarded("Accuracy", lambda: accuracy.section(results)))
+    doc.add(*guarded("Real time", lambda: realtime.section(results, meta.get("backends", {}))))
+    doc.add(*guarded("Under noise and mismatch", lambda: realtime.robust_section(results, meta)))
     if trend is not None and not trend.empty:
         doc.add(*guarded("History", lambda: [
             Heading("History"),

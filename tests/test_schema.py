@@ -23,10 +23,11 @@ PACKAGES = ("solvers", "bench", "reports")
 
 
 def test_status_vocabulary_orders_and_classifies():
-    assert [s.value for s in Status] == ["converged", "max_steps", "stuck", "collision", "solver_failed",
-                                         "timeout", "crashed"]
-    assert [s.severity for s in Status] == list(range(7))
-    assert {s for s in Status if s.failed} == FAILURES == {Status.SOLVER_FAILED, Status.TIMEOUT, Status.CRASHED}
+    assert [s.value for s in Status] == ["converged", "max_steps", "stuck", "collision", "overrun",
+                                         "solver_failed", "timeout", "crashed"]
+    assert [s.severity for s in Status] == list(range(8))
+    assert {s for s in Status if s.failed} == FAILURES == {Status.OVERRUN, Status.SOLVER_FAILED, Status.TIMEOUT,
+                                                           Status.CRASHED}
     assert Status.rank("no such status") > Status.CRASHED.severity
     assert StepStatus.ACCEPTABLE.success and not StepStatus.MAX_ITER.success
 

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any, TypeVar, overload
 
 from mpcbench.bench.define.generators import GeneratorError, Plan, plan
-from mpcbench.bench.define.scenarios import Scenario, builtin, builtin_names, check_studies
+from mpcbench.bench.define.scenarios import BUDGET_KEYS, Scenario, builtin, builtin_names, check_studies
 from mpcbench.solvers.problem import OcpProblem, ProblemError, shown
 
 PROBLEM_KEYS = {f.name for f in fields(OcpProblem)}
@@ -72,10 +72,12 @@ class Grid:
     solvers: list[str] | None = None
     pending: list[Plan] = field(default_factory=list)
     repeats: int = 1
+    budgets: list[dict[str, Any]] = field(default_factory=lambda: [{}])  # the budget axes of ``[grid]``
 
     def with_certified(self, scenarios: list[Scenario]) -> Sources:
-        """Every scenario: the ones read from the file and the resolved ``pending`` ones, repeated."""
-        combos = [{"_rep": r} for r in range(1, self.repeats + 1)] if self.repeats > 1 else [{}]
+        """Every scenario: those read from the file and the resolved ``pending`` ones, at each budget, repeated."""
+        combos = [b | {"_rep": r} for b in self.budgets for r in range(1, self.repeats + 1)] if self.repeats > 1 \
+            else self.budgets
         return self.scenarios + [v for sc in scenarios for v in _vary("grid", sc, combos)]
 
 
@@ -539,11 +541,15 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     repeats = axes.pop("repeats", 1) if isinstance(axes, dict) else 1
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise GridError(f"{path}: grid.repeats = {repeats!r}: expected a positive integer")
-    if pending and axes:
-        raise GridError(f"{path}: grid.{next(iter(axes))}: a [grid] axis would change the problems that "
-                        f"{pending[0].name!r} certifies against its reference; only grid.repeats goes with "
-                        "certify or reference (vary the generator's own parameters, or sweep one)")
+    changing = [k for k in axes if k not in BUDGET_KEYS] if isinstance(axes, dict) else []
+    if pending and changing:
+        raise GridError(f"{path}: grid.{changing[0]}: a [grid] axis would change the problems that "
+                        f"{pending[0].name!r} certifies against its reference; only grid.repeats and the budget "
+                        f"axes ({', '.join(BUDGET_KEYS)}) go with certify or reference (vary the generator's own "
+                        "parameters, or sweep one)")
     combos = _axes(str(path), axes, PROBLEM_KEYS | SCENARIO_KEYS)
+    budgets = _axes(str(path), {k: v for k, v in axes.items() if k in BUDGET_KEYS}, PROBLEM_KEYS | SCENARIO_KEYS) \
+        if pending else [{}]
     if repeats > 1:
         combos = [c | {"_rep": r} for c in combos for r in range(1, repeats + 1)]
     sources = _vary_all(str(path), Sources(scenarios), combos)
@@ -557,4 +563,4 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     if twice:
         raise GridError(f"{path}: scenario {twice[0]!r} is defined twice (a certified generator needs a name "
                         "of its own)")
-    return Grid(scenarios=sources, solvers=solvers, pending=pending, repeats=repeats)
+    return Grid(scenarios=sources, solvers=solvers, pending=pending, repeats=repeats, budgets=budgets)

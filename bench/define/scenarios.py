@@ -52,6 +52,19 @@ def check_studies(names: tuple[str, ...] | list[str], where: str = "studies") ->
 
 
 MAX_STEPS = 100_000  # a closed loop longer than this is a mistake, not a benchmark (and its steps would not fit)
+# What the loop applies when a backend's answer is not there within its budget (``budget_ms``):
+# the previous plan's next control, the last control applied again, or the iterate the solver's
+# own limit stopped it at (when that arrived in time).
+OVERRUN_POLICIES = ("previous-plan", "hold", "iterate")
+MAX_BUDGET_MS = 1e5
+MAX_DELAY = 50
+# The closed-loop settings a robot lives with, left out of ``config`` at these values (ids made
+# before they existed stay the same) and named in the scenario's assumptions otherwise.
+# the settings the reference runs without (``Scenario.nominal``): they leave what certification judged as it was
+BUDGET_KEYS = ("budget_ms", "on_overrun", "cpu_factor")
+LIVED: dict[str, Any] = {"budget_ms": None, "on_overrun": "previous-plan", "cpu_factor": 1.0,
+                         "process_noise": None, "measurement_noise": None, "noise_seed": 0,
+                         "plant_params": (), "actuator_gain": None, "delay_steps": 0}
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +100,18 @@ class Scenario:
     reference : the reference controller's outcome on this scenario (``bench/execute/certify.py``:
         status, steps, final_error, min_clearance, closed_loop_cost), or empty; derived from
         the configuration, so not part of it
+    budget_ms : the compute budget of one step [ms] (``None``: none). Each backend gets its
+        solver's own limit where it has one, and an answer that arrives later is not applied
+    on_overrun : what is applied instead (``OVERRUN_POLICIES``); a horizon of misses in a row
+        ends the loop as ``overrun``
+    cpu_factor : measured step times are multiplied by it before the budget is applied: a
+        model of a computer that many times slower
+    process_noise, measurement_noise : standard deviations per state of the noise added to the
+        plant's state after each step, and to the state the controller is given
+    noise_seed : the seed of both noise sequences: every backend of a scenario meets the same
+    plant_params : the plant's model parameters where they differ from the controller's
+    actuator_gain : per control, the factor the actuators apply to the commanded control
+    delay_steps : the control reaches the plant this many periods after it was computed
 
     """
 
@@ -110,6 +135,15 @@ class Scenario:
     knob: str = ""
     knob_value: float = 0.0
     reference: tuple[tuple[str, Any], ...] = ()
+    budget_ms: float | None = None
+    on_overrun: str = "previous-plan"
+    cpu_factor: float = 1.0
+    process_noise: tuple[float, ...] | None = None
+    measurement_noise: tuple[float, ...] | None = None
+    noise_seed: int = 0
+    plant_params: tuple[tuple[str, float], ...] = ()
+    actuator_gain: tuple[float, ...] | None = None
+    delay_steps: int = 0
 
     def __post_init__(self) -> None:
         check_name(self.name)
@@ -161,6 +195,7 @@ class Scenario:
             raise ProblemError("warm_start", self.warm_start, f"expected one of {', '.join(WARM_STARTS)}")
         if isinstance(self.reference, dict):
             object.__setattr__(self, "reference", tuple(sorted(self.reference.items())))
+        _check_lived(self)
 
     @property
     def reference_outcome(self) -> dict[str, Any]:
@@ -188,7 +223,45 @@ class Scenario:
             # only when they differ from the defaults, so that ids made before they existed hold
             **({"profile": self.profile} if self.profile != "default" else {}),
             **({"warm_start": self.warm_start} if self.warm_start != "shifted" else {}),
+            **{k: _plain(getattr(self, k)) for k, neutral in LIVED.items() if getattr(self, k) != neutral
+               and (k != "on_overrun" or self.budget_ms is not None)
+               and (k != "noise_seed" or self.process_noise is not None or self.measurement_noise is not None)},
         }
+
+    @property
+    def lived(self) -> bool:
+        """Whether the loop is other than nominal: a budget, noise, a plant unlike the model, a delay."""
+        return any(getattr(self, k) != v for k, v in LIVED.items() if k not in ("on_overrun", "noise_seed"))
+
+    def lived_notes(self) -> list[str]:
+        """The closed-loop settings that differ from the nominal loop, one line each (the report's assumptions)."""
+        notes = []
+        if self.budget_ms is not None:
+            notes.append("A compute budget per step (budget_ms, named in the variant; measured times x "
+                         f"cpu_factor): a late answer is not applied, the {self.on_overrun} policy's control is.")
+        elif self.cpu_factor != 1.0:
+            notes.append(f"Step times are scaled by cpu_factor = {self.cpu_factor:g}.")
+        for key in ("process_noise", "measurement_noise"):
+            if getattr(self, key) is not None:
+                notes.append(f"{key} (std per state) {list(getattr(self, key))}, noise_seed {self.noise_seed}: "
+                             "the same sequence for every backend.")
+        if self.plant_params:
+            notes.append(f"The plant's {dict(self.plant_params)} differ from the controller's model "
+                         f"{dict(self.problem.model_params)}.")
+        if self.actuator_gain is not None:
+            notes.append(f"The actuators apply {list(self.actuator_gain)} x the commanded control.")
+        if self.delay_steps:
+            notes.append(f"Each control reaches the plant {self.delay_steps} period(s) after it was computed.")
+        return notes
+
+    @property
+    def native_budget_s(self) -> float | None:
+        """The budget the solver's own limits get on this machine [s]: ``budget_ms`` / ``cpu_factor``."""
+        return self.budget_ms * 1e-3 / self.cpu_factor if self.budget_ms is not None else None
+
+    def nominal(self) -> Scenario:
+        """The scenario without its compute budget (the reference runs so, under the same noise and plant)."""
+        return replace(self, budget_ms=None, on_overrun="previous-plan", cpu_factor=1.0)
 
     def with_(self, **changes: Any) -> Scenario:
         """A copy with scenario and/or problem fields changed (validated again)."""
@@ -197,6 +270,79 @@ class Scenario:
         rest = {k: v for k, v in changes.items() if k not in problem_keys}
         problem = replace(self.problem, **prob) if prob else self.problem
         return replace(self, problem=problem, **rest)
+
+
+def _plain(value: Any) -> Any:
+    """A closed-loop setting as plain data (``config``)."""
+    if isinstance(value, tuple):
+        return {k: v for k, v in value} if value and isinstance(value[0], tuple) else list(value)
+    return value
+
+
+def _positive(name: str, value: Any, most: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= most:
+        most_text = f" up to {most:g}" if most < math.inf else ""
+        raise ProblemError(name, value, f"expected a positive number{most_text}")
+    return float(value)
+
+
+def _per(sc: Scenario, name: str, n: int, what: str, least: float) -> None:
+    """A per-state or per-control list (a single number: the same for each) of numbers >= ``least``."""
+    value = getattr(sc, name)
+    if value is None:
+        return
+    items = [value] * n if isinstance(value, int | float) and not isinstance(value, bool) else value
+    if isinstance(items, str | bytes | dict) or not hasattr(items, "__iter__"):
+        raise ProblemError(name, value, f"expected {n} numbers (one per {what}) or one number")
+    items = list(items)
+    if len(items) != n or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                  and math.isfinite(v) and v >= least for v in items):
+        raise ProblemError(name, value, f"expected {n} finite numbers >= {least:g} (one per {what}) or one number")
+    object.__setattr__(sc, name, tuple(float(v) for v in items))
+
+
+def _check_lived(sc: Scenario) -> None:
+    """Validate the closed-loop settings (``LIVED``), each error naming its field and value."""
+    set_ = object.__setattr__
+    if sc.budget_ms is not None:
+        set_(sc, "budget_ms", _positive("budget_ms", sc.budget_ms, MAX_BUDGET_MS))
+    if sc.on_overrun not in OVERRUN_POLICIES:
+        raise ProblemError("on_overrun", sc.on_overrun, f"expected one of {', '.join(OVERRUN_POLICIES)}")
+    set_(sc, "cpu_factor", _positive("cpu_factor", sc.cpu_factor, 1000.0))
+    model = sc.problem.dynamics
+    _per(sc, "process_noise", model.nx, "state", 0.0)
+    _per(sc, "measurement_noise", model.nx, "state", 0.0)
+    _per(sc, "actuator_gain", model.nu, "control", 0.0)
+    for key in ("process_noise", "measurement_noise"):
+        if getattr(sc, key) is not None and not any(getattr(sc, key)):
+            set_(sc, key, None)  # all zeros is no noise
+    if sc.actuator_gain is not None and all(g == 1.0 for g in sc.actuator_gain):
+        set_(sc, "actuator_gain", None)
+    seed = sc.noise_seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise ProblemError("noise_seed", seed, "expected a non-negative integer")
+    delay = sc.delay_steps
+    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= MAX_DELAY:
+        raise ProblemError("delay_steps", delay, f"expected an integer from 0 to {MAX_DELAY}")
+    set_(sc, "plant_params", _plant_params(sc))
+
+
+def _plant_params(sc: Scenario) -> tuple[tuple[str, float], ...]:
+    """``plant_params`` checked against the model's parameters, as sorted pairs (the model's own left out)."""
+    params = sc.plant_params
+    if isinstance(params, dict):
+        params = tuple(params.items())
+    if isinstance(params, str | bytes) or not all(isinstance(p, tuple | list) and len(p) == 2 for p in params):
+        raise ProblemError("plant_params", sc.plant_params, "expected a table of model parameters")
+    known = dict(sc.problem.dynamics.params)  # the controller's values
+    out = {}
+    for key, value in params:
+        if key not in known:
+            names = ", ".join(known) or "none"
+            raise ProblemError("plant_params", dict(params), f"{key!r} is not a parameter of {sc.problem.model} "
+                               f"(its parameters: {names})")
+        out[str(key)] = _positive(f"plant_params.{key}", value, math.inf)
+    return tuple(sorted((k, v) for k, v in out.items() if v != known[k]))
 
 
 def check_name(name: Any) -> None:
@@ -284,7 +430,36 @@ def _builtin() -> dict[str, list[Scenario]]:
                  plant="euler", solvers=("ipopt-ss", "ipopt-ms"), figure="[1]",
                  assumptions=mehrez_note, description="reference [1] with its obstacle at (0.5, 0.5)"),
     ]
-    return {"paper": paper, "mehrez": mehrez, "robots": _robots()}
+    robots = _robots()
+    return {"paper": paper, "mehrez": mehrez, "robots": robots, "robust": _robust(paper, robots)}
+
+
+ROBUST_NOISE: dict[str, Any] = {"process_noise": (0.003, 0.003, 0.01), "measurement_noise": (0.002, 0.002, 0.005),
+                                "noise_seed": 1, "tol": 0.03}
+
+
+def _robust(paper: list[Scenario], robots: list[Scenario]) -> list[Scenario]:
+    """fig7, fig8-9 and the car through its gap as a robot lives them: noise and a plant unlike the model.
+
+    The noise (the same sequence for every backend) keeps the error from settling below a few
+    centimetres, so the loop stops at ``tol`` = 3 cm.
+    """
+    why = ("Robust set, this suite's choice: process noise std (3 mm, 3 mm, 0.01 rad) a step and measurement "
+           "noise std (2 mm, 2 mm, 0.005 rad), noise_seed 1, tol 3 cm; the plant differs from the model as "
+           "each scenario says.",)
+    by_name = {sc.name: sc for sc in [*paper, *robots] if not sc.variant}
+    made = []
+    for name, plant, what in (
+            ("fig7", {"actuator_gain": (0.9, 0.9)}, "the actuators deliver 90 % of the command"),
+            ("fig8-9", {"actuator_gain": (0.9, 0.9), "delay_steps": 1},
+             "the actuators deliver 90 % of the command, one period late"),
+            ("bicycle-gap", {"plant_params": {"wheelbase": 0.33}},
+             "the car's wheelbase is 0.33 m, the model's 0.3")):
+        base = by_name[name]
+        made.append(base.with_(name=f"{name}-robust", assumptions=(*base.assumptions, *why),
+                               figure="robust", description=f"{name} with noise; {what}",
+                               solvers=("ipopt-ms",), **ROBUST_NOISE, **plant))
+    return made
 
 
 TERMINAL_WEIGHT = (50.0, 50.0, 5.0)

@@ -74,7 +74,8 @@ def key(plan: Plan) -> str:
 
 def reference_spec(sc: Scenario) -> EpisodeSpec:
     """The reference episode of ``sc``: its own problem, the reference backend, high accuracy, no quality."""
-    return EpisodeSpec(sc.with_(profile=REFERENCE_PROFILE, warm_start="shifted"), REFERENCE_SOLVER, "off")
+    ref = sc.nominal().with_(profile=REFERENCE_PROFILE, warm_start="shifted")  # no budget; same noise, plant
+    return EpisodeSpec(ref, REFERENCE_SOLVER, "off")
 
 
 def attach(sc: Scenario, ref: dict[str, Any]) -> Scenario:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 from dataclasses import dataclass
@@ -63,20 +64,25 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     """
     _check_arguments(scenario, solver, quality)
     problem = scenario.problem
-    backend = backend or registry.create(solver, scenario.profile, scenario.warm_start)
+    backend = backend or registry.create(solver, scenario.profile, scenario.warm_start, scenario.native_budget_s)
     t_build = time.perf_counter_ns()
     backend.setup(problem)
     build_time = (time.perf_counter_ns() - t_build) * 1e-9
-    plant = Plant(problem.dynamics, scenario.plant, problem.dt)
-    states, results, times, errors, status, loop_time = _closed_loop(scenario, backend, plant)
-    solve_times = np.array(times, dtype=float) * 1e-9
-    summary, rows = _summarize(scenario, plant, states, results, solve_times, errors, status, build_time,
-                               loop_time)
-    q_rows, q_summary = quality_.assess(problem, scenario.profile, states, results, quality,
+    plant = Plant(plant_model(scenario), scenario.plant, problem.dt)
+    trace, status, loop_time = _closed_loop(scenario, backend, plant)
+    summary, rows = _summarize(scenario, plant, trace, status, build_time, loop_time)
+    # each plan is judged from the state its solver was given (measured, noise and all)
+    q_rows, q_summary = quality_.assess(problem, scenario.profile, trace.seen, trace.results, quality,
                                         episode_id(scenario, solver, None))
     for row, extra in zip(rows, q_rows, strict=True):
         row |= extra
     return Episode(summary | q_summary, rows)
+
+
+def plant_model(scenario: Scenario) -> Any:
+    """The model the plant integrates: the controller's, with ``plant_params`` where they differ."""
+    model = scenario.problem.dynamics
+    return model.bind(dict(scenario.plant_params)) if scenario.plant_params else model
 
 
 def _check_arguments(scenario: Any, solver: Any, quality: Any) -> None:
@@ -89,51 +95,138 @@ def _check_arguments(scenario: Any, solver: Any, quality: Any) -> None:
         raise ValueError(f"quality = {quality!r}: expected one of {', '.join(quality_.MODES)}")
 
 
-def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[
-        list[np.ndarray], list[StepResult], list[int], list[float], Status, float]:
-    """The loop itself: solve, clip, step the plant, test for a stop; nothing else is timed with it."""
-    problem = scenario.problem
-    goal = np.array(problem.goal)
-    u_lo, u_hi = np.array(problem.u_min), np.array(problem.u_max)
+class _Budget:
+    """Which control a step applies: the answer, or, when it missed the step's budget, the policy's.
+
+    A miss: the answer arrived after the budget (measured time x ``cpu_factor``), or the
+    solver's own limit stopped it (then, under ``iterate``, its iterate is applied). A horizon
+    of misses in a row ends the loop (``overrun``): the previous plan has run out.
+    """
+
+    def __init__(self, sc: Scenario) -> None:
+        p = sc.problem
+        self.budget_ns = sc.budget_ms * 1e6 if sc.budget_ms is not None else math.inf
+        self.factor, self.policy, self.horizon = sc.cpu_factor, sc.on_overrun, p.horizon
+        self.lo, self.hi = np.array(p.u_min), np.array(p.u_max)
+        rest = np.clip(np.array(p.u_ref, dtype=float), self.lo, self.hi)
+        self.plan, self.age, self.last = rest[None, :], 0, rest
+        self.streak = self.longest = self.misses = 0
+        self.sources: list[str] = []
+
+    def choose(self, res: StepResult, ns: int) -> np.ndarray | Status | None:
+        """The control to apply (clipped); ``Status.OVERRUN`` when misses end the loop; ``None``: not finite."""
+        late = ns * self.factor > self.budget_ns
+        stopped = res.timed_out and self.policy != "iterate" and self.budget_ns < math.inf
+        if not late and not stopped:
+            u = np.asarray(res.u, dtype=float)
+            if not all(map(math.isfinite, u)):
+                return None
+            self.streak, self.age = 0, 0
+            self.plan = np.clip(np.asarray(res.u_plan, dtype=float).reshape(-1, len(u)), self.lo, self.hi)
+            self.last = np.minimum(np.maximum(u, self.lo), self.hi)
+            self.sources.append("iterate" if res.timed_out and self.budget_ns < math.inf else "answer")
+            return self.last
+        self.misses, self.streak = self.misses + 1, self.streak + 1
+        self.longest = max(self.longest, self.streak)
+        if self.streak >= self.horizon:
+            self.sources.append("none")  # the loop ends here: nothing reaches the plant
+            return Status.OVERRUN
+        self.age += 1
+        if self.policy != "hold" and self.age < len(self.plan):
+            self.last = self.plan[self.age]
+        self.sources.append("hold" if self.policy == "hold" else "previous-plan")
+        return self.last
+
+
+class _Plant:
+    """The plant as the robot has it: noise, a model unlike the controller's, actuator gains, delay."""
+
+    def __init__(self, sc: Scenario, plant: Plant) -> None:
+        nx, _nu = sc.problem.dynamics.nx, sc.problem.dynamics.nu
+        process, measurement = np.random.SeedSequence(sc.noise_seed).spawn(2)  # each its own stream
+        self.w = (np.random.default_rng(process).standard_normal((sc.max_steps, nx)) * np.array(sc.process_noise)
+                  if sc.process_noise is not None else None)
+        self.v = (np.random.default_rng(measurement).standard_normal((sc.max_steps, nx))
+                  * np.array(sc.measurement_noise) if sc.measurement_noise is not None else None)
+        self.gain = np.array(sc.actuator_gain) if sc.actuator_gain is not None else None
+        rest = np.clip(np.array(sc.problem.u_ref, dtype=float), sc.problem.u_min, sc.problem.u_max)
+        self.queue = collections.deque([rest] * sc.delay_steps)
+        self.plant = plant
+
+    def measure(self, x: np.ndarray, k: int) -> np.ndarray:
+        """The state the controller is given at step ``k``."""
+        return x if self.v is None else x + self.v[k]
+
+    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The next state under command ``u``, and the input the plant received."""
+        if self.queue:
+            self.queue.append(u)
+            u = self.queue.popleft()
+        if self.gain is not None:
+            u = self.gain * u
+        x = self.plant.step(x, u)
+        return (x if self.w is None else x + self.w[k]), u
+
+
+@dataclass
+class _Trace:
+    """What the loop records: true and measured states, answers, their times, the plant's inputs."""
+
+    states: list[np.ndarray]
+    seen: list[np.ndarray]
+    results: list[StepResult]
+    times: list[int]
+    inputs: list[np.ndarray]
+    errors: list[float]
+    budget: _Budget
+
+
+def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_Trace, Status, float]:
+    """The loop itself: measure, solve, choose the control, step the plant, test for a stop; nothing else."""
+    goal = np.array(scenario.problem.goal)
     x = np.array(scenario.start)
-    states, results, times = [x], [], []
-    errors = [float(np.linalg.norm(x - goal))]
+    robot, budget = _Plant(scenario, plant), _Budget(scenario)
+    tr = _Trace([x], [], [], [], [], [float(np.linalg.norm(x - goal))], budget)
     status = Status.MAX_STEPS
     perf = time.perf_counter_ns
     t_loop = perf()
-    for _ in range(scenario.max_steps):
-        if errors[-1] <= scenario.tol:
+    for k in range(scenario.max_steps):
+        if tr.errors[-1] <= scenario.tol:
             status = Status.CONVERGED
             break
+        y = robot.measure(x, k)
         t0 = perf()
-        res = backend.solve(x, goal)
-        times.append(perf() - t0)
-        results.append(res)
-        u = np.asarray(res.u, dtype=float)
-        if not all(map(math.isfinite, u)):
-            status = Status.SOLVER_FAILED
+        res = backend.solve(y, goal)
+        tr.times.append(perf() - t0)
+        tr.seen.append(y)
+        tr.results.append(res)
+        u = budget.choose(res, tr.times[-1])
+        if not isinstance(u, np.ndarray):
+            status = Status.SOLVER_FAILED if u is None else u
             break
-        x = plant.step(x, np.minimum(np.maximum(u, u_lo), u_hi))
-        states.append(x)
-        errors.append(math.dist(x, goal))
-        if metrics.is_stuck(errors, scenario.stuck_window, scenario.stuck_tol):
-            status = Status.STUCK
+        x, applied = robot.step(x, u, k)
+        tr.inputs.append(applied)
+        tr.states.append(x)
+        tr.errors.append(math.dist(x, goal))
+        if metrics.is_stuck(tr.errors, scenario.stuck_window, scenario.stuck_tol):
+            # no progress because no answer came in time is the budget's doing, not the formulation's
+            status = Status.OVERRUN if budget.streak >= scenario.stuck_window else Status.STUCK
             break
     else:
-        if errors[-1] <= scenario.tol:
+        if tr.errors[-1] <= scenario.tol:
             status = Status.CONVERGED
-    return states, results, times, errors, status, (perf() - t_loop) * 1e-9
+    return tr, status, (perf() - t_loop) * 1e-9
 
 
-def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], results: list[StepResult],
-               solve_times: np.ndarray, errors: list[float], termination: Status, build_time: float,
+def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status, build_time: float,
                loop_time: float) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     problem = scenario.problem
     model = problem.dynamics
+    states, results = tr.states, tr.results
+    solve_times = np.array(tr.times, dtype=float) * 1e-9
     applied = len(states) - 1  # steps whose control reached the plant
     xs = np.array(states)
-    us = np.clip(np.array([r.u for r in results[:applied]], dtype=float).reshape(applied, model.nu),
-                 problem.u_min, problem.u_max)
+    us = np.array(tr.inputs, dtype=float).reshape(applied, model.nu)  # what the plant received
     clear = np.zeros(0)
     positions = xs[:, list(model.position)]
     if applied:
@@ -145,8 +238,11 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
     at_node = collided and float(np.min(problem.clearance(xs[:, model.position[0]], xs[:, model.position[1]]))) \
         < -COLLISION_TOL
     steady = metrics.steady_mask(len(results))
-    rows = [_row(k, problem, states[k], res, errors[k], float(solve_times[k]),
-                 float(clear[k]) if k < applied else float("nan"), bool(steady[k]))
+    budgeted = scenario.budget_ms is not None
+    rows = [_row(k, problem, states[k], res, tr.errors[k], float(solve_times[k]),
+                 float(clear[k]) if k < applied else float("nan"), bool(steady[k]),
+                 us[k] if k < applied else None,
+                 tr.budget.sources[k] if budgeted and k < len(tr.budget.sources) else "")
             for k, res in enumerate(results)]
     steps = len(results)
     status = Status.COLLISION if collided else termination
@@ -159,7 +255,7 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
         "collision_depth": float(max(0.0, -np.min(clear))) if collided else 0.0,
         "collision_at": ("node" if at_node else "between samples") if collided else "",
         "steps": steps,
-        "final_error": errors[-1],
+        "final_error": tr.errors[-1],
         **{f"final_{n}": float(v) for n, v in zip(model.states, xs[-1], strict=True)},
         **metrics.path_summary(positions, us, problem.dt, clear),
         "closed_loop_cost": _closed_loop_cost(problem, xs[:applied], us),
@@ -169,6 +265,7 @@ def _summarize(scenario: Scenario, plant: Plant, states: list[np.ndarray], resul
                                     [r.success for r in results]),
         "loop_time_s": loop_time,
         "overhead_per_step_s": (loop_time - float(np.sum(solve_times))) / steps if steps else float("nan"),
+        **({"budget_misses": tr.budget.misses, "longest_miss_streak": tr.budget.longest} if budgeted else {}),
     }
     return summary, rows
 
@@ -188,13 +285,16 @@ def _figure(name: str, value: Any) -> float:
 
 
 def _row(k: int, problem: OcpProblem, x: np.ndarray, res: StepResult, error: float, solve_time: float,
-         clearance: float, steady: bool) -> dict[str, Any]:
+         clearance: float, steady: bool, applied: np.ndarray | None, source: str) -> dict[str, Any]:
+    """Step ``k``'s row: ``applied`` the plant's input (``None``: none reached it), ``source`` its origin."""
     model = problem.dynamics
     row: dict[str, Any] = {"step": k, "steady": steady, "t": k * problem.dt}
     row |= {s: float(v) for s, v in zip(model.states, x, strict=True)}
     u = np.asarray(res.u, dtype=float)
     u_clip = np.clip(u, problem.u_min, problem.u_max)
-    row |= {c: float(v) for c, v in zip(model.controls, u_clip, strict=True)}
+    row |= {c: float(v) for c, v in zip(model.controls, u_clip if applied is None else applied, strict=True)}
+    if source:  # under a compute budget: whether the answer was applied, or what instead
+        row |= {"applied": source, "budget_miss": source not in ("answer", "iterate")}
     row["u0_violation"] = float(np.max(np.abs(u - u_clip))) if np.all(np.isfinite(u)) else float("inf")
     row |= {
         "error": error,

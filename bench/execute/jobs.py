@@ -243,6 +243,9 @@ def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:
         "warm_start": sc.warm_start,
         "knob": sc.knob,
         "knob_value": sc.knob_value if sc.knob else float("nan"),
+        "budget_ms": sc.budget_ms if sc.budget_ms is not None else float("nan"),
+        "cpu_factor": sc.cpu_factor,
+        "on_overrun": sc.on_overrun if sc.budget_ms is not None else "",
     }
 
 
@@ -274,7 +277,7 @@ def run_stages(spec: EpisodeSpec) -> Iterator[Any]:
     ident = _identity(spec, sc)
     t0 = time.perf_counter()
     try:
-        backend = registry.create(spec.solver, sc.profile, sc.warm_start)
+        backend = registry.create(spec.solver, sc.profile, sc.warm_start, sc.native_budget_s)
         instrument = spec.solver in registry.INSTRUMENTS  # it solves nothing: no plan quality to measure
         episode = run_episode(sc, spec.solver, backend, "off" if instrument else spec.quality)
     except Exception as exc:  # a crashing backend is a result, not the end of the run
@@ -329,7 +332,7 @@ def reference_of(spec: EpisodeSpec, sc: Scenario, row: dict[str, Any]) -> dict[s
         return sc.reference_outcome
     if spec.quality == "off" or spec.solver in registry.INSTRUMENTS:  # nothing is judged, or nothing solved
         return {}
-    ref = sc.with_(profile=REFERENCE_PROFILE, warm_start="shifted")
+    ref = sc.nominal().with_(profile=REFERENCE_PROFILE, warm_start="shifted")  # the same noise and plant
     if spec.solver == REFERENCE_SOLVER and ref == sc:
         return outcome(row)
     key = episode_id(ref, REFERENCE_SOLVER, None)
