@@ -346,15 +346,19 @@ def sweep_table(results: pd.DataFrame) -> pd.DataFrame:
     return table.rename(columns={"success": "success [%]", "reference": "reference [%]"})
 
 
+def backend_lines(ax: Any, table: pd.DataFrame, x: str, y: str) -> None:
+    """``y`` against ``x``, a line per backend (``table.solver``), each in its own style."""
+    for i, (solver, line) in enumerate(table.groupby("solver", sort=True)):
+        ls, marker = STYLES[i % len(STYLES)]
+        ax.plot(line[x], line[y], ls=ls, marker=marker, ms=4, lw=2.2 - 0.2 * (i % 5), label=str(solver))
+
+
 def sweep(table: pd.DataFrame) -> Image:
     """Success rate against the difficulty knob, a line per backend, one panel per swept generator."""
     panels = list(table.groupby(["scenario", "knob"], sort=True))
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.6), squeeze=False)
     for ax, ((name, knob), sub) in zip(axes[0], panels, strict=True):
-        for i, (solver, line) in enumerate(sub.groupby("solver", sort=True)):
-            ls, marker = STYLES[i % len(STYLES)]
-            ax.plot(line.knob_value, line["success [%]"], ls=ls, marker=marker, ms=4, lw=2.2 - 0.2 * (i % 5),
-                    label=str(solver))
+        backend_lines(ax, sub, "knob_value", "success [%]")
         ref = sub.groupby("knob_value")["reference [%]"].first()
         if ref.notna().any():
             ax.plot(ref.index, ref.to_numpy(), color="black", ls=":", lw=1.2, label="reference")

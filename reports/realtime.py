@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.reports.document import Block, Figure, Heading, Image, Table, Text
-from mpcbench.reports.plots import STYLES, plain_log_ticks, png
+from mpcbench.reports.plots import backend_lines, plain_log_ticks, png
 
 FORMATS = {"reached [%]": ".0f", "success [%]": ".0f", "cost vs reference": ".3f", "best [%]": ".0f",
            "misses [%]": ".1f", "longest streak": ".0f", "holds from [ms]": "sig3"}
@@ -67,9 +67,7 @@ def sweep_figure(table: pd.DataFrame) -> Image:
     panels = list(table.groupby(["cpu_factor", "on_overrun"], sort=True))
     fig, axes = plt.subplots(1, len(panels), figsize=(5.6 * len(panels), 3.8), squeeze=False)
     for ax, ((factor, policy), sub) in zip(axes[0], panels, strict=True):
-        for i, (solver, line) in enumerate(sub.groupby("solver", sort=True)):
-            ls, marker = STYLES[i % len(STYLES)]
-            ax.plot(line.budget_ms, line["reached [%]"], ls=ls, marker=marker, ms=4, lw=2.0, label=str(solver))
+        backend_lines(ax, sub, "budget_ms", "reached [%]")
         ax.set_xscale("log")
         plain_log_ticks(ax.xaxis)
         ax.set_xlabel("budget per step [ms]")

@@ -203,5 +203,5 @@ def test_budget_axes_go_with_a_certified_generator_and_noise_axes_do_not(tmp_pat
     assert [(s.budget_ms, s.cpu_factor) for s in varied] == [(1.0, 1.0), (1.0, 4.0), (5.0, 1.0), (5.0, 4.0)]
     bad = tmp_path / "bad.toml"
     bad.write_text(head + "process_noise = [[0.01, 0.01, 0.0]]\n")
-    with pytest.raises(gridlib.GridError, match="grid.process_noise"):
+    with pytest.raises(gridlib.GridError, match=r"grid\.process_noise"):
         gridlib.load(bad)

@@ -228,11 +228,6 @@ class Scenario:
                and (k != "noise_seed" or self.process_noise is not None or self.measurement_noise is not None)},
         }
 
-    @property
-    def lived(self) -> bool:
-        """Whether the loop is other than nominal: a budget, noise, a plant unlike the model, a delay."""
-        return any(getattr(self, k) != v for k, v in LIVED.items() if k not in ("on_overrun", "noise_seed"))
-
     def lived_notes(self) -> list[str]:
         """The closed-loop settings that differ from the nominal loop, one line each (the report's assumptions)."""
         notes = []

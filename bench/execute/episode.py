@@ -122,7 +122,8 @@ class _Budget:
             if not all(map(math.isfinite, u)):
                 return None
             self.streak, self.age = 0, 0
-            self.plan = np.clip(np.asarray(res.u_plan, dtype=float).reshape(-1, len(u)), self.lo, self.hi)
+            if self.budget_ns < math.inf:  # kept only where a miss may need it
+                self.plan = np.clip(np.asarray(res.u_plan, dtype=float).reshape(-1, len(u)), self.lo, self.hi)
             self.last = np.minimum(np.maximum(u, self.lo), self.hi)
             self.sources.append("iterate" if res.timed_out and self.budget_ns < math.inf else "answer")
             return self.last
