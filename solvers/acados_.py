@@ -10,7 +10,8 @@ and the obstacles as nonlinear constraints ``h(x) = ||p - c|| - (r + r_robot) >=
 acados generates and compiles C code once per problem *structure*: the model and its
 parameters, the integrator, the horizon and step, the number of obstacles and substeps, which
 states are bounded, the mode and the settings (``structure``). Everything else is set at
-run time on every stage after the solver is loaded: the weights (``W``), the goal (``yref``),
+run time on every stage after the solver is loaded: the weights (``W``), the goal or a track's
+reference (``yref`` per stage),
 the bound values, and the obstacles as stage parameters ``p = (x, y, keep-out)`` per obstacle.
 So a grid of obstacle fields of one shape compiles once. The code goes into one folder per
 structure under the build directory (``$MPCBENCH_BUILD_DIR``, set by the harness inside the
@@ -40,7 +41,7 @@ import numpy as np
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.nlp import substep_states
-from mpcbench.solvers.problem import OcpProblem
+from mpcbench.solvers.problem import OcpProblem, horizon_reference
 from mpcbench.solvers.quiet import quiet
 
 # acados' own return codes -> the step-status vocabulary.
@@ -234,14 +235,21 @@ class AcadosBackend:
 
     # -- solve ------------------------------------------------------------------------------
     def _set_goal(self, goal: np.ndarray) -> None:
-        if self._goal is not None and np.array_equal(goal, self._goal):
+        """``yref`` of every stage: the goal (set again only when it changes) or a track's rows."""
+        ref = horizon_reference(goal, self.N, self.nx)
+        if self._goal is not None and np.array_equal(ref, self._goal):
             return
-        yref = np.concatenate([goal, self._u_ref])
+        fixed = np.asarray(goal).ndim == 1
         for solver in {id(self.solver): self.solver, id(self.first): self.first}.values():
-            for k in range(self.N):
-                solver.set(k, "yref", yref)
-            solver.set(self.N, "yref", goal)
-        self._goal = goal.copy()
+            if fixed:  # one yref for stages 0..N-1
+                yref = np.concatenate([ref[0], self._u_ref])
+                for k in range(self.N):
+                    solver.set(k, "yref", yref)
+            else:
+                for k in range(self.N):
+                    solver.set(k, "yref", np.concatenate([ref[k], self._u_ref]))
+            solver.set(self.N, "yref", np.array(ref[self.N]))
+        self._goal = np.array(ref)
 
     def _shift(self) -> None:
         xs, us = self._last  # the iterate the last solve returned (no second read from acados)

@@ -88,7 +88,12 @@ class Backend(Protocol):
         ...
 
     def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
-        """Solve the OCP from ``state`` towards ``goal``."""
+        """Solve the OCP from ``state`` towards ``goal``.
+
+        ``goal`` is the goal state (nx,), or on a track the state reference of nodes 0..N,
+        shape (N + 1, nx) (``problem.horizon_reference`` turns either into the latter). A
+        backend that takes only the former declares ``lacks = {"track": ...}`` in its record.
+        """
         ...
 
 

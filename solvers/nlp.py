@@ -1,7 +1,8 @@
 """IPOPT and fatrop (CasADi ``nlpsol`` plugins) on single- and multiple-shooting NLPs.
 
 The NLP is built once per episode with SX expressions, parametric in the current state
-and the goal (``p = [x0; goal]``), and solved with ``casadi.nlpsol`` directly (no Opti in
+and the state reference of every node (``p = [x0; ref_0; ...; ref_N]``: a fixed goal repeated,
+or a track along the horizon), and solved with ``casadi.nlpsol`` directly (no Opti in
 the timed loop). Each solve is warm-started with the previous solution shifted by one
 stage (last stage repeated), as in the paper's reference code; in multiple shooting the
 first node of the guess is set to the measured state.
@@ -20,7 +21,7 @@ import numpy as np
 
 from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.integrators import discretize
-from mpcbench.solvers.problem import OcpProblem
+from mpcbench.solvers.problem import OcpProblem, horizon_reference
 
 # Native IPOPT return statuses -> the step-status vocabulary; anything else is FAILED.
 IPOPT_STATUS_MAP = {
@@ -133,14 +134,14 @@ class NlpBackend:
         nx, nu, n = model.nx, model.nu, problem.horizon
         F = discretize(model, problem.integrator, problem.dt)
         self._Fh = discretize(model, problem.integrator)  # the step length as an input (substeps)
-        p = ca.SX.sym("p", 2 * nx)
-        x0, goal = p[:nx], p[nx:]
+        p = ca.SX.sym("p", nx * (n + 2))
+        x0, ref = p[:nx], [p[nx * (k + 1): nx * (k + 2)] for k in range(n + 1)]
         if self.transcription == "single":
             w, xs, us, g, lbg, ubg = self._single(problem, F, x0)
         else:
             w, xs, us, g, lbg, ubg = self._multiple(problem, F, x0)
-        cost = sum((stage_cost(problem, xs[k], us[k], goal) for k in range(n)), ca.SX(0))
-        cost += terminal_cost(problem, xs[n], goal)
+        cost = sum((stage_cost(problem, xs[k], us[k], ref[k]) for k in range(n)), ca.SX(0))
+        cost += terminal_cost(problem, xs[n], ref[n])
         nlp = {"x": w, "f": cost, "g": ca.vertcat(*g), "p": p}
         options = dict(self.options)
         where = Path.cwd()
@@ -159,7 +160,7 @@ class NlpBackend:
         self._trajectory = ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
         self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         self._lbx, self._ubx = self._variable_bounds(problem)
-        self._nu = nu
+        self._nu, self._nx = nu, nx
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._lam: tuple[Any, Any] | None = None
 
@@ -250,7 +251,7 @@ class NlpBackend:
 
     def solve(self, state: np.ndarray, goal: np.ndarray,
               plan: tuple[np.ndarray, np.ndarray] | None = None) -> StepResult:
-        """Solve the NLP from ``state``, started as the warm-start policy says (or from ``plan``).
+        """Solve the NLP from ``state`` towards ``goal`` (nx,) or along a reference (N+1, nx).
 
         ``plan`` (states, controls) replaces the policy's guess, without multipliers: the
         quality check's reference solve starts from the plan it judges.
@@ -258,7 +259,7 @@ class NlpBackend:
         t0 = time.perf_counter()
         args: dict[str, Any] = {
             "x0": self._guess(state, plan),
-            "p": np.concatenate([state, goal]),
+            "p": np.concatenate([state, horizon_reference(goal, self.problem.horizon, self._nx).ravel()]),
             "lbx": self._lbx,
             "ubx": self._ubx,
             "lbg": self._lbg,

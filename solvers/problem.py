@@ -312,3 +312,18 @@ class OcpProblem:
                 value = [list(v) if isinstance(v, tuple) else v for v in value]
             out[f.name] = value
         return out
+
+
+def horizon_reference(goal: Any, horizon: int, nx: int) -> np.ndarray:
+    """The state reference of nodes 0..N, shape (N + 1, nx): a goal (nx,) repeated, or a track's rows.
+
+    Every backend takes either: a fixed goal (point stabilization) or the reference a tracking
+    scenario gives along the horizon. Any other shape is a ``ValueError`` naming it.
+    """
+    ref = np.asarray(goal, dtype=float)
+    if ref.shape == (nx,):
+        return np.broadcast_to(ref, (horizon + 1, nx))
+    if ref.shape != (horizon + 1, nx):
+        raise ValueError(f"goal of shape {ref.shape}: expected ({nx},) or a reference of shape "
+                         f"({horizon + 1}, {nx})")
+    return ref

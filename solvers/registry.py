@@ -106,7 +106,8 @@ class BackendSpec:
     description : one line for ``mpcbench solvers``
     cold_drops : settings that make no sense without a warm start, left out under ``cold``
     hint : how to install it, where that is not a pip extra
-    lacks : problem features (``OcpProblem`` fields) it does not implement; a scenario that
+    lacks : problem features (``OcpProblem`` fields, or ``track``: a reference along the
+        horizon, shape (N + 1, nx), as ``solve``'s goal) it does not implement; a scenario that
         uses one is refused with one line when the grid is loaded (``rejects``)
     time_limit : the solver's own wall-time limit [s] (a setting), set to a step's compute
         budget (``budget_ms``); empty where it has none (the harness's budget still holds)
@@ -138,13 +139,14 @@ class BackendSpec:
                 parts.append(f"the QP's {self.qp.time_limit} [s]")
         return "; ".join(parts) or "none: the harness's budget only"
 
-    def rejects(self, problem: Any) -> str | None:
+    def rejects(self, problem: Any, track: bool = False) -> str | None:
         """Why this backend cannot solve ``problem`` (a feature it lacks is in use), or ``None``."""
         uses = {"obstacle_substeps": bool(problem.obstacle_substeps and problem.obstacles),
                 "full_weights": not problem.diagonal_weights,
-                "terminal_box": problem.terminal_min is not None}
+                "terminal_box": problem.terminal_min is not None, "track": track}
         shown = {"obstacle_substeps": f"obstacle_substeps = {problem.obstacle_substeps}",
-                 "full_weights": "a non-diagonal weight matrix", "terminal_box": "a terminal box"}
+                 "full_weights": "a non-diagonal weight matrix", "terminal_box": "a terminal box",
+                 "track": "a track"}
         for feature, why in self.lacks.items():
             if uses.get(feature):
                 return f"{shown[feature]}: {why}"

@@ -29,7 +29,7 @@ from mpcbench.solvers.base import StepResult, StepStatus
 from mpcbench.solvers.buffered import Buffered
 from mpcbench.solvers.integrators import discretize
 from mpcbench.solvers.nlp import shift, substep_states
-from mpcbench.solvers.problem import OcpProblem
+from mpcbench.solvers.problem import OcpProblem, horizon_reference
 from mpcbench.solvers.qp.forms import Layout, QpSolution, SparsePattern, StageData
 
 ARMIJO = 1e-4
@@ -175,7 +175,8 @@ class SqpBackend:
         p = xs[1:, list(self.layout.pos)]  # nodes 1..N
         normal, d = self._half_planes(p)
         sub_a, sub_b = self._substep_rows(xs, us)
-        return StageData(state, goal, A, B, c, normal, d, sub_a, sub_b)
+        ref = horizon_reference(goal, self.layout.N, self.layout.nx)
+        return StageData(state, ref, A, B, c, normal, d, sub_a, sub_b)
 
     def _half_planes(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normals (..., M, 2) and offsets (..., M) of the half-planes ``n . p >= d`` at points p (..., 2)."""
@@ -201,7 +202,7 @@ class SqpBackend:
         return self.layout.cost(xs, us, goal)
 
     def _offset(self, goal: np.ndarray) -> float:
-        """The cost's constant beyond the QP objective (``Layout.cost_offset``), kept per goal."""
+        """The cost's constant beyond the QP objective (``Layout.cost_offset``), kept per reference."""
         if self._offset_goal is None or not np.array_equal(goal, self._offset_goal):
             self._offset_goal, self._offset_value = goal.copy(), self.layout.cost_offset(goal)
         return self._offset_value
@@ -250,6 +251,7 @@ class SqpBackend:
         """One control step: RTI's single QP, or SQP iterations to convergence."""
         t0 = time.perf_counter()
         L = self.layout
+        goal = horizon_reference(goal, L.N, L.nx)  # the reference of nodes 0..N
         xs, us = self._start(state)
         one_qp = self.mode == "rti" and self._prev is not None
         qp_iters, t_solve, t_own, mu, it = 0, 0.0, 0.0, 0.0, 0

@@ -52,20 +52,18 @@ class CvxpyRoute:
         N, nx, nu, M = layout.N, layout.nx, layout.nu, layout.n_obs
         self.layout = layout
         X, U = cp.Variable((N + 1, nx)), cp.Variable((N, nu))
-        self._x0, self._goal = cp.Parameter(nx), cp.Parameter(nx)
+        self._x0, self._goal = cp.Parameter(nx), cp.Parameter((N + 1, nx))  # the reference of nodes 0..N
         self._A = [cp.Parameter((nx, nx)) for _ in range(N)]
         self._B = [cp.Parameter((nx, nu)) for _ in range(N)]
         self._c = cp.Parameter((N, nx))
         cons = [X[0] == self._x0]
         self._dyn = [X[k + 1] == self._A[k] @ X[k] + self._B[k] @ U[k] + self._c[k] for k in range(N)]
         cons += self._dyn
-        ones = np.ones((N, 1))
-        goal_rows = ones @ cp.reshape(self._goal, (1, nx), order="C")
         # x' W x = ||x' F||^2 with W = F F' (a PSD factor), so full matrices stay DPP sums of squares
-        cost = cp.sum_squares((X[:-1] - goal_rows) @ factor(layout.q))
+        cost = cp.sum_squares((X[:-1] - self._goal[:-1]) @ factor(layout.q))
         cost += cp.sum_squares((U - np.tile(layout.u_ref, (N, 1))) @ factor(layout.r))
         if np.any(layout.p):
-            cost += cp.sum_squares(factor(layout.p).T @ (X[N] - self._goal))
+            cost += cp.sum_squares(factor(layout.p).T @ (X[N] - self._goal[N]))
         cons += [U >= np.tile(layout.u_lo, (N, 1)), U <= np.tile(layout.u_hi, (N, 1))]
         node_bounds = ((slice(1, N), layout.x_lo, layout.x_hi), (slice(N, N + 1), layout.xN_lo, layout.xN_hi))
         for rows, lo, hi in node_bounds:

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mpcbench.solvers.base import StepStatus
-from mpcbench.solvers.problem import OcpProblem
+from mpcbench.solvers.problem import OcpProblem, horizon_reference
 
 
 @dataclass(frozen=True)
@@ -88,15 +88,20 @@ class Layout:
         return np.concatenate([np.broadcast_to(self.q, (self.N - 1, self.nx, self.nx)), self.p[None]])
 
     def cost(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
-        """The problem's objective of a trajectory."""
+        """The problem's objective of a trajectory towards ``goal`` (nx,) or a reference (N+1, nx)."""
         dx, du = xs - goal, us - self.u_ref
         stage = np.sum((dx[:-1] @ self.q) * dx[:-1]) + np.sum((du @ self.r) * du)
         return float(stage + dx[-1] @ self.p @ dx[-1])
 
     def cost_offset(self, goal: np.ndarray) -> float:
         """``cost - (1/2 z'Hz + q'z)`` of the sparse form (q = ``linear_cost``): 1/2 z_ref' H z_ref."""
-        zref = np.concatenate([np.tile(np.concatenate([goal, self.u_ref]), self.N), goal])
+        zref = self.reference(goal)
         return 0.5 * float(zref @ (self.hessian @ zref))
+
+    def reference(self, goal: np.ndarray) -> np.ndarray:
+        """z_ref: the state reference of every node (``goal`` (nx,) or (N+1, nx)) and ``u_ref``, stacked."""
+        ref = horizon_reference(goal, self.N, self.nx)
+        return self.stack(ref, np.broadcast_to(self.u_ref, (self.N, self.nu)))
 
     def cost_gradient(self, xs: np.ndarray, us: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of ``cost`` in the states (N+1, nx) and the controls (N, nu)."""
@@ -128,7 +133,7 @@ class StageData:
     """The linearization of one SQP iterate."""
 
     x0: np.ndarray  # measured state
-    goal: np.ndarray
+    goal: np.ndarray  # (N+1, nx) the state reference of nodes 0..N (a fixed goal repeated)
     A: np.ndarray  # (N, nx, nx)
     B: np.ndarray  # (N, nx, nu)
     c: np.ndarray  # (N, nx)
@@ -141,8 +146,9 @@ class StageData:
     def zero(cls, layout: Layout) -> StageData:
         """All-zero data of ``layout``'s shapes (to fix a pattern before the first linearization)."""
         N, nx, nu, M, S = layout.N, layout.nx, layout.nu, layout.n_obs, layout.n_sub
-        return cls(np.zeros(nx), np.zeros(nx), np.zeros((N, nx, nx)), np.zeros((N, nx, nu)), np.zeros((N, nx)),
-                   np.zeros((N, M, 2)), np.zeros((N, M)), np.zeros((N, S, nx + nu)), np.zeros((N, S)))
+        return cls(np.zeros(nx), np.zeros((N + 1, nx)), np.zeros((N, nx, nx)), np.zeros((N, nx, nu)),
+                   np.zeros((N, nx)), np.zeros((N, M, 2)), np.zeros((N, M)), np.zeros((N, S, nx + nu)),
+                   np.zeros((N, S)))
 
 
 @dataclass
@@ -182,9 +188,8 @@ def hessian(layout: Layout) -> sp.csc_matrix:
 
 
 def linear_cost(layout: Layout, goal: np.ndarray) -> np.ndarray:
-    """q = -H z_ref of the sparse form."""
-    zref = np.concatenate([np.tile(np.concatenate([goal, layout.u_ref]), layout.N), goal])
-    return -(hessian(layout) @ zref)
+    """q = -H z_ref of the sparse form (``goal`` (nx,) or a reference (N+1, nx))."""
+    return -(hessian(layout) @ layout.reference(goal))
 
 
 def variable_bounds(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
@@ -351,7 +356,7 @@ def condense(layout: Layout, stage: StageData) -> Condensed:
         gamma[k][:, k * nu:(k + 1) * nu] = stage.B[k]
     gam = gamma.reshape(N * nx, N * nu)
     w_gam = np.einsum("kij,kjl->kil", layout.node_weights, gamma).reshape(N * nx, N * nu)
-    w_dev = np.einsum("kij,kj->ki", layout.node_weights, s - stage.goal).ravel()
+    w_dev = np.einsum("kij,kj->ki", layout.node_weights, s - stage.goal[1:]).ravel()
     rbar = np.kron(np.eye(N), layout.r)
     H = 2.0 * (gam.T @ w_gam) + 2.0 * rbar
     f = 2.0 * gam.T @ w_dev - 2.0 * rbar @ np.tile(layout.u_ref, N)
@@ -409,6 +414,6 @@ def dynamics_multipliers(layout: Layout, stage: StageData, cq: Condensed, xs: np
         np.add.at(row_terms, cq.row_node, z[:, None] * cq.row_grad)
     for k in range(N, 0, -1):
         w = layout.p if k == N else layout.q
-        grad = 2.0 * w @ (xs[k] - stage.goal) + row_terms[k]
+        grad = 2.0 * w @ (xs[k] - stage.goal[k]) + row_terms[k]
         lam[k - 1] = grad + (stage.A[k].T @ lam[k] if k < N else 0.0)
     return lam[:N]
