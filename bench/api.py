@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from mpcbench.bench import studies
@@ -249,6 +250,12 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
     return result
 
 
+def _track_path(sc: Any) -> list[list[float]]:
+    """A track's positions, 400 points over its duration (the report draws it)."""
+    t = np.linspace(0.0, sc.track.duration, 400)
+    return [[round(float(x), 5), round(float(y), 5)] for x, y in sc.track.poses(t)[:, :2]]
+
+
 def _run_meta(specs: Specs, described: list[Any], more: bool, kind: str, command: str, wanted: list[str],
               opts: runner.RunOptions, certified: list[certifylib.Certification]) -> dict[str, Any]:
     """run.json's fields: the machine, the command, the backends and scenarios, the verdict's rules."""
@@ -261,7 +268,8 @@ def _run_meta(specs: Specs, described: list[Any], more: bool, kind: str, command
         "scenarios": {label: sc.config() | {
             "description": sc.description, "figure": sc.figure,
             "assumptions": [*sc.assumptions, *sc.lived_notes()],
-            "controls": _controls(sc), **({"reference": sc.reference_outcome} if sc.reference else {})}
+            "controls": _controls(sc), **({"reference": sc.reference_outcome} if sc.reference else {}),
+            **({"track_path": _track_path(sc)} if sc.track is not None else {})}
             for label, sc in ((s.label, s.scenario) for s in described)},
         **({"scenarios_described": SCENARIOS_IN_META} if more else {}),
         **({"certification": [{"name": c.name, "kind": c.kind, "certify": c.certify, "count": c.count,

@@ -106,11 +106,22 @@ def _scene(ax: Any, config: dict[str, Any]) -> None:
         ax.add_patch(Circle((obs["x"], obs["y"]), obs["radius"], color="0.4", alpha=0.8))
         ax.add_patch(Circle((obs["x"], obs["y"]), obs["radius"] + prob["robot_radius"], fill=False,
                             ls=":", color="0.4"))
+    drawn = track_path(config)
+    if drawn is not None:
+        ax.plot(drawn[:, 0], drawn[:, 1], "--", color="tab:green", lw=1.0, alpha=0.8, zorder=1)
     start, goal = config["start"], prob["goal"]
-    _pose(ax, start[0], start[1], start[2], "k", "start")
-    _pose(ax, goal[0], goal[1], goal[2], "tab:red", "goal")
+    same = np.allclose(start[:3], goal[:3])  # a closed track ends where it began
+    _pose(ax, start[0], start[1], start[2], "k", "start = goal" if same else "start")
+    if not same:
+        _pose(ax, goal[0], goal[1], goal[2], "tab:red", "goal")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
+
+
+def track_path(config: dict[str, Any]) -> np.ndarray | None:
+    """The positions of a scenario's track (run.json's ``track_path``), or ``None`` without one."""
+    path = config.get("track_path")
+    return np.asarray(path, dtype=float).reshape(-1, 2) if path else None
 
 
 def _xy(steps: pd.DataFrame, final: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -180,6 +191,8 @@ def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, n
     if drew_pred:
         parts.append(f"thin black lines with dots: the predicted horizon (its nodes) every {every_k} steps")
     parts.append(f"hollow circles: the robot every {every_k} steps")
+    if track_path(config) is not None:
+        parts.append("green dashes: the track")
     if prob["obstacles"]:
         parts.append("grey: obstacle, dotted: obstacle grown by the robot radius")
     if drew_cut:

@@ -1,4 +1,8 @@
-"""The real-time section: success against a step's compute budget, per backend, and where each breaks."""
+"""Closed loops as a robot lives them: real time, noise and mismatch, tracking.
+
+The real-time section shows success against a step's compute budget, per backend, and where
+each breaks; then the backends ranked under noise and mismatch, and how each followed a track.
+"""
 
 from __future__ import annotations
 
@@ -147,3 +151,41 @@ def section(results: pd.DataFrame, backends: dict[str, dict[str, object]]) -> li
                Table("Success and misses per budget", table, formats=FORMATS),
                Table("The solvers' own time limits", limits)]
     return blocks
+
+
+def tracking_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Per tracking scenario and backend: how closely it followed the track, and at what cost."""
+    if "track" not in results:
+        return pd.DataFrame()
+    eps = results[results.track.fillna("") != ""]
+    if eps.empty:
+        return pd.DataFrame()
+    table = eps.assign(rms=1e3 * eps.tracking_rms, most=1e3 * eps.tracking_max,
+                       median=1e3 * eps.solve_time_median_s)
+    table = table.groupby(["scenario", "track", "solver"], sort=True).agg(
+        episodes=("status", "size"), success=("succeeded", lambda s: 100.0 * float(s.mean())),
+        rms=("rms", "median"), most=("most", "max"), cost=("closed_loop_cost", "median"),
+        accurate=("success_rate", "median"), median=("median", "median")).reset_index()
+    table = table.sort_values(["scenario", "rms"], kind="stable")
+    return table.rename(columns={"solver": "backend", "success": "success [%]", "rms": "tracking rms [mm]",
+                                 "most": "tracking max [mm]", "cost": "closed-loop cost",
+                                 "accurate": "accurate steps", "median": "median step [ms]"})
+
+
+def tracking_section(results: pd.DataFrame) -> list[Block]:
+    """How each backend followed each track, or nothing when no scenario has one."""
+    table = tracking_table(results)
+    if table.empty:
+        return []
+    return [Heading("Tracking"),
+            Text("Episodes that follow a track: the stage cost of node k takes the track's pose at time t + k dt, "
+                 "and the loop may end only after the track does (then within tol of its last pose). "
+                 "`tracking rms` and `tracking max`: the distance of the robot's position from the track's at "
+                 "each step while the track lasts (the median over episodes, and the largest); `closed-loop "
+                 "cost`: the stage cost against the moving reference, summed along the applied trajectory. "
+                 "Backends that solve the same problem exactly follow the same path; a backend far from them "
+                 "lagged or cut the curve (its trajectory figure shows where)."),
+            Table("How each backend followed each track", table,
+                  formats=FORMATS | {"tracking rms [mm]": ".2f", "tracking max [mm]": ".2f",
+                                     "closed-loop cost": ".3f", "accurate steps": ".2f",
+                                     "median step [ms]": "sig3"})]

@@ -462,6 +462,7 @@ def _figures(doc: Document, results: pd.DataFrame, steps: pd.DataFrame, tables: 
     doc.add(*guarded("Accuracy", lambda: accuracy.section(results)))
     doc.add(*guarded("Real time", lambda: realtime.section(results, meta.get("backends", {}))))
     doc.add(*guarded("Under noise and mismatch", lambda: realtime.robust_section(results, meta)))
+    doc.add(*guarded("Tracking", lambda: realtime.tracking_section(results)))
     if trend is not None and not trend.empty:
         doc.add(*guarded("History", lambda: [
             Heading("History"),

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar, overload
 
+from mpcbench.bench.define import tracks
 from mpcbench.bench.define.generators import GeneratorError, Plan, plan
 from mpcbench.bench.define.scenarios import BUDGET_KEYS, Scenario, builtin, builtin_names, check_studies
 from mpcbench.solvers.problem import OcpProblem, ProblemError, shown
@@ -404,7 +405,8 @@ def _base(where: str, base: Any, earlier: dict[str, Scenario]) -> Scenario:
                         f"known: {', '.join(known)}") from None
 
 
-def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -> list[Source]:
+def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario],
+              folder: Path | None = None) -> list[Source]:
     _unknown(where, set(entry), ENTRY_KEYS)
     name = entry.get("name")
     if not isinstance(name, str) or not name:
@@ -439,6 +441,9 @@ def _scenario(where: str, entry: dict[str, Any], earlier: dict[str, Scenario]) -
             raise GridError(f"{where}: {key} = {settings[key]!r}: expected a string")
     base = _base(where, entry["base"], earlier) if "base" in entry else None
     try:
+        if "track" in settings:  # a CSV track's file is read from the grid file's folder
+            settings["track"] = tracks.parse(settings["track"], folder)
+            settings.setdefault("start", None)  # a new track starts the robot on it
         if base is not None:
             scenario = base.with_(name=name, variant="", figure="", **settings)
         else:
@@ -525,7 +530,7 @@ def load(path: Path, max_episodes: int = MAX_EPISODES) -> Grid:
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise GridError(f"{path}: scenario[{i}]: expected a [[scenario]] table")
-        scenarios.append(_scenario(f"{path}: scenario[{i}]", entry, earlier))
+        scenarios.append(_scenario(f"{path}: scenario[{i}]", entry, earlier, path.parent))
     gens = data.get("generator", [])
     if not isinstance(gens, list):
         raise GridError(f"{path}: generator = {gens!r}: expected [[generator]] tables")

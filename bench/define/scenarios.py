@@ -112,6 +112,11 @@ class Scenario:
     plant_params : the plant's model parameters where they differ from the controller's
     actuator_gain : per control, the factor the actuators apply to the commanded control
     delay_steps : the control reaches the plant this many periods after it was computed
+    track : a reference that moves (``bench/define/tracks.py``; a table as in TOML, or a
+        ``Track``): the stage cost of node k follows the track's pose at time ``t + k dt``, the
+        goal becomes its last pose, the start (when left at the origin) its first. The loop
+        converges only once the track has ended; ``tracking_rms`` and ``tracking_max`` measure
+        the position error along it
 
     """
 
@@ -144,6 +149,7 @@ class Scenario:
     plant_params: tuple[tuple[str, float], ...] = ()
     actuator_gain: tuple[float, ...] | None = None
     delay_steps: int = 0
+    track: Any = None
 
     def __post_init__(self) -> None:
         check_name(self.name)
@@ -165,8 +171,10 @@ class Scenario:
             if name in _HARNESS_STEP_COLUMNS or name.startswith("pred_"):
                 raise ProblemError("model", self.problem.model, f"its state or control {name!r} would replace the "
                                    "harness's step column of that name; rename it")
-        if isinstance(self.start, str | bytes) or not all(
-                isinstance(v, numbers.Real) and not isinstance(v, bool) for v in self.start):
+        if self.track is not None:
+            _follow(self)
+        if (self.start is None or isinstance(self.start, str | bytes) or not hasattr(self.start, "__iter__")
+                or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in self.start)):
             raise ProblemError("start", self.start, f"expected {nx} finite numbers")
         start = tuple(float(v) for v in self.start)
         if len(start) != nx or not all(math.isfinite(v) for v in start):
@@ -226,11 +234,12 @@ class Scenario:
             **{k: _plain(getattr(self, k)) for k, neutral in LIVED.items() if getattr(self, k) != neutral
                and (k != "on_overrun" or self.budget_ms is not None)
                and (k != "noise_seed" or self.process_noise is not None or self.measurement_noise is not None)},
+            **({"track": self.track.config()} if self.track is not None else {}),
         }
 
     def lived_notes(self) -> list[str]:
         """The closed-loop settings that differ from the nominal loop, one line each (the report's assumptions)."""
-        notes = []
+        notes = [self.track.describe()] if self.track is not None else []
         if self.budget_ms is not None:
             notes.append("A compute budget per step (budget_ms, named in the variant; measured times x "
                          f"cpu_factor): a late answer is not applied, the {self.on_overrun} policy's control is.")
@@ -258,6 +267,20 @@ class Scenario:
         """The scenario without its compute budget (the reference runs so, under the same noise and plant)."""
         return replace(self, budget_ms=None, on_overrun="previous-plan", cpu_factor=1.0)
 
+    def reference_states(self, steps: int) -> np.ndarray:
+        """The state reference at times ``0, dt, ..., (steps + N) dt``, shape (steps + N + 1, nx).
+
+        A track's pose in the model's position and heading, the goal's value in any other state;
+        without a track, the goal repeated.
+        """
+        p, model = self.problem, self.problem.dynamics
+        ref = np.tile(np.array(p.goal, dtype=float), (steps + p.horizon + 1, 1))
+        if self.track is not None:
+            pose = self.track.poses(np.arange(steps + p.horizon + 1) * p.dt)
+            ref[:, list(model.position)] = pose[:, :2]
+            ref[:, model.heading] = pose[:, 2]
+        return ref
+
     def with_(self, **changes: Any) -> Scenario:
         """A copy with scenario and/or problem fields changed (validated again)."""
         problem_keys = {f.name for f in fields(OcpProblem)}
@@ -265,6 +288,31 @@ class Scenario:
         rest = {k: v for k, v in changes.items() if k not in problem_keys}
         problem = replace(self.problem, **prob) if prob else self.problem
         return replace(self, problem=problem, **rest)
+
+
+def _follow(sc: Scenario) -> None:
+    """Validate ``track`` and make the goal its last pose, the start (``None`` or the origin) its first."""
+    from mpcbench.bench.define import tracks
+
+    track = tracks.parse(sc.track)
+    object.__setattr__(sc, "track", track)
+    p, model = sc.problem, sc.problem.dynamics
+    if model.heading < 0:
+        raise ProblemError("track", track.config(), f"model {p.model!r} has no heading state to follow")
+    steps = math.ceil(track.duration / p.dt - 1e-9)
+    if sc.max_steps < steps:
+        raise ProblemError("max_steps", sc.max_steps, f"the track lasts {track.duration:g} s, {steps} steps of "
+                           f"dt {p.dt:g}: expected at least {steps}")
+    first, last = track.poses(np.array([0.0, track.duration]))
+    goal = list(p.goal)
+    for i, v in zip((*model.position, model.heading), last, strict=True):
+        goal[i] = float(v)
+    object.__setattr__(sc, "problem", replace(p, goal=tuple(goal)))
+    if sc.start is None or (len(sc.start) == model.nx and all(v == 0.0 for v in sc.start)):
+        start = list(p.goal)
+        for i, v in zip((*model.position, model.heading), first, strict=True):
+            start[i] = float(v)
+        object.__setattr__(sc, "start", tuple(start))
 
 
 def _plain(value: Any) -> Any:
@@ -426,7 +474,8 @@ def _builtin() -> dict[str, list[Scenario]]:
                  assumptions=mehrez_note, description="reference [1] with its obstacle at (0.5, 0.5)"),
     ]
     robots = _robots()
-    return {"paper": paper, "mehrez": mehrez, "robots": robots, "robust": _robust(paper, robots)}
+    return {"paper": paper, "mehrez": mehrez, "robots": robots, "robust": _robust(paper, robots),
+            "tracking": _tracking()}
 
 
 ROBUST_NOISE: dict[str, Any] = {"process_noise": (0.003, 0.003, 0.01), "measurement_noise": (0.002, 0.002, 0.005),
@@ -455,6 +504,30 @@ def _robust(paper: list[Scenario], robots: list[Scenario]) -> list[Scenario]:
                                figure="robust", description=f"{name} with noise; {what}",
                                solvers=("ipopt-ms",), **ROBUST_NOISE, **plant))
     return made
+
+
+def _tracking() -> list[Scenario]:
+    """Following a moving reference: the figure eight with the unicycle and the car, a lane change with the car.
+
+    The lemniscate (1 m half width, 20 s a lap, up to 0.44 m/s) stays inside the paper's map
+    and the car's bounds (its tightest turn, radius 1 m, needs 0.29 rad of steering).
+    """
+    why = ("Tracking set, this suite's choice: dt 0.1 s, N = 20 (2 s ahead), Q = diag(20, 20, 1), "
+           "R = diag(0.1, 0.1), the controls' reference zero; the track sets each node's reference pose.",)
+    base: dict[str, Any] = {"horizon": 20, "dt": 0.1, "integrator": "rk4", "Q": (20.0, 20.0, 1.0), "R": (0.1, 0.1)}
+    uni = {**base, "u_min": (-1.0, -PI / 2), "u_max": (1.0, PI / 2), "state_min": (-2.0, -2.0, -math.inf),
+           "state_max": (2.0, 2.0, math.inf)}
+    car = {**base, "model": "bicycle", "model_params": {"wheelbase": 0.3}, "u_min": (-0.5, -0.6),
+           "u_max": (0.5, 0.6)}
+    lemniscate = {"kind": "lemniscate", "size": 1.0, "period": 20.0}
+    lane = {"kind": "lane-change", "start": [-1.5, 0.0], "speed": 0.4, "offset": 0.5, "at": 2.0, "over": 4.0,
+            "duration": 10.0}
+    made = [("lemniscate", uni, lemniscate, "the unicycle follows a figure eight (1 m half width, 20 s)"),
+            ("lemniscate-bicycle", car, lemniscate, "the car follows the same figure eight"),
+            ("lane-change-bicycle", car, lane, "the car changes lane: 0.5 m to the left over 4 s at 0.4 m/s")]
+    return [Scenario(name, OcpProblem(**problem), track=track, max_steps=260, figure="tracking",
+                     assumptions=why, solvers=("ipopt-ms",), description=what)
+            for name, problem, track, what in made]
 
 
 TERMINAL_WEIGHT = (50.0, 50.0, 5.0)

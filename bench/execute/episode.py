@@ -73,7 +73,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     summary, rows = _summarize(scenario, plant, trace, status, build_time, loop_time)
     # each plan is judged from the state its solver was given (measured, noise and all)
     q_rows, q_summary = quality_.assess(problem, scenario.profile, trace.seen, trace.results, quality,
-                                        episode_id(scenario, solver, None))
+                                        episode_id(scenario, solver, None), trace.towards or None)
     for row, extra in zip(rows, q_rows, strict=True):
         row |= extra
     return Episode(summary | q_summary, rows)
@@ -180,24 +180,34 @@ class _Trace:
     inputs: list[np.ndarray]
     errors: list[float]
     budget: _Budget
+    towards: list[np.ndarray]  # on a track: the reference each step was solved towards
 
 
 def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_Trace, Status, float]:
-    """The loop itself: measure, solve, choose the control, step the plant, test for a stop; nothing else."""
+    """The loop itself: measure, solve, choose the control, step the plant, test for a stop; nothing else.
+
+    On a track, step k is solved towards the reference of times k dt .. (k + N) dt, the error
+    is the distance to the reference's state at k dt, and the loop may converge (or be stuck)
+    only once the track has ended.
+    """
     goal = np.array(scenario.problem.goal)
+    n = scenario.problem.horizon
+    refs = scenario.reference_states(scenario.max_steps) if scenario.track is not None else None
+    ends = tracking_steps(scenario)
     x = np.array(scenario.start)
     robot, budget = _Plant(scenario, plant), _Budget(scenario)
-    tr = _Trace([x], [], [], [], [], [float(np.linalg.norm(x - goal))], budget)
+    tr = _Trace([x], [], [], [], [], [float(np.linalg.norm(x - (goal if refs is None else refs[0])))], budget, [])
     status = Status.MAX_STEPS
     perf = time.perf_counter_ns
     t_loop = perf()
     for k in range(scenario.max_steps):
-        if tr.errors[-1] <= scenario.tol:
+        if tr.errors[-1] <= scenario.tol and k >= ends:
             status = Status.CONVERGED
             break
         y = robot.measure(x, k)
+        towards = goal if refs is None else refs[k: k + n + 1]
         t0 = perf()
-        res = backend.solve(y, goal)
+        res = backend.solve(y, towards)
         tr.times.append(perf() - t0)
         tr.seen.append(y)
         tr.results.append(res)
@@ -208,15 +218,25 @@ def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_T
         x, applied = robot.step(x, u, k)
         tr.inputs.append(applied)
         tr.states.append(x)
-        tr.errors.append(math.dist(x, goal))
-        if metrics.is_stuck(tr.errors, scenario.stuck_window, scenario.stuck_tol):
+        tr.errors.append(math.dist(x, goal if refs is None else refs[k + 1]))
+        if refs is not None:
+            tr.towards.append(towards)
+        if k + 1 >= ends and metrics.is_stuck(tr.errors if not ends else tr.errors[ends:], scenario.stuck_window,
+                                              scenario.stuck_tol):
             # no progress because no answer came in time is the budget's doing, not the formulation's
             status = Status.OVERRUN if budget.streak >= scenario.stuck_window else Status.STUCK
             break
     else:
-        if tr.errors[-1] <= scenario.tol:
+        if tr.errors[-1] <= scenario.tol and scenario.max_steps >= ends:
             status = Status.CONVERGED
     return tr, status, (perf() - t_loop) * 1e-9
+
+
+def tracking_steps(scenario: Scenario) -> int:
+    """The steps a scenario's track lasts (0 without one): from there the reference is its last pose."""
+    if scenario.track is None:
+        return 0
+    return math.ceil(scenario.track.duration / scenario.problem.dt - 1e-9)
 
 
 def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status, build_time: float,
@@ -259,7 +279,8 @@ def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status
         "final_error": tr.errors[-1],
         **{f"final_{n}": float(v) for n, v in zip(model.states, xs[-1], strict=True)},
         **metrics.path_summary(positions, us, problem.dt, clear),
-        "closed_loop_cost": _closed_loop_cost(problem, xs[:applied], us),
+        "closed_loop_cost": _closed_loop_cost(problem, xs[:applied], us, _reference(scenario, applied)),
+        **_tracking(scenario, xs),
         "build_time_s": build_time,
         **metrics.timing_summary(solve_times, steady, problem.dt),
         **metrics.iteration_summary(np.array([r.iterations for r in results], dtype=float),
@@ -271,9 +292,26 @@ def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status
     return summary, rows
 
 
-def _closed_loop_cost(problem: OcpProblem, xs: np.ndarray, us: np.ndarray) -> float:
+def _reference(scenario: Scenario, steps: int) -> np.ndarray:
+    """The state reference of steps 0..steps-1: the goal, or the track's."""
+    if scenario.track is None:
+        return np.array(scenario.problem.goal)
+    return scenario.reference_states(steps)[:steps]
+
+
+def _tracking(scenario: Scenario, xs: np.ndarray) -> dict[str, float]:
+    """RMS and largest distance of the robot's position from the track's, at the steps the track lasts."""
+    if scenario.track is None:
+        return {}
+    ends = min(tracking_steps(scenario) + 1, len(xs))  # states 0..ends-1: times 0 .. the track's end
+    pos = list(scenario.problem.dynamics.position)
+    dist = np.linalg.norm(xs[:ends, pos] - scenario.reference_states(ends)[:ends, pos], axis=1)
+    return {"tracking_rms": float(np.sqrt(np.mean(dist**2))), "tracking_max": float(np.max(dist))}
+
+
+def _closed_loop_cost(problem: OcpProblem, xs: np.ndarray, us: np.ndarray, ref: np.ndarray) -> float:
     """Sum of the stage costs of the applied steps (states before each step, the clipped controls)."""
-    dx, du = xs - np.array(problem.goal), us - np.array(problem.u_ref)
+    dx, du = xs - ref, us - np.array(problem.u_ref)
     return float(np.sum((dx @ problem.weight("Q")) * dx) + np.sum((du @ problem.weight("R")) * du))
 
 

@@ -207,7 +207,7 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             if registry.spec_of(solver) is None:
                 registry.check_name(solver)  # loads plugins; an unknown name is refused in one line
             spec = registry.spec_of(solver)
-            why = spec.rejects(sc.problem) if spec is not None else None
+            why = spec.rejects(sc.problem, sc.track is not None) if spec is not None else None
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
             source.append(k)
@@ -246,6 +246,7 @@ def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:
         "budget_ms": sc.budget_ms if sc.budget_ms is not None else float("nan"),
         "cpu_factor": sc.cpu_factor,
         "on_overrun": sc.on_overrun if sc.budget_ms is not None else "",
+        "track": sc.track.kind if sc.track is not None else "",
     }
 
 

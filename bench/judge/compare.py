@@ -38,7 +38,8 @@ def _bare(variant: pd.Series) -> pd.Series:
     return variant.fillna("").str.replace(pattern, "", regex=True).str.strip(",")
 BOOTSTRAP = 2000
 MATCHES = ("auto", "label", "config")
-NAMES = ("name", "variant", "description", "figure", "assumptions", "controls")  # not what a scenario is
+# not what a scenario is
+NAMES = ("name", "variant", "description", "figure", "assumptions", "controls", "track_path")
 
 
 class CompareError(ValueError):

@@ -65,16 +65,22 @@ def sampled_steps(n: int, mode: str, key: str) -> list[int]:
 
 
 def assess(problem: OcpProblem, profile: str, states: list[np.ndarray], results: list[StepResult],
-           mode: str, key: str) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Per-step quality columns and the episode's summary of them (``key`` seeds the sampled steps)."""
+           mode: str, key: str, goals: list[np.ndarray] | None = None
+           ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-step quality columns and the episode's summary of them (``key`` seeds the sampled steps).
+
+    ``goals`` holds what each step was solved towards where it is not the problem's goal (a
+    track's reference along the horizon).
+    """
     if mode == "off" or not results:
         return [{} for _ in results], {}
     t0 = time.perf_counter()
     j = judge(problem)
     goal = np.array(problem.goal)
+    towards = goals if goals is not None else [goal] * len(results)
     rows: list[dict[str, Any]] = []
     for k, res in enumerate(results):
-        m = j.measure(states[k], goal, res.x_plan, res.u_plan)
+        m = j.measure(states[k], towards[k], res.x_plan, res.u_plan)
         rows.append({"dyn_gap": m.dyn_gap, "u_violation": m.u_violation, "x_violation": m.x_violation,
                      "obs_violation": m.obs_violation, "violation": m.violation, "objective": m.objective,
                      "ref_objective": math.nan, "suboptimality": math.nan, "u0_deviation": math.nan,
@@ -89,7 +95,7 @@ def assess(problem: OcpProblem, profile: str, states: list[np.ndarray], results:
         starts = [(np.asarray(results[k].x_plan), np.asarray(results[k].u_plan))]
         if prev is not None:
             starts.append(prev)
-        ref = j.reference(states[k], goal, starts)
+        ref = j.reference(states[k], towards[k], starts)
         rows[k] |= {"ref_status": ref.status, "quality_sampled": True}
         if ref.ok:
             assert ref.xs is not None and ref.us is not None

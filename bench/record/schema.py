@@ -155,6 +155,7 @@ COLUMNS: tuple[Column, ...] = (
     _e("budget_ms", "float64", "ms", "the compute budget of a step (NaN: none)", report="budget", history=True),
     _e("cpu_factor", "float64", "", "measured step times x this before the budget is applied (a slower computer)"),
     _e("on_overrun", "string", description="what a step that missed its budget applied (empty: no budget)"),
+    _e("track", "string", description="the kind of track the episode follows (empty: a fixed goal)"),
     # outcome
     _e("status", "string", description="the episode-status vocabulary (bench/record/status.py)",
        rule=Ranked(Status.rank, "status worse", "status better"), history=True, report="status"),
@@ -182,6 +183,10 @@ COLUMNS: tuple[Column, ...] = (
        rule=Threshold(+1, abs=0.05, rel=0.25, combine="sum", worse="jumpier controls"), history=True,
        report="control variation", fmt=".3f"),
     _e("closed_loop_cost", "float64", "", "the stage cost summed along the applied trajectory"),
+    _e("tracking_rms", "float64", "m", "RMS distance of the robot's position from the track's, over the track "
+       "(NaN: no track)", rule=Threshold(+1, abs=0.005, rel=0.1, combine="sum", worse="larger tracking error"),
+       history=True, fmt=".4f"),
+    _e("tracking_max", "float64", "m", "the largest distance of the robot's position from the track's", fmt=".4f"),
     # beside the scenario's reference outcome (certified or referenced generators, bench/execute/certify.py)
     _e("vs_reference", "string", description="same, worse or better than the reference (empty: no reference)",
        rule=Ranked(lambda v: {"better": 0, "worse": 2}.get(v, 1), "worse than the reference",
