@@ -32,7 +32,8 @@ def test_a_goal_or_a_reference_along_the_horizon():
     assert ref.shape == (5, 3) and np.all(ref == goal)
     rows = np.arange(15.0).reshape(5, 3)
     assert horizon_reference(rows, 4, 3) is not None and np.array_equal(horizon_reference(rows, 4, 3), rows)
-    with pytest.raises(ValueError, match=r"goal of shape \(4, 3\): expected \(3,\) or a reference of shape \(5, 3\)"):
+    with pytest.raises(ValueError, match=r"goal of shape \(4, 3\): expected \(3,\) or a reference of shape "
+                                         r"\(5, 3\)"):
         horizon_reference(rows[:4], 4, 3)
 
 
@@ -42,8 +43,9 @@ def test_the_tracks_poses_start_end_and_heading():
     assert np.allclose(start, [0.0, 0.0, math.pi / 4]) and np.allclose(end, start)  # a closed figure eight
     assert np.allclose(quarter[:2], [1.0, 0.0]) and np.isclose(quarter[2], -math.pi / 2)  # the right lobe's tip
     line = tracks.parse(LINE)
-    assert np.allclose(line.poses(np.array([2.0, 9.0])), [[-1 + math.cos(0.4), -0.5 + math.sin(0.4), 0.4],
-                                                          [-1 + 1.5 * math.cos(0.4), -0.5 + 1.5 * math.sin(0.4), 0.4]])
+    c, s = math.cos(0.4), math.sin(0.4)
+    want = [[-1 + c, -0.5 + s, 0.4], [-1 + 1.5 * c, -0.5 + 1.5 * s, 0.4]]  # held after its 3 s
+    assert np.allclose(line.poses(np.array([2.0, 9.0])), want)
     lane = tracks.parse({"kind": "lane-change", "offset": 0.5, "at": 2.0, "over": 4.0, "speed": 0.5})
     y = lane.poses(np.array([0.0, 2.0, 4.0, 6.0, 12.0]))[:, 1]
     assert np.allclose(y, [0.0, 0.0, 0.25, 0.5, 0.5])  # the quintic's midpoint at half the change
@@ -142,7 +144,8 @@ def test_a_csv_track_is_the_same_reference_as_the_analytic_one(tmp_path):
     t = np.arange(0.0, 20.0001, 0.05)
     poses = lem.poses(t)
     path = tmp_path / "poses.csv"
-    path.write_text("t,x,y\n" + "".join(f"{a:.6f},{b:.9f},{c:.9f}\n" for a, (b, c, _) in zip(t, poses, strict=True)))
+    rows = "".join(f"{a:.6f},{b:.9f},{c:.9f}\n" for a, (b, c, _) in zip(t, poses, strict=True))
+    path.write_text("t,x,y\n" + rows)
     made = tracks.parse({"csv": "poses.csv"}, tmp_path)  # theta: the direction of travel
     assert made.kind == "csv" and made.duration == 20.0 and len(made.digest) == 64
     times = np.arange(0.0, 20.0, 0.1)
