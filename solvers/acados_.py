@@ -1,9 +1,10 @@
 """acados (SQP and SQP-RTI, HPIPM with partial condensing) on the same ``OcpProblem``.
 
 The problem is handed to acados_template as it stands: the cost as LINEAR_LS (``W = 2 diag(Q,
-R)``, terminal ``2 diag(P)``, the goal as ``yref``; cost scaling 1 on every stage, so the
-objective is ours), the integrator as ERK (Euler: 1 stage, RK4: 4 stages, one step per
-interval: the same discrete dynamics as every other backend), the control and state bounds,
+R)``, terminal ``2 diag(P)``, the goal as ``yref``; acados' cost scaling dt on every node, so
+the objective is ours x dt and is reported divided by dt), the integrator as ERK (Euler: 1
+stage, RK4: 4 stages, one step per interval: the same discrete dynamics as every other
+backend), the control and state bounds,
 and the obstacles as nonlinear constraints ``h(x) = ||p - c|| - (r + r_robot) >= 0`` at nodes
 1..N (the terminal node included; node 0 is the measured state). Gauss-Newton Hessian.
 
@@ -16,6 +17,9 @@ the bound values, and the obstacles as stage parameters ``p = (x, y, keep-out)``
 So a grid of obstacle fields of one shape compiles once. The code goes into one folder per
 structure under the build directory (``$MPCBENCH_BUILD_DIR``, set by the harness inside the
 run folder; a temporary folder otherwise) and is reused by later episodes.
+
+Each step goes through acados' C entry points, bound once on preallocated buffers (``Direct``),
+not acados_template's checked getters and setters.
 
 SQP globalizes with acados' merit backtracking (full steps ran into an infeasible QP on
 fig8-9, as a full-step SQP would). Warm start: acados keeps its last iterate (``previous``);
@@ -30,6 +34,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import json
+import math
 import os
 import tempfile
 import time
@@ -49,6 +54,9 @@ STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.FAILED, 2: StepStatus.MAX_ITER
               4: StepStatus.FAILED, 5: StepStatus.SOLVED, 7: StepStatus.MAX_ITER}
 NATIVE = {0: "ACADOS_SUCCESS", 1: "ACADOS_NAN_DETECTED", 2: "ACADOS_MAXITER", 3: "ACADOS_MINSTEP",
           4: "ACADOS_QP_FAILURE", 5: "ACADOS_READY", 7: "ACADOS_TIMEOUT"}
+# what the generated code holds beyond the structure and the settings: a change here is a new build
+GENERATED = {"cost_scaling": "dt on every node", "tolerances": "stationarity and complementarity x dt"}
+QP_ITER_ROW = 6  # the SQP statistics table's row of QP iterations (acados_template reads the same)
 TIMEOUT = 7  # timeout_max_time (a step's compute budget) stopped the SQP
 OBSTACLE_UPPER = 1e10  # acados' ACADOS_INFTY: bounds at it are masked out (a finite 1e9 made HPIPM stall)
 
@@ -114,12 +122,23 @@ class AcadosBackend:
             opts.globalization = "MERIT_BACKTRACKING"
         opts.qp_solver = "PARTIAL_CONDENSING_HPIPM"
         opts.hessian_approx = "GAUSS_NEWTON"
-        opts.cost_scaling = np.ones(N + 1)
+        # acados' own scaling, dt on every node (its default but for the terminal node's 1): the
+        # objective is ours x dt, so the argmin is ours and ``solve`` reports the cost / dt. With
+        # scaling 1 the first SQP solve of fig7 stopped at the iteration limit (the merit line
+        # search took steps of 0.06 from iteration 11); with dt it converges in 16 iterations.
+        # Stationarity and complementarity scale with the objective: their tolerances too.
+        opts.cost_scaling = np.full(N + 1, problem.dt)
         opts.print_level = 0
         for key, value in self.settings.items():
             if not hasattr(opts, key):
                 raise ValueError(f"settings.{key} = {value!r}: not an acados solver option")
             setattr(opts, key, value)
+        for key in ("nlp_solver_tol_stat", "nlp_solver_tol_comp", "qp_solver_tol_stat", "qp_solver_tol_comp"):
+            value = getattr(opts, key)
+            if value is not None:
+                setattr(opts, key, value * problem.dt)
+        if opts.qp_solver_cond_N is not None and opts.qp_solver_cond_N > N:
+            opts.qp_solver_cond_N = N
         _cost(ocp.cost, problem, nx, nu)
         _constraints(ocp.constraints, problem, nx, nu)
         if problem.obstacles:
@@ -160,7 +179,8 @@ class AcadosBackend:
                 "bounded_e": np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi)).tolist()}
 
     def _key(self, problem: OcpProblem, mode: str) -> str:
-        blob = json.dumps({"structure": self.structure(problem), "mode": mode, "settings": self.settings},
+        blob = json.dumps({"structure": self.structure(problem), "mode": mode, "settings": self.settings,
+                           "generated": GENERATED},
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -229,68 +249,151 @@ class AcadosBackend:
         self.problem = problem
         self.N, self.nx, self.nu = problem.horizon, problem.dynamics.nx, problem.dynamics.nu
         self._u_ref = np.array(problem.u_ref)
-        self._goal: np.ndarray | None = None
+        self._goal = b""  # the bytes of the goal or reference last set
         self._started = False
-        self._last = (np.zeros((self.N + 1, self.nx)), np.zeros((self.N, self.nu)))
+        self.scaling = problem.dt  # acados' cost_scaling on every node (``_ocp``): its objective is ours x dt
+        solvers = [self.solver] if self.first is self.solver else [self.solver, self.first]
+        self._directs = [Direct(s, self.N, self.nx, self.nu, mode) for s, mode in
+                         zip(solvers, [self.mode, "sqp"], strict=False)]
 
     # -- solve ------------------------------------------------------------------------------
     def _set_goal(self, goal: np.ndarray) -> None:
         """``yref`` of every stage: the goal (set again only when it changes) or a track's rows."""
-        ref = horizon_reference(goal, self.N, self.nx)
-        if self._goal is not None and np.array_equal(ref, self._goal):
+        key = np.asarray(goal, dtype=float).tobytes()  # a fixed goal compared as it came, not broadcast
+        if key == self._goal:
             return
-        fixed = np.asarray(goal).ndim == 1
-        for solver in {id(self.solver): self.solver, id(self.first): self.first}.values():
-            if fixed:  # one yref for stages 0..N-1
-                yref = np.concatenate([ref[0], self._u_ref])
-                for k in range(self.N):
-                    solver.set(k, "yref", yref)
-            else:
-                for k in range(self.N):
-                    solver.set(k, "yref", np.concatenate([ref[k], self._u_ref]))
-            solver.set(self.N, "yref", np.array(ref[self.N]))
-        self._goal = np.array(ref)
-
-    def _shift(self) -> None:
-        xs, us = self._last  # the iterate the last solve returned (no second read from acados)
-        self.solver.set_flat("x", np.concatenate([xs[1:], xs[-1:]]).ravel())
-        self.solver.set_flat("u", np.concatenate([us[1:], us[-1:]]).ravel())
+        ref = horizon_reference(goal, self.N, self.nx)
+        for direct in self._directs:
+            direct.set_yref(ref, self._u_ref)
+        self._goal = key
 
     def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
-        """One control step from ``state``."""
+        """One control step from ``state``, through acados' C entry points (``Direct``)."""
         t0 = time.perf_counter()
         first = not self._started
-        s = self.first if first else self.solver
+        s, d = (self.first, self._directs[-1]) if first else (self.solver, self._directs[0])
         self._set_goal(goal)
         if self.warm_start == "cold" or first:
             s.reset()
-            s.set_flat("x", np.tile(state, self.N + 1))
-            s.set_flat("u", np.zeros(self.N * self.nu))
+            d.x[:] = np.tile(state, self.N + 1)
+            d.u[:] = 0.0
+            d.put_iterate()
         elif self.warm_start == "shifted":
-            self._shift()
-        s.set(0, "lbx", state)
-        s.set(0, "ubx", state)
+            d.shift()  # the iterate the last solve returned, one stage on (no second read from acados)
+            d.put_iterate()
+        d.fix_x0(state)
         t1 = time.perf_counter()
-        status = s.solve()
+        status = d.solve()
         inner = time.perf_counter() - t1
-        own = float(s.get_stats("time_tot"))
-        iters = int(np.sum(s.get_stats("qp_iter")))
-        xs = s.get_flat("x").reshape(self.N + 1, self.nx)
-        us = s.get_flat("u").reshape(self.N, self.nu)
+        own = d.time_tot()
+        iters = d.qp_iterations()
+        xs, us = d.take_iterate()
+        cost = d.cost() / self.scaling
         if first and s is not self.solver:  # RTI continues from the first step's converged plan
-            self.solver.set_flat("x", xs.ravel())
-            self.solver.set_flat("u", us.ravel())
+            main = self._directs[0]
+            main.x[:], main.u[:] = d.x, d.u
+            main.put_iterate()
         self._started = True
-        self._last = (xs, us)
         step_status = STATUS_MAP.get(status, StepStatus.FAILED)
-        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
+        if not math.isfinite(float(d.x.sum()) + float(d.u.sum())):  # a NaN or an infinity anywhere
             step_status = StepStatus.FAILED
-        cost = float(s.get_cost())
         total = time.perf_counter() - t0
         return StepResult(u=us[0].copy(), u_plan=us, x_plan=xs, status=step_status,
                           native_status=NATIVE.get(status, str(status)), iterations=iters, cost=cost,
                           prepare_time=total - inner, inner_time=inner, extra={"reported_time_s": own},
                           timed_out=status == TIMEOUT)
+
+
+class Direct:
+    """acados' C entry points for one loaded solver, bound once, on preallocated buffers.
+
+    acados_template's ``set``/``get_flat``/``get_stats`` check dimensions, convert and copy on
+    every call, and ``get_stats('qp_iter')`` builds the whole statistics table: together they
+    cost as much as acados' own solve on fig7. Here each call is one ctypes call on a buffer
+    that lives as long as the solver: ``ocp_nlp_set_all``/``get_all`` for the iterate,
+    ``ocp_nlp_constraints_model_set`` for x0, ``ocp_nlp_cost_model_set`` for ``yref``,
+    ``ocp_nlp_get`` for ``time_tot``, the QP iterations and the cost. The argument types are the
+    ones acados_template declares on the same library.
+    """
+
+    def __init__(self, solver: Any, N: int, nx: int, nu: int, mode: str) -> None:
+        lib, vp = solver.acados_lib, ctypes.c_void_p
+        self.N, self.nx, self.nu, self.mode = N, nx, nu, mode
+        self._config, self._dims = vp(solver.nlp_config), vp(solver.nlp_dims)
+        self._in, self._out, self._solver = vp(solver.nlp_in), vp(solver.nlp_out), vp(solver.nlp_solver)
+        self._capsule = vp(solver.capsule)
+        self._solve = getattr(solver.shared_lib, f"{solver.ocp.name}_acados_solve")
+        self._set_all, self._get_all = lib.ocp_nlp_set_all, lib.ocp_nlp_get_all
+        self._constraint, self._cost_set = lib.ocp_nlp_constraints_model_set, lib.ocp_nlp_cost_model_set
+        self._get, self._eval_cost = lib.ocp_nlp_get, lib.ocp_nlp_eval_cost
+        self.x, self.u = np.zeros((N + 1) * nx), np.zeros(N * nu)
+        self._x0, self._yref = np.zeros(nx), np.zeros(nx + nu)
+        self._ptr = {name: vp(a.ctypes.data) for name, a in
+                     (("x", self.x), ("u", self.u), ("x0", self._x0), ("yref", self._yref))}
+        self._double, self._int = ctypes.c_double(0.0), ctypes.c_int(0)
+        self._pd, self._pi = vp(ctypes.addressof(self._double)), vp(ctypes.addressof(self._int))
+        if mode == "sqp":  # the statistics table (stat_n + 1 rows of up to stat_m iterations)
+            self._get(self._solver, b"stat_n", self._pi)
+            rows = self._int.value + 1
+            self._get(self._solver, b"stat_m", self._pi)
+            self._stat_m = self._int.value
+            self._stats = np.zeros(rows * self._stat_m)
+            self._pstats = vp(self._stats.ctypes.data)
+
+    def set_yref(self, ref: np.ndarray, u_ref: np.ndarray) -> None:
+        """``yref`` of stages 0..N-1 (``[ref_k; u_ref]``) and N (``ref_N``)."""
+        self._yref[self.nx:] = u_ref
+        for k in range(self.N + 1):
+            self._yref[: self.nx] = ref[k]
+            self._cost_set(self._config, self._dims, self._in, k, b"yref", self._ptr["yref"])
+
+    def shift(self) -> None:
+        """The iterate in the buffers, moved one stage on (the last stage repeated)."""
+        nx, nu = self.nx, self.nu
+        self.x[:-nx] = self.x[nx:]
+        self.u[:-nu] = self.u[nu:]
+
+    def put_iterate(self) -> None:
+        """The buffers' iterate into the solver."""
+        self._set_all(self._solver, self._in, self._out, b"x", self._ptr["x"])
+        self._set_all(self._solver, self._in, self._out, b"u", self._ptr["u"])
+
+    def take_iterate(self) -> tuple[np.ndarray, np.ndarray]:
+        """The solver's iterate into the buffers, and copies of it as (states, controls)."""
+        self._get_all(self._solver, self._in, self._out, b"x", self._ptr["x"])
+        self._get_all(self._solver, self._in, self._out, b"u", self._ptr["u"])
+        return self.x.reshape(self.N + 1, self.nx).copy(), self.u.reshape(self.N, self.nu).copy()
+
+    def fix_x0(self, state: np.ndarray) -> None:
+        """Node 0's bounds: the measured state."""
+        self._x0[:] = state
+        for field in (b"lbx", b"ubx"):
+            self._constraint(self._config, self._dims, self._in, self._out, 0, field, self._ptr["x0"])
+
+    def solve(self) -> int:
+        """acados' solve; its status."""
+        return int(self._solve(self._capsule))
+
+    def time_tot(self) -> float:
+        """acados' own time of the last solve [s]."""
+        self._get(self._solver, b"time_tot", self._pd)
+        return self._double.value
+
+    def qp_iterations(self) -> int:
+        """QP iterations of the last solve: the one QP's (RTI), or summed over the SQP iterations."""
+        if self.mode == "rti":
+            self._get(self._solver, b"qp_iter", self._pi)
+            return self._int.value
+        self._get(self._solver, b"nlp_iter", self._pi)
+        used = min(self._int.value + 1, self._stat_m)  # acados writes row r of the table at [r used, (r+1) used)
+        self._get(self._solver, b"statistics", self._pstats)
+        return int(np.sum(self._stats[QP_ITER_ROW * used: (QP_ITER_ROW + 1) * used]))
+
+    def cost(self) -> float:
+        """The (scaled) objective of the current iterate, as acados evaluates it."""
+        self._eval_cost(self._solver, self._in, self._out)
+        self._get(self._solver, b"cost_value", self._pd)
+        return self._double.value
 
 
 def _cost(cost: Any, problem: OcpProblem, nx: int, nu: int) -> None:

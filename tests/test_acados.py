@@ -37,8 +37,37 @@ def _first_plan(name, scenario, tmp_path):
     got = backend.solve(x0, goal)
     assert got.success, got.native_status
     np.testing.assert_allclose(got.u_plan, want.u_plan, atol=1e-5)
-    assert got.cost == pytest.approx(want.cost, rel=1e-8)  # LINEAR_LS with cost scaling 1: our objective
+    assert got.cost == pytest.approx(want.cost, rel=1e-8)  # LINEAR_LS, scaled by dt and reported / dt: ours
     assert any(tmp_path.glob("acados/*/c_generated_code/*.so"))
+    return True
+
+
+@needs_acados
+@pytest.mark.parametrize("name", ["acados-rti", "acados-sqp", "acados-rti-tuned"])
+def test_the_first_step_converges_and_the_direct_reads_are_acados_own(name, tmp_path, monkeypatch):
+    monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
+    assert in_child(_first_step, name, timeout=600)
+
+
+def _first_step(name):
+    sc = builtin("fig7")[0]
+    x0, goal, dt = np.array(sc.start), np.array(sc.problem.goal), sc.problem.dt
+    backend = registry.create(name)  # the default profile: acados' iteration limit of 100
+    backend.setup(sc.problem)
+    got = backend.solve(x0, goal)
+    assert got.native_status == "ACADOS_SUCCESS"  # with cost scaling 1 it stopped at ACADOS_MAXITER
+    first = backend.first
+    # what the C entry points read is what acados_template's checked getters read
+    np.testing.assert_array_equal(got.x_plan.ravel(), first.get_flat("x"))
+    np.testing.assert_array_equal(got.u_plan.ravel(), first.get_flat("u"))
+    assert got.iterations == int(np.sum(first.get_stats("qp_iter")))
+    assert got.extra["reported_time_s"] == first.get_stats("time_tot")
+    assert got.cost == pytest.approx(first.get_cost() / dt, rel=1e-12)  # acados' objective is ours x dt
+    ref = registry.create("ipopt-ms", "high-accuracy")
+    ref.setup(sc.problem)
+    assert got.cost == pytest.approx(ref.solve(x0, goal).cost, rel=1e-6)
+    nxt = backend.solve(got.x_plan[1], goal)  # a warm step (RTI: one QP)
+    assert nxt.success and nxt.iterations == int(np.sum(backend.solver.get_stats("qp_iter")))
     return True
 
 
