@@ -250,7 +250,8 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
 
 # The speed targets, set on fig7 with --jobs 1: numerator, denominator,
 # the largest ratio that meets it. "fastest" is this run's fastest backend that is not acados.
-TARGETS = (("fatrop-ms", "ipopt-ms", 0.45), ("rti-osqp", "acados-rti", 1.5), ("fastest", "acados-rti", 1.0))
+TARGETS = (("fatrop-ms", "ipopt-ms", 0.45), ("rti-osqp", "acados-rti", 1.5), ("fastest", "acados-rti", 1.0),
+           ("fastest", "acados-rti-tuned", 1.0))
 
 
 def target_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
@@ -289,7 +290,8 @@ def own_time_table(steps: pd.DataFrame) -> pd.DataFrame:
     sub = steps[steps.reported_time_s > 0]
     rows = [{"backend": s, "route [ms]": g.inner_time_s.median() * 1e3,
              "solver's own [ms]": g.reported_time_s.median() * 1e3,
-             "times": float((g.inner_time_s / g.reported_time_s).median())}
+             "times": float((g.inner_time_s / g.reported_time_s).median()),
+             "step minus own [us]": float((g.solve_time_s - g.reported_time_s).median()) * 1e6}
             for s, g in sub.groupby("solver", sort=True)]
     return pd.DataFrame(rows)
 
@@ -401,8 +403,8 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
         blocks += [Text("The project's speed targets, set on fig7 with `--jobs 1`, as this run measured them "
                         "per scenario: each ratio is the median over the problems both backends ran of their "
                         "per-step median times; `fastest` is this run's fastest backend that is not acados. "
-                        "Against acados-rti twice: its wall time (measured like every backend's) and acados' "
-                        "own `time_tot` (its C code alone)."),
+                        "Against acados-rti (default and tuned) twice: its wall time (measured like every "
+                        "backend's) and acados' own `time_tot` (its C code alone)."),
                    Table("Speed targets (same run)", targets,
                          formats={"numerator [ms]": "sig3", "denominator [ms]": "sig3", "times": ".2f"})]
     own = own_time_table(steps)
@@ -410,9 +412,12 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
         blocks += [Text("Backends whose solver reports its own time: the median time of the call into the "
                         "solver (for the qpsolvers routes: building the qpsolvers Problem, conversion, solve) "
                         "against that own time (qpsolvers: its cold-start build + solve; IPOPT and fatrop: "
-                        "CasADi's `t_wall_total`; OSQP, PIQP, HPIPM, acados: their own timers)."),
+                        "CasADi's `t_wall_total`; OSQP, PIQP, HPIPM, acados: their own timers); `step minus "
+                        "own`: the median whole step (what the harness times) less the solver's own time, "
+                        "the cost of everything around the solver."),
                    Table("Time in the solver call vs the solver's own time", own,
-                         formats={"route [ms]": "sig3", "solver's own [ms]": "sig3", "times": ".2f"})]
+                         formats={"route [ms]": "sig3", "solver's own [ms]": "sig3", "times": ".2f",
+                                  "step minus own [us]": ".0f"})]
     blocks.append(Figure("Per-step solve time distributions", "speed-distributions.png",
                          distribution_figure(steps, float(dts[0]) if len(dts) == 1 else None),
                          "one panel per scenario; boxes: quartiles, whiskers 1.5 IQR, dots: outliers"

@@ -273,6 +273,15 @@ for _mode, _what in (("rti", "SQP-RTI (its first step by SQP to convergence)"),
 RTI_LIMIT = ("one QP per step (a single Newton step of the NLP): p95 suboptimality about 5e-5 and "
              "violation about 2e-6 on fig7, whatever the QP's tolerance; the judge counts it")
 REGISTRY["acados-rti"] = replace(REGISTRY["acados-rti"], limit=RTI_LIMIT)
+# acados tuned as its authors advise for speed: HPIPM's SPEED mode and partial condensing to 5
+# stages (the horizon's own length where it is shorter). Measured on fig7's closed loop: acados'
+# own time 0.68x the default's, the controls within 4e-7.
+ACADOS_TUNED = {"qp_solver_cond_N": 5, "hpipm_mode": "SPEED"}
+for _mode in ("rti", "sqp"):
+    _base = REGISTRY[f"acados-{_mode}"]
+    REGISTRY[f"acados-{_mode}-tuned"] = replace(
+        _base, settings={p: dict(v) | ACADOS_TUNED for p, v in _base.settings.items()},
+        reference=f"acados-{_mode}", description=_base.description + "; tuned: HPIPM SPEED, condensed to 5 stages")
 
 # -- the QP routes ----------------------------------------------------------------------------------
 _OSQP = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
