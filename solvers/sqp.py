@@ -165,7 +165,7 @@ class SqpBackend:
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
         self._radii = problem.keep_out()
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
-        self._offset_goal: np.ndarray | None = None
+        self._offset_goal = b""  # the bytes of the reference the offset was made for
         self._offset_value = 0.0
 
     # -- pieces of an iteration --------------------------------------------------------------
@@ -203,8 +203,9 @@ class SqpBackend:
 
     def _offset(self, goal: np.ndarray) -> float:
         """The cost's constant beyond the QP objective (``Layout.cost_offset``), kept per reference."""
-        if self._offset_goal is None or not np.array_equal(goal, self._offset_goal):
-            self._offset_goal, self._offset_value = goal.copy(), self.layout.cost_offset(goal)
+        key = goal.tobytes()
+        if key != self._offset_goal:
+            self._offset_goal, self._offset_value = key, self.layout.cost_offset(goal)
         return self._offset_value
 
     def violation(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray) -> float:

@@ -102,7 +102,7 @@ def test_every_rti_backend_says_what_keeps_it_from_the_judge():
     from mpcbench.reports.report import settings_table
 
     for name, spec in registry.REGISTRY.items():
-        rti = name.startswith(("rti-", "cvxpy-")) or name == "acados-rti"
+        rti = spec.options.get("mode") == "rti" or name.startswith("cvxpy-")
         assert bool(spec.limit) == rti, name
     table = settings_table({"backends": registry.describe(["rti-osqp", "sqp-osqp"])})
     limits = table.set_index("backend")["limit"]

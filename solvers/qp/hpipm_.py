@@ -78,15 +78,15 @@ class HpipmRoute:
         with quiet(1):  # CasADi's HPIPM interface prints its dimensions at construction and first call
             self.solver = ca.conic("hpipm", "hpipm", {"h": self._H.sparsity(), "a": self._A_sp}, opts)
             self.solver(h=self._H, a=ca.DM(self._A_sp, 0.0))
-        self._goal: np.ndarray | None = None
+        self._goal = b""  # the bytes of the reference the linear cost was made for
         self._g = np.zeros(layout.nz)
 
     def solve(self, stage: StageData, guess: tuple[np.ndarray, np.ndarray], new_step: bool) -> QpSolution:
         """Solve the QP of this linearization with HPIPM."""
         ca = self._ca
-        if self._goal is None or not np.array_equal(self._goal, stage.goal):
+        if stage.goal.tobytes() != self._goal:
             self._g = linear_cost(self.layout, stage.goal)
-            self._goal = stage.goal.copy()
+            self._goal = stage.goal.tobytes()
         A = ca.DM(self._A_sp, self.pattern.data(stage)[self._slot])
         lo, hi = self.pattern.bounds(stage)
         t0 = time.perf_counter()
