@@ -360,10 +360,11 @@ def _trend(history: Path | None, result: store.Run) -> pd.DataFrame | None:
     return df if df.run_id.nunique() >= 2 else None
 
 
-def _controls(sc: Scenario) -> dict[str, list[str]]:
-    """The model's control names and units, for the report's control plots (not part of the config)."""
+def _controls(sc: Scenario) -> dict[str, Any]:
+    """The model's control names and units, and where its position and heading are (the report's plots)."""
     model = sc.problem.dynamics
-    return {"names": list(model.controls), "units": list(model.units[model.nx:])}
+    return {"names": list(model.controls), "units": list(model.units[model.nx:]),
+            "position": list(model.position), "heading": model.heading}
 
 
 def kind_of(meta: dict[str, Any]) -> str:

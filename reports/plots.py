@@ -92,10 +92,11 @@ STYLES: tuple[tuple[Any, str], ...] = (("-", "o"), ((0, (6, 2)), "s"), ((0, (4, 
 PANELS_PER_ROW = 4
 
 
-def _pose(ax: Any, x: float, y: float, theta: float, color: str, label: str) -> None:
+def _pose(ax: Any, x: float, y: float, theta: float | None, color: str, label: str) -> None:
     ax.plot([x], [y], marker="o", color=color, ms=5)
-    ax.annotate("", xy=(x + 0.15 * np.cos(theta), y + 0.15 * np.sin(theta)), xytext=(x, y),
-                arrowprops={"arrowstyle": "->", "color": color})
+    if theta is not None:  # a model without a heading gets no arrow
+        ax.annotate("", xy=(x + 0.15 * np.cos(theta), y + 0.15 * np.sin(theta)), xytext=(x, y),
+                    arrowprops={"arrowstyle": "->", "color": color})
     ax.annotate(label, (x, y), textcoords="offset points", xytext=(6, -12), fontsize=8, color=color)
 
 
@@ -110,10 +111,12 @@ def _scene(ax: Any, config: dict[str, Any]) -> None:
     if drawn is not None:
         ax.plot(drawn[:, 0], drawn[:, 1], "--", color="tab:green", lw=1.0, alpha=0.8, zorder=1)
     start, goal = config["start"], prob["goal"]
-    same = np.allclose(start[:3], goal[:3])  # a closed track ends where it began
-    _pose(ax, start[0], start[1], start[2], "k", "start = goal" if same else "start")
+    model = config.get("controls") or {}
+    (ix, iy), ih = model.get("position", (0, 1)), model.get("heading", 2)  # runs before it: (x, y, theta)
+    same = np.allclose([start[ix], start[iy]], [goal[ix], goal[iy]])  # a closed track ends where it began
+    _pose(ax, start[ix], start[iy], start[ih] if ih >= 0 else None, "k", "start = goal" if same else "start")
     if not same:
-        _pose(ax, goal[0], goal[1], goal[2], "tab:red", "goal")
+        _pose(ax, goal[ix], goal[iy], goal[ih] if ih >= 0 else None, "tab:red", "goal")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
 

@@ -22,13 +22,24 @@ def shifted_geomean(values: np.ndarray, shift: float = SHIFT_S) -> float:
     return float(np.exp(np.mean(np.log(np.asarray(values) + shift))) - shift)
 
 
-def growth_exponent(table: pd.DataFrame) -> dict[str, float]:
-    """Least-squares slope p of log(time) against log(N), per backend: time ~ N^p."""
+def growth_exponent(table: pd.DataFrame, by: str = "horizon") -> dict[str, float]:
+    """Least-squares slope p of log(time) against log(``by``), per backend: time ~ N^p (or nx^p)."""
     out = {}
     for solver, sub in table.dropna(subset=["solve_time_median_s"]).groupby("solver", sort=False):
-        if len(sub) >= 2:
-            out[str(solver)] = float(np.polyfit(np.log(sub.horizon), np.log(sub.solve_time_median_s), 1)[0])
+        if sub[by].nunique() >= 2:
+            out[str(solver)] = float(np.polyfit(np.log(sub[by]), np.log(sub.solve_time_median_s), 1)[0])
     return out
+
+
+def state_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Median per-step time by backend and state size, over scenarios whose variants span 3+ sizes (the chain)."""
+    if "nx" not in results or results.empty:
+        return pd.DataFrame()
+    spans = results.groupby("scenario").nx.transform("nunique") >= 3
+    eps = results[spans & (results.nx > 0)]
+    if eps.empty:
+        return pd.DataFrame()
+    return eps.groupby(["solver", "nx"], sort=True).solve_time_median_s.median().reset_index()
 
 
 PROBLEM = ["scenario", "variant", "profile", "warm_start"]  # what makes two backends' episodes comparable
@@ -323,8 +334,9 @@ def distribution_figure(steps: pd.DataFrame, dt: float | None) -> Image:
     return png(fig)
 
 
-def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> Image:
-    """Per-step median solve time against N, log-log, with each backend's growth exponent."""
+def scaling_figure(table: pd.DataFrame, exponents: dict[str, float], by: str = "horizon") -> Image:
+    """Per-step median solve time against N (or nx), log-log, with each backend's growth exponent."""
+    symbol = "N" if by == "horizon" else "nx"
     fig, ax = plt.subplots(figsize=(9.0, 6.0))
     styles = {"sqp-": ":", "rti-": "-", "cvxpy-": "-."}  # NLP backends: thick solid
     colors = [plt.get_cmap("tab20")(i) for i in range(20)]
@@ -332,16 +344,16 @@ def scaling_figure(table: pd.DataFrame, exponents: dict[str, float]) -> Image:
     for i, (solver, sub) in enumerate(groups):
         name = str(solver)
         p = exponents.get(name)
-        label = f"{name} (~N^{p:.1f})" if p is not None else name
+        label = f"{name} (~{symbol}^{p:.1f})" if p is not None else name
         style = next((ls for prefix, ls in styles.items() if name.startswith(prefix)), "-")
         nlp = not any(name.startswith(prefix) for prefix in styles)
-        ax.plot(sub.horizon, sub.solve_time_median_s * 1e3, ls=style, marker="o", ms=3,
+        ax.plot(sub[by], sub.solve_time_median_s * 1e3, ls=style, marker="o", ms=3,
                 lw=2.2 if nlp else 1.1, color=colors[i % len(colors)], label=label)
     ax.set_xscale("log")
     ax.set_yscale("log")
     plain_log_ticks(ax.xaxis)
     plain_log_ticks(ax.yaxis)
-    ax.set_xlabel("horizon N")
+    ax.set_xlabel("horizon N" if by == "horizon" else "states nx")
     ax.set_ylabel("median solve time per step [ms]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=3, loc="upper left")
@@ -435,4 +447,27 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
                    Table("Growth exponent p (time ~ N^p)",
                          pd.DataFrame(sorted(exps.items(), key=lambda kv: kv[1]), columns=["backend", "p"]),
                          floatfmt=".2f")]
-    return blocks
+    return blocks + state_blocks(results)
+
+
+def state_blocks(results: pd.DataFrame) -> list[Block]:
+    """Per-step time against the number of states, where a scenario's variants span several (the chain)."""
+    table = state_table(results)
+    if table.empty:
+        return []
+    exps = growth_exponent(table, "nx")
+    by_nx = table.pivot_table(index="solver", columns="nx", values="solve_time_median_s", sort=False) * 1e3
+    by_nx.columns = [f"nx={c}" for c in by_nx.columns]
+    return [Text("Growth in the state's size: the per-step median over each backend's episodes of the scenarios "
+                 "whose variants differ in nx (the chain: nx = 6 M - 3, nu = 3, the same horizon). A solver "
+                 "that exploits the stages (a Riccati recursion: HPIPM, fatrop, acados) costs about N nx^3 a "
+                 "step, so q near 3 where the factorization dominates and less where the model's evaluation "
+                 "does; a general sparse or dense solver grows faster once fill-in or the condensed Hessian "
+                 "((N nu)^2 entries, each a sum over the states) takes over. Read q over this range only."),
+            Figure("Per-step time against the number of states", "speed-states.png",
+                   scaling_figure(table, exps, "nx"), "legend: fitted growth exponent q (time ~ nx^q)"),
+            Table("Median step time [ms] by nx", by_nx.reset_index().rename(columns={"solver": "backend"}),
+                  floatfmt="sig3"),
+            Table("Growth exponent q (time ~ nx^q)",
+                  pd.DataFrame(sorted(exps.items(), key=lambda kv: kv[1]), columns=["backend", "q"]),
+                  floatfmt=".2f")]

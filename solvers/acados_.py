@@ -54,11 +54,14 @@ STATUS_MAP = {0: StepStatus.SOLVED, 1: StepStatus.FAILED, 2: StepStatus.MAX_ITER
               4: StepStatus.FAILED, 5: StepStatus.SOLVED, 7: StepStatus.MAX_ITER}
 NATIVE = {0: "ACADOS_SUCCESS", 1: "ACADOS_NAN_DETECTED", 2: "ACADOS_MAXITER", 3: "ACADOS_MINSTEP",
           4: "ACADOS_QP_FAILURE", 5: "ACADOS_READY", 7: "ACADOS_TIMEOUT"}
-# what the generated code holds beyond the structure and the settings: a change here is a new build
-GENERATED = {"cost_scaling": "dt on every node", "tolerances": "stationarity and complementarity x dt"}
 QP_ITER_ROW = 6  # the SQP statistics table's row of QP iterations (acados_template reads the same)
 TIMEOUT = 7  # timeout_max_time (a step's compute budget) stopped the SQP
-OBSTACLE_UPPER = 1e10  # acados' ACADOS_INFTY: bounds at it are masked out (a finite 1e9 made HPIPM stall)
+# acados' ACADOS_INFTY: bounds at it are masked out (a finite 1e9 made HPIPM stall: on a one-sided
+# obstacle row, and on a one-sided state bound such as the chain's wall, 50 QP iterations every step)
+INFTY = OBSTACLE_UPPER = 1e10
+# what the generated code holds beyond the structure and the settings: a change here is a new build
+GENERATED = {"cost_scaling": "dt on every node", "tolerances": "stationarity and complementarity x dt",
+             "infinite bounds": INFTY}
 
 
 def _load_libraries(acados: Path) -> None:
@@ -206,15 +209,15 @@ class AcadosBackend:
             if k == N:
                 solver.cost_set(k, "W", 2.0 * p)
                 if idx_e.size:
-                    solver.constraints_set(k, "lbx", np.maximum(elo[idx_e], -1e9))
-                    solver.constraints_set(k, "ubx", np.minimum(ehi[idx_e], 1e9))
+                    solver.constraints_set(k, "lbx", np.maximum(elo[idx_e], -INFTY))
+                    solver.constraints_set(k, "ubx", np.minimum(ehi[idx_e], INFTY))
                 continue
             solver.cost_set(k, "W", W)
             solver.constraints_set(k, "lbu", np.array(problem.u_min, dtype=float))
             solver.constraints_set(k, "ubu", np.array(problem.u_max, dtype=float))
             if k and idx.size:
-                solver.constraints_set(k, "lbx", np.maximum(lo[idx], -1e9))
-                solver.constraints_set(k, "ubx", np.minimum(hi[idx], 1e9))
+                solver.constraints_set(k, "lbx", np.maximum(lo[idx], -INFTY))
+                solver.constraints_set(k, "ubx", np.minimum(hi[idx], INFTY))
 
     def _build(self, problem: OcpProblem, mode: str) -> Any:
         root = Path(os.environ.get("MPCBENCH_BUILD_DIR") or tempfile.gettempdir()) / "acados"
@@ -416,9 +419,9 @@ def _constraints(con: Any, problem: OcpProblem, nx: int, nu: int) -> None:
     idx = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
     if idx.size:
         con.idxbx = idx
-        con.lbx, con.ubx = np.maximum(lo[idx], -1e9), np.minimum(hi[idx], 1e9)
+        con.lbx, con.ubx = np.maximum(lo[idx], -INFTY), np.minimum(hi[idx], INFTY)
     elo, ehi = problem.terminal_bounds(lo, hi)
     idx_e = np.flatnonzero(np.isfinite(elo) | np.isfinite(ehi))
     if idx_e.size:  # x_N: the state bounds within the terminal box
         con.idxbx_e = idx_e
-        con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -1e9), np.minimum(ehi[idx_e], 1e9)
+        con.lbx_e, con.ubx_e = np.maximum(elo[idx_e], -INFTY), np.minimum(ehi[idx_e], INFTY)

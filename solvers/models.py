@@ -8,6 +8,7 @@ exactly; otherwise the plant is CasADi's CVODES at tight tolerance, see ``integr
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -175,7 +176,70 @@ UNICYCLE_DYN = Model(
     description="unicycle driven by accelerations: v and omega are states (bounded as states)",
 )
 
-MODELS: dict[str, Model] = {m.name: m for m in (UNICYCLE, bicycle(), UNICYCLE_DYN)}
+# The hanging chain of acados' benchmark (Verschueren et al., acados paper, embench): point masses
+# m joined by springs of constant D and rest length L, one end fixed at the origin, the other moved
+# in velocity (the control), gravity along -z.
+CHAIN_MASS, CHAIN_SPRING, CHAIN_REST, GRAVITY = 0.033, 1.0, 0.033, 9.81
+MAX_MASSES = 12
+
+
+def chain(masses: float = 3) -> Model:
+    """The chain of ``masses`` moving masses: M - 1 free ones (position, velocity) and the end (position).
+
+    nx = 6 M - 3, nu = 3. The states are the end's position (x, y, z: the planar position the
+    report draws is its x, y), then each free mass's position ``p<i>x, p<i>y, p<i>z`` and
+    velocity ``v<i>x, ...``, counted from the fixed end. No heading, no closed-form flow (the
+    plant is CVODES).
+    """
+    if not float(masses).is_integer() or not 2 <= masses <= MAX_MASSES:
+        raise ValueError(f"masses = {masses!r}: expected a whole number from 2 to {MAX_MASSES}")
+    m = int(masses)
+    free = m - 1
+
+    def rhs(x: Any, u: Any) -> Any:
+        points = [ca.DM.zeros(3)] + [x[3 + 3 * i: 6 + 3 * i] for i in range(free)] + [x[0:3]]
+        velocities = [x[3 + 3 * free + 3 * i: 6 + 3 * free + 3 * i] for i in range(free)]
+        forces = []
+        for a, b in itertools.pairwise(points):  # link j pulls its two ends together
+            d = b - a
+            forces.append(CHAIN_SPRING * (1 - CHAIN_REST / ca.sqrt(ca.dot(d, d))) * d)
+        gravity = ca.DM([0.0, 0.0, -GRAVITY])
+        accelerations = [(forces[i + 1] - forces[i]) / CHAIN_MASS + gravity for i in range(free)]
+        return ca.vertcat(u, *velocities, *accelerations)
+
+    states = ("x", "y", "z", *(f"p{i}{c}" for i in range(1, free + 1) for c in "xyz"),
+              *(f"v{i}{c}" for i in range(1, free + 1) for c in "xyz"))
+    return Model(name="chain", states=states, controls=("ux", "uy", "uz"), rhs=rhs, heading=-1,
+                 params=(("masses", float(m)),),
+                 units=("m",) * (3 + 3 * free) + ("m/s",) * (3 * free) + ("m/s",) * 3,
+                 description="hanging chain of masses and springs (acados' benchmark): the end moved in velocity",
+                 family=chain)
+
+
+def chain_rest(masses: int, end: tuple[float, float, float]) -> np.ndarray:
+    """The chain at rest with its end at ``end``: the state (velocities zero) where every free mass is balanced.
+
+    Newton's method on the free masses' accelerations, with CasADi's exact Jacobian, from the
+    straight line to the end sagging a little (a few milliseconds: the built-in set makes seven).
+    """
+    free = int(masses) - 1
+    model = chain(masses)
+    p = ca.SX.sym("p", 3 * free)
+    end_ = ca.DM(list(end))
+    acc = model.rhs(ca.vertcat(end_, p, ca.DM.zeros(3 * free)), ca.DM.zeros(3))[3 + 3 * free:]
+    newton = ca.Function("newton", [p], [acc, ca.jacobian(acc, p)])
+    x = np.concatenate([np.asarray(end, dtype=float) * (i + 1) / (free + 1) - np.array([0.0, 0.0, 0.05])
+                        for i in range(free)])
+    for _ in range(100):
+        r, J = (np.asarray(v) for v in newton(x))
+        if np.max(np.abs(r)) < 1e-10:
+            return np.concatenate([np.asarray(end, dtype=float), x, np.zeros(3 * free)])
+        step = np.linalg.solve(J, -r.ravel())
+        x = x + step * min(1.0, 0.2 / max(float(np.max(np.abs(step))), 1e-12))  # at most 20 cm a step
+    raise ValueError(f"chain_rest: no rest state found for masses = {masses}, end = {list(end)}")
+
+
+MODELS: dict[str, Model] = {m.name: m for m in (UNICYCLE, bicycle(), UNICYCLE_DYN, chain())}
 
 
 def _named(model: Model, name: str) -> Model:

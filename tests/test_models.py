@@ -15,11 +15,12 @@ from mpcbench.bench.execute.jobs import expand
 from mpcbench.bench.execute.pool import in_child
 from mpcbench.solvers import registry
 from mpcbench.solvers.integrators import Plant, discretize
-from mpcbench.solvers.models import MODELS
+from mpcbench.solvers.models import MODELS, chain, chain_rest
 from mpcbench.solvers.problem import OcpProblem, ProblemError
 
-CONTROLS = {"unicycle": [0.5, 0.6], "bicycle": [0.5, 0.4], "unicycle-dyn": [0.8, -1.5]}
-STARTS = {"unicycle": [0.1, -0.2, 0.3], "bicycle": [0.1, -0.2, 0.3], "unicycle-dyn": [0.1, -0.2, 0.3, 0.4, 0.5]}
+CONTROLS = {"unicycle": [0.5, 0.6], "bicycle": [0.5, 0.4], "unicycle-dyn": [0.8, -1.5], "chain": [0.3, -0.2, 0.1]}
+STARTS = {"unicycle": [0.1, -0.2, 0.3], "bicycle": [0.1, -0.2, 0.3], "unicycle-dyn": [0.1, -0.2, 0.3, 0.4, 0.5],
+          "chain": list(chain_rest(3, (0.8, 0.2, 0.1)) + 0.01)}
 
 
 @pytest.mark.parametrize("name", list(MODELS))
@@ -246,3 +247,31 @@ def test_a_box_the_linearization_cannot_reach_is_an_infeasible_qp_not_a_crash():
     plan = _first_plan(sc, "sqp-osqp")  # at rest, heading 0: y cannot move in the first QP
     assert plan.status.value == "infeasible" and np.all(np.isfinite(plan.u_plan))
     assert _first_plan(sc, "ipopt-ms").status.success  # the NLP itself is feasible
+
+
+@pytest.mark.parametrize("masses", [2, 5, 8])
+def test_the_chain_rests_where_every_free_mass_is_balanced(masses):
+    import casadi as ca
+
+    model = chain(masses)
+    assert model.nx == 6 * masses - 3 and model.nu == 3 and model.heading == -1
+    rest = chain_rest(masses, (1.0, 0.0, 0.0))
+    xdot = np.asarray(model.rhs(ca.DM(rest), ca.DM.zeros(3))).ravel()
+    assert np.max(np.abs(xdot)) < 1e-9  # at rest: no velocity, no acceleration
+    free = rest[3: 3 * masses].reshape(-1, 3)
+    assert np.all(free[:, 2] < 0) and np.allclose(free[:, 1], 0.0)  # it hangs below the line, in its plane
+    u = np.array([0.3, -0.2, 0.1])  # the end moves as it is told, the rest stays balanced for now
+    xdot = np.asarray(model.rhs(ca.DM(rest), ca.DM(u))).ravel()
+    assert np.allclose(xdot[:3], u) and np.max(np.abs(xdot[3:])) < 1e-9
+    with pytest.raises(ValueError, match=r"masses = 1\.5: expected a whole number from 2 to 12"):
+        chain(1.5)
+
+
+def test_the_chain_set_grows_the_state_and_closes_the_loop():
+    chains = builtin("chain")
+    assert [s.problem.dynamics.nx for s in chains] == [9, 15, 21, 27, 33, 39, 45]
+    assert {s.problem.dynamics.nu for s in chains} == {3}
+    small = chains[0]
+    for name in ("ipopt-ms", "rti-osqp"):
+        summary = run_episode(small, name, quality="off").summary
+        assert summary["status"] == "converged" and summary["steps"] <= 10, (name, summary["status"])

@@ -475,7 +475,7 @@ def _builtin() -> dict[str, list[Scenario]]:
     ]
     robots = _robots()
     return {"paper": paper, "mehrez": mehrez, "robots": robots, "robust": _robust(paper, robots),
-            "tracking": _tracking()}
+            "tracking": _tracking(), "chain": _chain()}
 
 
 ROBUST_NOISE: dict[str, Any] = {"process_noise": (0.003, 0.003, 0.01), "measurement_noise": (0.002, 0.002, 0.005),
@@ -528,6 +528,43 @@ def _tracking() -> list[Scenario]:
     return [Scenario(name, OcpProblem(**problem), track=track, max_steps=260, figure="tracking",
                      assumptions=why, solvers=("ipopt-ms",), description=what)
             for name, problem, track, what in made]
+
+
+CHAIN_MASSES = range(2, 9)  # nx = 9 .. 45
+CHAIN_WALL = -0.05  # [m]: the free masses stay at y >= this (a state bound)
+
+
+def _chain() -> list[Scenario]:
+    """The hanging chain of acados' benchmark, M = 2..8 moving masses: nx = 6 M - 3 grows, nu = 3 does not.
+
+    The chain rests with its end at (1, 0, 0); it starts at rest with its end at (0.8, 0.2, 0.1)
+    and is brought back. Its swings die out slowly (only the end is steered): the loop may take
+    300 steps and is stuck only after 60 without progress. Weights as in acados' example (1 on
+    every state, M + 1 on the end's position, 0.01 on the controls), |u| <= 1 m/s, the wall
+    y >= -5 cm on the free masses.
+    """
+    from mpcbench.solvers.models import chain_rest
+
+    why = ("Chain set, after acados' chain-of-masses benchmark: masses 0.033 kg, springs D = 1 N/m of rest length "
+           "0.033 m, one end fixed at the origin, the other moved in velocity (|u| <= 1 m/s); dt 0.2 s, N = 20, "
+           "RK4; Q = 1 on every state and M + 1 on the end's position, R = 0.01; a wall y >= -0.05 m on the free "
+           "masses. It starts at rest with its end at (0.8, 0.2, 0.1), the goal is the rest state with its end at "
+           "(1, 0, 0); the plant is CVODES.",)
+    made = []
+    for m in CHAIN_MASSES:
+        nx = 6 * m - 3
+        lo = [-math.inf] * nx
+        for i in range(m - 1):
+            lo[3 + 3 * i + 1] = CHAIN_WALL
+        problem = OcpProblem(model="chain", model_params=(("masses", float(m)),), horizon=20, dt=0.2,
+                             integrator="rk4", Q=(m + 1.0,) * 3 + (1.0,) * (nx - 3), R=(0.01, 0.01, 0.01),
+                             u_min=(-1.0,) * 3, u_max=(1.0,) * 3, state_min=tuple(lo), state_max=(math.inf,) * nx,
+                             u_ref=(0.0, 0.0, 0.0), goal=tuple(chain_rest(m, (1.0, 0.0, 0.0))), robot_radius=0.0)
+        made.append(Scenario("chain", problem, start=tuple(chain_rest(m, (0.8, 0.2, 0.1))), variant=f"M={m}",
+                             max_steps=300, stuck_window=60, figure="chain", assumptions=why,
+                             solvers=("ipopt-ms",),
+                             description=f"hanging chain, {m} moving masses (nx = {nx}, nu = 3)"))
+    return made
 
 
 TERMINAL_WEIGHT = (50.0, 50.0, 5.0)

@@ -235,6 +235,7 @@ def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:
         "solver": spec.solver,
         "figure": sc.figure,
         "horizon": p.horizon,
+        "nx": p.dynamics.nx,
         "integrator": p.integrator,
         "dt": p.dt,
         "plant": sc.plant,

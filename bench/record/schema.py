@@ -144,6 +144,7 @@ COLUMNS: tuple[Column, ...] = (
     _e("solver", "string", report="backend", history=True),
     _e("figure", "string"),
     _e("horizon", "int64", report="N"),
+    _e("nx", "int64", description="the number of states"),
     _e("integrator", "string", report="integrator"),
     _e("dt", "float64", "s"),
     _e("plant", "string"),
