@@ -363,7 +363,8 @@ def cmd_scenarios(_args: argparse.Namespace) -> int:
         print(f"set {set_name}:")
         for s in scenarios:
             p = s.problem
-            print(f"  {s.label:26s} {p.model:12s} N={p.horizon:<3d} {p.integrator:5s} goal={list(p.goal)} "
+            goal = [round(v, 4) + 0.0 for v in p.goal[:6]] + (["..."] if len(p.goal) > 6 else [])  # + 0.0: no -0.0
+            print(f"  {s.label:26s} {p.model:12s} N={p.horizon:<3d} {p.integrator:5s} goal={goal} "
                   f"obstacles={len(p.obstacles)} solvers={','.join(s.solvers)}  {s.description}")
     from mpcbench.bench.define import generators
 

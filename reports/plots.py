@@ -189,18 +189,24 @@ def trajectory(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, n
     overlay.set_ylabel("y [m]")
     overlay.legend(loc="best")
     fig.tight_layout()
+    return png(fig), _caption(config, episodes, drew_pred, drew_cut, every_k)
+
+
+def _caption(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame, np.ndarray]], drew_pred: bool,
+             drew_cut: bool, every_k: int) -> str:
+    """What the trajectory figure drew, in words."""
+    n, prob = len(episodes), config["problem"]
     parts = ([f"{_counted(episodes)} overlaid (a line style and marker each), then one panel per path"]
              if n > 1 else [])
     if drew_pred:
         parts.append(f"thin black lines with dots: the predicted horizon (its nodes) every {every_k} steps")
-    parts.append(f"hollow circles: the robot every {every_k} steps")
-    if track_path(config) is not None:
-        parts.append("green dashes: the track")
+    parts += [f"hollow circles: the robot every {every_k} steps",
+              *(["green dashes: the track"] if track_path(config) is not None else [])]
     if prob["obstacles"]:
         parts.append("grey: obstacle, dotted: obstacle grown by the robot radius")
     if drew_cut:
         parts.append("red x: a step whose path cuts into the grown obstacle")
-    return png(fig), "; ".join(parts)
+    return "; ".join(parts)
 
 
 def controls(config: dict[str, Any], episodes: list[tuple[str, pd.DataFrame]]) -> tuple[Image, str]:

@@ -434,20 +434,23 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
                          distribution_figure(steps, float(dts[0]) if len(dts) == 1 else None),
                          "one panel per scenario; boxes: quartiles, whiskers 1.5 IQR, dots: outliers"
                          + ("; dotted red: the deadline dt" if len(dts) == 1 else "")))
-    if scaling is not None and not scaling.empty:
-        exps = growth_exponent(scaling)
-        by_n = scaling.pivot_table(index="solver", columns="horizon", values="solve_time_median_s",
-                                   sort=False) * 1e3
-        by_n.columns = [f"N={c}" for c in by_n.columns]
-        blocks += [Figure("Per-step time against the horizon N", "speed-scaling.png",
-                          scaling_figure(scaling, exps),
-                          "fig7 from its start, 8 closed-loop steps per point; legend: fitted growth exponent"),
-                   Table("Scaling: median step time [ms] by N",
-                         by_n.reset_index().rename(columns={"solver": "backend"}), floatfmt="sig3"),
-                   Table("Growth exponent p (time ~ N^p)",
-                         pd.DataFrame(sorted(exps.items(), key=lambda kv: kv[1]), columns=["backend", "p"]),
-                         floatfmt=".2f")]
-    return blocks + state_blocks(results)
+    return blocks + horizon_blocks(scaling) + state_blocks(results)
+
+
+def horizon_blocks(scaling: pd.DataFrame | None) -> list[Block]:
+    """Per-step time against the horizon N (the scaling study), when it ran."""
+    if scaling is None or scaling.empty:
+        return []
+    exps = growth_exponent(scaling)
+    by_n = scaling.pivot_table(index="solver", columns="horizon", values="solve_time_median_s", sort=False) * 1e3
+    by_n.columns = [f"N={c}" for c in by_n.columns]
+    return [Figure("Per-step time against the horizon N", "speed-scaling.png", scaling_figure(scaling, exps),
+                   "fig7 from its start, 8 closed-loop steps per point; legend: fitted growth exponent"),
+            Table("Scaling: median step time [ms] by N",
+                  by_n.reset_index().rename(columns={"solver": "backend"}), floatfmt="sig3"),
+            Table("Growth exponent p (time ~ N^p)",
+                  pd.DataFrame(sorted(exps.items(), key=lambda kv: kv[1]), columns=["backend", "p"]),
+                  floatfmt=".2f")]
 
 
 def state_blocks(results: pd.DataFrame) -> list[Block]:

@@ -255,11 +255,9 @@ class SqpBackend:
         goal = horizon_reference(goal, L.N, L.nx)  # the reference of nodes 0..N
         xs, us = self._start(state)
         one_qp = self.mode == "rti" and self._prev is not None
-        qp_iters, t_solve, t_own, mu, it = 0, 0.0, 0.0, 0.0, 0
+        qp_iters, t_solve, t_own, mu, it, t_it = 0, 0.0, 0.0, 0.0, 0, t0
         status, native = StepStatus.MAX_ITER, ""
-        known_iters, timed_out = True, False
-        cost = float("nan")
-        t_it = t0
+        known_iters, timed_out, cost = True, False, float("nan")
         for it in range(1, (1 if one_qp else self.max_iter) + 1):
             now = time.perf_counter()
             # acados' "LAST" heuristic: no iteration starts that would end past the budget if it took

@@ -43,7 +43,8 @@ def _first_plan(name, scenario, tmp_path):
 
 
 @needs_acados
-@pytest.mark.parametrize("name", ["acados-rti", "acados-sqp", "acados-rti-tuned"])
+@pytest.mark.parametrize("name", ["acados-rti", *(pytest.param(n, marks=pytest.mark.slow)  # 2-4 s each
+                                                   for n in ("acados-sqp", "acados-rti-tuned"))])
 def test_the_first_step_converges_and_the_direct_reads_are_acados_own(name, tmp_path, monkeypatch):
     monkeypatch.setenv("MPCBENCH_BUILD_DIR", str(tmp_path))
     assert in_child(_first_step, name, timeout=600)
