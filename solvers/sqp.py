@@ -80,7 +80,9 @@ class Linearizer:
         F = discretize(model, problem.integrator, problem.dt)
         x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
         fx = F(x, u)
-        jac = ca.Function("lin", [x, u], [fx, ca.jacobian(fx, x), ca.jacobian(fx, u)]).map(N)
+        jx, ju = ca.jacobian(fx, x), ca.jacobian(fx, u)
+        # the affine term c = F - A x - B u in the same call: two numpy einsums fewer per iteration
+        jac = ca.Function("lin", [x, u], [fx - jx @ x - ju @ u, jx, ju]).map(N)
         X, U = ca.SX.sym("X", nx, N), ca.SX.sym("U", nu, N)
         v = ca.vertcat(ca.vec(X), ca.vec(U))  # = [xs[:-1].ravel(), us.ravel()] in numpy order
         f, a, b = jac(X, U)
@@ -99,7 +101,10 @@ class Linearizer:
             self._sub_p = Buffered(ca.Function("sub_pos", [v], [ca.densify(ca.vec(ps))]))
 
     def __call__(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(F, A, B) at the N stages of (xs[:-1], us): shapes (N, nx), (N, nx, nx), (N, nx, nu)."""
+        """(c, A, B) at the N stages of (xs[:-1], us), ``F(x, u) = A x + B u + c`` to first order.
+
+        Shapes (N, nx), (N, nx, nx), (N, nx, nu).
+        """
         N, nx, nu = self.N, self.nx, self.nu
         out = self._lin(xs[:-1], us)
         f = out[: N * nx].reshape(N, nx)
@@ -170,16 +175,16 @@ class SqpBackend:
 
     # -- pieces of an iteration --------------------------------------------------------------
     def _stage(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray, goal: np.ndarray) -> StageData:
-        f, A, B = self.lin(xs, us)
-        c = f - np.einsum("kij,kj->ki", A, xs[:-1]) - np.einsum("kij,kj->ki", B, us)
-        p = xs[1:, list(self.layout.pos)]  # nodes 1..N
-        normal, d = self._half_planes(p)
+        c, A, B = self.lin(xs, us)
+        normal, d = self._half_planes(xs[1:, list(self.layout.pos)])  # nodes 1..N
         sub_a, sub_b = self._substep_rows(xs, us)
         ref = horizon_reference(goal, self.layout.N, self.layout.nx)
         return StageData(state, ref, A, B, c, normal, d, sub_a, sub_b)
 
     def _half_planes(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normals (..., M, 2) and offsets (..., M) of the half-planes ``n . p >= d`` at points p (..., 2)."""
+        if not len(self._radii):  # no obstacle: nothing to compute
+            return np.zeros((*p.shape[:-1], 0, 2)), np.zeros((*p.shape[:-1], 0))
         diff = p[..., None, :] - self._centers
         dist = np.linalg.norm(diff, axis=-1, keepdims=True)
         normal = np.where(dist > 1e-9, diff / np.maximum(dist, 1e-9), np.array([1.0, 0.0]))

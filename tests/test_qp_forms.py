@@ -41,16 +41,17 @@ def test_linearizer_matches_casadi_jacobians():
     lin = Linearizer(sc.problem)
     rng = np.random.default_rng(0)
     xs, us = rng.normal(size=(31, 3)), rng.normal(size=(30, 2))
-    f, A, B = lin(xs, us)
+    c, A, B = lin(xs, us)
     F = discretize(sc.problem.dynamics, "rk4", 0.2)
     x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
     J = ca.Function("J", [x, u], [F(x, u), ca.jacobian(F(x, u), x), ca.jacobian(F(x, u), u)])
     for k in (0, 13, 29):
         fk, ak, bk = (np.array(v) for v in J(xs[k], us[k]))
-        np.testing.assert_allclose(f[k], fk.ravel(), atol=1e-12)
         np.testing.assert_allclose(A[k], ak, atol=1e-12)
         np.testing.assert_allclose(B[k], bk, atol=1e-12)
-    np.testing.assert_allclose(lin.step(xs, us), f)
+        # the affine term: F(x_k, u_k) = A_k x_k + B_k u_k + c_k at the linearization point
+        np.testing.assert_allclose(c[k], fk.ravel() - ak @ xs[k] - bk @ us[k], atol=1e-12)
+        np.testing.assert_allclose(lin.step(xs, us)[k], fk.ravel(), atol=1e-12)
 
 
 def _sparse_solution(layout, stage):

@@ -99,6 +99,7 @@ class OsqpRoute:
         if status.success:
             self._y = np.array(sol.y)
             mult = float(np.max(np.abs(self._y[: self.pattern.n_eq + self.pattern.n_obs_rows]), initial=0.0))
-        own = float(info.solve_time) + float(info.polish_time or 0.0)
+        # OSQP's own time of this QP: the update (a new A refactorizes the KKT matrix), solve and polish
+        own = float(info.update_time or 0.0) + float(info.solve_time) + float(info.polish_time or 0.0)
         return QpSolution(status, str(info.status), xs, us, mult, int(info.iter), t1 - t0, own,
                           float(info.obj_val))
