@@ -157,7 +157,9 @@ class NlpBackend:
             self._solver = ca.nlpsol("mpc", self.solver_name, nlp, options)
         finally:
             os.chdir(cwd)
-        self._trajectory = ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
+        # single shooting's states are a simulation of w; multiple shooting's are w itself (``_split``)
+        self._trajectory = (ca.Function("traj", [w, p], [ca.horzcat(*xs).T, ca.horzcat(*us).T])
+                            if self.transcription == "single" else None)
         self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
         self._lbx, self._ubx = self._variable_bounds(problem)
         self._nu, self._nx = nu, nx
@@ -219,6 +221,16 @@ class NlpBackend:
             ubg += [np.inf] * len(rows)
         return ca.vertcat(*w), xs, us, g, lbg, ubg
 
+    def _split(self, w: Any, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The solution ``w`` as (states (N+1, nx), controls (N, nu))."""
+        if self._trajectory is not None:
+            xs_dm, us_dm = self._trajectory(w, p)
+            return np.array(xs_dm), np.array(us_dm)
+        n, nx = self.problem.horizon, self._nx  # w = [x_0; u_0; ...; x_{N-1}; u_{N-1}; x_N]: a reshape
+        flat = np.asarray(w).ravel()
+        stages = flat[: n * (nx + self._nu)].reshape(n, nx + self._nu)
+        return np.vstack([stages[:, :nx], flat[None, n * (nx + self._nu):]]), stages[:, nx:].copy()
+
     def _variable_bounds(self, problem: OcpProblem) -> tuple[np.ndarray, np.ndarray]:
         n = problem.horizon
         ulo, uhi = np.array(problem.u_min), np.array(problem.u_max)
@@ -271,8 +283,7 @@ class NlpBackend:
         sol = self._solver(**args)
         t2 = time.perf_counter()
         stats = self._solver.stats()
-        xs_dm, us_dm = self._trajectory(sol["x"], args["p"])
-        xs, us = np.array(xs_dm), np.array(us_dm)
+        xs, us = self._split(sol["x"], args["p"])
         native = str(stats.get(self.status_key, "unknown"))
         status = self.status_map.get(native, StepStatus.FAILED)
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
