@@ -78,6 +78,7 @@ class OsqpRoute:
         if key != self._goal:
             q = linear_cost(self.layout, goal)
             self._goal = key
+        t0 = time.perf_counter()  # inside OSQP from here: the updates (a new A refactorizes) and the solve
         ext.update_data_vec(q=q, l=lo, u=hi)
         ext.update_data_mat(P_x=None, P_i=None, A_x=values, A_i=None)
         if new_step:  # the primal guess is the SQP's start (its warm-start policy); the duals follow it
@@ -88,7 +89,6 @@ class OsqpRoute:
                 ext.warm_start(z, self._y)
             else:
                 ext.warm_start(z, self.pattern.shift_duals(self._y))
-        t0 = time.perf_counter()
         ext.solve()
         t1 = time.perf_counter()
         info, sol = ext.info, ext.solution
