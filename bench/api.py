@@ -212,7 +212,9 @@ def _execute_locked(specs: Specs, grid: str, out: Path, kind: str, command: str,
 def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, command: str,
                 wanted: list[str], history: Path | None, opts: runner.RunOptions, quiet: bool,
                 progress: str, certified: list[certifylib.Certification], client: Any = None) -> store.Run:
-    t0 = time.perf_counter()
+    t0, start = time.perf_counter(), metalib.conditions()  # what else the machine was doing as the run began
+    if start["doubts"] and not quiet:
+        print(f"mpcbench: warning: timings may be doubtful: {'; '.join(start['doubts'])}", file=sys.stderr)
     interrupted = False
     solvers = specs.solvers
     described, more = _described(specs)
@@ -226,7 +228,7 @@ def _run_locked(specs: Specs, todo: Specs, grid: str, out: Path, kind: str, comm
         if not interrupted:
             tables = studies.run(wanted, solvers, _say(quiet))
     meta = _run_meta(specs, described, more, kind, command, wanted, opts, certified) \
-        | {"wall_time_s": time.perf_counter() - t0}
+        | {"wall_time_s": time.perf_counter() - t0, "conditions": start}
     folder.unseal(out)
 
     def episode_ids() -> Ids:  # given to consolidate to load

@@ -41,6 +41,13 @@ def header_table(meta: dict[str, Any]) -> pd.DataFrame:
         ("Python", machine.get("python", "?")),
         ("command", meta.get("command", "")),
     ]
+    cond = meta.get("conditions")
+    if isinstance(cond, dict):  # what else the machine was doing as the run began
+        rows.append(("at the start", f"load average {cond.get('load_1min', '?')}, "
+                     f"{cond.get('busy_processes', '?')} other busy processes, "
+                     f"CPU governor {cond.get('governor', '?')}"
+                     + (f"; timings may be doubtful: {'; '.join(map(str, cond['doubts']))}"
+                        if isinstance(cond.get("doubts"), list) and cond["doubts"] else "")))
     if isinstance(meta.get("wall_time_s"), (int, float)):  # what was not measured is left out, not shown as nan
         rows.append(("run wall time [s]", f"{meta['wall_time_s']:.1f}"))
     return pd.DataFrame(rows, columns=["field", "value"])

@@ -127,6 +127,55 @@ def collect() -> dict[str, Any]:
     }
 
 
+def conditions() -> dict[str, Any]:
+    """What else the machine was doing as a run began: load average, CPU frequency governor, busy processes.
+
+    ``doubts`` names what would make its timings doubtful. Where a figure cannot be read
+    (another operating system, a container without /sys), it is ``-1`` or ``"unknown"``.
+    """
+    import os
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (-1.0, -1.0, -1.0)
+    try:
+        governor = Path("/sys/devices/system/cpu/cpu0/cpufreq/scaling_governor").read_text().strip()
+    except OSError:
+        governor = "unknown"
+    cond: dict[str, Any] = {"load_1min": round(load[0], 2), "load_5min": round(load[1], 2),
+                            "governor": governor or "unknown", "busy_processes": _busy_processes()}
+    return cond | {"doubts": doubts(cond, os.cpu_count() or 1)}
+
+
+def _busy_processes() -> int:
+    """User processes other than this one that are running or runnable now (-1: not known here)."""
+    import os
+
+    try:
+        pids = [int(p) for p in os.listdir("/proc") if p.isdigit() and int(p) != os.getpid()]
+    except OSError:
+        return -1
+    busy = 0
+    for pid in pids:
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            user = bool(Path(f"/proc/{pid}/cmdline").read_bytes())  # kernel threads have no command line
+        except OSError:
+            continue  # ended meanwhile
+        busy += user and stat.rsplit(")", 1)[-1].split()[:1] == ["R"]
+    return busy
+
+
+def doubts(cond: dict[str, Any], cores: int) -> list[str]:
+    """Why a run's timings may not be clean, one phrase each (empty: nothing against them)."""
+    out = []
+    if cond.get("load_1min", -1) > 0.5 * cores:
+        out.append(f"load average {cond['load_1min']:g} on {cores} cores")
+    if cond.get("busy_processes", -1) > 0:
+        out.append(f"{cond['busy_processes']} other busy process(es)")
+    if cond.get("governor") not in ("performance", "unknown", None):
+        out.append(f"CPU frequency governor {cond['governor']} (not performance)")
+    return out
+
+
 class RunError(ValueError):
     """A folder that does not hold a readable mpcbench run."""
 
