@@ -12,8 +12,9 @@ def test_doubts_name_what_makes_timings_doubtful():
     calm = {"load_1min": 0.3, "busy_processes": 0, "governor": "performance"}
     assert meta.doubts(calm, 2) == []
     assert meta.doubts(calm | {"governor": "unknown"}, 2) == []  # nothing to say where it cannot be read
-    busy = {"load_1min": 1.7, "busy_processes": 2, "governor": "powersave"}
-    assert meta.doubts(busy, 2) == ["load average 1.7 on 2 cores", "2 other busy process(es)",
+    assert meta.doubts(calm | {"load_1min": 1.7}, 2) == []  # a minute's mean that lags a finished run
+    busy = {"load_1min": 2.5, "busy_processes": 2, "governor": "powersave"}
+    assert meta.doubts(busy, 2) == ["load average 2.5 on 2 cores", "2 other busy process(es)",
                                     "CPU frequency governor powersave (not performance)"]
 
 

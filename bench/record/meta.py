@@ -167,7 +167,8 @@ def _busy_processes() -> int:
 def doubts(cond: dict[str, Any], cores: int) -> list[str]:
     """Why a run's timings may not be clean, one phrase each (empty: nothing against them)."""
     out = []
-    if cond.get("load_1min", -1) > 0.5 * cores:
+    # the load average lags (a minute's mean): only a saturated machine counts, the busy processes are now
+    if cond.get("load_1min", -1) >= cores:
         out.append(f"load average {cond['load_1min']:g} on {cores} cores")
     if cond.get("busy_processes", -1) > 0:
         out.append(f"{cond['busy_processes']} other busy process(es)")
