@@ -267,6 +267,11 @@ class Scenario:
         """The scenario without its compute budget (the reference runs so, under the same noise and plant)."""
         return replace(self, budget_ms=None, on_overrun="previous-plan", cpu_factor=1.0)
 
+    @property
+    def track_steps(self) -> int:
+        """The steps the track lasts (0 without one): from there the reference is its last pose."""
+        return math.ceil(self.track.duration / self.problem.dt - 1e-9) if self.track is not None else 0
+
     def reference_states(self, steps: int) -> np.ndarray:
         """The state reference at times ``0, dt, ..., (steps + N) dt``, shape (steps + N + 1, nx).
 
@@ -299,7 +304,7 @@ def _follow(sc: Scenario) -> None:
     p, model = sc.problem, sc.problem.dynamics
     if model.heading < 0:
         raise ProblemError("track", track.config(), f"model {p.model!r} has no heading state to follow")
-    steps = math.ceil(track.duration / p.dt - 1e-9)
+    steps = sc.track_steps
     if sc.max_steps < steps:
         raise ProblemError("max_steps", sc.max_steps, f"the track lasts {track.duration:g} s, {steps} steps of "
                            f"dt {p.dt:g}: expected at least {steps}")

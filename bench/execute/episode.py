@@ -73,7 +73,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     summary, rows = _summarize(scenario, plant, trace, status, build_time, loop_time)
     # each plan is judged from the state its solver was given (measured, noise and all)
     q_rows, q_summary = quality_.assess(problem, scenario.profile, trace.seen, trace.results, quality,
-                                        episode_id(scenario, solver, None), trace.towards or None)
+                                        episode_id(scenario, solver, None), trace.towards())
     for row, extra in zip(rows, q_rows, strict=True):
         row |= extra
     return Episode(summary | q_summary, rows)
@@ -143,7 +143,7 @@ class _Plant:
     """The plant as the robot has it: noise, a model unlike the controller's, actuator gains, delay."""
 
     def __init__(self, sc: Scenario, plant: Plant) -> None:
-        nx, _nu = sc.problem.dynamics.nx, sc.problem.dynamics.nu
+        nx = sc.problem.dynamics.nx
         process, measurement = np.random.SeedSequence(sc.noise_seed).spawn(2)  # each its own stream
         self.w = (np.random.default_rng(process).standard_normal((sc.max_steps, nx)) * np.array(sc.process_noise)
                   if sc.process_noise is not None else None)
@@ -180,7 +180,14 @@ class _Trace:
     inputs: list[np.ndarray]
     errors: list[float]
     budget: _Budget
-    towards: list[np.ndarray]  # on a track: the reference each step was solved towards
+    refs: np.ndarray | None  # on a track: the state reference at every step's time, rows 0..max_steps + N
+    horizon: int
+
+    def towards(self) -> list[np.ndarray] | None:
+        """On a track, what each step was solved towards: the reference's rows k..k+N."""
+        if self.refs is None:
+            return None
+        return [self.refs[k: k + self.horizon + 1] for k in range(len(self.results))]
 
 
 def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_Trace, Status, float]:
@@ -193,10 +200,11 @@ def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_T
     goal = np.array(scenario.problem.goal)
     n = scenario.problem.horizon
     refs = scenario.reference_states(scenario.max_steps) if scenario.track is not None else None
-    ends = tracking_steps(scenario)
+    ends = scenario.track_steps
     x = np.array(scenario.start)
     robot, budget = _Plant(scenario, plant), _Budget(scenario)
-    tr = _Trace([x], [], [], [], [], [float(np.linalg.norm(x - (goal if refs is None else refs[0])))], budget, [])
+    tr = _Trace([x], [], [], [], [], [float(np.linalg.norm(x - (goal if refs is None else refs[0])))], budget,
+                refs, n)
     status = Status.MAX_STEPS
     perf = time.perf_counter_ns
     t_loop = perf()
@@ -219,8 +227,6 @@ def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_T
         tr.inputs.append(applied)
         tr.states.append(x)
         tr.errors.append(math.dist(x, goal if refs is None else refs[k + 1]))
-        if refs is not None:
-            tr.towards.append(towards)
         if k + 1 >= ends and metrics.is_stuck(tr.errors if not ends else tr.errors[ends:], scenario.stuck_window,
                                               scenario.stuck_tol):
             # no progress because no answer came in time is the budget's doing, not the formulation's
@@ -230,13 +236,6 @@ def _closed_loop(scenario: Scenario, backend: Backend, plant: Plant) -> tuple[_T
         if tr.errors[-1] <= scenario.tol and scenario.max_steps >= ends:
             status = Status.CONVERGED
     return tr, status, (perf() - t_loop) * 1e-9
-
-
-def tracking_steps(scenario: Scenario) -> int:
-    """The steps a scenario's track lasts (0 without one): from there the reference is its last pose."""
-    if scenario.track is None:
-        return 0
-    return math.ceil(scenario.track.duration / scenario.problem.dt - 1e-9)
 
 
 def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status, build_time: float,
@@ -279,8 +278,9 @@ def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status
         "final_error": tr.errors[-1],
         **{f"final_{n}": float(v) for n, v in zip(model.states, xs[-1], strict=True)},
         **metrics.path_summary(positions, us, problem.dt, clear),
-        "closed_loop_cost": _closed_loop_cost(problem, xs[:applied], us, _reference(scenario, applied)),
-        **_tracking(scenario, xs),
+        "closed_loop_cost": _closed_loop_cost(problem, xs[:applied], us,
+                                              np.array(problem.goal) if tr.refs is None else tr.refs[:applied]),
+        **_tracking(scenario, xs, tr.refs),
         "build_time_s": build_time,
         **metrics.timing_summary(solve_times, steady, problem.dt),
         **metrics.iteration_summary(np.array([r.iterations for r in results], dtype=float),
@@ -292,20 +292,13 @@ def _summarize(scenario: Scenario, plant: Plant, tr: _Trace, termination: Status
     return summary, rows
 
 
-def _reference(scenario: Scenario, steps: int) -> np.ndarray:
-    """The state reference of steps 0..steps-1: the goal, or the track's."""
-    if scenario.track is None:
-        return np.array(scenario.problem.goal)
-    return scenario.reference_states(steps)[:steps]
-
-
-def _tracking(scenario: Scenario, xs: np.ndarray) -> dict[str, float]:
+def _tracking(scenario: Scenario, xs: np.ndarray, refs: np.ndarray | None) -> dict[str, float]:
     """RMS and largest distance of the robot's position from the track's, at the steps the track lasts."""
-    if scenario.track is None:
+    if refs is None:
         return {}
-    ends = min(tracking_steps(scenario) + 1, len(xs))  # states 0..ends-1: times 0 .. the track's end
+    ends = min(scenario.track_steps + 1, len(xs))  # states 0..ends-1: times 0 .. the track's end
     pos = list(scenario.problem.dynamics.position)
-    dist = np.linalg.norm(xs[:ends, pos] - scenario.reference_states(ends)[:ends, pos], axis=1)
+    dist = np.linalg.norm(xs[:ends, pos] - refs[:ends, pos], axis=1)
     return {"tracking_rms": float(np.sqrt(np.mean(dist**2))), "tracking_max": float(np.max(dist))}
 
 
