@@ -170,6 +170,16 @@ def test_a_bad_track_is_refused_in_one_line(table, message):
         lemniscate().with_(track=table)
 
 
+def test_a_csv_that_is_a_device_or_too_large_is_refused_without_reading_it(tmp_path):
+    with pytest.raises(ProblemError, match=r"track.csv = '/dev/zero': not a regular file"):
+        tracks.parse({"csv": "/dev/zero"})
+    big = tmp_path / "big.csv"
+    with big.open("wb") as f:
+        f.truncate(tracks.MAX_BYTES + 10)  # sparse: nothing is written
+    with pytest.raises(ProblemError, match="larger than 16 MiB"):
+        tracks.parse({"csv": str(big)})
+
+
 def test_a_csv_whose_times_go_back_is_refused(tmp_path):
     (tmp_path / "back.csv").write_text("t,x,y\n0,0,0\n1,1,0\n0.5,2,0\n")
     with pytest.raises(ProblemError, match=r"track.csv = .*back.csv.*expected strictly increasing times from 0"):

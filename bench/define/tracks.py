@@ -39,6 +39,7 @@ KINDS: dict[str, dict[str, Any]] = {
     "csv": {"csv": ""},
 }
 MAX_ROWS = 100_000
+MAX_BYTES = 16 << 20  # a CSV of MAX_ROWS poses is a few MiB
 MAX_DURATION = 1e5  # [s]
 
 
@@ -163,9 +164,14 @@ def _read_csv(name: Any, where: Path | None) -> Track:
         raise ProblemError("track.csv", name, "expected the path of a CSV file of t, x, y[, theta]")
     path = Path(name) if where is None or Path(name).is_absolute() else where / name
     try:
-        data = path.read_bytes()[: 64 << 20]
+        if path.exists() and not path.is_file():  # a device (/dev/zero) or a folder: never read
+            raise ProblemError("track.csv", name, "not a regular file")
+        with path.open("rb") as f:
+            data = f.read(MAX_BYTES + 1)
     except OSError as exc:
         raise ProblemError("track.csv", name, f"cannot read ({exc.strerror})") from None
+    if len(data) > MAX_BYTES:
+        raise ProblemError("track.csv", name, f"larger than {MAX_BYTES >> 20} MiB")
     try:
         reader = csv.DictReader(io.StringIO(data.decode("utf-8")))
         columns = [c.strip() for c in reader.fieldnames or []]
