@@ -38,3 +38,19 @@ def test_a_process_spinning_beside_a_run_is_seen_recorded_and_warned_of(tmp_path
     assert "mpcbench: warning: timings may be doubtful:" in capsys.readouterr().err
     report = (out / "report.md").read_text()
     assert "at the start" in report and "timings may be doubtful" in report
+
+
+def test_a_run_from_the_source_checkout_records_its_commit():
+    import shutil
+    from pathlib import Path
+
+    import pytest
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists() or shutil.which("git") is None:
+        pytest.skip("not a git checkout")
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        pytest.skip("git cannot read this checkout")
+    state = meta.git_state()
+    assert state["commit"] == head.stdout.strip() and isinstance(state["dirty"], bool)

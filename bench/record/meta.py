@@ -42,7 +42,7 @@ def package_versions(names: tuple[str, ...] | list[str] = PACKAGES) -> dict[str,
 
 def _own_checkout() -> Path | None:
     """The source checkout mpcbench runs from, if it is one of mpcbench's own (its pyproject names it)."""
-    root = Path(__file__).resolve().parent.parent  # bench/ -> the repository (symlinks resolved)
+    root = Path(__file__).resolve().parents[2]  # bench/record/ -> the repository (symlinks resolved)
     try:
         project = tomllib.loads((root / "pyproject.toml").read_text()).get("project", {})
     except (OSError, ValueError):
