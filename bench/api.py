@@ -293,7 +293,7 @@ def _run_meta(specs: Specs, described: list[Any], more: bool, kind: str, command
 def _record_history(out: Path, result: store.Run, history: Path, progress: str) -> None:
     """Every episode into the history, a row group at a time (the result may hold a sample); never fatal."""
     try:
-        run_id = historylib.record(history, store.iter_results(out), result.meta)
+        run_id = historylib.record(history, store.iter_results(out), result.meta, out)
         result.meta["history_run"] = run_id  # in memory only: what the last line may claim
         if progress != "none":
             print(f"recorded run {run_id} in {history}", file=sys.stderr)

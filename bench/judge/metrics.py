@@ -28,15 +28,37 @@ def _stat(values: np.ndarray, fn: str) -> float:
     return float(np.max(values))
 
 
+def median_interval(values: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """A distribution-free interval for the median of ``values``: two order statistics.
+
+    The count of samples below the true median is binomial(n, 1/2), so the j-th and the
+    (n - j + 1)-th smallest values bracket it with probability at least ``level`` for the
+    largest such j (Conover, Practical Nonparametric Statistics, 3.3). Below six samples no
+    pair reaches 95 %: the interval is then the range. NaN for no sample.
+    """
+    from scipy.stats import binom
+
+    n = values.size
+    if n == 0:
+        return float("nan"), float("nan")
+    ordered = np.sort(values)
+    j = int(binom.ppf((1 - level) / 2, n, 0.5))  # P(count <= j - 1) <= (1 - level) / 2
+    j = max(j, 1)
+    return float(ordered[j - 1]), float(ordered[n - j])
+
+
 def timing_summary(solve_times: np.ndarray, steady: np.ndarray, dt: float) -> dict[str, float | int]:
-    """First solve, steady-state median / p95 / max, and deadline misses (solve_time > dt).
+    """First solve, steady-state median (and its 95 % interval) / p95 / max, deadline misses (solve_time > dt).
 
     Deadline misses count every step, the first included: a controller has to answer then too.
     """
     rest = solve_times[steady]
+    low, high = median_interval(rest)
     return {
         "first_solve_time_s": float(solve_times[0]) if solve_times.size else float("nan"),
         "solve_time_median_s": _stat(rest, "median"),
+        "solve_time_median_low_s": low,
+        "solve_time_median_high_s": high,
         "solve_time_p95_s": _stat(rest, "p95"),
         "solve_time_max_s": _stat(rest, "max"),
         "solve_time_total_s": float(np.sum(solve_times)),

@@ -36,6 +36,10 @@ CREATE TABLE IF NOT EXISTS runs (
     run_id TEXT PRIMARY KEY, date TEXT, git_commit TEXT, git_dirty INTEGER, machine TEXT,
     packages TEXT, command TEXT, mpcbench_version TEXT);
 """
+# columns the runs table gained after its first version, added to an older database as it is opened:
+# the machine's parts (its description, ``machine``, is what keeps series apart), the run folder
+# (for links to its report) and what the machine was doing as the run began
+RUN_COLUMNS = {"cpu": "TEXT", "cores": "INTEGER", "python": "TEXT", "out": "TEXT", "conditions": "TEXT"}
 IDENTITY = "run_id TEXT REFERENCES runs(run_id), scenario TEXT, variant TEXT, solver TEXT"
 
 
@@ -45,21 +49,25 @@ def _summaries_sql() -> str:
             "PRIMARY KEY (run_id, scenario, variant, solver));")
 
 
-def _missing(conn: sqlite3.Connection) -> list[schema.Column]:
+def _missing(conn: sqlite3.Connection) -> list[tuple[str, str, str]]:
+    """(table, column, SQL type) of every column an older database lacks."""
     have = {row[1] for row in conn.execute("PRAGMA table_info(summaries)")}
-    return [c for c in schema.history_columns() if c.name not in have]
+    runs = {row[1] for row in conn.execute("PRAGMA table_info(runs)")}
+    columns = schema.history_columns()
+    return ([("summaries", c.name, schema.SQL_TYPES[c.dtype]) for c in columns if c.name not in have]
+            + [("runs", name, sql) for name, sql in RUN_COLUMNS.items() if name not in runs])
 
 
 def migrate(conn: sqlite3.Connection) -> list[str]:
-    """Add the history columns an older database lacks, in one transaction; returns their names."""
+    """Add the columns an older database lacks, in one transaction; returns their names."""
     if not _missing(conn):
         return []
     conn.execute("BEGIN IMMEDIATE")  # another process may be migrating too: look again inside
     try:
         added = []
-        for c in _missing(conn):
-            conn.execute(f"ALTER TABLE summaries ADD COLUMN {c.name} {schema.SQL_TYPES[c.dtype]}")
-            added.append(c.name)
+        for table, name, sql in _missing(conn):
+            conn.execute(f"ALTER TABLE {table} ADD COLUMN {name} {sql}")
+            added.append(name)
         conn.execute("COMMIT")
     except BaseException:
         if conn.in_transaction:
@@ -140,11 +148,18 @@ def open_read_only(path: Path) -> sqlite3.Connection:
     return conn
 
 
-def record(path: Path, results: pd.DataFrame | Iterable[pd.DataFrame], meta: dict[str, Any]) -> str:
+def machine_name(machine: dict[str, Any]) -> str:
+    """What keeps a machine's series apart: its given name (``--machine``), else its CPU and cores."""
+    return str(machine.get("name") or f"{machine.get('cpu')} ({machine.get('cores')} cores)")
+
+
+def record(path: Path, results: pd.DataFrame | Iterable[pd.DataFrame], meta: dict[str, Any],
+           out: Path | None = None) -> str:
     """Add one run's summaries in a single transaction; returns the new run id.
 
     ``results``: a table, or tables one after the other (``store.iter_results``), so that a
-    grid of any size is recorded holding one chunk at a time.
+    grid of any size is recorded holding one chunk at a time. ``out``: the run folder, named
+    so that the results site can link to its report.
     """
     run_id = uuid.uuid4().hex[:12]
     git = meta.get("git", {})
@@ -161,11 +176,15 @@ def record(path: Path, results: pd.DataFrame | Iterable[pd.DataFrame], meta: dic
     conn = connect(path)
     try:
         conn.execute("BEGIN IMMEDIATE")
-        conn.execute("INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        conn.execute("INSERT INTO runs (run_id, date, git_commit, git_dirty, machine, packages, command, "
+                     "mpcbench_version, cpu, cores, python, out, conditions) "
+                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                      (run_id, meta.get("date"), git.get("commit"), int(bool(git.get("dirty"))),
-                      f"{machine.get('cpu')} ({machine.get('cores')} cores)",
-                      json.dumps(meta.get("packages", {}), sort_keys=True), meta.get("command", ""),
-                      meta.get("mpcbench_version")))
+                      machine_name(machine), json.dumps(meta.get("packages", {}), sort_keys=True),
+                      meta.get("command", ""), meta.get("mpcbench_version"), machine.get("cpu"),
+                      machine.get("cores"), machine.get("python"),
+                      str(out.resolve()) if out is not None else None,
+                      json.dumps(meta.get("conditions", {}), sort_keys=True)))
         names = ", ".join(["run_id", "scenario", "variant", "solver", *metrics])
         conn.executemany(f"INSERT INTO summaries ({names}) VALUES ({', '.join('?' * (4 + len(metrics)))})", rows())
         conn.execute("COMMIT")
@@ -192,7 +211,10 @@ def trend(path: Path, scenario: str | None = None, solver: str | None = None) ->
     """Every recorded summary joined with its run, oldest first (optionally filtered)."""
     conn = open_read_only(path)
     try:
-        query = ("SELECT r.date, r.run_id, substr(r.git_commit, 1, 10) AS commit_, r.git_dirty, s.* "
+        have = {row[1] for row in conn.execute("PRAGMA table_info(runs)")}
+        wanted = ("machine", "packages", *RUN_COLUMNS)
+        extra = "".join(f", r.{c}" if c in have else f", NULL AS {c}" for c in wanted)
+        query = (f"SELECT r.date, r.run_id, substr(r.git_commit, 1, 10) AS commit_, r.git_dirty{extra}, s.* "
                  "FROM summaries s JOIN runs r USING (run_id) WHERE (? IS NULL OR s.scenario = ?) "
                  "AND (? IS NULL OR s.solver = ?) ORDER BY r.date, r.rowid, s.scenario, s.variant, s.solver")
         df = pd.read_sql_query(query, conn, params=(scenario, scenario, solver, solver))

@@ -96,6 +96,18 @@ def git_state() -> dict[str, Any]:
             "install": install_info()}
 
 
+MACHINE_ENV = "MPCBENCH_MACHINE"  # a name for this machine: its runs form series of their own in the history
+MACHINE_NAME_MAX = 100
+
+
+def check_machine_name(name: str) -> str:
+    """A machine name as given (``--machine``, $MPCBENCH_MACHINE), or a one-line ``ValueError``."""
+    if not name.strip() or len(name) > MACHINE_NAME_MAX or not name.isprintable():
+        raise ValueError(f"machine = {name[:MACHINE_NAME_MAX]!r}: expected a printable name of 1 to "
+                         f"{MACHINE_NAME_MAX} characters")
+    return name.strip()
+
+
 def cpu_model() -> str:
     """The CPU's model name, from /proc/cpuinfo where there is one."""
     try:
@@ -120,7 +132,7 @@ def collect() -> dict[str, Any]:
             "cores": os.cpu_count(),
             "platform": platform.platform(),
             "python": sys.version.split()[0],
-        },
+        } | ({"name": os.environ[MACHINE_ENV]} if os.environ.get(MACHINE_ENV) else {}),
         # every package a backend may use (from the registry's records), where installed
         "packages": package_versions() | {k: v for k, v in package_versions(
             [*registry.packages(), *EXECUTOR_PACKAGES]).items() if v != "missing"},
