@@ -1,4 +1,4 @@
-"""Command line: mpcbench run | paper | report | compare | history | solvers | scenarios.
+"""Command line: mpcbench run | paper | report | compare | history | site | solvers | scenarios.
 
 A thin argparse layer over the Python API (``bench/api.py``). Bad input ends with one line on
 stderr naming the field and the value, exit status 2, and nothing written.
@@ -7,6 +7,7 @@ stderr naming the field and the value, exit status 2, and nothing written.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import signal
@@ -160,6 +161,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not 0 < args.episode_timeout <= MAX_TIMEOUT_S:  # also refuses nan
         raise UsageError(f"episode-timeout = {args.episode_timeout}: expected seconds in (0, {MAX_TIMEOUT_S:g}]")
     jobs = args.jobs or os.cpu_count() or 1
+    _machine(args)
     if args.out.strip():
         _check_history(history_path(args, Path(args.out)))  # before any work (certification included)
     source = grid_source(args)
@@ -231,6 +233,7 @@ def _check_history(path: Path | None) -> None:
 def cmd_paper(args: argparse.Namespace) -> int:
     """Run the paper and reference scenarios and write the reproduction report."""
     out = _out(args.out)
+    _machine(args)
     history = history_path(args, out)
     _check_history(history)
     result = api.reproduce(out, overwrite=args.overwrite, command=_command(), history=history,
@@ -314,10 +317,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 1 if result.failed else 0
 
 
-def cmd_history(args: argparse.Namespace) -> int:
-    """Print the recorded trend of summaries."""
+def _history_db(args: argparse.Namespace) -> Path:
+    """The database ``history`` and ``site`` read: --db, else the one beside --out, else the default."""
     if args.db and args.out:
-        raise UsageError("history: give --db PATH or --out DIR, not both")
+        raise UsageError(f"{args.command}: give --db PATH or --out DIR, not both")
     if args.db:
         path = Path(args.db)
     elif args.out:  # where `mpcbench run --out DIR` records: beside DIR
@@ -327,14 +330,65 @@ def cmd_history(args: argparse.Namespace) -> int:
     if not path.exists() and not args.db:
         raise UsageError(f"history = '{path}': no such database; a run records beside its output folder "
                          "(--out runs/fig7 records in runs/history.sqlite): pass --out DIR or --db PATH")
-    df = historylib.trend(path, args.scenario, args.solver)
+    return path
+
+
+def cmd_history(args: argparse.Namespace) -> int:
+    """Print the recorded trend of summaries, or (--changes) the change points of every series."""
+    if args.json and not args.changes:
+        raise UsageError("json: only with --changes")
+    df = historylib.trend(_history_db(args), args.scenario, args.solver)
+    if args.changes:
+        from mpcbench.bench.judge import changes
+
+        found = changes.changes(df)
+        if args.json:
+            print(json.dumps(changes.as_json(found), indent=1))
+        elif found.empty:
+            print(f"no change found in {df.groupby(changes.SERIES).ngroups if not df.empty else 0}"
+                  " series")
+        else:
+            print(changes.table(found).to_string(index=False))
+        return 0
     if df.empty:
         print("no recorded runs match")
         return 0
     df["median_ms"] = df.solve_time_median_s * 1e3
-    cols = ["date", "commit", "scenario", "variant", "solver", "status", "steps", "final_error", "median_ms"]
+    cols = ["date", "commit", "machine", "scenario", "variant", "solver", "status", "steps", "final_error",
+            "median_ms"]
     print(df[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     return 0
+
+
+def cmd_site(args: argparse.Namespace) -> int:
+    """Write the results site of a history database (and check it in a browser with --check)."""
+    path = _history_db(args)
+    if not args.site.strip():
+        raise UsageError("site: expected a folder")
+    site = Path(args.site)
+    folder.check_writable(site, "site")
+    if args.check:
+        from mpcbench.reports import browser
+
+        try:
+            browser.available(args.chromium)
+        except browser.BrowserMissing as exc:
+            raise UsageError(f"--check: {exc}") from None
+    from mpcbench.reports import site as sitelib
+
+    pages = sitelib.write(historylib.trend(path), site, source=path)
+    print(f"wrote {site / 'index.html'} ({len(pages) - 1} series pages)")
+    if not args.check:
+        return 0
+    from mpcbench.reports import browser
+
+    try:
+        outcomes = browser.run(pages, args.chromium)
+    except browser.BrowserMissing as exc:
+        raise UsageError(f"--check: {exc}") from None
+    folder.record(site, [o.screenshot for o in outcomes if o.screenshot])
+    print(browser.summary(outcomes))
+    return 1 if any(o.failures for o in outcomes) else 0
 
 
 def cmd_solvers(_args: argparse.Namespace) -> int:
@@ -380,6 +434,19 @@ def _history_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--history", help="record the run in this SQLite file (default: $MPCBENCH_HISTORY, else "
                                      f"{historylib.FILE_NAME} beside the output folder)")
     p.add_argument("--no-history", action="store_true", help="do not record the run")
+    p.add_argument("--machine", help=f"a name for this machine (default: ${metalib.MACHINE_ENV}, else its CPU "
+                                     "and cores): the history keeps each machine's series apart")
+
+
+def _machine(args: argparse.Namespace) -> None:
+    """The machine's name, checked, where the run's metadata reads it ($MPCBENCH_MACHINE; workers inherit it)."""
+    name = args.machine if args.machine is not None else os.environ.get(metalib.MACHINE_ENV)
+    if name is None:
+        return
+    try:
+        os.environ[metalib.MACHINE_ENV] = metalib.check_machine_name(name)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -498,7 +565,18 @@ def _reading_parsers(sub: Any) -> None:
     his.add_argument("--solver", help="only this backend")
     his.add_argument("--db", help=f"history database (default: $MPCBENCH_HISTORY, else {historylib.DEFAULT_PATH})")
     his.add_argument("--out", help="the history that runs into DIR recorded (the one beside DIR, as `run` writes)")
+    his.add_argument("--changes", action="store_true",
+                     help="list the change points of each series (scenario, variant, backend, machine) and metric")
+    his.add_argument("--json", action="store_true", help="with --changes: print them as a JSON list of objects")
     his.set_defaults(func=cmd_history)
+    sit = _sub(sub, "site", "write a static results site of the history: an index of every series, a page each")
+    sit.add_argument("site", nargs="?", default="runs/site", help="its folder: new, empty or mpcbench's own")
+    sit.add_argument("--db", help=f"history database (default: $MPCBENCH_HISTORY, else {historylib.DEFAULT_PATH})")
+    sit.add_argument("--out", help="the history that runs into DIR recorded (the one beside DIR)")
+    sit.add_argument("--check", action="store_true", help="open every page in headless Chromium and check it "
+                                                          "(as `report --check`); exit 1 if a check fails")
+    sit.add_argument("--chromium", help="Chromium executable for --check (default: $CHROMIUM or chromium on PATH)")
+    sit.set_defaults(func=cmd_site)
 
 
 

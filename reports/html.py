@@ -38,6 +38,18 @@ def inline(text: str) -> str:
     Chromium breaks a line after a hyphen, so "ipopt-ms" could read "ipopt-" / "ms": every
     word with a hyphen or a slash inside goes into a span that does not wrap.
     """
+    out, at = [], 0
+    for m in _LINK.finditer(text):  # [label](page.html): a link to a page beside this one, never a scheme
+        out += [_plain(text[at:m.start()]), f'<a href="{html.escape(m.group(2))}">{_plain(m.group(1))}</a>']
+        at = m.end()
+    return "".join([*out, _plain(text[at:])])
+
+
+# the label may hold one level of brackets (a scenario[variant]); a relative target: no colon, no scheme
+_LINK = re.compile(r"\[((?:[^\[\]\n]|\[[^\[\]\n]*\])+)\]\(([\w./=,+%-]+)\)")
+
+
+def _plain(text: str) -> str:
     escaped = _HYPHENATED.sub(r'<span class="nw">\1</span>', html.escape(text, quote=False))
     return re.sub(r"`([^`]+)`", r"<code>\1</code>", escaped)
 
@@ -98,8 +110,12 @@ def block_html(block: Block, doc: Document) -> str:
 
 def render(doc: Document) -> str:
     """The document as one HTML page."""
-    template = _ENV.get_template("report.html.j2")
-    return template.render(title=doc.title, blocks=[block_html(b, doc) for b in doc.blocks])
+    return page(doc.title, [block_html(b, doc) for b in doc.blocks])
+
+
+def page(title: str, blocks: list[str]) -> str:
+    """An HTML page of blocks already rendered (trusted: made by mpcbench)."""
+    return _ENV.get_template("report.html.j2").render(title=title, blocks=blocks)
 
 
 def write(doc: Document, path: Path) -> list[Path]:

@@ -19,6 +19,7 @@ from mpcbench.bench.cli import main
 from mpcbench.bench.record import folder
 from mpcbench.reports import plots
 
+from .test_changes import slowed_history  # noqa: F401 - the fixture
 from .test_reports import obstacle_run  # noqa: F401 - the fixture
 
 pytest.importorskip("playwright", reason="playwright is not installed: `make report-check` installs it")
@@ -67,3 +68,12 @@ def test_a_missing_browser_is_one_line_and_exit_2(obstacle_run, tmp_path, capsys
     assert main(["report", str(obstacle_run), "--check", "--chromium", str(tmp_path / "no-chromium")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--check" in err[0] and "no-chromium" in err[0] and "no such file" in err[0]
+
+
+def test_the_results_site_passes_in_chromium(slowed_history, tmp_path, capsys):  # noqa: F811
+    site = tmp_path / "site"
+    assert main(["site", str(site), "--db", str(slowed_history), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "5 of 5 reports pass" in out and "0 network requests" in out and "FAIL" not in out
+    shots = sorted(p.relative_to(site).as_posix() for p in site.rglob("*.png"))
+    assert len(shots) == 5 and set(shots) <= set(folder.manifest(site).get("files", []))

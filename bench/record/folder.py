@@ -75,6 +75,13 @@ def record(out: Path, paths: Iterable[Path]) -> None:
     _write(out, data)
 
 
+def forget(out: Path, rels: Iterable[str]) -> None:
+    """Drop ``rels`` (relative to ``out``) from the manifest, after mpcbench removed those files."""
+    data = _read(out)
+    data["files"] = sorted(set(data.get("files", [])) - set(rels))
+    _write(out, data)
+
+
 def _ours(out: Path, rel: str, files: set[str], legacy: bool) -> bool:
     parts = rel.split("/")
     if rel in files or rel in (MANIFEST, LOCK) or TMP.fullmatch(parts[-1]) or parts[0] == BUILD:
