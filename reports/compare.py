@@ -65,15 +65,18 @@ def build_compare(c: Any, base_meta: dict[str, Any], new_meta: dict[str, Any], t
                 Table("Failures by kind, base and new", c.attribution, formats={"same [%] base": ".0f",
                                                                                 "same [%] new": ".0f"}))
     if not c.speed.empty:
-        speed = c.speed.rename(columns={"solver": "backend", "base_ms": "base [ms]", "new_ms": "new [ms]",
-                                        "ratio": "new / base", "ci_low": "95 % low", "ci_high": "95 % high"})
+        speed = c.speed.assign(detectable=c.speed.detectable * 100).rename(columns={
+            "solver": "backend", "base_ms": "base [ms]", "new_ms": "new [ms]", "ratio": "new / base",
+            "ci_low": "95 % low", "ci_high": "95 % high", "detectable": "smallest detectable slowdown [%]"})
         doc.add(Heading("Speed"),
                 Text(f"Ratio of median per-step solve times (new / base) with a 95 % bootstrap interval from the "
                      f"per-step samples. A backend is `slower` only when the whole interval lies above "
-                     f"1 + {tolerance:g}."),
+                     f"1 + {tolerance:g}. The smallest detectable slowdown is the ratio this pair's noise "
+                     f"would have flagged: (1 + {tolerance:g}) x ratio / low end, at an interval as wide."),
                 Table("Speed ratios", speed, floatfmt=".3g", formats={"base [ms]": "sig3", "new [ms]": "sig3",
                                                                      "new / base": ".2f", "95 % low": ".2f",
-                                                                     "95 % high": ".2f"}),
+                                                                     "95 % high": ".2f",
+                                                                     "smallest detectable slowdown [%]": ".0f"}),
                 Figure("Speed ratios with 95 % intervals", "compare-speed.png", ratio_figure(c.speed, tolerance),
                        "red: slower beyond the tolerance, green: faster, grey: within noise"))
     if not c.config_changes.empty:

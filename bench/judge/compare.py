@@ -209,9 +209,28 @@ def _speed(pairs: pd.DataFrame, base: Run, new: Run, tol: Tolerances) -> pd.Data
         verdict = "slower" if lo > 1 + tol.time else "faster" if hi < 1 / (1 + tol.time) else "same"
         rows.append({"scenario": r.scenario, "variant": r.variant, "solver": r.solver,
                      "base_ms": np.median(sb) * 1e3, "new_ms": np.median(sn) * 1e3, "ratio": ratio,
-                     "ci_low": lo, "ci_high": hi, "verdict": verdict})
+                     "ci_low": lo, "ci_high": hi, "verdict": verdict,
+                     "detectable": detectable(ratio, lo, tol.time)})
     return pd.DataFrame(rows, columns=["scenario", "variant", "solver", "base_ms", "new_ms", "ratio",
-                                       "ci_low", "ci_high", "verdict"])
+                                       "ci_low", "ci_high", "verdict", "detectable"])
+
+
+def detectable(ratio: float, low: float, tolerance: float) -> float:
+    """The smallest slowdown this pair's noise would have let ``compare`` see, as a fraction.
+
+    A pair is ``slower`` when its interval's low end passes 1 + tolerance. At the same noise
+    (an interval as wide, relative to its ratio) a true ratio r puts that end at
+    r * low / ratio: the smallest r flagged is (1 + tolerance) * ratio / low.
+    """
+    return (1 + tolerance) * ratio / low - 1 if low > 0 else float("nan")
+
+
+def detectable_by_backend(speed: pd.DataFrame) -> pd.DataFrame:
+    """Per backend, the smallest slowdown its pairs could have shown (their median), and over how many pairs."""
+    if speed.empty:
+        return pd.DataFrame(columns=["solver", "detectable", "pairs"])
+    g = speed.groupby("solver", sort=True).detectable
+    return pd.DataFrame({"detectable": g.median(), "pairs": g.size()}).reset_index()
 
 
 def _config_changes(pairs: pd.DataFrame, base: Run, new: Run) -> pd.DataFrame:
@@ -310,6 +329,10 @@ def verdict_lines(c: Comparison) -> list[str]:
                      f"{int(total['formulation failures new'].sum())})")
     for _, r in c.regressions.iterrows():
         lines.append(f"REGRESSION {r.episode}: {r.kind} ({r.base} -> {r.new})")
+    found = detectable_by_backend(c.speed)
+    if not found.empty:
+        lines.append("smallest slowdown detectable at this noise: " + ", ".join(
+            f"{r.solver} {r.detectable * 100:.0f} %" for r in found.itertuples()))
     for _, r in c.speed_regressions.iterrows():
         tag = "SLOWER" if c.fail_on_speed else "slower (not failing)"
         where = f"{r.scenario}[{r.variant}]" if r.variant else str(r.scenario)
