@@ -452,3 +452,32 @@ def agree(scenarios: list[Scenario], solvers: list[str], out: Path, per_scenario
                *html.write(doc, out / "agreement.html")]
     folder.record(out, written)
     return table
+
+
+def write_site(history: Path, site: Path) -> list[Path]:
+    """The results site of a history database, written into ``site``; returns its pages, the index first.
+
+    Each page is written atomically and listed in the folder's manifest; what an earlier site
+    wrote and this one does not (pages of series no longer in the history, old screenshots) is
+    removed, nothing else is.
+    """
+    from mpcbench.bench.judge import changes as changelib
+    from mpcbench.reports import site as sitelib
+    from mpcbench.reports.document import write_atomically
+
+    df = changelib.series(historylib.trend(history))
+    found = changelib.changes(df)
+    envs = {tuple(str(k) for k in key): changelib.environment_changes(sub)
+            for key, sub in df.groupby(changelib.SERIES, sort=True)}
+    site.mkdir(parents=True, exist_ok=True)
+    with folder.lock(site):
+        (site / sitelib.SERIES_DIR).mkdir(exist_ok=True)
+        pages = sitelib.pages(df, found, changelib.table(found), envs, history, site)
+        written = [write_atomically(path, page) for path, page in pages.items()]
+        stale = set(folder.manifest(site).get("files", [])) - {p.relative_to(site).as_posix() for p in written}
+        gone = sorted(stale - {folder.MANIFEST, folder.LOCK})
+        for rel in gone:
+            (site / rel).unlink(missing_ok=True)
+        folder.forget(site, gone)
+        folder.record(site, written)
+    return written

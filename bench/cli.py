@@ -374,9 +374,7 @@ def cmd_site(args: argparse.Namespace) -> int:
             browser.available(args.chromium)
         except browser.BrowserMissing as exc:
             raise UsageError(f"--check: {exc}") from None
-    from mpcbench.reports import site as sitelib
-
-    pages = sitelib.write(historylib.trend(path), site, source=path)
+    pages = api.write_site(path, site)
     print(f"wrote {site / 'index.html'} ({len(pages) - 1} series pages)")
     if not args.check:
         return 0

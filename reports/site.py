@@ -13,9 +13,7 @@
   report where its run folder is still there.
 
 Everything is embedded (figures as PNG data, sparklines as SVG): the folder opens offline.
-Files are written atomically and listed in the folder's manifest; what an earlier site wrote
-and this one does not (pages of series no longer in the history, old screenshots) is removed,
-nothing else is.
+``mpcbench.bench.api.write_site`` finds the changes and writes these pages into the folder.
 """
 
 from __future__ import annotations
@@ -35,13 +33,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from mpcbench.bench.judge import changes as changelib
-from mpcbench.bench.record import folder
 from mpcbench.reports import html as htmllib
-from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text, plural, write_atomically
+from mpcbench.reports.document import Bullets, Document, Figure, Heading, Table, Text, plural
 from mpcbench.reports.plots import plain_log_ticks, png
 
 SERIES_DIR = "series"
+SERIES = ("scenario", "variant", "solver", "machine")  # what a series is (bench.judge.changes.SERIES)
 SPARK_W, SPARK_H = 132, 30
 
 
@@ -117,21 +114,20 @@ def _machine_table(sub: pd.DataFrame) -> pd.DataFrame:
         "runs": len(runs), "first": str(runs.date.min())[:16], "last": str(runs.date.max())[:16]}])
 
 
-def _changes_table(found: pd.DataFrame, link_prefix: str) -> Table:
-    shown = changelib.table(found)
+def _changes_table(found: pd.DataFrame, shown: pd.DataFrame, link_prefix: str) -> Table:
     links = [f"[{label}]({link_prefix}{slug((r['scenario'], r['variant'], r['solver'], r['machine']))})"
              for label, r in zip(shown.series, found.to_dict("records"), strict=True)]
     return Table("Change points (ratio: the mean after the change over the mean before, with its interval)",
                  shown.assign(series=links))
 
 
-def index(history: pd.DataFrame, found: pd.DataFrame, source: Path) -> str:
-    """The index page."""
+def index(history: pd.DataFrame, found: pd.DataFrame, shown: pd.DataFrame, source: Path) -> str:
+    """The index page (``shown``: ``found`` as ``history --changes`` prints it, row for row)."""
     doc = Document("mpcbench results")
     runs = history.drop_duplicates("run_id")
     doc.add(Bullets([f"{plural(len(runs), 'recorded run')} from `{source}`, {str(runs.date.min())[:16]} to "
                      f"{str(runs.date.max())[:16]}; {plural(history.machine.nunique(), 'machine')}, "
-                     f"{plural(history.groupby(changelib.SERIES).ngroups, 'series')}, "
+                     f"{plural(history.groupby(list(SERIES)).ngroups, 'series')}, "
                      f"{plural(len(found), 'change point')} found",
                      f"written {dt.datetime.now(dt.UTC).isoformat(timespec='seconds')}"], box=True),
             Text("Each cell is one series: a scenario and backend on one machine, its runs oldest to newest. "
@@ -147,7 +143,7 @@ def index(history: pd.DataFrame, found: pd.DataFrame, source: Path) -> str:
     if found.empty:
         blocks.append(htmllib.block_html(Text("None found in any series."), doc))
     else:
-        blocks.append(htmllib.table_html(_changes_table(found, f"{SERIES_DIR}/")))
+        blocks.append(htmllib.table_html(_changes_table(found, shown, f"{SERIES_DIR}/")))
     return htmllib.page(doc.title, blocks)
 
 
@@ -211,11 +207,11 @@ def _runs_table(sub: pd.DataFrame, page_dir: Path) -> Table:
                                                       "95 % high": "sig3", "steps": "d", "accurate steps": ".2f"})
 
 
-def series_page(key: tuple[str, ...], sub: pd.DataFrame, found: pd.DataFrame, page_dir: Path) -> str:
-    """One series' page."""
+def series_page(key: tuple[str, ...], sub: pd.DataFrame, found: pd.DataFrame, shown: pd.DataFrame,
+                env: list[tuple[int, str]], page_dir: Path) -> str:
+    """One series' page (``env``: the runs at which Python or a package changed, and what)."""
     scenario, variant, solver, machine = key
     doc = Document(f"{_name(scenario, variant)} {solver}")
-    env = changelib.environment_changes(sub)
     first = sub.iloc[0]
     doc.add(Bullets([f"machine `{machine}`: {first.get('cpu') or '?'}, {first.get('cores') or '?'} cores",
                      f"{plural(len(sub), 'run')}, {str(sub.date.iloc[0])[:16]} to {str(sub.date.iloc[-1])[:16]}",
@@ -226,7 +222,7 @@ def series_page(key: tuple[str, ...], sub: pd.DataFrame, found: pd.DataFrame, pa
     if found.empty:
         doc.add(Text("None found: no metric of this series shifted beyond its noise."))
     else:
-        doc.add(_changes_table(found, ""))
+        doc.add(_changes_table(found, shown, ""))
     if env:
         doc.add(Heading("Environment changes"),
                 Table("Python or package versions that changed, at the run they first appear",
@@ -235,26 +231,21 @@ def series_page(key: tuple[str, ...], sub: pd.DataFrame, found: pd.DataFrame, pa
     return htmllib.render(doc)
 
 
-def write(history: pd.DataFrame, site: Path, source: Path) -> list[Path]:
-    """Write the site into ``site``; returns its pages, the index first."""
-    df = changelib.series(history)
-    found = changelib.changes(history) if not df.empty else changelib.changes(df)
-    site.mkdir(parents=True, exist_ok=True)
-    with folder.lock(site):
-        pages_dir = site / SERIES_DIR
-        pages_dir.mkdir(exist_ok=True)
-        written = [write_atomically(site / "index.html", index(df, found, source))] if not df.empty else [
-            write_atomically(site / "index.html", htmllib.page("mpcbench results", [
-                "<p>The history holds no recorded run.</p>"]))]
-        for key, sub in df.groupby(changelib.SERIES, sort=True):
-            key = tuple(str(k) for k in key)
-            here = found[(found.scenario == key[0]) & (found.variant == key[1]) & (found.solver == key[2])
-                         & (found.machine == key[3])]
-            written.append(write_atomically(pages_dir / slug(key), series_page(key, sub, here, pages_dir)))
-        stale = set(folder.manifest(site).get("files", [])) - {p.relative_to(site).as_posix() for p in written}
-        gone = sorted(stale - {folder.MANIFEST, folder.LOCK})  # pages of series gone, screenshots of the last site
-        for rel in gone:
-            (site / rel).unlink(missing_ok=True)
-        folder.forget(site, gone)
-        folder.record(site, written)
-    return written
+def pages(df: pd.DataFrame, found: pd.DataFrame, shown: pd.DataFrame,
+          envs: dict[tuple[str, ...], list[tuple[int, str]]], source: Path, site: Path) -> dict[Path, str]:
+    """Every page of the site in folder ``site``, the index first: path -> HTML.
+
+    ``df``: the history with each row's ``position`` in its series; ``found``: its change
+    points and ``shown`` the same as printed; ``envs``: per series, its environment changes.
+    """
+    if df.empty:
+        empty = htmllib.page("mpcbench results", ["<p>The history holds no recorded run.</p>"])
+        return {site / "index.html": empty}
+    out = {site / "index.html": index(df, found, shown, source)}
+    for key, sub in df.groupby(list(SERIES), sort=True):
+        key = tuple(str(k) for k in key)
+        mask = ((found.scenario == key[0]) & (found.variant == key[1]) & (found.solver == key[2])
+                & (found.machine == key[3])).to_numpy(dtype=bool)
+        page = series_page(key, sub, found[mask], shown[mask], envs.get(key, []), site / SERIES_DIR)
+        out[site / SERIES_DIR / slug(key)] = page
+    return out

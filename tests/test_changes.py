@@ -175,3 +175,7 @@ def test_compare_states_the_smallest_slowdown_it_could_have_seen():
     speed = pd.DataFrame({"solver": ["x", "x", "y"], "detectable": [0.2, 0.4, 0.15]})
     got = compare.detectable_by_backend(speed)
     assert got.detectable.tolist() == [pytest.approx(0.3), 0.15] and got.pairs.tolist() == [2, 1]
+
+
+def test_the_site_and_the_search_agree_on_what_a_series_is():
+    assert tuple(changes.SERIES) == sitelib.SERIES

@@ -31,8 +31,8 @@ def test_every_command_and_option_has_help():
     ap = cli.parser()
     sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
     listed = {c.dest for c in sub._choices_actions}
-    assert listed == set(sub.choices) == {"run", "paper", "agree", "report", "compare", "history", "site", "solvers",
-                                                         "scenarios"}
+    assert listed == set(sub.choices) == {"run", "paper", "agree", "report", "compare", "history", "site",
+                                                         "solvers", "scenarios"}
     assert all(c.help for c in sub._choices_actions)
     for name, p in sub.choices.items():
         for action in p._actions:

@@ -58,7 +58,7 @@ def test_a_worse_episode_fails_and_is_named(base_run, tmp_path, capsys):
     assert "REGRESSION fig7 rti-osqp: status worse, no longer converges (converged -> stuck)" in out
     assert out.count("converged -> stuck") == 1
     assert "REGRESSION fig7 rti-osqp: larger final error" in out
-    assert "ipopt-ms" not in out.split("verdict")[0].split("REGRESSION", 1)[1]
+    assert not any("ipopt-ms" in line for line in out.splitlines() if line.startswith("REGRESSION"))
     assert "verdict: REGRESSED" in out
 
 
