@@ -21,6 +21,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import html
+import json
 import math
 import os
 import re
@@ -114,6 +115,20 @@ def _machine_table(sub: pd.DataFrame) -> pd.DataFrame:
         "runs": len(runs), "first": str(runs.date.min())[:16], "last": str(runs.date.max())[:16]}])
 
 
+def _packages(sub: pd.DataFrame) -> str:
+    """Every package version the machine's runs recorded, in the order first seen: ``name a, b``."""
+    seen: dict[str, list[str]] = {}
+    for text in sub.drop_duplicates("run_id").packages.dropna():
+        try:
+            packages = json.loads(text)
+        except ValueError:
+            continue
+        for name, version in (packages.items() if isinstance(packages, dict) else []):
+            if str(version) not in seen.setdefault(str(name), []):
+                seen[str(name)].append(str(version))
+    return ", ".join(f"{name} {' / '.join(v)}" for name, v in sorted(seen.items())) or "none recorded"
+
+
 def _changes_table(found: pd.DataFrame, shown: pd.DataFrame, link_prefix: str) -> Table:
     links = [f"[{label}]({link_prefix}{slug((r['scenario'], r['variant'], r['solver'], r['machine']))})"
              for label, r in zip(shown.series, found.to_dict("records"), strict=True)]
@@ -127,7 +142,7 @@ def index(history: pd.DataFrame, found: pd.DataFrame, shown: pd.DataFrame, sourc
     runs = history.drop_duplicates("run_id")
     doc.add(Bullets([f"{plural(len(runs), 'recorded run')} from `{source}`, {str(runs.date.min())[:16]} to "
                      f"{str(runs.date.max())[:16]}; {plural(history.machine.nunique(), 'machine')}, "
-                     f"{plural(history.groupby(list(SERIES)).ngroups, 'series')}, "
+                     f"{history.groupby(list(SERIES)).ngroups} series, "
                      f"{plural(len(found), 'change point')} found",
                      f"written {dt.datetime.now(dt.UTC).isoformat(timespec='seconds')}"], box=True),
             Text("Each cell is one series: a scenario and backend on one machine, its runs oldest to newest. "
@@ -137,8 +152,9 @@ def index(history: pd.DataFrame, found: pd.DataFrame, shown: pd.DataFrame, sourc
     blocks = [htmllib.block_html(b, doc) for b in doc.blocks]
     for machine, sub in history.groupby("machine", sort=True):
         h = Heading(f"Machine: {machine}")
+        packages = Text(f"Packages (where a version changed: old / new): {_packages(sub)}.")
         blocks += [htmllib.block_html(h, doc), htmllib.table_html(Table("The machine", _machine_table(sub))),
-                   _grid(str(machine), sub, found[found.machine == machine])]
+                   htmllib.block_html(packages, doc), _grid(str(machine), sub, found[found.machine == machine])]
     blocks.append(htmllib.block_html(Heading("Change points"), doc))
     if found.empty:
         blocks.append(htmllib.block_html(Text("None found in any series."), doc))

@@ -71,6 +71,19 @@ def test_one_odd_run_is_not_a_change_but_a_change_of_steps_is():
     assert found.ratio.iloc[0] == pytest.approx(64 / 60, rel=1e-3)
 
 
+def test_a_machine_that_became_slower_shows_in_every_backends_context(tmp_path):
+    db = tmp_path / "history.sqlite"
+    rng = np.random.default_rng(3)
+    for i in range(10):
+        slow = 1.8 if i >= 5 else 1.0  # the whole machine, every backend
+        record(db, None, f"2026-04-{i + 1:02d}T10:00:00+00:00",
+               {s: t * slow * np.exp(rng.normal(0, 0.03)) for s, t in (("a", 1e-3), ("b", 2e-3), ("c", 4e-4))},
+               solvers=("a", "b", "c"))
+    found = changes.changes(history.trend(db))
+    assert sorted(found.solver) == ["a", "b", "c"] and set(found.first_run) == {6}
+    assert (found.machine_series == 2).all() and found.machine_ratio.between(1.6, 2.0).all()
+
+
 def record(db, machine, date, times, solvers=("a", "b"), packages=None):
     results = store.results_frame([{"episode_id": f"{machine}{date}{s}", "scenario": "fig7", "variant": "",
                                     "solver": s, "status": "converged", "converged": True, "steps": 30,
@@ -113,6 +126,7 @@ def test_history_changes_lists_the_slowed_series_only(slowed_history, capsys):
     assert [tuple(c[k] for k in keys) for c in got] == [
         ("fig7", "b", "", "CPU X (2 cores)", "step_time", 7)]
     assert 1.9 < got[0]["ratio"] < 2.1
+    assert got[0]["machine_series"] == 1 and 0.95 < got[0]["machine_ratio"] < 1.05  # a stayed as it was
     assert main(["history", "--db", str(slowed_history), "--changes"]) == 0
     table = capsys.readouterr().out
     assert "fig7 b @ CPU X (2 cores)" in table and "7 (2026-03-07" in table and "0606060606"[:7] in table
@@ -129,7 +143,8 @@ def test_the_site_shows_every_series_its_changes_and_environment(slowed_history,
     assert "(4 series pages)" in capsys.readouterr().out
     index = (site / "index.html").read_text()
     assert index.count('class="spark"') == 4 and index.count('stroke="#c62828"') == 1  # one shift, one tick
-    assert "Machine: CPU X (2 cores)" in index and "Machine: laptop" in index
+    assert "Machine: CPU X (2 cores)" in index and "Machine: laptop" in index and "4 series," in index
+    assert "casadi 3.8.2 / 3.8.3" in index  # the versions a machine's runs used
     pages = sorted((site / sitelib.SERIES_DIR).glob("*.html"))
     assert len(pages) == 4
     for href in {h.split('"')[0] for h in index.split('href="')[1:]}:

@@ -136,7 +136,7 @@ def _changes_of(sub: pd.DataFrame, name: str, metric: Metric) -> list[dict[str, 
     sigma = noise(y, metric, _within(sub, metric))
     cuts = breakpoints(y, sigma)
     edges = [0, *cuts, y.size]
-    # each shift is then tested against the spread about the segments found (Student's t, 99 %)
+    # each shift is then tested against the spread about the segments found (Student's t at LEVEL)
     resid, dof = residual_noise(y, edges, max(metric.floor, _within(sub, metric)))
     crit = float(student_t.ppf(1 - (1 - LEVEL) / 2, dof))
     out = []
@@ -152,7 +152,8 @@ def _changes_of(sub: pd.DataFrame, name: str, metric: Metric) -> list[dict[str, 
                     "noise": sigma, "date": str(first.date), "run_id": str(first.run_id),
                     "commit_before": str(last_before.get("commit") or ""),
                     "commit": str(first.get("commit") or ""),
-                    "before": _shown(before, metric), "after": _shown(after, metric)})
+                    "before": _shown(before, metric), "after": _shown(after, metric),
+                    "window": (str(sub.date.iloc[edges[i]]), str(sub.date.iloc[edges[i + 2] - 1]))})
     return out
 
 
@@ -168,10 +169,39 @@ def changes(history: pd.DataFrame, metrics: tuple[str, ...] = tuple(METRICS)) ->
     for key, sub in df.groupby(SERIES, sort=True):
         for name in metrics:
             for c in _changes_of(sub, name, METRICS[name]):
-                rows.append(dict(zip(SERIES, key, strict=True)) | c)
+                row = dict(zip(SERIES, key, strict=True)) | c
+                ratio, count = machine_shift(df, row)
+                rows.append(row | {"machine_ratio": ratio, "machine_series": count})
     cols = [*SERIES, "metric", "first_run", "ratio", "ci_low", "ci_high", "noise", "date", "run_id",
-            "commit_before", "commit", "before", "after"]
+            "commit_before", "commit", "before", "after", "machine_ratio", "machine_series"]
     return pd.DataFrame(rows, columns=cols)
+
+
+def machine_shift(df: pd.DataFrame, change: dict[str, Any]) -> tuple[float, int]:
+    """How the machine's other backends moved across a change: the median of their series' ratios, and how many.
+
+    Each series of another backend on the machine with at least 2 runs on each side of the change's date,
+    within the change's window (the runs of the two segments it parts), gives the ratio of its
+    mean after to its mean before (in the metric's scale). A backend that alone became slower
+    shows a ratio here near 1; a machine that became slower, one near the change's own.
+    """
+    metric = METRICS[change["metric"]]
+    lo, hi = change["window"]
+    near = df[((df.solver != change["solver"]) & (df.machine == change["machine"])
+               & (df.date >= lo) & (df.date <= hi)).to_numpy(dtype=bool)]
+    ratios = []
+    for _, other in near.groupby(SERIES, sort=False):
+        y = _values(other, metric)
+        after = (other.date >= change["date"]).to_numpy()
+        ok = np.isfinite(y)
+        before_y, after_y = y[ok & ~after], y[ok & after]
+        if before_y.size < 2 or after_y.size < 2:
+            continue
+        if metric.log:
+            ratios.append(math.exp(float(np.mean(after_y) - np.mean(before_y))))
+        elif np.mean(before_y) > 0:
+            ratios.append(float(np.mean(after_y) / np.mean(before_y)))
+    return (float(np.median(ratios)) if ratios else math.nan), len(ratios)
 
 
 def environment(row: pd.Series) -> dict[str, str]:
@@ -204,7 +234,7 @@ def as_json(found: pd.DataFrame) -> list[dict[str, Any]]:
         return None if isinstance(v, float) and not math.isfinite(v) else v
 
     keep = [*SERIES[:3], "machine", "metric", "first_run", "ratio", "ci_low", "ci_high", "date", "run_id",
-            "commit_before", "commit"]
+            "commit_before", "commit", "machine_ratio", "machine_series"]
     return [{k: plain(r[k]) for k in keep} for r in found.to_dict("records")]
 
 
@@ -220,7 +250,10 @@ def table(found: pd.DataFrame) -> pd.DataFrame:
     for r in found.to_dict("records"):
         interval = (f"x{r['ratio']:.3g} [{r['ci_low']:.3g}, {r['ci_high']:.3g}]" if math.isfinite(r["ratio"])
                     else f"{r['before']:.3g} -> {r['after']:.3g}")
+        others = (f"x{r['machine_ratio']:.3g} ({r['machine_series']})" if r["machine_series"] else "\u2014")
         rows.append({"series": label(r), "metric": r["metric"],
                      "first run after": f"{r['first_run']} ({r['date'][:16]})", "ratio [99.9 %]": interval,
+                     "other backends on the machine": others,
                      "commits": f"{(r['commit_before'] or '-')[:7]}..{(r['commit'] or '-')[:7]}"})
-    return pd.DataFrame(rows, columns=["series", "metric", "first run after", "ratio [99.9 %]", "commits"])
+    return pd.DataFrame(rows, columns=["series", "metric", "first run after", "ratio [99.9 %]",
+                                       "other backends on the machine", "commits"])
