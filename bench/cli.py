@@ -364,7 +364,7 @@ def cmd_site(args: argparse.Namespace) -> int:
     """Write the results site of a history database (and check it in a browser with --check)."""
     path = _history_db(args)
     if not args.site.strip():
-        raise UsageError("site: expected a folder")
+        raise UsageError(f"site = {args.site!r}: expected a folder")
     site = Path(args.site)
     folder.check_writable(site, "site")
     if args.check:
