@@ -229,7 +229,7 @@ def series_page(key: tuple[str, ...], sub: pd.DataFrame, found: pd.DataFrame, sh
     scenario, variant, solver, machine = key
     doc = Document(f"{_name(scenario, variant)} {solver}")
     first = sub.iloc[0]
-    doc.add(Bullets([f"machine `{machine}`: {first.get('cpu') or '?'}, {first.get('cores') or '?'} cores",
+    doc.add(Bullets([f"machine {machine}: {first.get('cpu') or '?'}, {first.get('cores') or '?'} cores",
                      f"{plural(len(sub), 'run')}, {str(sub.date.iloc[0])[:16]} to {str(sub.date.iloc[-1])[:16]}",
                      f"{plural(len(found), 'change point')}, {plural(len(env), 'change')} of Python or packages"],
                     box=True),
