@@ -93,12 +93,40 @@ class QpData:
     @staticmethod
     def function(problem: OcpProblem, layout: Layout, pattern: SparsePattern) -> ca.Function:
         """The SX function that ``SparsePattern.data`` and ``bounds`` compute in numpy."""
+        lin = Linearized(problem, layout)
+        nx, N = layout.nx, layout.N
+        A = [ca.vec(Ak.T) for Ak in lin.A]  # row-major, as numpy ravels (N, nx, nx)
+        B = [ca.vec(Bk.T) for Bk in lin.B]
+        obs_n = [n for node in lin.obs_n for n in node]
+        obs_d = [d for node in lin.obs_d for d in node]
+        sub_a = [a for interval in lin.sub_a for a in interval]
+        sub_b = [b for interval in lin.sub_b for b in interval]
+        values = ca.vertcat(ca.DM.ones(nx), -ca.vertcat(*A), -ca.vertcat(*B), ca.DM.ones(N * nx),
+                            *obs_n, *sub_a, ca.DM.ones(len(pattern.bounded)))
+        csc = values[pattern.perm.tolist()]
+        head = ca.vertcat(lin.x0, *lin.c, *obs_d, *sub_b)
+        # one input (z, x0, obstacles) and one output (values, head): the form ``Buffered`` calls
+        return ca.Function("mpcbench_qp_data", [lin.input], [ca.densify(ca.vertcat(csc, head))])
+
+
+class Linearized:
+    """The linearization of the horizon at a symbolic point, stage by stage (SX).
+
+    Inputs ``z`` (stacked as the sparse form's variables), ``x0`` and ``obs`` (centre and
+    keep-out per obstacle), concatenated in ``input``. Per interval k: ``A[k]``, ``B[k]``,
+    ``c[k]`` (x_{k+1} = A x_k + B u_k + c); per node k+1: the obstacles' half-planes
+    ``obs_n[k][j] . p >= obs_d[k][j]``; per interval k: the substep rows
+    ``sub_a[k][i] . [x_k; u_k] >= sub_b[k][i]``.
+    """
+
+    def __init__(self, problem: OcpProblem, layout: Layout) -> None:
         model = problem.dynamics
         N, nx, nu, M = layout.N, layout.nx, layout.nu, layout.n_obs
         nxu = nx + nu
         F = discretize(model, problem.integrator, problem.dt)
         Fh = discretize(model, problem.integrator)
-        z, x0, obs = ca.SX.sym("z", layout.nz), ca.SX.sym("x0", nx), ca.SX.sym("obs", 3 * M)
+        z, self.x0, obs = ca.SX.sym("z", layout.nz), ca.SX.sym("x0", nx), ca.SX.sym("obs", 3 * M)
+        self.input = ca.vertcat(z, self.x0, obs)
         xs = [z[k * nxu: k * nxu + nx] for k in range(N)] + [z[N * nxu:]]
         us = [z[k * nxu + nx: (k + 1) * nxu] for k in range(N)]
 
@@ -114,31 +142,32 @@ class QpData:
             return normals, offsets
 
         pos = list(layout.pos)
-        A, B, c, obs_n, obs_d, sub_a, sub_b = [], [], [], [], [], [], []
+        self.A: list[Any] = []
+        self.B: list[Any] = []
+        self.c: list[Any] = []
+        self.obs_n: list[list[Any]] = []
+        self.obs_d: list[list[Any]] = []
+        self.sub_a: list[list[Any]] = []
+        self.sub_b: list[list[Any]] = []
         for k in range(N):
             x, u = xs[k], us[k]
             fx = F(x, u)
             Ak, Bk = ca.jacobian(fx, x), ca.jacobian(fx, u)
-            A.append(ca.vec(Ak.T))  # row-major, as numpy ravels (N, nx, nx)
-            B.append(ca.vec(Bk.T))
-            c.append(fx - Ak @ x - Bk @ u)
+            self.A.append(Ak)
+            self.B.append(Bk)
+            self.c.append(fx - Ak @ x - Bk @ u)
             normals, offsets = half_planes(xs[k + 1][pos])
-            obs_n += normals
-            obs_d += offsets
+            self.obs_n.append(normals)
+            self.obs_d.append(offsets)
+            rows_a, rows_b = [], []
             if layout.n_sub:
                 xu = ca.vertcat(x, u)
                 for xi in substep_states(problem, Fh, x, u):
                     p = xi[pos]
                     J = ca.jacobian(p, xu)
-                    normals, offsets = half_planes(p)
-                    for n, d in zip(normals, offsets, strict=True):
+                    for n, d in zip(*half_planes(p), strict=True):
                         a = J.T @ n
-                        sub_a.append(a)
-                        sub_b.append(d - ca.dot(n, p) + ca.dot(a, xu))
-        n_bounded = len(pattern.bounded)
-        values = ca.vertcat(ca.DM.ones(nx), -ca.vertcat(*A), -ca.vertcat(*B), ca.DM.ones(N * nx),
-                            *obs_n, *sub_a, ca.DM.ones(n_bounded))
-        csc = values[pattern.perm.tolist()]
-        head = ca.vertcat(x0, *c, *obs_d, *sub_b)
-        # one input (z, x0, obstacles) and one output (values, head): the form ``Buffered`` calls
-        return ca.Function("mpcbench_qp_data", [ca.vertcat(z, x0, obs)], [ca.densify(ca.vertcat(csc, head))])
+                        rows_a.append(a)
+                        rows_b.append(d - ca.dot(n, p) + ca.dot(a, xu))
+            self.sub_a.append(rows_a)
+            self.sub_b.append(rows_b)
