@@ -336,6 +336,21 @@ QP_ROUTES: tuple[QpRoute, ...] = (
                       "low-accuracy": _eps(1e-10, 1e-4, "res_g_max", "res_b_max", "res_d_max",
                                            "res_m_max")["low-accuracy"]},
             what="stage-structured QP through CasADi's conic interface to HPIPM"),
+    # HPIPM again, through its own C API (the library in CasADi's wheel, called by ctypes as acados
+    # calls it in C) with the QP's data in generated C: what a structure-exploiting QP costs
+    # without an interface layer. Its tolerances are HPIPM's own names.
+    # Partial condensing to 5 stages (as acados' tuned variant) and the interior point warm-started
+    # from the last QP's solution: on fig7's closed loop 10.5 QP iterations a step instead of 14.3, the
+    # median step 0.22 -> 0.17 ms, the same closed loop. HPIPM's speed modes are quicker on fig7
+    # (0.13 ms) but fail every QP of fig8-9 (MAX_ITER from the first, SQP, step on): balance solves them.
+    QpRoute("hpipm-c", "mpcbench.solvers.qp.hpipm_c:HpipmCRoute", "sparse", (), "",
+            {"mode": "balance", "cond_N": 5, "warm_start": 1, "iter_max": 100},
+            profiles={"high-accuracy": {"mode": "balance", "iter_max": 200, "tol_stat": 1e-10, "tol_eq": 1e-10,
+                                        "tol_ineq": 1e-10, "tol_comp": 1e-10},
+                      "low-accuracy": {"tol_stat": 1e-4, "tol_eq": 1e-4, "tol_ineq": 1e-4, "tol_comp": 1e-4}},
+            reference="hpipm",
+            what="stage-structured QP through HPIPM's C API (ctypes on CasADi's libhpipm), linearization and "
+                 "QP data in generated C (gcc)"),
     QpRoute("piqp", "mpcbench.solvers.qp.piqp_:PiqpRoute", "sparse", (Package("piqp"),), "qpsolvers",
             {"eps_abs": 1e-6, "eps_rel": 1e-6, "verbose": False, "compute_timings": True},
             profiles=_eps(1e-9, 1e-3, "eps_abs", "eps_rel"), quirks=frozenset({"no_warm_start"}),

@@ -162,7 +162,13 @@ class SqpBackend:
         self.lin = Linearizer(problem)
         self.route.setup(self.layout)
         self._data: Any = None
-        if self.compiled:  # a sparse route with ``solve_data``: the QP's values come from generated C
+        self._at: Any = None  # a route that takes the linearization point itself (HPIPM's C API)
+        if hasattr(self.route, "solve_at"):
+            from mpcbench.solvers.qp.hpipm_c import HpipmData
+
+            self._at = self.route
+            self._at.bind(HpipmData(problem, self.layout))
+        elif self.compiled:  # a sparse route with ``solve_data``: the QP's values come from generated C
             from mpcbench.solvers.compiled import QpData
 
             self._sparse = cast(DataRoute, self.route)
@@ -271,7 +277,9 @@ class SqpBackend:
                 it -= 1  # the iterations made
                 status, native, timed_out = StepStatus.MAX_ITER, f"budget spent after {it} SQP iterations", True
                 break
-            if self._data is not None:
+            if self._at is not None:
+                sol = self._at.solve_at(L.stack(xs, us), state, goal, (xs, us))
+            elif self._data is not None:
                 z = L.stack(xs, us)
                 values, head = self._data(z, state)
                 sol = self._sparse.solve_data(values, *self._sparse.pattern.bounds_from(head), goal, (xs, us),
