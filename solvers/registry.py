@@ -342,7 +342,8 @@ QP_ROUTES: tuple[QpRoute, ...] = (
     # Partial condensing to 5 stages (as acados' tuned variant) and the interior point warm-started
     # from the last QP's solution: on fig7's closed loop 10.5 QP iterations a step instead of 14.3, the
     # median step 0.22 -> 0.17 ms, the same closed loop. HPIPM's speed modes are quicker on fig7
-    # (0.13 ms) but fail every QP of fig8-9 (MAX_ITER from the first, SQP, step on): balance solves them.
+    # (0.13 ms) but fail every QP of fig8-9 (MAX_ITER from the first, SQP, step on): balance solves them;
+    # speed retried in balance where it fails matches balance's closed loops at the same 0.18 ms.
     QpRoute("hpipm-c", "mpcbench.solvers.qp.hpipm_c:HpipmCRoute", "sparse", (), "",
             {"mode": "balance", "cond_N": 5, "warm_start": 1, "iter_max": 100},
             profiles={"high-accuracy": {"mode": "balance", "iter_max": 200, "tol_stat": 1e-10, "tol_eq": 1e-10,

@@ -68,3 +68,5 @@ def test_the_chain_with_its_one_sided_wall_runs_as_with_osqp():
 def test_unknown_settings_are_named():
     with pytest.raises(ValueError, match="tol_stationarity"):
         HpipmCRoute({"tol_stationarity": 1e-8})
+    with pytest.raises(ValueError, match="mode = 'fast'"):
+        HpipmCRoute({"mode": "fast"})

@@ -109,6 +109,8 @@ class HpipmCRoute:
     def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset()) -> None:
         self.settings = dict(settings)
         unknown = set(self.settings) - {"mode", COND, *INT_ARGS, *FLOAT_ARGS}
+        if self.settings.get("mode", "speed") not in MODES:
+            raise ValueError(f"HPIPM mode = {self.settings['mode']!r}: expected one of {sorted(MODES)}")
         if unknown:
             raise ValueError(f"HPIPM settings: unknown {sorted(unknown)}")
         self.warm_start = "shifted"
