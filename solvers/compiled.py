@@ -110,25 +110,54 @@ class QpData:
 
 
 class Linearized:
-    """The linearization of the horizon at a symbolic point, stage by stage (SX).
+    """The linearization of the horizon at a symbolic point, stage by stage.
 
     Inputs ``z`` (stacked as the sparse form's variables), ``x0`` and ``obs`` (centre and
     keep-out per obstacle), concatenated in ``input``. Per interval k: ``A[k]``, ``B[k]``,
     ``c[k]`` (x_{k+1} = A x_k + B u_k + c); per node k+1: the obstacles' half-planes
     ``obs_n[k][j] . p >= obs_d[k][j]``; per interval k: the substep rows
     ``sub_a[k][i] . [x_k; u_k] >= sub_b[k][i]``.
+
+    One interval's pieces are an SX function of (x_k, u_k, x_{k+1}, obs), called once per
+    interval in an MX graph: the generated C holds that function once and N calls to it, so
+    its size (and gcc's time and memory) does not grow with the horizon times the model (a
+    chain of 8 masses inlined N times made gcc run for minutes in 4 GB).
     """
 
     def __init__(self, problem: OcpProblem, layout: Layout) -> None:
-        model = problem.dynamics
         N, nx, nu, M = layout.N, layout.nx, layout.nu, layout.n_obs
         nxu = nx + nu
-        F = discretize(model, problem.integrator, problem.dt)
-        Fh = discretize(model, problem.integrator)
-        z, self.x0, obs = ca.SX.sym("z", layout.nz), ca.SX.sym("x0", nx), ca.SX.sym("obs", 3 * M)
+        stage = self.stage(problem, layout)
+        z, self.x0, obs = ca.MX.sym("z", layout.nz), ca.MX.sym("x0", nx), ca.MX.sym("obs", 3 * M)
         self.input = ca.vertcat(z, self.x0, obs)
         xs = [z[k * nxu: k * nxu + nx] for k in range(N)] + [z[N * nxu:]]
         us = [z[k * nxu + nx: (k + 1) * nxu] for k in range(N)]
+        self.A: list[Any] = []
+        self.B: list[Any] = []
+        self.c: list[Any] = []
+        self.obs_n: list[list[Any]] = []
+        self.obs_d: list[list[Any]] = []
+        self.sub_a: list[list[Any]] = []
+        self.sub_b: list[list[Any]] = []
+        for k in range(N):
+            Ak, Bk, ck, normals, offsets, rows_a, rows_b = stage(xs[k], us[k], xs[k + 1], obs)
+            self.A.append(Ak)
+            self.B.append(Bk)
+            self.c.append(ck)
+            self.obs_n.append([normals[:, j] for j in range(M)])
+            self.obs_d.append([offsets[j] for j in range(M)])
+            self.sub_a.append([rows_a[:, i] for i in range(layout.n_sub)])
+            self.sub_b.append([rows_b[i] for i in range(layout.n_sub)])
+
+    @staticmethod
+    def stage(problem: OcpProblem, layout: Layout) -> ca.Function:
+        """(x, u, x_next, obs) -> A, B, c, normals (2 x M), offsets, substep rows ((nx+nu) x S), their bounds."""
+        model = problem.dynamics
+        nx, nu, M = layout.nx, layout.nu, layout.n_obs
+        F = discretize(model, problem.integrator, problem.dt)
+        Fh = discretize(model, problem.integrator)
+        x, u, xn = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("xn", nx)
+        obs = ca.SX.sym("obs", 3 * M)
 
         def half_planes(p: Any) -> tuple[list[Any], list[Any]]:  # normals and offsets at point p
             normals, offsets = [], []
@@ -142,32 +171,19 @@ class Linearized:
             return normals, offsets
 
         pos = list(layout.pos)
-        self.A: list[Any] = []
-        self.B: list[Any] = []
-        self.c: list[Any] = []
-        self.obs_n: list[list[Any]] = []
-        self.obs_d: list[list[Any]] = []
-        self.sub_a: list[list[Any]] = []
-        self.sub_b: list[list[Any]] = []
-        for k in range(N):
-            x, u = xs[k], us[k]
-            fx = F(x, u)
-            Ak, Bk = ca.jacobian(fx, x), ca.jacobian(fx, u)
-            self.A.append(Ak)
-            self.B.append(Bk)
-            self.c.append(fx - Ak @ x - Bk @ u)
-            normals, offsets = half_planes(xs[k + 1][pos])
-            self.obs_n.append(normals)
-            self.obs_d.append(offsets)
-            rows_a, rows_b = [], []
-            if layout.n_sub:
-                xu = ca.vertcat(x, u)
-                for xi in substep_states(problem, Fh, x, u):
-                    p = xi[pos]
-                    J = ca.jacobian(p, xu)
-                    for n, d in zip(*half_planes(p), strict=True):
-                        a = J.T @ n
-                        rows_a.append(a)
-                        rows_b.append(d - ca.dot(n, p) + ca.dot(a, xu))
-            self.sub_a.append(rows_a)
-            self.sub_b.append(rows_b)
+        fx = F(x, u)
+        A, B = ca.jacobian(fx, x), ca.jacobian(fx, u)
+        normals, offsets = half_planes(xn[pos])
+        rows_a, rows_b = [], []
+        if layout.n_sub:
+            xu = ca.vertcat(x, u)
+            for xi in substep_states(problem, Fh, x, u):
+                p = xi[pos]
+                J = ca.jacobian(p, xu)
+                for n, d in zip(*half_planes(p), strict=True):
+                    a = J.T @ n
+                    rows_a.append(a)
+                    rows_b.append(d - ca.dot(n, p) + ca.dot(a, xu))
+        return ca.Function("mpcbench_stage", [x, u, xn, obs], [
+            A, B, fx - A @ x - B @ u, ca.horzcat(*normals) if normals else ca.SX(2, 0), ca.vertcat(*offsets),
+            ca.horzcat(*rows_a) if rows_a else ca.SX(nx + nu, 0), ca.vertcat(*rows_b)])

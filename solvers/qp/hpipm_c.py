@@ -320,10 +320,9 @@ class HpipmData:
             rows_c, rows_d, lower = [], [], []
             if k:  # node k's half-planes n . p >= d, on x_k
                 for n, d in zip(lin.obs_n[k - 1], lin.obs_d[k - 1], strict=True):
-                    row = ca.SX.zeros(1, nx)
-                    row[ix], row[iy] = n[0], n[1]
-                    rows_c.append(row)
-                    rows_d.append(ca.SX.zeros(1, nu))
+                    at = {ix: n[0], iy: n[1]}
+                    rows_c.append(ca.horzcat(*[at.get(i, ca.MX(1, 1)) for i in range(nx)]))
+                    rows_d.append(ca.MX(1, nu))
                     lower.append(d)
             if k < N:  # interval k's substep rows a . [x_k; u_k] >= b
                 for a, b in zip(lin.sub_a[k], lin.sub_b[k], strict=True):
