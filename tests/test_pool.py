@@ -12,14 +12,16 @@ import pytest
 from mpcbench.bench.cli import main
 from mpcbench.bench.define.grid import load
 from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.record import schema
 from mpcbench.bench.record.ids import id_strings
 from mpcbench.solvers import registry
 from mpcbench.solvers.registry import BackendSpec
 from tests.helpers import poses_grid as _grid
 
-TIMING = {"build_time_s", "first_solve_time_s", "solve_time_median_s", "solve_time_p95_s", "solve_time_max_s",
-          "solve_time_total_s", "wall_time_s", "loop_time_s", "overhead_per_step_s", "deadline_misses",
-          "episode_id"}
+# what differs between two runs of the same episodes: every measured time (the schema's columns in
+# seconds, but the step length dt), the deadline misses they make, and the ids (the run's version)
+TIMING = {c.name for c in schema.columns("episode") if c.unit == "s" and c.name != "dt"} | {
+    "deadline_misses", "episode_id"}
 
 
 @pytest.mark.slow  # waits out a 4 s timeout: 7 s
