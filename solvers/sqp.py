@@ -259,6 +259,18 @@ class SqpBackend:
         xs[0] = state
         return xs, us
 
+    def _qp(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray, goal: np.ndarray,
+            new_step: bool) -> QpSolution:
+        """The QP linearized at (xs, us), solved by the route: from generated data where it has some."""
+        if self._at is not None:
+            return cast(QpSolution, self._at.solve_at(self.layout.stack(xs, us), state, goal, (xs, us)))
+        if self._data is not None:
+            z = self.layout.stack(xs, us)
+            values, head = self._data(z, state)
+            return self._sparse.solve_data(values, *self._sparse.pattern.bounds_from(head), goal, (xs, us),
+                                           new_step=new_step, z=z)
+        return self.route.solve(self._stage(xs, us, state, goal), (xs, us), new_step=new_step)
+
     def solve(self, state: np.ndarray, goal: np.ndarray) -> StepResult:
         """One control step: RTI's single QP, or SQP iterations to convergence."""
         t0 = time.perf_counter()
@@ -277,15 +289,7 @@ class SqpBackend:
                 it -= 1  # the iterations made
                 status, native, timed_out = StepStatus.MAX_ITER, f"budget spent after {it} SQP iterations", True
                 break
-            if self._at is not None:
-                sol = self._at.solve_at(L.stack(xs, us), state, goal, (xs, us))
-            elif self._data is not None:
-                z = L.stack(xs, us)
-                values, head = self._data(z, state)
-                sol = self._sparse.solve_data(values, *self._sparse.pattern.bounds_from(head), goal, (xs, us),
-                                              new_step=it == 1, z=z)
-            else:
-                sol = self.route.solve(self._stage(xs, us, state, goal), (xs, us), new_step=it == 1)
+            sol = self._qp(xs, us, state, goal, new_step=it == 1)
             t_solve += sol.inner_time
             t_own += sol.reported_time
             known_iters &= sol.iterations >= 0
