@@ -245,3 +245,19 @@ def test_no_episode_status_literal_is_compared_outside_the_vocabulary():
                     if args:
                         found.append(f"{path.relative_to(root)}:{node.lineno}")
     assert not found, found
+
+
+def test_no_function_is_longer_than_60_lines():
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    long = []
+    for folder in ("bench", "solvers", "reports", "tools", "tests", "examples"):
+        for path in sorted((root / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    length = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if length > 60:
+                        long.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({length} lines)")
+    assert not long, long
