@@ -75,19 +75,34 @@ def compiled(fn: ca.Function) -> tuple[ca.Function, bool]:
     return ca.external(fn.name(), str(lib)), hit
 
 
-class QpData:
+class Generated:
+    """A function of (z, x0, obstacles) as compiled C, evaluated into one preallocated array (``res``).
+
+    The obstacles (centre and keep-out of each) are an input, fixed for the episode.
+    """
+
+    def __init__(self, problem: OcpProblem, fn: ca.Function) -> None:
+        lib, self.reused = compiled(fn)
+        self._call = Buffered(lib)
+        self.res = self._call.res
+        self.obstacles = np.array([[o.x, o.y, keep] for o, keep in zip(problem.obstacles, problem.keep_out(),
+                                                                         strict=True)], dtype=float).ravel()
+
+    def evaluate(self, z: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """``res`` at ``z`` with x_0 = ``x0`` (a view into the buffer)."""
+        return self._call(z, x0, self.obstacles)
+
+
+class QpData(Generated):
     """The compiled map (z, x0, obstacles) -> (CSC values of A, head of the row bounds)."""
 
     def __init__(self, problem: OcpProblem, layout: Layout, pattern: SparsePattern) -> None:
-        fn, self.reused = compiled(self.function(problem, layout, pattern))
-        self._call = Buffered(fn)
-        self.obstacles = np.array([[o.x, o.y, keep] for o, keep in zip(problem.obstacles, problem.keep_out(),
-                                                                         strict=True)], dtype=float).ravel()
+        super().__init__(problem, self.function(problem, layout, pattern))
         self._n_values = len(pattern.perm)
 
     def __call__(self, z: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values of A (the pattern's CSC order) and the changing bounds' head at ``z``."""
-        out = self._call(z, x0, self.obstacles)
+        out = self.evaluate(z, x0)
         return out[: self._n_values], out[self._n_values:]
 
     @staticmethod

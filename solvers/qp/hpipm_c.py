@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from mpcbench.solvers.base import StepStatus
+from mpcbench.solvers.compiled import Generated, Linearized
 from mpcbench.solvers.qp.forms import Layout, QpSolution, checked, failed
 from mpcbench.solvers.qp.hpipm_ import NATIVE, STATUS_MAP
 
@@ -255,7 +256,7 @@ class HpipmCRoute:
                  guess: tuple[np.ndarray, np.ndarray]) -> QpSolution:
         """The QP linearized at ``z`` with x_0 = ``x0`` towards ``goal`` ((N+1, nx)), solved by HPIPM."""
         lib, L = self._lib, self.layout
-        self._data(z, x0)
+        self._data.evaluate(z, x0)
         key = goal.tobytes()
         if key != self._goal:
             self.q[:-1] = -2.0 * goal[:-1] @ L.q.T
@@ -288,29 +289,16 @@ class HpipmCRoute:
         return QpSolution(status, NATIVE[code], xs, us, mult, iters, t1 - t0, t1 - t0, objective)
 
 
-class HpipmData:
+class HpipmData(Generated):
     """The compiled map (z, x0, obstacles) -> the QP's changing data, stage by stage (``stage_views``)."""
 
     def __init__(self, problem: Any, layout: Layout) -> None:
-        from mpcbench.solvers.buffered import Buffered
-        from mpcbench.solvers.compiled import compiled
-
-        fn, self.reused = compiled(self.function(problem, layout))
-        self._call = Buffered(fn)
-        self.res = self._call.res
-        self.obstacles = np.array([[o.x, o.y, keep] for o, keep in zip(problem.obstacles, problem.keep_out(),
-                                                                         strict=True)], dtype=float).ravel()
-
-    def __call__(self, z: np.ndarray, x0: np.ndarray) -> None:
-        """Evaluate into ``res`` at ``z`` with x_0 = ``x0``."""
-        self._call(z, x0, self.obstacles)
+        super().__init__(problem, self.function(problem, layout))
 
     @staticmethod
     def function(problem: Any, layout: Layout) -> Any:
         """A_k, B_k, b_k (column-major, k < N), then per stage k <= N its general rows C_k, D_k, lg_k."""
         import casadi as ca
-
-        from mpcbench.solvers.compiled import Linearized
 
         lin = Linearized(problem, layout)
         N, nx, nu = layout.N, layout.nx, layout.nu
