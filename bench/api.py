@@ -474,10 +474,6 @@ def write_site(history: Path, site: Path) -> list[Path]:
         (site / sitelib.SERIES_DIR).mkdir(exist_ok=True)
         pages = sitelib.pages(df, found, changelib.table(found), envs, history, site)
         written = [write_atomically(path, page) for path, page in pages.items()]
-        stale = set(folder.manifest(site).get("files", [])) - {p.relative_to(site).as_posix() for p in written}
-        gone = sorted(stale - {folder.MANIFEST, folder.LOCK})
-        for rel in gone:
-            (site / rel).unlink(missing_ok=True)
-        folder.forget(site, gone)
+        folder.prune(site, written)  # pages of series gone, screenshots of the last site
         folder.record(site, written)
     return written

@@ -259,29 +259,39 @@ def cmd_agree(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_report(args: argparse.Namespace) -> int:
-    """Re-render the reports of a stored run."""
-    out = Path(args.run)
-    if args.check:  # before the report is rewritten
+def _browser_ready(args: argparse.Namespace) -> None:
+    """With --check, the browser must be there before anything is written."""
+    if args.check:
         from mpcbench.reports import browser
 
         try:
             browser.available(args.chromium)
         except browser.BrowserMissing as exc:
             raise UsageError(f"--check: {exc}") from None
-    api.render(out, api.load(out, api.STEP_SAMPLE, api.RESULT_SAMPLE), history_path(args, out))
-    print(f"wrote {out / 'report.html'}")
+
+
+def _check_pages(args: argparse.Namespace, out: Path, pages: list[Path]) -> int:
+    """--check: open ``pages`` in headless Chromium, keep the screenshots in ``out``'s manifest; 1 if one fails."""
     if not args.check:
         return 0
     from mpcbench.reports import browser
 
     try:
-        outcomes = browser.run([out / "report.html"], args.chromium)
+        outcomes = browser.run(pages, args.chromium)
     except browser.BrowserMissing as exc:
         raise UsageError(f"--check: {exc}") from None
     folder.record(out, [o.screenshot for o in outcomes if o.screenshot])
     print(browser.summary(outcomes))
     return 1 if any(o.failures for o in outcomes) else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Re-render the reports of a stored run."""
+    out = Path(args.run)
+    _browser_ready(args)  # before the report is rewritten
+    api.render(out, api.load(out, api.STEP_SAMPLE, api.RESULT_SAMPLE), history_path(args, out))
+    print(f"wrote {out / 'report.html'}")
+    return _check_pages(args, out, [out / "report.html"])
 
 
 def _fraction(text: str) -> float:
@@ -367,26 +377,10 @@ def cmd_site(args: argparse.Namespace) -> int:
         raise UsageError(f"site = {args.site!r}: expected a folder")
     site = Path(args.site)
     folder.check_writable(site, "site")
-    if args.check:
-        from mpcbench.reports import browser
-
-        try:
-            browser.available(args.chromium)
-        except browser.BrowserMissing as exc:
-            raise UsageError(f"--check: {exc}") from None
+    _browser_ready(args)
     pages = api.write_site(path, site)
     print(f"wrote {site / 'index.html'} ({len(pages) - 1} series pages)")
-    if not args.check:
-        return 0
-    from mpcbench.reports import browser
-
-    try:
-        outcomes = browser.run(pages, args.chromium)
-    except browser.BrowserMissing as exc:
-        raise UsageError(f"--check: {exc}") from None
-    folder.record(site, [o.screenshot for o in outcomes if o.screenshot])
-    print(browser.summary(outcomes))
-    return 1 if any(o.failures for o in outcomes) else 0
+    return _check_pages(args, site, pages)
 
 
 def cmd_solvers(_args: argparse.Namespace) -> int:

@@ -75,11 +75,19 @@ def record(out: Path, paths: Iterable[Path]) -> None:
     _write(out, data)
 
 
-def forget(out: Path, rels: Iterable[str]) -> None:
-    """Drop ``rels`` (relative to ``out``) from the manifest, after mpcbench removed those files."""
+def prune(out: Path, keep: Iterable[Path]) -> list[str]:
+    """Remove the files the manifest lists but ``keep`` does not (what an earlier write left); returns them.
+
+    Only files mpcbench recorded are touched; the manifest and the lock stay.
+    """
     data = _read(out)
-    data["files"] = sorted(set(data.get("files", [])) - set(rels))
+    kept = {p.relative_to(out).as_posix() for p in keep} | {MANIFEST, LOCK}
+    gone = sorted(set(data.get("files", [])) - kept)
+    for rel in gone:
+        (out / rel).unlink(missing_ok=True)
+    data["files"] = sorted(set(data.get("files", [])) - set(gone))
     _write(out, data)
+    return gone
 
 
 def _ours(out: Path, rel: str, files: set[str], legacy: bool) -> bool:
