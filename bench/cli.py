@@ -351,12 +351,12 @@ def cmd_history(args: argparse.Namespace) -> int:
     if args.changes:
         from mpcbench.bench.judge import changes
 
+        df = changes.series(df)
         found = changes.changes(df)
         if args.json:
             print(json.dumps(changes.as_json(found), indent=1))
         elif found.empty:
-            print(f"no change found in {df.groupby(changes.SERIES).ngroups if not df.empty else 0}"
-                  " series")
+            print(f"no change found in {df.groupby(changes.SERIES).ngroups} series")
         else:
             print(changes.table(found).to_string(index=False))
         return 0

@@ -44,16 +44,15 @@ class Metric:
     """A recorded column searched for change points."""
 
     column: str
-    label: str
     log: bool  # searched in log scale (ratios) rather than as it is
     floor: float  # the smallest noise assumed: in log units for a log metric, else in the column's units
 
 
 METRICS = {
-    "step_time": Metric("solve_time_median_s", "median step time", True, 0.01),
-    "steps": Metric("steps", "closed-loop steps", True, 0.005),
-    "success": Metric("succeeded", "success", False, 0.05),
-    "accuracy": Metric("success_rate", "share of accurate steps", False, 0.01),
+    "step_time": Metric("solve_time_median_s", True, 0.01),  # the median step time
+    "steps": Metric("steps", True, 0.005),  # closed-loop steps
+    "success": Metric("succeeded", False, 0.05),
+    "accuracy": Metric("success_rate", False, 0.01),  # the share of accurate steps
 }
 
 
@@ -113,11 +112,8 @@ def residual_noise(y: np.ndarray, edges: list[int], floor: float) -> tuple[float
     return max(math.sqrt(ss / dof) if dof > 0 else 0.0, floor), max(dof, 1)
 
 
-def _ratio(before: np.ndarray, after: np.ndarray, sigma: float, metric: Metric,
-           crit: float = Z95) -> tuple[float, float, float]:
-    """Ratio after / before of the segment means, with its interval (``crit`` standard errors) at noise sigma."""
-    diff = float(np.mean(after) - np.mean(before))
-    half = crit * sigma * math.sqrt(1 / before.size + 1 / after.size)
+def _ratio(before: np.ndarray, diff: float, half: float, metric: Metric) -> tuple[float, float, float]:
+    """Ratio after / before of the segment means (``diff`` apart), with its interval (``diff`` +- ``half``)."""
     if metric.log:
         return math.exp(diff), math.exp(diff - half), math.exp(diff + half)
     base = float(np.mean(before))
@@ -133,23 +129,23 @@ def _changes_of(sub: pd.DataFrame, name: str, metric: Metric) -> list[dict[str, 
     sub, y = sub[keep], y[keep]
     if y.size < 2 * MIN_RUNS:
         return []
-    sigma = noise(y, metric, _within(sub, metric))
-    cuts = breakpoints(y, sigma)
+    within = _within(sub, metric)
+    cuts = breakpoints(y, noise(y, metric, within))
     edges = [0, *cuts, y.size]
     # each shift is then tested against the spread about the segments found (Student's t at LEVEL)
-    resid, dof = residual_noise(y, edges, max(metric.floor, _within(sub, metric)))
+    resid, dof = residual_noise(y, edges, max(metric.floor, within))
     crit = float(student_t.ppf(1 - (1 - LEVEL) / 2, dof))
     out = []
     for i, cut in enumerate(cuts):
         before, after = y[edges[i]:cut], y[cut:edges[i + 2]]
-        ratio, lo, hi = _ratio(before, after, resid, metric, crit)
-        diff = abs(float(np.mean(after) - np.mean(before)))
-        if diff <= crit * resid * math.sqrt(1 / before.size + 1 / after.size):
+        diff = float(np.mean(after) - np.mean(before))
+        half = crit * resid * math.sqrt(1 / before.size + 1 / after.size)
+        if abs(diff) <= half:
             continue
-        sigma = resid
+        ratio, lo, hi = _ratio(before, diff, half, metric)
         first, last_before = sub.iloc[cut], sub.iloc[cut - 1]
         out.append({"metric": name, "first_run": int(first.position), "ratio": ratio, "ci_low": lo, "ci_high": hi,
-                    "noise": sigma, "date": str(first.date), "run_id": str(first.run_id),
+                    "noise": resid, "date": str(first.date), "run_id": str(first.run_id),
                     "commit_before": str(last_before.get("commit") or ""),
                     "commit": str(first.get("commit") or ""),
                     "before": _shown(before, metric), "after": _shown(after, metric),
