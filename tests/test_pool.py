@@ -43,6 +43,25 @@ def test_hanging_and_segfaulting_backends_end_as_timeout_and_crashed(tmp_path):
     assert r.loc["rti-osqp", "status"] == "converged" and r.loc["ipopt-ms", "status"] == "converged"
 
 
+def test_a_worker_lost_gives_back_the_episode_handed_to_it_ahead():
+    """A worker holds the next episode before its own ends: one that dies gives it back, and it runs."""
+    from mpcbench.bench.execute.jobs import expand
+    from mpcbench.bench.execute.pool import LocalPool
+
+    registry.register("test-segv", BackendSpec("tests.helpers:SegfaultBackend"))
+    try:
+        specs = expand([*builtin("fig7"), *builtin("fig6")], ["test-segv", "rti-osqp"], "off")
+        got: list[Any] = []
+        LocalPool(1, 120).run(specs, got.append)  # one worker: each rti-osqp episode is handed to a dying one
+    finally:
+        registry.unregister("test-segv")
+    rows = {(r["scenario"], r["solver"]): r for r, _ in got}
+    assert len(got) == 4 and set(rows) == {(sc, s) for sc in ("fig6", "fig7") for s in ("test-segv", "rti-osqp")}
+    assert {rows[sc, "test-segv"]["status"] for sc in ("fig6", "fig7")} == {"crashed"}
+    assert {rows[sc, "rti-osqp"]["status"] for sc in ("fig6", "fig7")} == {"converged"}
+    assert all(len(steps) == r["steps"] > 0 for r, steps in got if r["solver"] == "rti-osqp")
+
+
 def _die() -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 

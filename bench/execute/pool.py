@@ -1,11 +1,12 @@
 """Isolated execution: every episode in a worker process with a wall-clock limit.
 
 Locally, ``jobs`` persistent worker processes (forked once, so the solvers are already
-imported) take one episode at a time; the parent kills a worker whose episode exceeds the
-timeout (``timeout`` row) and replaces a worker that dies (``crashed`` row, with the signal).
-On Dask, each task forks one child for its batch of episodes, each episode with its own
-deadline (a child killed at one, or dead, is replaced for the rest), so the same timeout
-holds there; a task whose worker is lost is run again before it is recorded as ``crashed``.
+imported) run one episode at a time, each handed the next one ahead; the parent kills a
+worker whose episode exceeds the timeout (``timeout`` row) and replaces a worker that dies
+(``crashed`` row, with the signal). On Dask, each task forks one child for its batch of
+episodes, each episode with its own deadline (a child killed at one, or dead, is replaced for
+the rest), so the same timeout holds there; a task whose worker is lost is run again before
+it is recorded as ``crashed``.
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ def _worker(conn: Connection, parent: int) -> None:
 class _Slot:
     process: Any
     conn: Connection
-    spec: EpisodeSpec | None = None
+    spec: EpisodeSpec | None = None  # the episode its worker runs
+    ahead: EpisodeSpec | None = None  # the one handed ahead, which the worker starts as soon as ``spec`` is done
     started: float = 0.0  # when its current stage started
     ran: Result | None = None  # the episode's result while its reference runs (``run_stages``)
     used: bool = False  # has run an episode
@@ -105,11 +107,17 @@ class _Slot:
 
 
 class LocalPool:
-    """``jobs`` worker processes on this machine."""
+    """``jobs`` worker processes on this machine.
+
+    Each worker holds its episode and the next one (handed ahead, so that it never waits for
+    the parent between two); a worker lost with one handed ahead gives it back to the queue.
+    """
 
     def __init__(self, jobs: int, timeout: float) -> None:
         self.jobs, self.timeout = max(1, jobs), timeout
         self._ctx = mp.get_context("fork")
+        self._again: list[EpisodeSpec] = []  # handed ahead to a worker that was lost: to run elsewhere
+        self._on_start: OnStart | None = None
 
     def _spawn(self) -> _Slot:
         parent, child = self._ctx.Pipe()
@@ -123,9 +131,12 @@ class LocalPool:
             slot.process.kill()
         slot.process.join(timeout=5)
         slot.conn.close()
+        if slot.ahead is not None:
+            self._again.append(slot.ahead)
+            slot.ahead = None
 
     def _hand(self, slot: _Slot, spec: EpisodeSpec) -> _Slot:
-        """Give ``spec`` to ``slot``'s worker; a worker that died while idle is replaced first.
+        """Give ``spec`` to ``slot``'s idle worker; a worker that died while idle is replaced first.
 
         A backend that needs a process of its own gets a fresh worker, retired after it.
         """
@@ -143,6 +154,17 @@ class LocalPool:
                 slot = self._spawn()
         raise RuntimeError("worker processes die as soon as they start")
 
+    def _hand_ahead(self, slot: _Slot, spec: EpisodeSpec) -> bool:
+        """Give ``spec`` to ``slot``'s busy worker, to start next (not if either needs a process of its own)."""
+        if slot.exclusive or own_process(spec.solver):
+            return False
+        try:
+            slot.conn.send(spec)
+        except OSError:  # it is dying: ``_settle`` finds out
+            return False
+        slot.ahead = spec
+        return True
+
     def run(self, specs: Sequence[EpisodeSpec], on_result: OnResult, on_start: OnStart | None = None,
             on_tick: Callable[[], None] | None = None) -> None:
         """Run every spec; ``on_result`` gets each result as it finishes, ``on_start`` each spec as it starts.
@@ -152,16 +174,23 @@ class LocalPool:
         at a time, so a ``Specs`` of a million is never made into a million objects.
         """
         queue = iter(specs)
-        upcoming = next(queue, None)
+
+        def take() -> EpisodeSpec | None:
+            return self._again.pop() if self._again else next(queue, None)
+
+        upcoming = take()
+        self._on_start = on_start
         slots = [self._spawn() for _ in range(min(self.jobs, len(specs)))]
         try:
             while upcoming is not None or any(s.spec for s in slots):
                 for i, slot in enumerate(slots):
                     if slot.spec is None and upcoming is not None:
-                        spec, upcoming = upcoming, next(queue, None)
-                        slots[i] = self._hand(slot, spec)
-                        if on_start is not None:
-                            on_start(spec)
+                        slots[i] = self._hand(slot, upcoming)
+                        upcoming = take()
+                        self._started(slots[i])
+                    if slots[i].spec is not None and slots[i].ahead is None and upcoming is not None \
+                            and self._hand_ahead(slots[i], upcoming):
+                        upcoming = take()
                 busy = [s for s in slots if s.spec is not None]
                 deadline = min(s.started + self.timeout for s in busy)
                 left = max(0.0, deadline - time.monotonic())
@@ -172,6 +201,7 @@ class LocalPool:
                 for i, slot in enumerate(slots):
                     if slot.spec is not None:
                         slots[i] = self._settle(slot, ready, on_result)
+                upcoming = upcoming if upcoming is not None else take()
         finally:
             for slot in slots:
                 if slot.spec is None and slot.process.is_alive():
@@ -181,12 +211,15 @@ class LocalPool:
                         pass
                 self._retire(slot, kill=slot.spec is not None)
 
+    def _started(self, slot: _Slot) -> None:
+        if slot.spec is not None and self._on_start is not None:
+            self._on_start(slot.spec)
 
     def _settle(self, slot: _Slot, ready: list[Any], on_result: OnResult) -> _Slot:
         """What became of a busy slot's episode: a stage read, a result given, or its worker lost and replaced."""
         spec = slot.spec
         assert spec is not None
-        if slot.conn in ready:
+        while slot.conn in ready:
             try:
                 result = slot.conn.recv()
             except (EOFError, OSError):
@@ -194,14 +227,18 @@ class LocalPool:
             ran = slot.ran
             if result is not None and ran is None:  # the episode: now its reference
                 slot.ran, slot.started = result, time.monotonic()
+                if _has_data(slot.conn):  # its outcome is there already (none to run): no second wait
+                    continue
                 return slot
             if result is not None and ran is not None:
-                slot.spec = None
+                slot.spec, slot.ahead, slot.ran, slot.started = slot.ahead, None, None, time.monotonic()
                 on_result(judged(ran, result))
+                self._started(slot)
                 if slot.exclusive:
                     self._retire(slot, kill=True)
                     return self._spawn()
                 return slot
+            break
         if slot.process.sentinel in ready or not slot.process.is_alive():
             slot.process.join(timeout=1)
             status, why = Status.CRASHED, f"worker {_signal_name(slot.process.exitcode)}"
@@ -215,6 +252,14 @@ class LocalPool:
             on_result(judged(slot.ran, reference_lost(status, why)))
         self._retire(slot, kill=True)
         return self._spawn()
+
+
+def _has_data(conn: Connection) -> bool:
+    """Whether ``conn`` has a message to read now (a closed pipe counts: reading it says so)."""
+    try:
+        return conn.poll()
+    except (EOFError, OSError):
+        return True
 
 
 class ChildFailed(RuntimeError):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -36,15 +37,20 @@ def median_interval(values: np.ndarray, level: float = 0.95) -> tuple[float, flo
     largest such j (Conover, Practical Nonparametric Statistics, 3.3). Below six samples no
     pair reaches 95 %: the interval is then the range. NaN for no sample.
     """
-    from scipy.stats import binom
-
     n = values.size
     if n == 0:
         return float("nan"), float("nan")
     ordered = np.sort(values)
-    j = int(binom.ppf((1 - level) / 2, n, 0.5))  # P(count <= j - 1) <= (1 - level) / 2
-    j = max(j, 1)
+    j = _order(n, level)
     return float(ordered[j - 1]), float(ordered[n - j])
+
+
+@functools.lru_cache(maxsize=1024)
+def _order(n: int, level: float) -> int:
+    """``median_interval``'s j: P(count <= j - 1) <= (1 - level) / 2, at least 1 (cached: ppf takes 0.2 ms)."""
+    from scipy.stats import binom
+
+    return max(int(binom.ppf((1 - level) / 2, n, 0.5)), 1)
 
 
 def timing_summary(solve_times: np.ndarray, steady: np.ndarray, dt: float) -> dict[str, float | int]:

@@ -410,15 +410,20 @@ def unstorable(row: dict[str, Any], level: str) -> str:
     What the parent would otherwise find only when it writes the batch (``conform``, parquet),
     checked in the worker, where the episode can still be recorded as ``crashed``.
     """
-    declared = dtypes(level)
+    declared = _DECLARED.get(level) or _DECLARED.setdefault(level, dtypes(level))
     for key, value in row.items():
         if not isinstance(key, str):
             return f"column {shown(key)}: not a name"
-        kind = type(value)
-        if (kind is float and declared.get(key, "float64") == "float64") or \
-                (kind is bool and declared.get(key, "bool") == "bool"):
+        want, kind = declared.get(key), type(value)
+        if value is None or (kind is float and want in (None, "float64")) \
+                or (kind is bool and want in (None, "bool")) \
+                or (kind is str and want == "string" and value.isascii()) \
+                or (kind is int and want == "int64" and INT64_RANGE[0] <= value <= INT64_RANGE[1]):
             continue  # the common cases, settled without the general check (a step has some 40 columns)
-        why = _bad(value, declared.get(key))
+        why = _bad(value, want)
         if why:
             return f"{key} = {shown(value)}: {why}"
     return ""
+
+
+_DECLARED: dict[str, dict[str, str]] = {}  # dtypes(level), made once per process for ``unstorable``
