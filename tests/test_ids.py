@@ -8,7 +8,7 @@ from mpcbench.bench.record import ids
 
 
 def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings():
-    """Hex ids as 64-bit numbers (8 bytes, not 16), the grid digest as the sorted strings'; other ids as bytes."""
+    """Hex ids as 64-bit numbers (8 bytes, not 16), the grid digest as the sorted strings'."""
     strings = [hashlib.sha256(str(i).encode()).hexdigest()[:16] for i in range(1000)]
     held = ids.id_values(strings)
     assert held.dtype == np.uint64 and held.nbytes == 8 * len(strings)
@@ -24,12 +24,14 @@ def test_ids_are_held_as_numbers_and_keep_the_digest_and_order_of_their_strings(
     assert ids.id_values(np.array(strings, dtype="S16")).dtype == np.uint64
 
 
-def test_ids_that_are_not_hex_digits_are_bytes_and_meet_numbers_as_bytes():
+def test_an_id_that_is_not_16_hex_digits_is_refused_by_name():
+    """mpcbench makes every id; one that is not its (a tampered batch, an edited grid.json) is no id at all."""
+    import pytest
+
+    for other in ["a", "0123456789ABCDEF", "xyz" * 6, 12]:
+        with pytest.raises(ValueError, match="not an episode id"):
+            ids.id_values([f"{5:016x}", other])
+    assert ids.unpack({"ids": ["0123456789ABCDEF"]}) is None
     strings = [f"{k:016x}" for k in (5, 3, 9)]
-    other = ["a", "0123456789ABCDEF", "xyz"]  # not 16 lowercase hex digits: bytes
-    values = ids.id_values(other)
-    assert values.dtype.kind == "S" and ids.id_strings(values) == other
-    assert ids.contains(ids.id_set(strings + other), ids.id_values(strings)).all()
-    assert ids.contains(ids.id_values(strings), values).tolist() == [False] * 3
     assert ids.id_strings(ids.id_set(strings + strings[:2])) == sorted(strings)  # each once
-    assert len(ids.id_values([])) == 0 and ids.contains(ids.id_values([]), ids.id_values(strings)).sum() == 0
+    assert len(ids.id_values([])) == 0 and ids.id_values([]).dtype == np.uint64

@@ -17,7 +17,7 @@ import numpy as np
 from mpcbench.bench.define.scenarios import Scenario, episode_id
 from mpcbench.bench.execute.episode import run_episode
 from mpcbench.bench.judge.attribution import REFERENCE_PROFILE, REFERENCE_SOLVER, attribute, outcome
-from mpcbench.bench.record.ids import CHUNK, Ids, as_bytes, id_strings, id_values
+from mpcbench.bench.record.ids import CHUNK, Ids, id_strings, id_values
 from mpcbench.bench.record.meta import version
 from mpcbench.bench.record.schema import EPISODE, STEP, unstorable
 from mpcbench.bench.record.status import Status
@@ -219,10 +219,8 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             chunk, source, pair = [], [], []
     found.append(id_values(chunk))
     indices.append(np.array([source, pair], dtype=np.int32).reshape(2, -1))
-    same = all(v.dtype == found[0].dtype for v in found)
-    values = np.concatenate(found if same else [as_bytes(v) for v in found])
     at = np.concatenate(indices, axis=1)
-    return Specs(sources, tuple(pairs), values, at[0], at[1])
+    return Specs(sources, tuple(pairs), np.concatenate(found), at[0], at[1])
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

@@ -127,7 +127,7 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
         if known is None:  # unreadable (grid.json, or its ids): the specs' ids, held sorted
             known = ids.id_set(specs.ids)
         if held is None:
-            strays = not ids.contains(known, store.done_ids(store.batches(out)[0])).all()
+            strays = not np.isin(store.done_ids(store.batches(out)[0]), known).all()
             if not opts.resume or strays:
                 raise RunFolderError(f"out = '{out}': its grid.json is unreadable; pass --overwrite to start "
                                      "again" + ("" if opts.resume else ", or --resume if it is this grid"))
@@ -149,8 +149,7 @@ def prepare(out: Path, specs: Specs, grid: str, opts: RunOptions, scan: bool = T
 
 def _still_to_run(specs: Specs, known: ids.Ids, stored: np.ndarray) -> np.ndarray:
     """The positions of the episodes of ``specs`` that ``stored`` (a mask over ``known``, the grid's set) lacks."""
-    done = ids.id_values(known[stored]) if len(known) else known
-    return np.flatnonzero(~ids.contains(done, specs.ids))
+    return np.flatnonzero(~np.isin(specs.ids, known[stored]))
 
 
 def connect(opts: RunOptions) -> Any:

@@ -41,7 +41,7 @@ import numpy as np
 import pandas as pd
 
 from mpcbench.bench.record import schema
-from mpcbench.bench.record.ids import Ids, alike, as_bytes, column_ids, contains, id_set, id_values
+from mpcbench.bench.record.ids import Ids, as_bytes, column_ids, id_set, id_values
 from mpcbench.bench.record.meta import RunError, read_run_meta
 
 _UMASK = os.umask(0)
@@ -151,7 +151,7 @@ def read_ids(path: Path) -> Ids | None:
         values = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError):
         return None
-    if values.ndim != 1 or not (values.dtype == np.uint64 or values.dtype.kind == "S"):
+    if values.ndim != 1 or values.dtype != np.uint64:
         return None
     return values
 
@@ -430,14 +430,25 @@ def _summaries(out: Path, names: list[str], forms: _Forms) -> tuple[dict[str, An
         try:  # only what says the batch is whole: the rows themselves are read where they are used
             f = pq.ParquetFile(path)
             have = f.schema_arrow.names
-            if "episode_id" not in have or "status" not in have:
-                broken[name] = f"{PARTS}/{path.name}: not a batch of episode summaries"
-                continue
             table = f.read(columns=[c for c in ("episode_id", "steps") if c in have])
-            found[name] = (table, forms.of(f.schema_arrow))
         except Exception as exc:  # pyarrow raises several types for a garbage file
             broken[name] = f"{PARTS}/{path.name}: unreadable ({type(exc).__name__})"
+            continue
+        ids = _batch_ids(table) if "status" in have else None
+        if ids is None:
+            broken[name] = f"{PARTS}/{path.name}: not a batch of episode summaries"
+        else:
+            found[name] = (ids, _step_count(table), forms.of(f.schema_arrow))
     return found, broken
+
+
+def _batch_ids(table: Any) -> Ids | None:
+    """A batch's ids, or ``None`` unless each is an episode id, and once."""
+    try:
+        ids = column_ids(table)
+    except (KeyError, ValueError):  # no episode_id column, or ids mpcbench did not write
+        return None
+    return ids if len(np.unique(ids)) == len(ids) else None
 
 
 def _step_count(table: Any) -> int:
@@ -474,13 +485,10 @@ def batches(out: Path, drop: bool = False) -> tuple[dict[str, Batch], list[str]]
     merged = merged_batches(out)
     rows = _step_rows(out, [n for n in found if n not in merged], _Forms())
     whole: dict[str, Batch] = {}
-    for name, (table, form) in found.items():
-        ids, want = column_ids(table), _step_count(table)
+    for name, (ids, want, form) in found.items():
         got, steps_form = (merged[name], -1) if name in merged else rows.get(name, (-1, -1))
         got = got if want else 0
-        if len(np.unique(ids)) != len(ids):
-            broken[name] = f"{PARTS}/{name}{RESULTS_SUFFIX}: not a batch of episode summaries"
-        elif got == -1:
+        if got == -1:
             broken[name] = f"{PARTS}/{name}{STEPS_SUFFIX}: missing, and {STEPS} does not hold its steps"
         elif got == -2:
             broken[name] = f"{PARTS}/{name}{STEPS_SUFFIX}: unreadable"
@@ -517,7 +525,7 @@ def orphan_steps(out: Path) -> list[Path]:
 
 def stored(out: Path, grid: Ids) -> np.ndarray:
     """Which of ``grid``'s ids whole batches hold: a boolean mask over them."""
-    return contains(done_ids(batches(out)[0]), grid)
+    return np.isin(grid, done_ids(batches(out)[0]))
 
 
 def done_ids(whole: dict[str, Batch]) -> Ids:
@@ -554,7 +562,7 @@ def _counted(whole: dict[str, Batch], wanted: Ids, merged: dict[str, int]) -> An
         return _id_table(id_values([]), batch=pa.array([], pa.string()), merged=pa.array([], pa.bool_()))
     ids = np.concatenate([whole[n].ids for n in names])
     where = np.repeat(np.arange(len(names)), [len(whole[n].ids) for n in names])
-    keep = contains(wanted, ids)
+    keep = np.isin(ids, wanted)
     ids, where = ids[keep], where[keep]
     _, first = np.unique(ids, return_index=True)  # batches are in name order: the first copy counts
     batch = np.array(names, dtype=object)[where[first]]
@@ -709,11 +717,12 @@ def holds_exactly(out: Path, grid: Ids) -> bool:
     """Whether results.parquet holds each of ``grid``'s ids once and no other."""
     import pyarrow.parquet as pq
 
-    held = column_ids(pq.read_table(out / RESULTS, columns=["episode_id"]))
-    if len(held) != len(grid):
+    try:
+        held = column_ids(pq.read_table(out / RESULTS, columns=["episode_id"]))
+    except ValueError:  # an id mpcbench did not write
         return False
-    mine, theirs = np.unique(held), id_set(grid)
-    return len(mine) == len(held) and bool(np.array_equal(*alike(mine, theirs)))
+    mine = np.unique(held)
+    return len(mine) == len(held) == len(grid) and bool(np.array_equal(mine, id_set(grid)))
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:
