@@ -105,7 +105,7 @@ def test_consolidated_steps_are_on_disk_once_and_every_round_keeps_every_episode
         writer.add(row, steps)
     store.consolidate(out, ids, {}, {})
     assert list((out / "parts").glob("*.steps.parquet")) == []  # steps.parquet/ holds them now
-    assert set(store.merged_batches(out)) == set(store.batch_names(out))
+    assert set(store.steps_held(out)[1]) == set(store.batch_names(out))
     before = store.step_files(out)
     for row, steps in episodes[4:6]:
         writer.add(row, steps)

@@ -227,12 +227,7 @@ def run_grid(specs: Specs, todo: Specs, grid: str, out: Path, opts: RunOptions,
         out.mkdir(parents=True, exist_ok=True)
         if client is not None and opts.shared_dir is not None:
             _check_shared(client, out, opts.shared_dir)
-        for stale in (out / store.PARTS).glob(".*.tmp"):  # a write cut short by a kill; never a result
-            stale.unlink(missing_ok=True)
-        for orphan in store.orphan_steps(out):  # a batch cut between its two files: not a result
-            orphan.unlink(missing_ok=True)
-        store.clean_steps(out)
-        broken = store.drop_broken(out)
+        broken = store.tidy(out)  # what a kill left, and the broken batches: never a result
         for why in broken[:5]:
             print(f"mpcbench: warning: {why}: its episodes run again", file=sys.stderr)
         if len(broken) > 5:

@@ -1,25 +1,14 @@
 """Results on disk: results.parquet (one row per episode), steps.parquet/ (one row per step), run.json.
 
-Layout, chosen so that any Parquet reader reads a run whole with nothing but its path:
-
-- ``results.parquet`` is one file: a row per episode (10^6 episodes: a few hundred MB).
-- ``steps.parquet`` is a directory of Parquet files (``part-<token>-<k>.parquet``, about two
-  million rows each): ``pd.read_parquet``, ``pyarrow.dataset.dataset``, polars and DuckDB's
-  ``read_parquet('steps.parquet/*.parquet')`` read it whole. A directory because the steps of
-  a large grid are tens of millions of rows: files of bounded size keep every writer's footer
-  small and let readers split the work; a sealed run's directory holds exactly one copy of
-  each episode's steps.
-- While a grid runs, finished episodes go to ``parts/`` in batches (``PartWriter``), each an
-  atomic pair of files whose results file is the manifest of the batch. Consolidation turns
-  the batches into the tables with DuckDB: the schema union of the batches
-  (``union_by_name``), one copy of an episode stored twice (the first batch by name), the
-  steps of the episodes that count (a join on id and batch) and the files of bounded size
-  (streamed into pyarrow's writer). ``parts/steps.json`` names the files of steps.parquet/ and the
-  batches whose steps they hold; it is written once they are in place, so a kill at any point
-  leaves either the previous steps or the new ones, never a mix.
-
-Older runs wrote steps.parquet as one file (and, past 128 row groups, further files its footer
-named): they are read as they are.
+Any Parquet reader reads a run whole by its path: results.parquet is one file, steps.parquet a
+folder of files of bounded size (``part-<token>-<k>.parquet``). While a grid runs, finished
+episodes go to ``parts/`` in batches (``PartWriter``), each an atomic pair of files whose
+results file lists the batch. Consolidation (DuckDB) turns the batches into the tables: their
+schemas matched by name, one copy of an episode stored twice (the first batch by name), the
+steps of the episodes that count. ``parts/steps.json`` names the files of steps.parquet/ and the
+batches they hold, written once they are in place: a kill leaves the previous steps or the new
+ones, never a mix. Older runs' single steps.parquet file (and the further files its footer
+named) are read as they are. docs/scale.md tells the layout and its measurements.
 """
 
 from __future__ import annotations
@@ -175,6 +164,11 @@ def duck(out: Path) -> Iterator[Any]:
     finally:
         con.close()
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _literal(path: Path) -> str:
+    """``path`` as an SQL string literal (DuckDB's ``COPY ... TO`` takes no parameter)."""
+    return "'" + str(path).replace("'", "''") + "'"
 
 
 def _id_table(values: Ids, **columns: Any) -> Any:
@@ -364,7 +358,7 @@ class Batch:
     name: str
     ids: Ids
     steps: int
-    forms: tuple[int, int] = (0, -1)  # its results' and its own steps file's schema, by number (``_Forms``)
+    forms: tuple[int, int] = (0, -1)  # its results' and its own steps file's schema (``_form``)
 
 
 def batch_names(out: Path) -> list[str]:
@@ -376,50 +370,31 @@ def batch_names(out: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
-def merged_batches(out: Path) -> dict[str, int]:
-    """Batch name -> steps, for the batches whose steps steps.parquet/ holds (``parts/steps.json``).
+def steps_held(out: Path) -> tuple[list[str], dict[str, int]]:
+    """The files of steps.parquet/ and, by batch name, the steps they hold (``parts/steps.json``).
 
-    None when steps.json is absent or unreadable, or a file it names is missing, unreadable or
+    Nothing when steps.json is absent or unreadable, or a file it names is missing, unreadable or
     the files hold another number of steps than it says: those batches' episodes then run again.
     """
     import pyarrow.parquet as pq
 
     try:
         data = json.loads((out / PARTS / MERGED).read_text())
-        files, batches = data["files"], {str(k): int(v) for k, v in data["batches"].items()}
-        if not all(isinstance(f, str) and STEP_PART.fullmatch(f) for f in files):
-            return {}
-        held = sum(pq.read_metadata(out / STEPS / f).num_rows for f in files)
+        files, batches = list(data["files"]), {str(k): int(v) for k, v in data["batches"].items()}
+        if all(isinstance(f, str) and STEP_PART.fullmatch(f) for f in files) and \
+                sum(pq.read_metadata(out / STEPS / f).num_rows for f in files) == sum(batches.values()):
+            return files, batches
     except Exception:  # garbage of any kind (json, pyarrow and int raise several types): holds no batch
-        return {}
-    return batches if held == sum(batches.values()) else {}
+        pass
+    return [], {}
 
 
-def _committed(out: Path) -> list[str]:
-    """The files of steps.parquet/ that ``parts/steps.json`` names."""
-    try:
-        files = json.loads((out / PARTS / MERGED).read_text())["files"]
-        return [f for f in files if isinstance(f, str) and STEP_PART.fullmatch(f)]
-    except (OSError, ValueError, KeyError, TypeError):
-        return []
+def _form(schema: Any) -> int:
+    """A schema's fingerprint, its metadata aside: files alike in columns and types have equal ones."""
+    return hash(schema.remove_metadata().to_string())
 
 
-class _Forms:
-    """The distinct schemas of a table's batch files, each named by a small number (most grids have one)."""
-
-    def __init__(self) -> None:
-        self.seen: list[Any] = []
-
-    def of(self, schema: Any) -> int:
-        schema = schema.remove_metadata()
-        for k, known in enumerate(self.seen):
-            if known.equals(schema):
-                return k
-        self.seen.append(schema)
-        return len(self.seen) - 1
-
-
-def _summaries(out: Path, names: list[str], forms: _Forms) -> tuple[dict[str, Any], dict[str, str]]:
+def _summaries(out: Path, names: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
     """Per batch its ids and the steps its rows announce, read together; and why each unreadable one is not."""
     import pyarrow.parquet as pq
 
@@ -438,7 +413,7 @@ def _summaries(out: Path, names: list[str], forms: _Forms) -> tuple[dict[str, An
         if ids is None:
             broken[name] = f"{PARTS}/{path.name}: not a batch of episode summaries"
         else:
-            found[name] = (ids, _step_count(table), forms.of(f.schema_arrow))
+            found[name] = (ids, _step_count(table), _form(f.schema_arrow))
     return found, broken
 
 
@@ -459,7 +434,7 @@ def _step_count(table: Any) -> int:
     return int(steps.fillna(0).clip(lower=0).sum())
 
 
-def _step_rows(out: Path, names: Iterable[str], forms: _Forms) -> dict[str, tuple[int, int]]:
+def _step_rows(out: Path, names: Iterable[str]) -> dict[str, tuple[int, int]]:
     """Rows (-1 where the file is missing, -2 unreadable) and schema of each batch's steps file, from footers."""
     import pyarrow.parquet as pq
 
@@ -468,7 +443,7 @@ def _step_rows(out: Path, names: Iterable[str], forms: _Forms) -> dict[str, tupl
         path = out / PARTS / f"{name}{STEPS_SUFFIX}"
         try:
             md = pq.read_metadata(path) if path.is_file() else None
-            rows[name] = (md.num_rows, forms.of(md.schema.to_arrow_schema())) if md is not None else (-1, -1)
+            rows[name] = (md.num_rows, _form(md.schema.to_arrow_schema())) if md is not None else (-1, -1)
         except Exception:
             rows[name] = (-2, -1)
     return rows
@@ -481,9 +456,9 @@ def batches(out: Path, drop: bool = False) -> tuple[dict[str, Batch], list[str]]
     should be (its own steps file, or steps.parquet/), as many as its rows announce.
     """
     names = batch_names(out)
-    found, broken = _summaries(out, names, _Forms())
-    merged = merged_batches(out)
-    rows = _step_rows(out, [n for n in found if n not in merged], _Forms())
+    found, broken = _summaries(out, names)
+    merged = steps_held(out)[1]
+    rows = _step_rows(out, [n for n in found if n not in merged])
     whole: dict[str, Batch] = {}
     for name, (ids, want, form) in found.items():
         got, steps_form = (merged[name], -1) if name in merged else rows.get(name, (-1, -1))
@@ -508,19 +483,20 @@ def drop_batch(out: Path, name: str) -> None:
         (out / PARTS / f"{name}{suffix}").unlink(missing_ok=True)
 
 
-def drop_broken(out: Path) -> list[str]:
-    """Remove the broken batches (their episodes run again) and say why each is."""
-    return batches(out, drop=True)[1]
+def tidy(out: Path) -> list[str]:
+    """Remove what a kill left, and the broken batches (their episodes run again); say why each of those is.
 
-
-def orphan_steps(out: Path) -> list[Path]:
-    """Steps files without their results file: a batch a kill cut between its two writes."""
+    What a kill leaves: a write's temporary, a batch cut between its two files (its steps file
+    alone), a consolidation cut short (``clean_steps``).
+    """
     parts = out / PARTS
-    if not parts.is_dir():
-        return []
     done = set(batch_names(out))
-    return [p for p in parts.glob(f"*{STEPS_SUFFIX}")
-            if not p.name.startswith(".") and p.name[: -len(STEPS_SUFFIX)] not in done]
+    for p in parts.iterdir() if parts.is_dir() else []:
+        hidden, name = p.name.startswith("."), p.name.removesuffix(STEPS_SUFFIX)
+        if (hidden and p.name.endswith(".tmp")) or (not hidden and name != p.name and name not in done):
+            p.unlink(missing_ok=True)
+    clean_steps(out)
+    return batches(out, drop=True)[1]
 
 
 def stored(out: Path, grid: Ids) -> np.ndarray:
@@ -585,7 +561,7 @@ def _write_results(con: Any, out: Path, files: list[str], union: bool) -> None:
             f"COPY (SELECT * EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) r "
             "SEMI JOIN counted c ON c.episode_id = r.episode_id "
             "AND c.batch = regexp_extract(r.filename, '([^/]+)\\.results\\.parquet$', 1)) "
-            f"TO '{p}' (FORMAT parquet, ROW_GROUP_SIZE {RESULT_ROWS})", {"f": files})
+            f"TO {_literal(p)} (FORMAT parquet, ROW_GROUP_SIZE {RESULT_ROWS})", {"f": files})
 
     _atomic(out / RESULTS, write)
 
@@ -593,34 +569,22 @@ def _write_results(con: Any, out: Path, files: list[str], union: bool) -> None:
 def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union: bool) -> list[str]:
     """The steps that count into new files of steps.parquet/; their names (not yet committed).
 
-    DuckDB reads the sources and keeps the rows that count, streamed a row group at a time
-    into files of ``STEP_FILE_GROUPS`` row groups (pyarrow's writer): memory holds a row group,
-    not the steps.
+    DuckDB reads the sources, keeps the rows that count and writes them (its ``COPY``, streamed
+    under its memory limit) into files of ``STEP_FILE_GROUPS`` row groups of ``ROW_GROUP`` steps.
     """
-    import pyarrow.parquet as pq
-
     token = secrets.token_hex(4)
     staging = out / f".steps-{token}.tmp"
     staging.mkdir()
-    made: list[str] = []
-    writer, rows = None, 0
     if old or fresh:  # rows of steps.parquet/ count when their episode counts from a batch it holds
-        query = con.sql(
-            f"SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) s "
-            "SEMI JOIN counted c ON c.episode_id = s.episode_id AND (c.batch = regexp_extract("
-            "s.filename, '([^/]+)\\.steps\\.parquet$', 1) "
-            "OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))",
-            params={"f": [str(p) for p in [*old, *fresh]]})
-        for batch in query.to_arrow_reader(ROW_GROUP):
-            if writer is None or rows >= ROW_GROUP * STEP_FILE_GROUPS:
-                if writer is not None:
-                    writer.close()
-                made.append(f"part-{token}-{len(made)}.parquet")
-                writer, rows = pq.ParquetWriter(staging / made[-1], batch.schema), 0
-            writer.write_batch(batch)
-            rows += batch.num_rows
-    if writer is not None:
-        writer.close()
+        con.execute(
+            "COPY (SELECT s.* EXCLUDE (filename) "
+            f"FROM read_parquet($f, union_by_name = {union}, filename = true) s "
+            "SEMI JOIN counted c ON c.episode_id = s.episode_id AND (c.batch = regexp_extract(s.filename, "
+            "'([^/]+)\\.steps\\.parquet$', 1) OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))) "
+            f"TO {_literal(staging)} (FORMAT parquet, ROW_GROUP_SIZE {ROW_GROUP}, "
+            f"ROW_GROUPS_PER_FILE {STEP_FILE_GROUPS}, FILENAME_PATTERN 'part-{token}-{{i}}')",
+            {"f": [str(p) for p in [*old, *fresh]]})
+    made = sorted((p.name for p in staging.iterdir()), key=lambda n: int(n.rsplit("-", 1)[1].split(".")[0]))
     if not made:  # no step counts: an empty table, so that readers still find the columns
         made = [f"part-{token}-0.parquet"]
         steps_frame([]).to_parquet(staging / made[0], index=False)
@@ -637,7 +601,7 @@ def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union:
 
 def stray_steps(out: Path) -> list[Path]:
     """Steps files no steps.json names: written by a consolidation a kill cut short, or replaced."""
-    named = set(_committed(out))
+    named = set(steps_held(out)[0])
     found = [p for p in (out / STEPS).iterdir() if STEP_PART.fullmatch(p.name) and p.name not in named] \
         if (out / STEPS).is_dir() else []
     return found + [p for p in out.glob("steps-*.parquet") if LEGACY_MORE.fullmatch(p.name)
@@ -658,23 +622,21 @@ def _mixed(old: list[Path], fresh: list[Path], forms: list[int]) -> bool:
     """Whether the steps' sources differ in schema: the fresh batches' among them, or against steps.parquet/'s."""
     import pyarrow.parquet as pq
 
-    if len(set(forms)) > 1:
-        return True
-    heads = [pq.read_schema(p).remove_metadata() for p in [*old, *fresh[:1]]]  # steps.parquet/ has a few files
-    return any(not h.equals(heads[0]) for h in heads[1:])
+    heads = {_form(pq.read_schema(p)) for p in [*old, *fresh[:1]]}  # steps.parquet/ has a few files
+    return len(set(forms) | heads) > 1
 
 
 def _write_tables(out: Path, wanted: Ids) -> None:
     """results.parquet and steps.parquet/ from the whole batches, the batches' steps files then removed."""
     clean_steps(out)
     whole, _ = batches(out)
-    merged = merged_batches(out)
+    files, merged = steps_held(out)
     counted = _counted(whole, wanted, merged)
     used = set(counted.column("batch").to_pylist())
     results = [str(out / PARTS / f"{n}{RESULTS_SUFFIX}") for n in whole if n in used]
     with_steps = {n: whole[n].steps for n in whole if whole[n].steps and n in used}
     fresh = [out / PARTS / f"{n}{STEPS_SUFFIX}" for n in with_steps if n not in merged]
-    old = [out / STEPS / f for f in _committed(out)] if merged else []
+    old = [out / STEPS / f for f in files] if merged else []
     with duck(out) as con:
         con.register("counted", counted)
         _write_results(con, out, results, len({whole[n].forms[0] for n in whole if n in used}) > 1)
