@@ -70,11 +70,6 @@ class EpisodeSpec:
         return self.source.label
 
     @property
-    def studies(self) -> tuple[str, ...]:
-        """The side studies the scenario carries, known without making it."""
-        return tuple(self.source.studies)
-
-    @property
     def id(self) -> str:
         """Stable episode id (hash of the configuration and mpcbench version), computed once."""
         return self._id if self._id is not None else self.id_of(self.scenario)
@@ -84,15 +79,6 @@ class EpisodeSpec:
         if self._id is None:
             self._id = episode_id(sc, self.solver, version())
         return self._id
-
-    def _key(self) -> tuple[Any, ...]:
-        return self.source, self.solver, self.quality
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, EpisodeSpec) and self._key() == other._key()
-
-    def __hash__(self) -> int:  # equal specs have equal ids; a recipe's combinations (dicts) have no hash
-        return hash((self.id, self.quality))
 
     def __repr__(self) -> str:
         return f"EpisodeSpec({self.label!r}, {self.solver!r}, {self.quality!r})"
@@ -150,12 +136,6 @@ class Specs(Sequence[EpisodeSpec]):
                                   id_strings(self.ids[start:stop]), strict=True):
                 solver, quality = self.pairs[p]
                 yield EpisodeSpec(self.sources[at], solver, quality, eid)
-
-    def __add__(self, other: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
-        return [*self, *other]
-
-    def __radd__(self, other: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
-        return [*other, *self]
 
     def __repr__(self) -> str:
         return f"Specs({len(self)} episodes)"
