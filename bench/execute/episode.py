@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -68,7 +69,7 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     t_build = time.perf_counter_ns()
     backend.setup(problem)
     build_time = (time.perf_counter_ns() - t_build) * 1e-9
-    plant = Plant(plant_model(scenario), scenario.plant, problem.dt)
+    plant = _plant(plant_model(scenario), scenario.plant, problem.dt)
     trace, status, loop_time = _closed_loop(scenario, backend, plant)
     summary, rows = _summarize(scenario, plant, trace, status, build_time, loop_time)
     # each plan is judged from the state its solver was given (measured, noise and all)
@@ -77,6 +78,19 @@ def run_episode(scenario: Scenario, solver: str, backend: Backend | None = None,
     for row, extra in zip(rows, q_rows, strict=True):
         row |= extra
     return Episode(summary | q_summary, rows)
+
+
+def _plant(model: Any, method: str, dt: float) -> Plant:
+    """The plant of ``model`` (made once per process and model: its CasADi functions take 0.5 ms to make)."""
+    try:
+        return _made_plant(model, method, dt)
+    except TypeError:  # a model with an unhashable field (a plugin's): made each time
+        return Plant(model, method, dt)
+
+
+@functools.lru_cache(maxsize=32)
+def _made_plant(model: Any, method: str, dt: float) -> Plant:
+    return Plant(model, method, dt)
 
 
 def plant_model(scenario: Scenario) -> Any:
