@@ -137,6 +137,12 @@ class Specs(Sequence[EpisodeSpec]):
                 solver, quality = self.pairs[p]
                 yield EpisodeSpec(self.sources[at], solver, quality, eid)
 
+    def __add__(self, other: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
+        return [*self, *other]
+
+    def __radd__(self, other: Sequence[EpisodeSpec]) -> list[EpisodeSpec]:
+        return [*other, *self]
+
     def __repr__(self) -> str:
         return f"Specs({len(self)} episodes)"
 

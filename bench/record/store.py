@@ -569,22 +569,34 @@ def _write_results(con: Any, out: Path, files: list[str], union: bool) -> None:
 def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union: bool) -> list[str]:
     """The steps that count into new files of steps.parquet/; their names (not yet committed).
 
-    DuckDB reads the sources, keeps the rows that count and writes them (its ``COPY``, streamed
-    under its memory limit) into files of ``STEP_FILE_GROUPS`` row groups of ``ROW_GROUP`` steps.
+    DuckDB reads the sources and keeps the rows that count, streamed a row group at a time
+    into files of ``STEP_FILE_GROUPS`` row groups (pyarrow's writer): memory holds a row group,
+    not the steps.
     """
+    import pyarrow.parquet as pq
+
     token = secrets.token_hex(4)
     staging = out / f".steps-{token}.tmp"
     staging.mkdir()
+    made: list[str] = []
+    writer, rows = None, 0
     if old or fresh:  # rows of steps.parquet/ count when their episode counts from a batch it holds
-        con.execute(
-            "COPY (SELECT s.* EXCLUDE (filename) "
-            f"FROM read_parquet($f, union_by_name = {union}, filename = true) s "
-            "SEMI JOIN counted c ON c.episode_id = s.episode_id AND (c.batch = regexp_extract(s.filename, "
-            "'([^/]+)\\.steps\\.parquet$', 1) OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))) "
-            f"TO {_literal(staging)} (FORMAT parquet, ROW_GROUP_SIZE {ROW_GROUP}, "
-            f"ROW_GROUPS_PER_FILE {STEP_FILE_GROUPS}, FILENAME_PATTERN 'part-{token}-{{i}}')",
-            {"f": [str(p) for p in [*old, *fresh]]})
-    made = sorted((p.name for p in staging.iterdir()), key=lambda n: int(n.rsplit("-", 1)[1].split(".")[0]))
+        query = con.sql(
+            f"SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) s "
+            "SEMI JOIN counted c ON c.episode_id = s.episode_id AND (c.batch = regexp_extract("
+            "s.filename, '([^/]+)\\.steps\\.parquet$', 1) "
+            "OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))",
+            params={"f": [str(p) for p in [*old, *fresh]]})
+        for batch in query.to_arrow_reader(ROW_GROUP):
+            if writer is None or rows >= ROW_GROUP * STEP_FILE_GROUPS:
+                if writer is not None:
+                    writer.close()
+                made.append(f"part-{token}-{len(made)}.parquet")
+                writer, rows = pq.ParquetWriter(staging / made[-1], batch.schema), 0
+            writer.write_batch(batch)
+            rows += batch.num_rows
+    if writer is not None:
+        writer.close()
     if not made:  # no step counts: an empty table, so that readers still find the columns
         made = [f"part-{token}-0.parquet"]
         steps_frame([]).to_parquet(staging / made[0], index=False)
