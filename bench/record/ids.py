@@ -70,6 +70,6 @@ def unpack(data: dict[str, Any]) -> Ids | None:
             return id_set([str(i) for i in ids])
         if isinstance(ids, str) and width == WIDTH and len(ids) % WIDTH == 0:
             return id_set(np.frombuffer(ids.encode("ascii"), dtype=f"S{WIDTH}"))
-    except (ValueError, UnicodeEncodeError):
+    except ValueError:  # not ours (UnicodeEncodeError included)
         pass
     return None

@@ -14,6 +14,7 @@ Columns that depend on the model (``final_<state>``, ``<state>``, ``<control>``,
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -410,7 +411,7 @@ def unstorable(row: dict[str, Any], level: str) -> str:
     What the parent would otherwise find only when it writes the batch (``conform``, parquet),
     checked in the worker, where the episode can still be recorded as ``crashed``.
     """
-    declared = _DECLARED.get(level) or _DECLARED.setdefault(level, dtypes(level))
+    declared = _declared(level)
     for key, value in row.items():
         if not isinstance(key, str):
             return f"column {shown(key)}: not a name"
@@ -426,4 +427,7 @@ def unstorable(row: dict[str, Any], level: str) -> str:
     return ""
 
 
-_DECLARED: dict[str, dict[str, str]] = {}  # dtypes(level), made once per process for ``unstorable``
+@functools.cache
+def _declared(level: str) -> dict[str, str]:
+    """``dtypes(level)``, made once per process (``unstorable`` asks for it at every row; do not change it)."""
+    return dtypes(level)

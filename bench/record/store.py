@@ -691,8 +691,9 @@ def holds_exactly(out: Path, grid: Ids) -> bool:
     """Whether results.parquet holds each of ``grid``'s ids once and no other."""
     import pyarrow.parquet as pq
 
+    table = pq.read_table(out / RESULTS, columns=["episode_id"])
     try:
-        held = column_ids(pq.read_table(out / RESULTS, columns=["episode_id"]))
+        held = column_ids(table)
     except ValueError:  # an id mpcbench did not write
         return False
     mine = np.unique(held)
