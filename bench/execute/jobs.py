@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 import traceback
+from array import array
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from typing import Any, Protocol, overload
@@ -182,11 +183,7 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
     """
     sources = scenarios if isinstance(scenarios, Sequence) else list(scenarios)
     pairs: dict[tuple[str, str], int] = {}
-    found: list[Ids] = []
-    chunk: list[str] = []
-    source: list[int] = []
-    pair: list[int] = []
-    indices: list[np.ndarray] = []
+    ids, source, pair = array("Q"), array("i"), array("h")  # 14 bytes an episode, as they are made
     for k, src in enumerate(sources):
         sc = made(src)
         for solver in solvers if solvers is not None else list(sc.solvers):
@@ -196,17 +193,11 @@ def expand(scenarios: Sequence[Scenario | Recipe], solvers: list[str] | None,
             why = spec.rejects(sc.problem, sc.track is not None) if spec is not None else None
             if why:
                 raise ProblemError("solver", solver, f"cannot run scenario {sc.label}: {why}")
+            ids.append(int(episode_id(sc, solver, version()), 16))  # the number its hex digits spell
             source.append(k)
             pair.append(pairs.setdefault((solver, quality), len(pairs)))
-            chunk.append(episode_id(sc, solver, version()))
-        if len(chunk) >= CHUNK:  # as arrays a chunk at a time: no list of every episode's id, source and pair
-            found.append(id_values(chunk))
-            indices.append(np.array([source, pair], dtype=np.int32))
-            chunk, source, pair = [], [], []
-    found.append(id_values(chunk))
-    indices.append(np.array([source, pair], dtype=np.int32).reshape(2, -1))
-    at = np.concatenate(indices, axis=1)
-    return Specs(sources, tuple(pairs), np.concatenate(found), at[0], at[1])
+    return Specs(sources, tuple(pairs), np.frombuffer(ids, np.uint64).copy(), np.frombuffer(source, np.int32),
+                 np.frombuffer(pair, np.int16))
 
 
 def _identity(spec: EpisodeSpec, sc: Scenario) -> dict[str, Any]:

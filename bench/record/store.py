@@ -1,14 +1,12 @@
 """Results on disk: results.parquet (one row per episode), steps.parquet/ (one row per step), run.json.
 
 Any Parquet reader reads a run whole by its path: results.parquet is one file, steps.parquet a
-folder of files of bounded size (``part-<token>-<k>.parquet``). While a grid runs, finished
-episodes go to ``parts/`` in batches (``PartWriter``), each an atomic pair of files whose
-results file lists the batch. Consolidation (DuckDB) turns the batches into the tables: their
-schemas matched by name, one copy of an episode stored twice (the first batch by name), the
-steps of the episodes that count. ``parts/steps.json`` names the files of steps.parquet/ and the
-batches they hold, written once they are in place: a kill leaves the previous steps or the new
-ones, never a mix. Older runs' single steps.parquet file (and the further files its footer
-named) are read as they are. docs/scale.md tells the layout and its measurements.
+folder of files of bounded size. While a grid runs, finished episodes go to ``parts/`` in
+batches (``PartWriter``), each an atomic pair of files. Consolidation (DuckDB) makes the tables
+of the batches: schemas matched by name, an episode stored twice counted once, its steps with
+it. ``parts/steps.json`` names the files of steps.parquet/ and the batches they hold, written
+once they are in place: a kill leaves the previous steps or the new ones, never a mix. Older
+runs' single steps.parquet (and the files its footer named) are read as they are.
 """
 
 from __future__ import annotations
@@ -20,6 +18,7 @@ import re
 import secrets
 import shutil
 import tempfile
+import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -275,18 +274,13 @@ def step_files(out: Path) -> list[Path]:
 
 # -- incremental results: batches of finished episodes -----------------------------------------
 def batch_policy() -> tuple[int, float]:
-    """Episodes and seconds per batch: ``$MPCBENCH_BATCH`` (``"K"`` or ``"K,T"``), else the defaults.
-
-    A value that does not parse falls back to the defaults (this is a tuning knob, not input).
-    """
-    raw = os.environ.get("MPCBENCH_BATCH", "")
+    """Episodes and seconds per batch: ``$MPCBENCH_BATCH`` ("K" or "K,T"); the defaults where it does not parse."""
+    k, _, t = os.environ.get("MPCBENCH_BATCH", "").partition(",")
     try:
-        parts = [p for p in raw.split(",") if p.strip()]
-        episodes = max(1, int(parts[0])) if parts else BATCH_EPISODES
-        seconds = max(0.0, float(parts[1])) if len(parts) > 1 else BATCH_SECONDS
-    except ValueError:
+        episodes = max(1, int(k)) if k.strip() else BATCH_EPISODES
+        return episodes, max(0.0, float(t)) if t.strip() else BATCH_SECONDS
+    except ValueError:  # a tuning knob, not input
         return BATCH_EPISODES, BATCH_SECONDS
-    return episodes, seconds
 
 
 class PartWriter:
@@ -304,46 +298,40 @@ class PartWriter:
 
     def __init__(self, out: Path, episodes: int | None = None, seconds: float | None = None,
                  tag: str = "") -> None:
-        import time
-
         env_episodes, env_seconds = batch_policy()
         self.out = out / PARTS
         self.episodes = episodes if episodes is not None else env_episodes
         self.seconds = seconds if seconds is not None else env_seconds
-        self._clock = time.monotonic
         self._rows: list[dict[str, Any]] = []
-        self._steps: list[list[dict[str, Any]]] = []
-        self._last = self._clock()
+        self._steps: list[dict[str, Any]] = []  # each episode's together, in the order they finished
+        self._last = time.monotonic()
         self._name = 0
         self._tag = f"-{tag}" if tag else ""  # a Dask task's: its batches, among every writer's
 
     def add(self, row: dict[str, Any], steps: list[dict[str, Any]]) -> None:
         """Buffer one finished episode; write the batch when it is due."""
         self._rows.append(row)
-        self._steps.append(steps)
-        if len(self._rows) >= self.episodes or self._clock() - self._last >= self.seconds:
+        self._steps.extend(steps)
+        if len(self._rows) >= self.episodes or time.monotonic() - self._last >= self.seconds:
             self.flush()
 
     def flush(self) -> None:
         """Write the buffered episodes as one batch (nothing when there are none)."""
-        import time
-
-        self._last = self._clock()
+        self._last = time.monotonic()
         if not self._rows:
             return
         # named by the clock: name order is write order, so the first copy of an episode is the first stored
         self._name = max(time.time_ns(), self._name + 1)
         name = f"b-{self._name:016x}{self._tag}"
         self.out.mkdir(parents=True, exist_ok=True)
-        steps = [r for st in self._steps for r in st]
-        if steps:  # each episode's steps together, in the order the episodes finished
-            write_table(self.out / f"{name}{STEPS_SUFFIX}", steps_frame(steps, sort=False))
+        if self._steps:
+            write_table(self.out / f"{name}{STEPS_SUFFIX}", steps_frame(self._steps, sort=False))
         write_table(self.out / f"{name}{RESULTS_SUFFIX}", results_frame(self._rows))
         self._rows, self._steps = [], []
 
     def tick(self) -> None:
         """Write what is buffered once it is due (called while no episode finishes)."""
-        if self._rows and self._clock() - self._last >= self.seconds:
+        if self._rows and time.monotonic() - self._last >= self.seconds:
             self.flush()
 
     def close(self) -> None:
@@ -409,21 +397,15 @@ def _summaries(out: Path, names: list[str]) -> tuple[dict[str, Any], dict[str, s
         except Exception as exc:  # pyarrow raises several types for a garbage file
             broken[name] = f"{PARTS}/{path.name}: unreadable ({type(exc).__name__})"
             continue
-        ids = _batch_ids(table) if "status" in have else None
-        if ids is None:
+        try:  # each an id mpcbench wrote, and once
+            ids = column_ids(table) if "status" in have else None
+        except (KeyError, ValueError):
+            ids = None
+        if ids is None or len(np.unique(ids)) != len(ids):
             broken[name] = f"{PARTS}/{path.name}: not a batch of episode summaries"
         else:
             found[name] = (ids, _step_count(table), _form(f.schema_arrow))
     return found, broken
-
-
-def _batch_ids(table: Any) -> Ids | None:
-    """A batch's ids, or ``None`` unless each is an episode id, and once."""
-    try:
-        ids = column_ids(table)
-    except (KeyError, ValueError):  # no episode_id column, or ids mpcbench did not write
-        return None
-    return ids if len(np.unique(ids)) == len(ids) else None
 
 
 def _step_count(table: Any) -> int:
@@ -569,17 +551,14 @@ def _write_results(con: Any, out: Path, files: list[str], union: bool) -> None:
 def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union: bool) -> list[str]:
     """The steps that count into new files of steps.parquet/; their names (not yet committed).
 
-    DuckDB reads the sources and keeps the rows that count, streamed a row group at a time
-    into files of ``STEP_FILE_GROUPS`` row groups (pyarrow's writer): memory holds a row group,
-    not the steps.
+    DuckDB reads the sources and keeps the rows that count, streamed to pyarrow's dataset writer
+    in files of ``STEP_FILE_GROUPS`` row groups: memory holds a row group, not the steps.
     """
-    import pyarrow.parquet as pq
+    import pyarrow.dataset as ds
 
     token = secrets.token_hex(4)
     staging = out / f".steps-{token}.tmp"
     staging.mkdir()
-    made: list[str] = []
-    writer, rows = None, 0
     if old or fresh:  # rows of steps.parquet/ count when their episode counts from a batch it holds
         query = con.sql(
             f"SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) s "
@@ -587,16 +566,11 @@ def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union:
             "s.filename, '([^/]+)\\.steps\\.parquet$', 1) "
             "OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))",
             params={"f": [str(p) for p in [*old, *fresh]]})
-        for batch in query.to_arrow_reader(ROW_GROUP):
-            if writer is None or rows >= ROW_GROUP * STEP_FILE_GROUPS:
-                if writer is not None:
-                    writer.close()
-                made.append(f"part-{token}-{len(made)}.parquet")
-                writer, rows = pq.ParquetWriter(staging / made[-1], batch.schema), 0
-            writer.write_batch(batch)
-            rows += batch.num_rows
-    if writer is not None:
-        writer.close()
+        ds.write_dataset(query.to_arrow_reader(ROW_GROUP), staging, format="parquet", use_threads=False,
+                         basename_template=f"part-{token}-{{i}}.parquet", max_rows_per_group=ROW_GROUP,
+                         min_rows_per_group=ROW_GROUP, max_rows_per_file=ROW_GROUP * STEP_FILE_GROUPS,
+                         existing_data_behavior="overwrite_or_ignore")
+    made = sorted(p.name for p in staging.iterdir())
     if not made:  # no step counts: an empty table, so that readers still find the columns
         made = [f"part-{token}-0.parquet"]
         steps_frame([]).to_parquet(staging / made[0], index=False)
@@ -691,13 +665,12 @@ def holds_exactly(out: Path, grid: Ids) -> bool:
     """Whether results.parquet holds each of ``grid``'s ids once and no other."""
     import pyarrow.parquet as pq
 
-    table = pq.read_table(out / RESULTS, columns=["episode_id"])
+    table = pq.read_table(out / RESULTS, columns=["episode_id"])  # garbage: its reader's error (``folder.sealed``)
     try:
-        held = column_ids(table)
+        held = np.sort(column_ids(table))
     except ValueError:  # an id mpcbench did not write
         return False
-    mine = np.unique(held)
-    return len(mine) == len(held) == len(grid) and bool(np.array_equal(mine, id_set(grid)))
+    return bool(np.array_equal(held, id_set(grid)))  # sorted, as long as the grid and without repeats
 
 
 def iter_results(out: Path) -> Iterator[pd.DataFrame]:
