@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 
@@ -34,6 +36,24 @@ class SolverNotFound(LookupError):
     """Unknown backend name, or a backend whose package is not installed."""
 
 
+class _Priced:
+    """A field that may be given as a function of no arguments, called when the field is first read."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self._name = f"_{name}"
+
+    def __get__(self, obj: Any, owner: type | None = None) -> float:
+        if obj is None:  # the dataclass asks for the field's default
+            return math.nan
+        value = obj.__dict__[self._name]
+        if callable(value):
+            value = obj.__dict__[self._name] = float(value())
+        return cast(float, value)
+
+    def __set__(self, obj: Any, value: float | Callable[[], float]) -> None:
+        obj.__dict__[self._name] = value
+
+
 @dataclass
 class StepResult:
     """What one ``Backend.solve`` call returns.
@@ -46,7 +66,9 @@ class StepResult:
     status : the step status, mapped from the solver's own
     native_status : the solver's own status, as it reported it
     iterations : NLP iterations (or QP iterations summed over SQP iterations); -1 if unknown
-    cost : objective value of the returned plan
+    cost : objective value of the returned plan; given as a function, it is called when first read
+        (the harness reads it after the step's time is taken: pricing a plan for the record is
+        not the solver's work)
     prepare_time : seconds spent building the solver's inputs (linearization, updates)
     inner_time : seconds spent inside the solver library itself
     extra : further per-step figures, each a step column declared in the result schema
@@ -61,7 +83,7 @@ class StepResult:
     status: StepStatus
     native_status: str
     iterations: int
-    cost: float
+    cost: _Priced = _Priced()  # a number when read (given as a function: called then, once)
     prepare_time: float = 0.0
     inner_time: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
@@ -71,6 +93,10 @@ class StepResult:
     def success(self) -> bool:
         """Whether the solver reported a (possibly loosely) converged solution."""
         return self.status in SUCCESS
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What pickling keeps: the cost as a number (a function of the backend's need not pickle)."""
+        return self.__dict__ | {"_cost": self.cost}
 
 
 class Backend(Protocol):

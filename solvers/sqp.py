@@ -260,10 +260,10 @@ class SqpBackend:
         return xs, us
 
     def _qp(self, xs: np.ndarray, us: np.ndarray, state: np.ndarray, goal: np.ndarray,
-            new_step: bool) -> QpSolution:
+            new_step: bool, duals: bool = True) -> QpSolution:
         """The QP linearized at (xs, us), solved by the route: from generated data where it has some."""
         if self._at is not None:
-            return cast(QpSolution, self._at.solve_at(self.layout.stack(xs, us), state, goal, (xs, us)))
+            return cast(QpSolution, self._at.solve_at(state, goal, (xs, us), duals=duals))
         if self._data is not None:
             z = self.layout.stack(xs, us)
             values, head = self._data(z, state)
@@ -289,7 +289,7 @@ class SqpBackend:
                 it -= 1  # the iterations made
                 status, native, timed_out = StepStatus.MAX_ITER, f"budget spent after {it} SQP iterations", True
                 break
-            sol = self._qp(xs, us, state, goal, new_step=it == 1)
+            sol = self._qp(xs, us, state, goal, new_step=it == 1, duals=not one_qp)
             t_solve += sol.inner_time
             t_own += sol.reported_time
             known_iters &= sol.iterations >= 0
@@ -320,7 +320,8 @@ class SqpBackend:
         return StepResult(
             u=us[0].copy(), u_plan=us, x_plan=xs, status=status, native_status=native,
             iterations=qp_iters if known_iters else -1,
-            cost=cost if np.isfinite(cost) else self.cost(xs, us, goal),
+            # a plan without the QP's objective is priced when the record asks, after the step's time
+            cost=cost if np.isfinite(cost) else (lambda: self.cost(xs, us, goal)),
             prepare_time=total - t_solve, inner_time=t_solve,
             extra={"sqp_iterations": float(it), "reported_time_s": t_own},
             timed_out=timed_out,
