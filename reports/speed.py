@@ -260,9 +260,10 @@ def ratio_table(results: pd.DataFrame, backends: dict[str, Any]) -> pd.DataFrame
 
 
 # The speed targets, set on fig7 with --jobs 1: numerator, denominator,
-# the largest ratio that meets it. "fastest" is this run's fastest backend that is not acados.
+# the largest ratio that meets it. "fastest" is this run's fastest backend that is not acados;
+# "wheels" the fastest of those on the libraries pip installs (no ``-native`` build of its own).
 TARGETS = (("fatrop-ms", "ipopt-ms", 0.45), ("rti-osqp", "acados-rti", 1.5), ("fastest", "acados-rti", 1.0),
-           ("fastest", "acados-rti-tuned", 1.0))
+           ("fastest", "acados-rti-tuned", 1.0), ("wheels", "acados-rti-tuned", 1.0))
 
 
 def target_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
@@ -274,13 +275,16 @@ def target_table(results: pd.DataFrame, steps: pd.DataFrame) -> pd.DataFrame:
     """
     ran = set(results.solver)
     others = results[~results.solver.str.startswith("acados-")]
-    fastest = str(others.groupby("solver").solve_time_median_s.median().idxmin()) if len(others) else ""
+    wheels = others[~others.solver.str.endswith("-native")]
+    pick = {k: str(df.groupby("solver").solve_time_median_s.median().idxmin()) if len(df) else ""
+            for k, df in (("fastest", others), ("wheels", wheels))}
     steady = steps[steps.steady] if "reported_time_s" in steps else steps.iloc[:0]
-    rows = []
+    rows, seen = [], set()
     for num, den, target in TARGETS:
-        num = fastest if num == "fastest" else num
-        if num not in ran or den not in ran:
+        num = pick.get(num, num)
+        if num not in ran or den not in ran or (num, den) in seen:
             continue
+        seen.add((num, den))
         for scenario, sub in _paired(results, num, den):
             t_num = float(sub.num.median())
             measured = [(f"{num} : {den}", float(sub.den.median()), float((sub.num / sub.den).median()))]
@@ -414,7 +418,10 @@ def section(results: pd.DataFrame, steps: pd.DataFrame, scaling: pd.DataFrame | 
     if not targets.empty:
         blocks += [Text("The project's speed targets, set on fig7 with `--jobs 1`, as this run measured them "
                         "per scenario: each ratio is the median over the problems both backends ran of their "
-                        "per-step median times; `fastest` is this run's fastest backend that is not acados. "
+                        "per-step median times. This run's fastest backend that is not acados is set against "
+                        "acados-rti and acados-rti-tuned; where it runs on libraries built for this machine (a "
+                        "`-native` backend), the fastest on the libraries pip installs is set against "
+                        "acados-rti-tuned as well. "
                         "Against acados-rti (default and tuned) twice: its wall time (measured like every "
                         "backend's) and acados' own `time_tot` (its C code alone)."),
                    Table("Speed targets (same run)", targets,

@@ -28,3 +28,8 @@ class Buffered:
         np.concatenate([np.ravel(p) for p in parts], out=self.arg)
         self._eval()
         return self.res
+
+    def run(self) -> np.ndarray:
+        """The output for the input as it stands in ``arg`` (a caller that fills ``arg`` itself)."""
+        self._eval()
+        return self.res

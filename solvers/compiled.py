@@ -83,14 +83,14 @@ class Generated:
 
     def __init__(self, problem: OcpProblem, fn: ca.Function) -> None:
         lib, self.reused = compiled(fn)
-        self._call = Buffered(lib)
-        self.res = self._call.res
+        self.call = Buffered(lib)
+        self.res = self.call.res
         self.obstacles = np.array([[o.x, o.y, keep] for o, keep in zip(problem.obstacles, problem.keep_out(),
                                                                          strict=True)], dtype=float).ravel()
 
     def evaluate(self, z: np.ndarray, x0: np.ndarray) -> np.ndarray:
         """``res`` at ``z`` with x_0 = ``x0`` (a view into the buffer)."""
-        return self._call(z, x0, self.obstacles)
+        return self.call(z, x0, self.obstacles)
 
 
 class QpData(Generated):

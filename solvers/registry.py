@@ -303,6 +303,12 @@ def _eps(high: float, low: float, *names: str) -> dict[str, dict[str, float]]:
     return {"high-accuracy": dict.fromkeys(names, high), "low-accuracy": dict.fromkeys(names, low)}
 
 
+# HPIPM's options as acados sets them (ocp_qp_hpipm.c overwrites the mode's defaults with these) in
+# acados-rti-tuned's mode, with its partial condensing, and the interior point started at zero
+HPIPM_AS_ACADOS = {"mode": "speed", "cond_N": 5, "warm_start": 0, "iter_max": 50, "tol_stat": 1e-6,
+                   "tol_eq": 1e-8, "tol_ineq": 1e-8, "tol_comp": 1e-8, "alpha_min": 1e-8, "mu0": 1.0,
+                   "var_init_scheme": 1}
+
 DIRECT = "<direct>"  # a wrapper's reference: the solver's own direct route where there is one, else OSQP's
 
 
@@ -338,14 +344,13 @@ QP_ROUTES: tuple[QpRoute, ...] = (
             what="stage-structured QP through CasADi's conic interface to HPIPM"),
     # HPIPM again, through its own C API (the library in CasADi's wheel, called by ctypes as acados
     # calls it in C) with the QP's data in generated C: what a structure-exploiting QP costs
-    # without an interface layer. Its tolerances are HPIPM's own names.
-    # Partial condensing to 5 stages (as acados' tuned variant) and the interior point warm-started
-    # from the last QP's solution: on fig7's closed loop 10.5 QP iterations a step instead of 14.3, the
-    # median step 0.22 -> 0.17 ms, the same closed loop. HPIPM's speed modes are quicker on fig7
-    # (0.13 ms) but fail every QP of fig8-9 (MAX_ITER from the first, SQP, step on): balance solves them;
-    # speed retried in balance where it fails matches balance's closed loops at the same 0.18 ms.
-    QpRoute("hpipm-c", "mpcbench.solvers.qp.hpipm_c:HpipmCRoute", "sparse", (), "",
-            {"mode": "balance", "cond_N": 5, "warm_start": 1, "iter_max": 100},
+    # without an interface layer. Its tolerances are HPIPM's own names. The QP is in the step from
+    # the linearization point, and HPIPM is set as acados-rti-tuned sets it (SPEED mode with acados'
+    # residual tolerances, mu0 and initialization, partial condensing to 5 stages, a cold start at
+    # the point: zero): on fig7 4.3 interior-point iterations a steady step, where the QP in the
+    # states themselves, warm-started from the last solution in BALANCE mode, took 5.3 (and HPIPM's
+    # speed modes failed every QP of fig8-9 in that form).
+    QpRoute("hpipm-c", "mpcbench.solvers.qp.hpipm_c:HpipmCRoute", "sparse", (), "", HPIPM_AS_ACADOS,
             profiles={"high-accuracy": {"mode": "balance", "iter_max": 200, "tol_stat": 1e-10, "tol_eq": 1e-10,
                                         "tol_ineq": 1e-10, "tol_comp": 1e-10},
                       "low-accuracy": {"tol_stat": 1e-4, "tol_eq": 1e-4, "tol_ineq": 1e-4, "tol_comp": 1e-4}},
@@ -420,6 +425,19 @@ for _name in ("sqp-osqp", "rti-osqp", "sqp-piqp", "rti-piqp"):
     REGISTRY[f"{_name}-codegen"] = replace(
         _twin, options=dict(_twin.options) | {"compiled": True}, reference=_name,
         description=_twin.description + "; linearization and QP data in generated C (gcc)")
+
+
+# HPIPM's C route again on the HPIPM and BLASFEO that ``make acados`` builds from acados' source
+# tree, BLASFEO's kernels chosen for this machine (CasADi's wheel ships generic ones): what the
+# build buys. Their sonames are CasADi's, so each episode runs in a process of its own.
+for _mode in ("rti", "sqp"):
+    _twin = REGISTRY[f"{_mode}-hpipm-c"]
+    assert _twin.qp is not None
+    REGISTRY[f"{_mode}-hpipm-c-native"] = replace(
+        _twin, qp=replace(_twin.qp, args={"native": True}), requires=(*_twin.requires, Package("acados_template")),
+        quirks=_twin.quirks | {"own_process"}, reference=f"{_mode}-hpipm-c",
+        hint="make acados (builds HPIPM and BLASFEO for this machine with acados)",
+        description=_twin.description.replace("CasADi's libhpipm", "HPIPM and BLASFEO built for this machine"))
 
 
 # Instruments: backends that measure the harness rather than solve (bench/ uses them like any

@@ -34,7 +34,7 @@ def test_one_qp_is_the_osqp_routes_qp(scenario, settings):
     want = ref.route.solve(ref._stage(xs, us, x0, goal), (xs, us), new_step=True)
     hp = SqpBackend("rti-hpipm-c", HpipmCRoute(settings), mode="rti")
     hp.setup(sc.problem)
-    got = hp._at.solve_at(hp.layout.stack(xs, us), x0, goal, (xs, us))
+    got = hp._at.solve_at(x0, goal, (xs, us))
     assert got.status == "solved" and want.status == "solved"
     np.testing.assert_allclose(got.us, want.us, atol=2e-5)
     np.testing.assert_allclose(got.xs, want.xs, atol=2e-5)
@@ -70,3 +70,33 @@ def test_unknown_settings_are_named():
         HpipmCRoute({"tol_stationarity": 1e-8})
     with pytest.raises(ValueError, match="mode = 'fast'"):
         HpipmCRoute({"mode": "fast"})
+
+
+NATIVE = """
+import json, sys
+import numpy as np
+from mpcbench.bench.define.scenarios import builtin
+from mpcbench.bench.execute.episode import run_episode
+ep = run_episode(builtin("fig7")[0], "rti-hpipm-c-native", quality="off")
+maps = open("/proc/self/maps").read()
+blasfeo = sorted({line.split()[-1] for line in maps.splitlines() if "libblasfeo" in line})
+print(json.dumps({"status": ep.summary["status"], "steps": ep.summary["steps"], "blasfeo": blasfeo,
+                  "v": [s["v"] for s in ep.steps], "omega": [s["omega"] for s in ep.steps]}))
+"""
+
+
+@pytest.mark.skipif(not registry.is_available("rti-hpipm-c-native"), reason="HPIPM not built here (make acados)")
+def test_the_native_build_runs_the_same_closed_loop_on_its_own_blasfeo():
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", NATIVE], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    want = run_episode(builtin("fig7")[0], "rti-hpipm-c", quality="off")
+    assert got["status"] == want.summary["status"] == "converged" and got["steps"] == want.summary["steps"]
+    # the same QPs on other kernels: the same controls to round-off
+    np.testing.assert_allclose(got["v"], [s["v"] for s in want.steps], atol=1e-7)
+    np.testing.assert_allclose(got["omega"], [s["omega"] for s in want.steps], atol=1e-7)
+    assert len(got["blasfeo"]) == 1 and "casadi" not in got["blasfeo"][0], got["blasfeo"]  # acados' build alone

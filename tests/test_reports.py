@@ -208,6 +208,12 @@ def test_speed_targets_name_the_fastest_non_acados_backend_and_both_acados_times
     assert own["times"] == pytest.approx(1.2) and own["holds"] == "no"
     assert "ipopt-ms : acados-rti" not in table.index
     assert set(table.scenario) == {"fig7"}
+    # a backend on libraries built here is named, and beside it the fastest on pip's libraries
+    times |= {"rti-hpipm-c-native": 1e-4, "acados-rti-tuned": 1.5e-4}
+    results = _results([{"scenario": "fig7", "solver": n, "solve_time_median_s": t} for n, t in times.items()])
+    table = speed.target_table(results, steps).set_index("ratio")
+    assert table.loc["rti-hpipm-c-native : acados-rti-tuned", "holds"] == "yes"
+    assert table.loc["rti-osqp-codegen : acados-rti-tuned", "times"] == pytest.approx(0.8)
 
 
 def test_performance_profile_ratios_and_failures():

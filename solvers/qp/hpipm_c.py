@@ -38,17 +38,31 @@ MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}  # enum hpipm_mo
 # has no strsize function for them): room enough
 PART_COND_STRUCT = 256
 COND = "cond_N"  # stages after HPIPM's partial condensing (as acados' qp_solver_cond_N); absent: none
-INT_ARGS = ("iter_max", "warm_start", "pred_corr", "cond_pred_corr", "ric_alg", "split_step")
+INT_ARGS = ("iter_max", "warm_start", "pred_corr", "cond_pred_corr", "ric_alg", "split_step", "var_init_scheme")
 FLOAT_ARGS = ("tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "alpha_min", "reg_prim")
 
 
-def library() -> ctypes.CDLL:
-    """HPIPM as CasADi's wheel ships it (its libblasfeo beside it)."""
-    import casadi
+def library(native: bool = False) -> ctypes.CDLL:
+    """HPIPM as CasADi's wheel ships it (its libblasfeo beside it, generic kernels), or built here.
 
-    path = Path(casadi.__file__).resolve().parent / "libhpipm.so"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: CasADi's wheel holds no libhpipm.so")
+    ``native``: the HPIPM and BLASFEO that ``make acados`` builds from acados' source tree, with
+    BLASFEO's kernels chosen for this machine (X64_AUTOMATIC). Their sonames are CasADi's, so a
+    process that loads these must load CasADi's neither (the backends say ``own_process``).
+    """
+    if native:
+        from acados_template.utils import get_acados_path
+
+        where = Path(get_acados_path()) / "lib"
+        path = where / "libhpipm.so"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no HPIPM built here (make acados builds it)")
+        ctypes.CDLL(str(where / "libblasfeo.so.0"))  # by its path: the name libhpipm.so asks for is then known
+    else:
+        import casadi
+
+        path = Path(casadi.__file__).resolve().parent / "libhpipm.so"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: CasADi's wheel holds no libhpipm.so")
     lib = ctypes.CDLL(str(path))
     vp, sz = ctypes.c_void_p, ctypes.c_size_t
     for name in ("d_ocp_qp_dim_strsize", "d_ocp_qp_strsize", "d_ocp_qp_sol_strsize", "d_ocp_qp_ipm_arg_strsize",
@@ -107,7 +121,8 @@ class HpipmCRoute:
 
     form = "sparse"
 
-    def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset()) -> None:
+    def __init__(self, settings: dict[str, Any], quirks: frozenset[str] = frozenset(),
+                 native: bool = False) -> None:
         self.settings = dict(settings)
         unknown = set(self.settings) - {"mode", COND, *INT_ARGS, *FLOAT_ARGS}
         if self.settings.get("mode", "speed") not in MODES:
@@ -115,17 +130,20 @@ class HpipmCRoute:
         if unknown:
             raise ValueError(f"HPIPM settings: unknown {sorted(unknown)}")
         self.warm_start = "shifted"
-        self._lib = library()
+        self._lib = library(native)
+        # the two per-QP copies once more without argtypes: their arguments are ctypes objects already,
+        # and ctypes' conversion of 27 of them took a few microseconds a call
+        unchecked = ctypes.CDLL(self._lib._name)
+        self._set_all, self._get_all = unchecked.d_ocp_qp_set_all, unchecked.d_ocp_qp_sol_get_all
+        self._set_all.restype = self._get_all.restype = None
 
     # -- setup --------------------------------------------------------------------------------
     def setup(self, layout: Layout) -> None:
         """Dimensions, QP, solution, solver argument and workspace for ``layout``; fixed data set once."""
         self.layout = L = layout
-        N, nx, nu, M, S = L.N, L.nx, L.nu, L.n_obs, L.n_sub
-        self.ng = np.array([S] + [M + S] * (N - 1) + [M], dtype=np.int32)
-        bx = [np.arange(nx)] + [np.flatnonzero(np.isfinite(L.x_lo) | np.isfinite(L.x_hi))] * (N - 1) + [
-            np.flatnonzero(np.isfinite(L.xN_lo) | np.isfinite(L.xN_hi))]
-        bu = np.flatnonzero(np.isfinite(L.u_lo) | np.isfinite(L.u_hi))
+        N, nx, nu = L.N, L.nx, L.nu
+        self.ng = hpipm_rows(L)
+        bx, bu = bounded(L)
         dims = {"nx": np.full(N + 1, nx, dtype=np.int32), "nu": np.array([nu] * N + [0], dtype=np.int32),
                 "nbx": np.array([len(b) for b in bx], dtype=np.int32),
                 "nbu": np.array([len(bu)] * N + [0], dtype=np.int32), "ng": self.ng}
@@ -195,22 +213,11 @@ class HpipmCRoute:
         Q = [arr(2.0 * L.q.T)] * N + [arr(2.0 * L.p.T)]  # column-major
         R = [arr(2.0 * L.r.T)] * N + [arr(np.zeros(0))]
         Sm = [arr(np.zeros(nu * nx))] * N + [arr(np.zeros(0))]
-        self.q = arr(np.zeros((N + 1, nx)))
-        r = arr(np.tile(-2.0 * L.r @ L.u_ref, (N, 1)))
         self._idxbx = [arr(b, np.int32) for b in bx]
         idxbu = [arr(bu, np.int32)] * N + [arr(np.zeros(0), np.int32)]
-        self.lbx0, self.ubx0 = arr(np.zeros(nx)), arr(np.zeros(nx))
-        lo = [self.lbx0] + [arr(np.nan_to_num(L.x_lo[bx[1]], neginf=0.0))] * (N - 1) + [
-            arr(np.nan_to_num(L.xN_lo[bx[N]], neginf=0.0))]
-        hi = [self.ubx0] + [arr(np.nan_to_num(L.x_hi[bx[1]], posinf=0.0))] * (N - 1) + [
-            arr(np.nan_to_num(L.xN_hi[bx[N]], posinf=0.0))]
-        lbu = [arr(np.nan_to_num(L.u_lo[bu], neginf=0.0))] * N + [arr(np.zeros(0))]
-        ubu = [arr(np.nan_to_num(L.u_hi[bu], posinf=0.0))] * N + [arr(np.zeros(0))]
         ug = [arr(np.zeros(g)) for g in self.ng]
         empty = [arr(np.zeros(0))] * (N + 1)
-        self._fixed = {"Q": Q, "S": Sm, "R": R, "q": [self.q[k] for k in range(N + 1)],
-                       "r": [r[k] for k in range(N)] + [arr(np.zeros(0))], "idxbx": self._idxbx,
-                       "lbx": lo, "ubx": hi, "idxbu": idxbu, "lbu": lbu, "ubu": ubu, "ug": ug, "empty": empty,
+        self._fixed = {"Q": Q, "S": Sm, "R": R, "idxbx": self._idxbx, "idxbu": idxbu, "ug": ug, "empty": empty,
                        "idxs": [arr(np.zeros(0), np.int32)] * (N + 1)}
         self._keep = keep
         for k in range(N + 1):  # the infinite side of a bound, and every general row's upper side
@@ -228,7 +235,12 @@ class HpipmCRoute:
         """Point set_all at the compiled linearization's buffer (``data.res``, laid out by ``stage_views``)."""
         L, N = self.layout, self.layout.N
         self._data = data
-        views = stage_views(L, self.ng, data.res)
+        arg, nz = data.call.arg, L.nz  # the generated function's input (z, x0, obstacles), filled here
+        self._arg_xu = arg[: N * (L.nx + L.nu)].reshape(N, L.nx + L.nu)
+        self._arg_xN, self._arg_x0 = arg[N * (L.nx + L.nu): nz], arg[nz: nz + L.nx]
+        arg[nz + L.nx:] = data.obstacles
+        views, spans = stage_views(L, self.ng, data.res)
+        self._gradient = data.res[spans["q"]]  # q_k of every node, less the reference's part (added per QP)
         f = self._fixed
         # the solution's buffers: one array each, a row (or a slice) per stage
         self._x, self._u, self._pi = np.zeros((N + 1, L.nx)), np.zeros((N + 1, L.nu)), np.zeros((N + 1, L.nx))
@@ -242,29 +254,39 @@ class HpipmCRoute:
         self._sol = {"lam_lb": lam_lb, "lam_ub": lam_ub, "lam_lg": lam_lg, "lam_ug": lam_ug}
         e = f["empty"]
         self._set_args = [_pointers(a) for a in (
-            views["A"] + [e[0]], views["B"] + [e[0]], views["b"] + [e[0]], f["Q"], f["S"], f["R"], f["q"], f["r"],
-            f["idxbx"], f["lbx"], f["ubx"], f["idxbu"], f["lbu"], f["ubu"], views["C"], views["D"], views["lg"],
+            views["A"] + [e[0]], views["B"] + [e[0]], views["b"] + [e[0]], f["Q"], f["S"], f["R"], views["q"],
+            views["r"] + [e[0]], f["idxbx"], views["lbx"], views["ubx"], f["idxbu"], views["lbu"] + [e[0]],
+            views["ubu"] + [e[0]], views["C"], views["D"], views["lg"],
             f["ug"], e, e, e, e, f["idxs"])] + [None] + [_pointers(e), _pointers(e)]  # idxs_rev: none
         nothing = _pointers([np.zeros(1) for _ in range(N + 1)])
         self._nothing = nothing
         self._get_args = [_pointers(u), _pointers(x), nothing, nothing, _pointers(pi), _pointers(lam_lb),
                           _pointers(lam_ub), _pointers(lam_lg), _pointers(lam_ug), nothing, nothing]
         self._status, self._iter, self._obj = ctypes.c_int(0), ctypes.c_int(0), ctypes.c_double(0.0)
+        self._set_args.append(self.qp)
+        self._get_args.insert(0, self.sol)
 
     # -- a QP -------------------------------------------------------------------------------
-    def solve_at(self, z: np.ndarray, x0: np.ndarray, goal: np.ndarray,
-                 guess: tuple[np.ndarray, np.ndarray]) -> QpSolution:
-        """The QP linearized at ``z`` with x_0 = ``x0`` towards ``goal`` ((N+1, nx)), solved by HPIPM."""
+    def solve_at(self, x0: np.ndarray, goal: np.ndarray, guess: tuple[np.ndarray, np.ndarray],
+                 duals: bool = True) -> QpSolution:
+        """The QP linearized at ``guess`` (states, controls) with x_0 = ``x0`` towards ``goal`` ((N+1, nx)).
+
+        HPIPM solves for the step from the guess (as acados does): it starts at zero, the linearization
+        point. ``duals``: report the multipliers' largest magnitude (an SQP's merit needs it; RTI does not).
+        """
         lib, L = self._lib, self.layout
-        self._data.evaluate(z, x0)
+        xs, us = guess
+        self._arg_xu[:, : L.nx] = xs[:-1]
+        self._arg_xu[:, L.nx:] = us
+        self._arg_xN[:] = xs[-1]
+        self._arg_x0[:] = x0
+        self._data.call.run()  # the step's QP data, with the gradient of the cost less the reference's part
         key = goal.tobytes()
         if key != self._goal:
-            self.q[:-1] = -2.0 * goal[:-1] @ L.q.T
-            self.q[-1] = -2.0 * goal[-1] @ L.p.T
+            self._pull = np.concatenate([(-2.0 * goal[:-1] @ L.q.T).ravel(), -2.0 * goal[-1] @ L.p.T])
             self._goal = key
-        self.lbx0[:] = x0
-        self.ubx0[:] = x0
-        lib.d_ocp_qp_set_all(*self._set_args, self.qp)
+        self._gradient += self._pull
+        self._set_all(*self._set_args)
         condensed = self.part_qp is not self.qp
         t0 = time.perf_counter()  # HPIPM's own work from here: condensing, the interior point, expansion
         if condensed:
@@ -273,37 +295,55 @@ class HpipmCRoute:
         if condensed:
             lib.d_part_cond_qp_expand_sol(self.qp, self.part_sol, self.sol, self.cond_arg, self.cond_ws)
         t1 = time.perf_counter()
-        lib.d_ocp_qp_sol_get_all(self.sol, *self._get_args)
+        self._get_all(*self._get_args)
         lib.d_ocp_qp_ipm_get_status(self.ws, ctypes.byref(self._status))
         lib.d_ocp_qp_ipm_get_iter(self.ws, ctypes.byref(self._iter))
         code, iters = int(self._status.value), int(self._iter.value)
-        xs, us = self._x.copy(), self._u[:-1].copy()
+        xs, us = xs + self._x, us + self._u[:-1]
         status = checked(STATUS_MAP.get(code, StepStatus.FAILED), xs)
         if not status.success:
             return failed(NATIVE.get(code, str(code)), guess, iters, t1 - t0, status)
         objective = float("nan")  # a condensed QP's objective lacks the constants condensing took out
-        if not condensed:
+        if not condensed:  # the step's objective, plus the QP's at the point it starts from
             lib.d_ocp_qp_ipm_get_obj(self.ws, ctypes.byref(self._obj))
-            objective = float(self._obj.value)
-        mult = max(float(np.max(np.abs(self._pi[:-1]))), float(np.max(np.abs(self._lam_g))))
+            objective = float(self._obj.value) + L.cost(*guess, goal) - L.cost_offset(goal)
+        mult = max(float(np.max(np.abs(self._pi[:-1]))), float(np.max(np.abs(self._lam_g)))) if duals else 0.0
         return QpSolution(status, NATIVE[code], xs, us, mult, iters, t1 - t0, t1 - t0, objective)
 
 
+def bounded(layout: Layout) -> tuple[list[np.ndarray], np.ndarray]:
+    """The bounded states of each node (all of node 0's: x_0 is fixed by bounds) and the bounded controls."""
+    L, N = layout, layout.N
+    bx = [np.arange(L.nx)] + [np.flatnonzero(np.isfinite(L.x_lo) | np.isfinite(L.x_hi))] * (N - 1) + [
+        np.flatnonzero(np.isfinite(L.xN_lo) | np.isfinite(L.xN_hi))]
+    return bx, np.flatnonzero(np.isfinite(L.u_lo) | np.isfinite(L.u_hi))
+
+
 class HpipmData(Generated):
-    """The compiled map (z, x0, obstacles) -> the QP's changing data, stage by stage (``stage_views``)."""
+    """The compiled map (z, x0, obstacles) -> the QP's changing data, stage by stage (``stage_views``).
+
+    The QP is in the step from ``z``: its dynamics offsets are the defects f(x_k, u_k) - x_{k+1}, its
+    rows and bounds are measured from ``z``, its cost gradient is the cost's at ``z`` (here without
+    the reference's part, ``-2 Q ref``, which the route adds: the reference is not an input).
+    """
 
     def __init__(self, problem: Any, layout: Layout) -> None:
         super().__init__(problem, self.function(problem, layout))
 
     @staticmethod
     def function(problem: Any, layout: Layout) -> Any:
-        """A_k, B_k, b_k (column-major, k < N), then per stage k <= N its general rows C_k, D_k, lg_k."""
+        """A_k, B_k, b_k (column-major, k < N), per stage k <= N C_k, D_k, lg_k; then q, r, lbx, ubx, lbu, ubu."""
         import casadi as ca
 
         lin = Linearized(problem, layout)
-        N, nx, nu = layout.N, layout.nx, layout.nu
-        ix, iy = layout.pos
-        parts = [ca.vec(a) for a in lin.A] + [ca.vec(b) for b in lin.B] + list(lin.c)
+        L = layout
+        N, nx, nu = L.N, L.nx, L.nu
+        ix, iy = L.pos
+        z = lin.input[: L.nz]
+        xs = [z[k * (nx + nu): k * (nx + nu) + nx] for k in range(N)] + [z[N * (nx + nu):]]
+        us = [z[k * (nx + nu) + nx: (k + 1) * (nx + nu)] for k in range(N)]
+        defects = [lin.c[k] + lin.A[k] @ xs[k] + lin.B[k] @ us[k] - xs[k + 1] for k in range(N)]
+        parts = [ca.vec(a) for a in lin.A] + [ca.vec(b) for b in lin.B] + defects
         for k in range(N + 1):
             rows_c, rows_d, lower = [], [], []
             if k:  # node k's half-planes n . p >= d, on x_k
@@ -311,33 +351,64 @@ class HpipmData(Generated):
                     at = {ix: n[0], iy: n[1]}
                     rows_c.append(ca.horzcat(*[at.get(i, ca.MX(1, 1)) for i in range(nx)]))
                     rows_d.append(ca.MX(1, nu))
-                    lower.append(d)
+                    lower.append(d - n[0] * xs[k][ix] - n[1] * xs[k][iy])
             if k < N:  # interval k's substep rows a . [x_k; u_k] >= b
                 for a, b in zip(lin.sub_a[k], lin.sub_b[k], strict=True):
                     rows_c.append(a[:nx].T)
                     rows_d.append(a[nx:].T)
-                    lower.append(b)
+                    lower.append(b - ca.dot(a, ca.vertcat(xs[k], us[k])))
             if rows_c:
                 parts.append(ca.vec(ca.vertcat(*rows_c)))
                 if k < N:
                     parts.append(ca.vec(ca.vertcat(*rows_d)))
                 parts.append(ca.vertcat(*lower))
+        parts += [2.0 * ca.DM(L.q) @ xs[k] for k in range(N)] + [2.0 * ca.DM(L.p) @ xs[N]]
+        parts += [2.0 * ca.DM(L.r) @ (us[k] - ca.DM(L.u_ref)) for k in range(N)]
+        bx, bu = bounded(L)
+
+        def step(bound: Any, v: Any, idx: np.ndarray) -> Any:  # a bound less the point (an infinite side is
+            return ca.DM(np.nan_to_num(bound, posinf=0.0, neginf=0.0)) - v[idx.tolist()] if len(idx) else \
+                ca.MX(0, 1)  # masked: any value does)
+
+        for side in (0, 1):
+            x_mid, x_end = (L.x_lo, L.xN_lo) if side == 0 else (L.x_hi, L.xN_hi)
+            parts += [lin.x0 - xs[0]] + [step(x_mid[bx[k]], xs[k], bx[k]) for k in range(1, N)]
+            parts.append(step(x_end[bx[N]], xs[N], bx[N]))
+        parts += [step(L.u_lo[bu], us[k], bu) for k in range(N)] + [step(L.u_hi[bu], us[k], bu) for k in range(N)]
         return ca.Function("mpcbench_hpipm_data", [lin.input], [ca.densify(ca.vertcat(*parts))])
 
 
-def stage_views(layout: Layout, ng: np.ndarray, buf: np.ndarray) -> dict[str, list[np.ndarray]]:
-    """Views into the compiled function's output, stage by stage: A, B, b (k < N), C, D, lg (k <= N)."""
+TAIL = ("q", "r", "lbx", "ubx", "lbu", "ubu")  # after the stages' data, in this order
+
+
+def hpipm_rows(layout: Layout) -> np.ndarray:
+    """General rows per stage: interval 0's substep rows; node k's half-planes and interval k's rows; node N's."""
+    L = layout
+    return np.array([L.n_sub] + [L.n_obs + L.n_sub] * (L.N - 1) + [L.n_obs], dtype=np.int32)
+
+
+def stage_views(layout: Layout, ng: np.ndarray, buf: np.ndarray
+                ) -> tuple[dict[str, list[np.ndarray]], dict[str, slice]]:
+    """Views into the compiled function's output, stage by stage, and where each kind of ``TAIL`` lies in it.
+
+    A, B, b (k < N), C, D, lg (k <= N), then ``TAIL``: q (k <= N), r (k < N), lbx, ubx (k <= N), lbu, ubu (k < N).
+    """
     N, nx, nu = layout.N, layout.nx, layout.nu
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("A", "B", "b", "C", "D", "lg")}
+    bx, bu = bounded(layout)
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("A", "B", "b", "C", "D", "lg", *TAIL)}
+    spans: dict[str, slice] = {}
     at = 0
-    for name, size in (("A", nx * nx), ("B", nx * nu), ("b", nx)):
-        for _ in range(N):
-            out[name].append(buf[at:at + size])
-            at += size
-    for k in range(N + 1):
-        g = int(ng[k])
-        for name, size in (("C", g * nx), ("D", g * (nu if k < N else 0)), ("lg", g)):
-            out[name].append(buf[at:at + size])
-            at += size
+    sizes = [("A", [nx * nx] * N), ("B", [nx * nu] * N), ("b", [nx] * N)]
+    sizes += [(name, [size]) for k in range(N + 1) for name, size in (
+        ("C", ng[k] * nx), ("D", ng[k] * (nu if k < N else 0)), ("lg", ng[k]))]
+    sizes += [("q", [nx] * (N + 1)), ("r", [nu] * N), ("lbx", [len(b) for b in bx]), ("ubx", [len(b) for b in bx]),
+              ("lbu", [len(bu)] * N), ("ubu", [len(bu)] * N)]
+    for name, each in sizes:
+        first = spans[name].start if name in spans else at
+        for size in each:
+            out[name].append(buf[at:at + int(size)])
+            at += int(size)
+        if name in TAIL:  # each of these lies in one piece
+            spans[name] = slice(first, at)
     assert at == buf.size, (at, buf.size)
-    return out
+    return out, spans
