@@ -64,6 +64,19 @@ GENERATED = {"cost_scaling": "dt on every node", "tolerances": "stationarity and
              "infinite bounds": INFTY}
 
 
+def acados_root() -> Path:
+    """acados' source folder, where ``make acados`` built it (lib/, bin/), as acados_template finds it.
+
+    acados_template guesses the folder (three levels above it) and prints that it did: say it, so
+    that it stays quiet.
+    """
+    import acados_template
+
+    guess = Path(acados_template.__file__).resolve().parent.parent.parent.parent
+    os.environ.setdefault("ACADOS_SOURCE_DIR", str(guess))
+    return Path(acados_template.utils.get_acados_path())
+
+
 def _load_libraries(acados: Path) -> None:
     """Load acados' shared libraries globally, so the generated solver finds them without LD_LIBRARY_PATH."""
     for name in ("libblasfeo.so", "libhpipm.so", "libacados.so"):
@@ -90,14 +103,10 @@ class AcadosBackend:
             raise ValueError(f"mode = {mode!r}: expected 'sqp' or 'rti'")
         import acados_template  # imported here, outside the timed setup
 
-        # acados_template guesses its source folder (three levels up) and prints that it did:
-        # say it, so that it stays quiet; the t_renderer it needs is found there (bin/).
-        guess = Path(acados_template.__file__).resolve().parent.parent.parent.parent
-        os.environ.setdefault("ACADOS_SOURCE_DIR", str(guess))
+        self.acados = acados_root()  # the t_renderer acados_template needs is found there (bin/)
         self._at = acados_template
         self.name, self.mode, self.warm_start = name, mode, warm_start
         self.settings = dict(settings or {})
-        self.acados = Path(acados_template.utils.get_acados_path())
         self.reused = True  # whether setup found every solver it needed already built
 
     # -- build ------------------------------------------------------------------------------

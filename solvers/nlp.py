@@ -81,7 +81,7 @@ def substep_states(problem: OcpProblem, Fh: ca.Function, x: Any, u: Any) -> list
 
 def shift(traj: np.ndarray) -> np.ndarray:
     """Drop the first row and repeat the last: the warm start for the next step."""
-    return np.vstack([traj[1:], traj[-1:]])
+    return np.concatenate((traj[1:], traj[-1:]))
 
 
 class NlpBackend:

@@ -176,6 +176,8 @@ class SqpBackend:
         self._centers = np.array([[o.x, o.y] for o in problem.obstacles]).reshape(-1, 2)
         self._radii = problem.keep_out()
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._ref_key: bytes | None = None  # the bytes of the goal ``_ref`` was made from
+        self._ref = np.zeros(0)
         self._offset_goal = b""  # the bytes of the reference the offset was made for
         self._offset_value = 0.0
 
@@ -275,7 +277,10 @@ class SqpBackend:
         """One control step: RTI's single QP, or SQP iterations to convergence."""
         t0 = time.perf_counter()
         L = self.layout
-        goal = horizon_reference(goal, L.N, L.nx)  # the reference of nodes 0..N
+        key = goal.tobytes() if isinstance(goal, np.ndarray) else None
+        if key is None or key != self._ref_key:  # the reference of nodes 0..N, made again when the goal moves
+            self._ref, self._ref_key = horizon_reference(goal, L.N, L.nx), key
+        goal = self._ref
         xs, us = self._start(state)
         one_qp = self.mode == "rti" and self._prev is not None
         qp_iters, t_solve, t_own, mu, it, t_it = 0, 0.0, 0.0, 0.0, 0, t0

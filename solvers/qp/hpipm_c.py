@@ -50,9 +50,9 @@ def library(native: bool = False) -> ctypes.CDLL:
     process that loads these must load CasADi's neither (the backends say ``own_process``).
     """
     if native:
-        from acados_template.utils import get_acados_path
+        from mpcbench.solvers.acados_ import acados_root
 
-        where = Path(get_acados_path()) / "lib"
+        where = acados_root() / "lib"
         path = where / "libhpipm.so"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no HPIPM built here (make acados builds it)")
