@@ -100,3 +100,10 @@ def test_the_native_build_runs_the_same_closed_loop_on_its_own_blasfeo():
     np.testing.assert_allclose(got["v"], [s["v"] for s in want.steps], atol=1e-7)
     np.testing.assert_allclose(got["omega"], [s["omega"] for s in want.steps], atol=1e-7)
     assert len(got["blasfeo"]) == 1 and "casadi" not in got["blasfeo"][0], got["blasfeo"]  # acados' build alone
+
+
+@pytest.mark.skipif(not registry.is_available("rti-hpipm-c-native"), reason="HPIPM not built here (make acados)")
+def test_the_native_build_refuses_a_process_that_holds_casadis_blasfeo():
+    HpipmCRoute(TIGHT)  # CasADi's HPIPM, and with it its BLASFEO, in this process
+    with pytest.raises(RuntimeError, match=r"casadi.*libblasfeo.* is loaded in this process: the HPIPM built"):
+        HpipmCRoute(TIGHT, native=True)

@@ -78,8 +78,9 @@ SLOW_PAIRS = {("acados-rti", "dyn-fig6"), ("acados-rti", "bicycle-park")}  # aca
 
 @pytest.mark.parametrize("name,scenario", [
     pytest.param(n, s, marks=[] if n in CORE and (n, s) not in SLOW_PAIRS else [pytest.mark.slow])
-    # a tuned acados variant is acados-rti's or acados-sqp's route with other settings: tests/test_acados.py
-    for n in registry.REGISTRY if not n.endswith("-tuned") for s in EXPECTED])
+    # a tuned acados variant is acados-rti's or acados-sqp's route with other settings (tests/test_acados.py);
+    # a native one the same route on libraries built here, in a fresh interpreter (tests/test_hpipm_c.py)
+    for n in registry.REGISTRY if not n.endswith(("-tuned", "-native")) for s in EXPECTED])
 def test_every_backend_closes_the_loop_on_every_model(name, scenario, tmp_path, monkeypatch):
     if not registry.is_available(name):
         pytest.skip(f"{name}: {registry.install_hint(name)}")

@@ -99,11 +99,13 @@ def _every_profile_and_warm_start(name):
     return True
 
 
-# The -jit twins run their twin's code path, compiled: 9 more compilations would add half a minute.
+# The -jit twins run their twin's code path, compiled: 9 more compilations would add half a minute;
+# the -native twins their twin's settings on libraries built here (tests/test_hpipm_c.py runs one in a
+# fresh interpreter: a fork of this process may hold CasADi's BLASFEO, which they refuse to run on).
 # acados' are in make test-slow (about 20 s each: a build per profile).
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if n.startswith("acados") else [])
                                   for n in registry.REGISTRY
-                                  if registry.is_available(n) and not n.endswith("-jit")])
+                                  if registry.is_available(n) and not n.endswith(("-jit", "-native"))])
 def test_every_backend_takes_every_profile_and_warm_start(name):
     from mpcbench.bench.execute.pool import in_child, own_process
 

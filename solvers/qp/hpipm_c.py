@@ -56,6 +56,12 @@ def library(native: bool = False) -> ctypes.CDLL:
         path = where / "libhpipm.so"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no HPIPM built here (make acados builds it)")
+        maps = Path("/proc/self/maps")
+        other = sorted({line.split()[-1] for line in (maps.read_text().splitlines() if maps.is_file() else [])
+                        if "libblasfeo" in line and Path(line.split()[-1]).parent != where})
+        if other:  # libhpipm.so asks for libblasfeo.so.0 by name: it would get this one
+            raise RuntimeError(f"{other[0]} is loaded in this process: the HPIPM built here would run on it "
+                               "(a -native backend needs a process of its own)")
         ctypes.CDLL(str(where / "libblasfeo.so.0"))  # by its path: the name libhpipm.so asks for is then known
     else:
         import casadi
