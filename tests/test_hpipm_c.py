@@ -6,7 +6,7 @@ import pytest
 from mpcbench.bench.define.scenarios import builtin
 from mpcbench.bench.execute.episode import run_episode
 from mpcbench.solvers import registry
-from mpcbench.solvers.qp.forms import horizon_reference
+from mpcbench.solvers.qp.forms import Layout, horizon_reference
 from mpcbench.solvers.qp.hpipm_c import HpipmCRoute
 from mpcbench.solvers.sqp import SqpBackend
 
@@ -105,5 +105,6 @@ def test_the_native_build_runs_the_same_closed_loop_on_its_own_blasfeo():
 @pytest.mark.skipif(not registry.is_available("rti-hpipm-c-native"), reason="HPIPM not built here (make acados)")
 def test_the_native_build_refuses_a_process_that_holds_casadis_blasfeo():
     HpipmCRoute(TIGHT)  # CasADi's HPIPM, and with it its BLASFEO, in this process
+    route = HpipmCRoute(TIGHT, native=True)  # made anywhere: it loads its libraries at setup
     with pytest.raises(RuntimeError, match=r"casadi.*libblasfeo.* is loaded in this process: the HPIPM built"):
-        HpipmCRoute(TIGHT, native=True)
+        route.setup(Layout.from_problem(builtin("fig7")[0].problem))

@@ -136,7 +136,12 @@ class HpipmCRoute:
         if unknown:
             raise ValueError(f"HPIPM settings: unknown {sorted(unknown)}")
         self.warm_start = "shifted"
-        self._lib = library(native)
+        self._native = native
+        if not native:  # the libraries built here load where the backend runs, at setup (as acados' do)
+            self._load()
+
+    def _load(self) -> None:
+        self._lib = library(self._native)
         # the two per-QP copies once more without argtypes: their arguments are ctypes objects already,
         # and ctypes' conversion of 27 of them took a few microseconds a call
         unchecked = ctypes.CDLL(self._lib._name)
@@ -146,6 +151,8 @@ class HpipmCRoute:
     # -- setup --------------------------------------------------------------------------------
     def setup(self, layout: Layout) -> None:
         """Dimensions, QP, solution, solver argument and workspace for ``layout``; fixed data set once."""
+        if not hasattr(self, "_lib"):
+            self._load()
         self.layout = L = layout
         N, nx, nu = L.N, L.nx, L.nu
         self.ng = hpipm_rows(L)
