@@ -551,14 +551,18 @@ def _write_results(con: Any, out: Path, files: list[str], union: bool) -> None:
 def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union: bool) -> list[str]:
     """The steps that count into new files of steps.parquet/; their names (not yet committed).
 
-    DuckDB reads the sources and keeps the rows that count, streamed to pyarrow's dataset writer
-    in files of ``STEP_FILE_GROUPS`` row groups: memory holds a row group, not the steps.
+    DuckDB reads the sources and keeps the rows that count, streamed a row group at a time
+    into files of ``STEP_FILE_GROUPS`` row groups (pyarrow's writer): memory holds a row group,
+    not the steps. (``pyarrow.dataset.write_dataset`` queues rows ahead of its writes, with no bound
+    to set: on 20,000 null episodes it took the run's peak RSS from 389 to 759 MB.)
     """
-    import pyarrow.dataset as ds
+    import pyarrow.parquet as pq
 
     token = secrets.token_hex(4)
     staging = out / f".steps-{token}.tmp"
     staging.mkdir()
+    made: list[str] = []
+    writer, rows = None, 0
     if old or fresh:  # rows of steps.parquet/ count when their episode counts from a batch it holds
         query = con.sql(
             f"SELECT s.* EXCLUDE (filename) FROM read_parquet($f, union_by_name = {union}, filename = true) s "
@@ -566,11 +570,16 @@ def _write_steps(con: Any, out: Path, old: list[Path], fresh: list[Path], union:
             "s.filename, '([^/]+)\\.steps\\.parquet$', 1) "
             "OR (c.merged AND s.filename NOT LIKE '%.steps.parquet'))",
             params={"f": [str(p) for p in [*old, *fresh]]})
-        ds.write_dataset(query.to_arrow_reader(ROW_GROUP), staging, format="parquet", use_threads=False,
-                         basename_template=f"part-{token}-{{i}}.parquet", max_rows_per_group=ROW_GROUP,
-                         min_rows_per_group=ROW_GROUP, max_rows_per_file=ROW_GROUP * STEP_FILE_GROUPS,
-                         existing_data_behavior="overwrite_or_ignore")
-    made = sorted(p.name for p in staging.iterdir())
+        for batch in query.to_arrow_reader(ROW_GROUP):
+            if writer is None or rows >= ROW_GROUP * STEP_FILE_GROUPS:
+                if writer is not None:
+                    writer.close()
+                made.append(f"part-{token}-{len(made)}.parquet")
+                writer, rows = pq.ParquetWriter(staging / made[-1], batch.schema), 0
+            writer.write_batch(batch)
+            rows += batch.num_rows
+    if writer is not None:
+        writer.close()
     if not made:  # no step counts: an empty table, so that readers still find the columns
         made = [f"part-{token}-0.parquet"]
         steps_frame([]).to_parquet(staging / made[0], index=False)
