@@ -1,22 +1,27 @@
 """The stage-structured QP through HPIPM's own C API, with its data in generated C.
 
 HPIPM (the Riccati-based interior point acados uses) ships as a shared library in CasADi's
-wheel, beside the conic plugin ``hpipm_.py`` goes through. Here it is called directly
-through ctypes, as acados does in C: the QP's dimensions, its memory and the solver's
-workspace are made once per episode; per QP there are five calls:
+wheel, beside the conic plugin ``hpipm_.py`` goes through; ``make acados`` builds it again
+for this machine (``library(native=True)``). Here it is called directly through ctypes, as
+acados does in C: the QP's dimensions, its memory and the solver's workspace are made once
+per episode. The QP is in the step from the linearization point (the unknowns are the
+changes of the states and controls), as acados poses it, so that the interior point starts
+at zero, the point itself. Per QP:
 
 - the horizon's linearization, in CasADi-generated C (``compiled.Linearized``), evaluated
-  into one preallocated buffer laid out stage by stage as HPIPM reads it: A_k, B_k, b_k
-  (column-major), then per stage the general rows C_k, D_k and their lower bounds
-  (node k's obstacle half-planes, then interval k's substep rows);
-- ``d_ocp_qp_set_all`` on arrays of pointers into that buffer (and into the cost and bound
-  buffers, which change only with the reference and the measured state);
-- ``d_ocp_qp_ipm_solve``; ``d_ocp_qp_sol_get_all`` into preallocated solution buffers; the
-  status, iteration count and objective.
+  into one preallocated buffer laid out stage by stage as HPIPM reads it: A_k, B_k and the
+  defects f(x_k, u_k) - x_{k+1} (column-major), per stage the general rows C_k, D_k and their
+  lower bounds measured from the point (node k's obstacle half-planes, then interval k's
+  substep rows), then the cost's gradient at the point (less the reference's part, added
+  here) and the bounds less the point;
+- ``d_ocp_qp_set_all`` on arrays of pointers into that buffer (and into the fixed Hessians);
+- partial condensing, ``d_ocp_qp_ipm_solve``, expansion; ``d_ocp_qp_sol_get_all`` into
+  preallocated solution buffers; the status, iteration count and objective.
 
 One-sided rows (an obstacle's half-plane, a state bound that is finite on one side only)
 have their other side masked out (HPIPM's ``*_mask``), not capped. x_0 is fixed by bounds
-at stage 0. The solver's own time is the ``d_ocp_qp_ipm_solve`` call, measured around it.
+at stage 0. The solver's own time is condensing, interior point and expansion, measured
+around them.
 """
 
 from __future__ import annotations
