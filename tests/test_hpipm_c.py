@@ -96,9 +96,9 @@ def test_the_native_build_runs_the_same_closed_loop_on_its_own_blasfeo():
     got = json.loads(res.stdout.strip().splitlines()[-1])
     want = run_episode(builtin("fig7")[0], "rti-hpipm-c", quality="off")
     assert got["status"] == want.summary["status"] == "converged" and got["steps"] == want.summary["steps"]
-    # the same QPs on other kernels: the same controls to round-off
-    np.testing.assert_allclose(got["v"], [s["v"] for s in want.steps], atol=1e-7)
-    np.testing.assert_allclose(got["omega"], [s["omega"] for s in want.steps], atol=1e-7)
+    # the same QPs on other kernels (summed in another order): the same controls to round-off's growth
+    np.testing.assert_allclose(got["v"], [s["v"] for s in want.steps], atol=1e-6)
+    np.testing.assert_allclose(got["omega"], [s["omega"] for s in want.steps], atol=1e-6)
     assert len(got["blasfeo"]) == 1 and "casadi" not in got["blasfeo"][0], got["blasfeo"]  # acados' build alone
 
 
