@@ -302,6 +302,7 @@ class HpipmCRoute:
         key = goal.tobytes()
         if key != self._goal:
             self._pull = np.concatenate([(-2.0 * goal[:-1] @ L.q.T).ravel(), -2.0 * goal[-1] @ L.p.T])
+            self._offset = L.cost_offset(goal)  # the cost's constant beyond the QP objective
             self._goal = key
         self._gradient += self._pull
         self._set_all(*self._set_args)
@@ -324,7 +325,7 @@ class HpipmCRoute:
         objective = float("nan")  # a condensed QP's objective lacks the constants condensing took out
         if not condensed:  # the step's objective, plus the QP's at the point it starts from
             lib.d_ocp_qp_ipm_get_obj(self.ws, ctypes.byref(self._obj))
-            objective = float(self._obj.value) + L.cost(*guess, goal) - L.cost_offset(goal)
+            objective = float(self._obj.value) + L.cost(*guess, goal) - self._offset
         mult = max(float(np.max(np.abs(self._pi[:-1]))), float(np.max(np.abs(self._lam_g)))) if duals else 0.0
         return QpSolution(status, NATIVE[code], xs, us, mult, iters, t1 - t0, t1 - t0, objective)
 
@@ -384,9 +385,11 @@ class HpipmData(Generated):
         parts += [2.0 * ca.DM(L.r) @ (us[k] - ca.DM(L.u_ref)) for k in range(N)]
         bx, bu = bounded(L)
 
-        def step(bound: Any, v: Any, idx: np.ndarray) -> Any:  # a bound less the point (an infinite side is
-            return ca.DM(np.nan_to_num(bound, posinf=0.0, neginf=0.0)) - v[idx.tolist()] if len(idx) else \
-                ca.MX(0, 1)  # masked: any value does)
+        # a bound less the point; an infinite side is masked, so any value does there
+        def step(bound: Any, v: Any, idx: np.ndarray) -> Any:
+            if not len(idx):
+                return ca.MX(0, 1)
+            return ca.DM(np.nan_to_num(bound, posinf=0.0, neginf=0.0)) - v[idx.tolist()]
 
         for side in (0, 1):
             x_mid, x_end = (L.x_lo, L.xN_lo) if side == 0 else (L.x_hi, L.xN_hi)
@@ -422,7 +425,7 @@ def stage_views(layout: Layout, ng: np.ndarray, buf: np.ndarray
     sizes += [("q", [nx] * (N + 1)), ("r", [nu] * N), ("lbx", [len(b) for b in bx]), ("ubx", [len(b) for b in bx]),
               ("lbu", [len(bu)] * N), ("ubu", [len(bu)] * N)]
     for name, each in sizes:
-        first = spans[name].start if name in spans else at
+        first = at
         for size in each:
             out[name].append(buf[at:at + int(size)])
             at += int(size)
